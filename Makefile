@@ -1,0 +1,66 @@
+# Active perception for ambiguous objects classification: make targets.
+# Every pipeline target takes GROUP, PRESET, ARTIFACTS, WORKERS, FORCE and ARGS (Hydra overrides).
+SHELL := /bin/bash
+PY := .venv/bin/python
+GROUP ?= foodboxes
+PRESET ?= cpu
+ARTIFACTS ?= artifacts
+WORKERS ?= 1
+FORCE ?=
+ARGS ?=
+STAGES := objects cleanup render
+RUN = $(PY) -m stages.run group=$(GROUP) preset=$(PRESET) artifacts_dir=$(abspath $(ARTIFACTS)) \
+      workers=$(WORKERS) $(if $(FORCE),force=$(FORCE)) $(ARGS)
+
+.PHONY: help setup demo test test-slow all dry-run bench bench-render clean $(STAGES)
+
+help:  ## list the targets
+	@echo "make setup                 create .venv and install the project (idempotent)"
+	@echo "make demo                  set up, then run the whole pipeline on the example group 'foodboxes'"
+	@echo "make test                  set up, then run the test suite"
+	@echo "make test-slow             the longer end-to-end tests"
+	@echo "make all                   every stage of the DAG for GROUP/PRESET"
+	@echo "make <stage>               one stage and everything upstream of it; stages: $(STAGES)"
+	@echo "make dry-run               for every stage: 'skipped (up to date)' or 'would run (reason)'"
+	@echo "make bench-render          render throughput: the stage with 1 and 2 workers vs the raw pyrender loop"
+	@echo "make bench                 every benchmark"
+	@echo "make clean                 remove ARTIFACTS (default: artifacts/)"
+	@echo ""
+	@echo "variables: GROUP=$(GROUP) PRESET=$(PRESET) ARTIFACTS=$(ARTIFACTS) WORKERS=$(WORKERS) FORCE=<stage> ARGS='<hydra overrides>'"
+	@echo "groups:  $(basename $(notdir $(wildcard conf/group/*.yaml)))"
+	@echo "presets: $(basename $(notdir $(wildcard conf/preset/*.yaml)))"
+	@echo "example: make render GROUP=foodboxes PRESET=tiny ARTIFACTS=/tmp/a ARGS='render.n_inplane=3'"
+
+setup: .venv/.installed
+
+.venv/.installed: pyproject.toml
+	test -x $(PY) || python3 -m venv .venv
+	$(PY) -m pip install --quiet -e '.[dev]'
+	touch $@
+
+$(STAGES): setup
+	$(RUN) target=$@
+
+all: setup
+	$(RUN) target=all
+
+dry-run: setup
+	$(RUN) target=all dry_run=true
+
+demo: setup
+	$(RUN) target=all
+	@echo "pictures: $$(ls -d $(abspath $(ARTIFACTS))/$(GROUP)/render/*/sheet.png | head -n 3)"
+
+test: setup
+	$(PY) -m pytest -q
+
+test-slow: setup
+	$(PY) -m pytest -q -m slow
+
+bench-render: setup
+	$(PY) bench/bench_render.py --group $(GROUP)
+
+bench: bench-render
+
+clean:
+	rm -rf $(ARTIFACTS)/*/

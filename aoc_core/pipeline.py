@@ -1,0 +1,210 @@
+"""The DAG runner: content-keyed, cached stages read from ``pipeline.yaml``.
+
+A stage is a module with ``NAME``, ``VERSION``, ``PARAMS`` (the dotted config paths it reads),
+``CODE`` (the ``aoc_core`` modules it uses) and ``run(ctx) -> dict``; optionally
+``key_material(params) -> dict`` replacing its params in the key (e.g. by file digests).
+
+key = sha256(stage name, version, declared params, keys of its inputs, hash of its code). Paths,
+worker counts, timestamps and ``hydra.*`` never enter it. A stage runs only when no complete
+artifact with its key exists (or when forced); its outputs go to a temporary folder that is renamed
+into place with its manifest, so a crash leaves nothing that looks complete.
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+import platform
+import shutil
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+from omegaconf import DictConfig, OmegaConf
+
+from aoc_core import store
+
+
+class StageFailed(RuntimeError):
+    """A stage raised; the message names the stage and the cause."""
+
+
+@dataclass
+class StageSpec:
+    name: str
+    module: str
+    deps: list[str] = field(default_factory=list)
+    description: str = ""
+
+
+@dataclass
+class Context:
+    """What a stage's ``run`` gets: its params, its inputs' folders, its output folder."""
+
+    stage: str
+    group: str
+    cfg: DictConfig  # only the declared config subtrees, resolved
+    inputs: dict[str, Path]
+    out: Path
+    workers: int = 1
+    progress: bool = True
+    gl_platform: str = "auto"
+
+
+@dataclass
+class Outcome:
+    stage: str
+    status: str  # "ran", "skipped", "would run"
+    reason: str
+    key: str
+    path: Path
+    wall_s: float = 0.0
+
+
+def load_pipeline(path: Path) -> dict[str, StageSpec]:
+    raw = yaml.safe_load(Path(path).read_text())
+    stages = {name: StageSpec(name=name, **spec) for name, spec in raw["stages"].items()}
+    for s in stages.values():
+        for d in s.deps:
+            if d not in stages:
+                raise ValueError(f"{path}: stage {s.name!r} depends on unknown stage {d!r}")
+    return stages
+
+
+def execution_order(stages: dict[str, StageSpec], target: str) -> list[str]:
+    """``target`` and everything upstream of it, dependencies first (``all``: every stage)."""
+    if target != "all" and target not in stages:
+        raise ValueError(f"unknown stage {target!r}; stages are: {', '.join(stages)} (or 'all')")
+    order, seen = [], set()
+
+    def visit(name, trail=()):
+        if name in trail:
+            raise ValueError(f"cycle in pipeline: {' -> '.join((*trail, name))}")
+        if name not in seen:
+            for d in stages[name].deps:
+                visit(d, (*trail, name))
+            seen.add(name)
+            order.append(name)
+
+    for name in stages if target == "all" else [target]:
+        visit(name)
+    return order
+
+
+def code_digest(module) -> str:
+    """Hash of the stage module's source and of every ``aoc_core`` module it declares."""
+    sources = [inspect.getsource(module)]
+    for name in sorted(getattr(module, "CODE", [])):
+        sources.append(inspect.getsource(importlib.import_module(name)))
+    return store.digest(sources)
+
+
+def declared_params(cfg: DictConfig, paths: list[str]) -> dict:
+    """The resolved config subtrees at dotted ``paths``, nested as in the config."""
+    out: dict = {}
+    missing = object()
+    for p in paths:
+        value = OmegaConf.select(cfg, p, default=missing)
+        if value is missing:
+            raise ValueError(f"config has no {p!r}")
+        if OmegaConf.is_config(value):
+            value = OmegaConf.to_container(value, resolve=True)
+        node = out
+        *head, last = p.split(".")
+        for h in head:
+            node = node.setdefault(h, {})
+        node[last] = value
+    return out
+
+
+def _flatten(d, prefix=""):
+    if isinstance(d, dict):
+        out = {}
+        for k, v in d.items():
+            out.update(_flatten(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: d}
+
+
+def why_changed(material: dict, folder: Path) -> str:
+    """Say what differs from the most recent complete artifact of this stage (DVC's 'changed')."""
+    earlier = [m for m in folder.glob("*/" + store.MANIFEST)] if folder.is_dir() else []
+    if not earlier:
+        return "no earlier run"
+    last = store.read_manifest(max(earlier, key=lambda p: p.stat().st_mtime).parent).get("key_material", {})
+    reasons = []
+    if last.get("version") != material["version"]:
+        reasons.append(f"stage version {last.get('version')} -> {material['version']}")
+    old, new = _flatten(last.get("params", {})), _flatten(material["params"])
+    changed = sorted(k for k in old.keys() | new.keys() if old.get(k) != new.get(k))
+    if changed:
+        shown = ", ".join(f"{k}: {old.get(k)} -> {new.get(k)}" for k in changed[:3])
+        reasons.append("params changed: " + shown + (f" (+{len(changed) - 3} more)" if len(changed) > 3 else ""))
+    changed_inputs = sorted(k for k in material["inputs"] if last.get("inputs", {}).get(k) != material["inputs"][k])
+    if changed_inputs:
+        reasons.append("inputs changed: " + ", ".join(changed_inputs))
+    if last.get("code") != material["code"]:
+        reasons.append("code changed")
+    return "; ".join(reasons) or "no complete artifact with this key"
+
+
+def run_pipeline(cfg: DictConfig, pipeline_file: Path, target: str = "all", dry_run: bool = False,
+                 force: str | None = None, workers: int = 1, progress: bool = True, gl_platform: str = "auto",
+                 echo=print) -> list[Outcome]:
+    """Run ``target`` and its upstream stages for ``cfg.group.name``; return one outcome each."""
+    stages = load_pipeline(pipeline_file)
+    order = execution_order(stages, target)
+    if force and force not in stages:
+        raise ValueError(f"FORCE names unknown stage {force!r}; stages are: {', '.join(stages)}")
+    group = cfg.group.name
+    root = Path(cfg.artifacts_dir) / group
+    keys, paths, outcomes = {}, {}, []
+    width = max(len(n) for n in order)
+    for name in order:
+        module = importlib.import_module(stages[name].module)
+        params = declared_params(cfg, list(module.PARAMS))
+        hashed = module.key_material(params) if hasattr(module, "key_material") else params
+        material = {"stage": name, "version": module.VERSION, "params": hashed,
+                    "inputs": {d: keys[d] for d in stages[name].deps}, "code": code_digest(module)}
+        keys[name] = store.digest(material)[:16]
+        final = paths[name] = root / name / keys[name]
+        if store.is_complete(final) and force != name:
+            outcome = Outcome(name, "skipped", "up to date", keys[name], final)
+        else:
+            reason = "forced" if force == name and store.is_complete(final) else why_changed(material, root / name)
+            if dry_run:
+                outcome = Outcome(name, "would run", reason, keys[name], final)
+            else:
+                ctx = Context(name, group, OmegaConf.create(params), {d: paths[d] for d in stages[name].deps},
+                              final, workers, progress, gl_platform)
+                outcome = _run_stage(module, params, material, ctx, reason)
+        outcomes.append(outcome)
+        wall = f" in {outcome.wall_s:.1f}s" if outcome.status == "ran" else ""
+        echo(f"[{name:<{width}}] {outcome.status} ({outcome.reason}){wall}  {outcome.path}")
+    return outcomes
+
+
+def _run_stage(module, params: dict, material: dict, ctx: Context, reason: str) -> Outcome:
+    """Run one stage into a temporary folder beside its final one (``ctx.out``) and publish it."""
+    final = ctx.out
+    tmp = ctx.out = store.temporary_folder(final)
+    t0 = time.perf_counter()
+    try:
+        summary = module.run(ctx) or {}
+    except BaseException as e:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(e, (KeyboardInterrupt, SystemExit)):
+            raise
+        detail = "" if isinstance(e, (ValueError, FileNotFoundError)) else "\n" + traceback.format_exc()
+        raise StageFailed(f"stage {ctx.stage!r} failed: {e}{detail}") from e
+    wall = time.perf_counter() - t0
+    manifest = {
+        "stage": ctx.stage, "group": ctx.group, "key": final.name, "key_material": material, "params": params,
+        "inputs": {d: {"key": p.name, "path": str(p)} for d, p in ctx.inputs.items()},
+        "summary": summary, "wall_s": round(wall, 3), "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "libraries": store.library_versions(), "python": platform.python_version(), "reason": reason,
+    }
+    store.publish(tmp, final, manifest)
+    return Outcome(ctx.stage, "ran", reason, final.name, final, wall)

@@ -1,0 +1,209 @@
+"""Headless rendering of textured meshes into tight square crops.
+
+One :class:`Renderer` per process holds one ``pyrender.OffscreenRenderer`` and reuses it for
+every view (a new renderer per frame is ~50x slower). Instead of rendering a large frame and
+cropping it, the crop is rendered directly: the camera's intrinsics are those of the crop of a
+virtual full-frame camera (``full_px`` square, vertical field of view ``yfov``) around the
+object's projected bounding box, ``crop_scale`` times its longer side. That gives the same pixels
+as crop + resize without the resampling loss, and is much faster.
+
+Besides colour, every render returns the object mask and which visible pixels show the group's
+*difference mask* (texels that differ between the objects of a group): the mask is carried in the
+texture's alpha channel (255 = differs, 0 = the same in every object, like the background), which
+pyrender writes to the alpha of an RGBA render without affecting the colour of an opaque
+material. Anti-aliasing at silhouettes mixes alpha with the background's 0, so it can only hide a
+difference texel, never invent one.
+
+Intrinsics ``K`` follow OpenCV (pixel centres at integer coordinates); rotations follow
+:mod:`aoc_core.geometry`.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+_GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])  # OpenGL camera axes (y up, -z forward) <-> OpenCV
+
+
+def choose_gl_platform(preference: str = "auto") -> str:
+    """Set ``PYOPENGL_PLATFORM`` before pyrender is imported: EGL, or OSMesa where EGL fails.
+
+    ``auto`` keeps a value the user exported, else tries EGL in a subprocess (a failed EGL
+    context can leave this process unusable) and falls back to OSMesa.
+    """
+    if preference != "auto":
+        os.environ["PYOPENGL_PLATFORM"] = preference
+        return preference
+    if os.environ.get("PYOPENGL_PLATFORM"):
+        return os.environ["PYOPENGL_PLATFORM"]
+    probe = "import pyrender; pyrender.OffscreenRenderer(8, 8).delete()"
+    for platform in ("egl", "osmesa"):
+        env = dict(os.environ, PYOPENGL_PLATFORM=platform)
+        if subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True).returncode == 0:
+            os.environ["PYOPENGL_PLATFORM"] = platform
+            return platform
+    raise RuntimeError(
+        "no headless OpenGL: EGL and OSMesa both failed. Install Mesa's EGL (libegl1) or OSMesa "
+        "(apt-get install -y libosmesa6) and set PYOPENGL_PLATFORM=egl or osmesa."
+    )
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    size: int = 128  # output crop side in pixels
+    crop_scale: float = 1.2  # crop side / longer side of the projected bounding box
+    distance_factor: float = 1.5  # camera distance / norm of the bbox extents
+    yfov: float = np.pi / 3  # of the virtual full-frame camera
+    full_px: int = 640  # side of the virtual full frame
+    light_intensity: float = 5.0  # directional light along the optical axis
+    ambient: float = 0.35
+    background: tuple = (255, 255, 255)
+
+
+@dataclass
+class View:
+    rgb: np.ndarray  # (S, S, 3) uint8
+    mask: np.ndarray  # (S, S) bool
+    diff_fraction: float  # visible object pixels that show the difference mask / visible pixels
+    K: np.ndarray  # (3, 3) intrinsics of the crop, OpenCV convention
+
+
+def load_textured(mesh_path: Path, diff_mask_path: Path | None = None):
+    """Vertices, faces, normals, UVs and an RGBA texture (alpha = difference mask) of a mesh file."""
+    import trimesh
+    from PIL import Image
+
+    mesh = trimesh.load(mesh_path, force="mesh", process=False)
+    if getattr(mesh.visual, "uv", None) is not None:
+        # split vertices at creases (box edges) so normals there are not averaged into a bevel
+        mesh = trimesh.graph.smooth_shade(mesh, angle=np.radians(35.0))
+    image = getattr(getattr(mesh.visual, "material", None), "image", None)
+    uv = getattr(mesh.visual, "uv", None)
+    if image is None or uv is None:
+        raise ValueError(f"{mesh_path}: mesh has no UV coordinates or no texture image")
+    rgba = np.array(image.convert("RGBA"))
+    rgba[..., 3] = 0
+    if diff_mask_path is not None:
+        dm = np.array(Image.open(diff_mask_path).convert("L").resize(rgba.shape[1::-1], Image.NEAREST)) > 127
+        rgba[dm, 3] = 255
+    return (np.asarray(mesh.vertices, np.float32), np.asarray(mesh.faces, np.uint32),
+            np.asarray(mesh.vertex_normals, np.float32), np.asarray(uv, np.float32), rgba)
+
+
+class Renderer:
+    """Renders one object at a time into square crops; keep one per process and reuse it."""
+
+    def __init__(self, mesh_path: Path, diff_mask_path: Path | None, settings: RenderSettings):
+        import pyrender
+        import trimesh
+
+        self.pyrender, self.s = pyrender, settings
+        v, f, n, uv, rgba = load_textured(mesh_path, diff_mask_path)
+        self.hull = np.asarray(trimesh.Trimesh(v, f, process=False).convex_hull.vertices, np.float64)
+        self.extent_norm = float(np.linalg.norm(v.max(0) - v.min(0)))
+        self.distance = settings.distance_factor * self.extent_norm
+        tex = pyrender.Texture(source=rgba, source_channels="RGBA")
+        material = pyrender.MetallicRoughnessMaterial(
+            baseColorTexture=tex, metallicFactor=0.0, roughnessFactor=0.9, alphaMode="OPAQUE")
+        prim = pyrender.Primitive(positions=v, normals=n, texcoord_0=uv, indices=f, material=material)
+        bg = np.array([*settings.background, 0], np.float64) / 255.0
+        self.scene = pyrender.Scene(bg_color=bg, ambient_light=[settings.ambient] * 3)
+        self.scene.add(pyrender.Mesh([prim]))
+        self.camera = pyrender.IntrinsicsCamera(1.0, 1.0, 0.0, 0.0, znear=0.01 * self.distance, zfar=10 * self.distance)
+        self.cam_node = self.scene.add(self.camera, pose=np.eye(4))
+        self.light = pyrender.DirectionalLight(intensity=settings.light_intensity)
+        self.light_node = self.scene.add(self.light, pose=np.eye(4))
+        f_full = settings.full_px / 2 / np.tan(settings.yfov / 2)
+        c_full = settings.full_px / 2 - 0.5
+        self.K_full = np.array([[f_full, 0, c_full], [0, f_full, c_full], [0, 0, 1.0]])
+        self.renderer = pyrender.OffscreenRenderer(settings.size, settings.size)
+
+    def crop_intrinsics(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """Intrinsics of the square crop around the projected hull under pose (R, t), ``(3, 3)``."""
+        p = self.hull @ R.T + t
+        uv = p[:, :2] / p[:, 2:3] * self.K_full[0, 0] + self.K_full[:2, 2] + 0.5  # pixel-edge coords
+        lo, hi = uv.min(0), uv.max(0)
+        side = self.s.crop_scale * float((hi - lo).max())
+        corner = (lo + hi) / 2 - side / 2
+        scale = self.s.size / side
+        f = self.K_full[0, 0] * scale
+        c = (self.K_full[:2, 2] + 0.5 - corner) * scale - 0.5
+        return np.array([[f, 0, c[0]], [0, f, c[1]], [0, 0, 1.0]])
+
+    def render(self, R: np.ndarray, light_intensity: float | None = None) -> View:
+        """The crop of the object seen with object-to-camera rotation ``R (3, 3)``."""
+        t = np.array([0.0, 0.0, self.distance])
+        K = self.crop_intrinsics(R, t)
+        self.camera.fx, self.camera.fy = K[0, 0], K[1, 1]
+        self.camera.cx, self.camera.cy = K[0, 2] + 0.5, K[1, 2] + 0.5  # pyrender: pixel-edge coords
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, t
+        pose = np.linalg.inv(T) @ _GL_TO_CV
+        self.scene.set_pose(self.cam_node, pose)
+        self.scene.set_pose(self.light_node, pose)
+        self.light.intensity = self.s.light_intensity if light_intensity is None else light_intensity
+        color, depth = self.renderer.render(self.scene, flags=self.pyrender.RenderFlags.RGBA)
+        mask = depth > 0
+        n = int(mask.sum())
+        diff = float((mask & (color[..., 3] >= 128)).sum() / n) if n else 0.0
+        return View(np.ascontiguousarray(color[..., :3]), mask, diff, K)
+
+    def close(self) -> None:
+        self.renderer.delete()
+
+
+# ---------------------------------------------------------------------------- batch rendering
+_WORKER: dict = {}
+
+
+def _worker_renderer(mesh_path, diff_mask_path, settings) -> Renderer:
+    key = (str(mesh_path), str(diff_mask_path), settings)
+    if _WORKER.get("key") != key:
+        if "renderer" in _WORKER:
+            _WORKER["renderer"].close()
+        _WORKER.update(key=key, renderer=Renderer(mesh_path, diff_mask_path, settings))
+    return _WORKER["renderer"]
+
+
+def render_range(mesh_path, diff_mask_path, settings: RenderSettings, R: np.ndarray, start: int, stop: int) -> dict:
+    """Render views ``start:stop`` of ``R (N, 3, 3)``; arrays keyed like the views store."""
+    r = _worker_renderer(mesh_path, diff_mask_path, settings)
+    views = [r.render(R[i]) for i in range(start, stop)]
+    return {
+        "start": start,
+        "rgb": np.stack([v.rgb for v in views]),
+        "mask": np.stack([v.mask for v in views]),
+        "diff_fraction": np.array([v.diff_fraction for v in views], np.float32),
+        "K": np.stack([v.K for v in views]),
+        "distance": r.distance,
+        "K_full": r.K_full,
+    }
+
+
+def _render_range_args(args):
+    return render_range(*args)
+
+
+def render_views(mesh_path, diff_mask_path, settings: RenderSettings, R: np.ndarray, workers: int = 1, chunk: int = 64):
+    """Yield the chunks of :func:`render_range` over all of ``R`` in index order.
+
+    The work is split into fixed index ranges of ``chunk`` views whatever the number of workers,
+    and each view depends only on its own pose, so the arrays are identical for any ``workers``.
+    """
+    ranges = [(s, min(s + chunk, len(R))) for s in range(0, len(R), chunk)]
+    if workers <= 1:
+        for s, e in ranges:
+            yield render_range(mesh_path, diff_mask_path, settings, R, s, e)
+        return
+    import multiprocessing as mp
+
+    # spawn: a forked child would inherit this process's GL state if it has rendered before
+    with mp.get_context("spawn").Pool(workers) as pool:
+        jobs = [(mesh_path, diff_mask_path, settings, R, s, e) for s, e in ranges]
+        yield from pool.imap(_render_range_args, jobs)

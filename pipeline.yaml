@@ -1,0 +1,15 @@
+# The DAG: stage -> the module that implements it and the stages whose artifacts it reads.
+# Read by aoc_core.pipeline; `make <stage>` runs a stage and everything upstream of it.
+stages:
+  objects:
+    module: stages.objects
+    deps: []
+    description: source meshes of the group (generated, or the user's files)
+  cleanup:
+    module: stages.cleanup
+    deps: [objects]
+    description: pymeshlab cleanup, metres, centred on the bbox
+  render:
+    module: stages.render
+    deps: [cleanup]
+    description: clean views on the Fibonacci x in-plane grid, tight square crops

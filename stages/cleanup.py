@@ -1,0 +1,26 @@
+"""Stage ``cleanup``: every source mesh through pymeshlab, in metres, centred on its bbox."""
+
+import json
+import shutil
+
+from aoc_core import meshes, store
+
+NAME = "cleanup"
+VERSION = 1
+PARAMS = ["cleanup"]
+CODE = ["aoc_core.meshes"]
+
+
+def run(ctx) -> dict:
+    src = ctx.inputs["objects"]
+    listing = json.loads((src / "objects.json").read_text())
+    counts = {}
+    for obj in listing:
+        name = obj["name"]
+        counts[name] = meshes.clean_mesh(src / name / "mesh.obj", ctx.out / name, units=obj["units"],
+                                         merge_fraction=ctx.cfg.cleanup.merge_fraction,
+                                         min_component_fraction=ctx.cfg.cleanup.min_component_fraction)
+        if obj["diff_mask"]:
+            shutil.copyfile(src / name / "diff_mask.png", ctx.out / name / "diff_mask.png")
+    store.write_json(ctx.out / "objects.json", listing)
+    return {"meshes": counts}

@@ -1,0 +1,64 @@
+"""Stage ``objects``: the group's source meshes, generated or read from the user's files.
+
+Writes ``<object>/mesh.obj`` (+ MTL, ``texture.png``), ``<object>/diff_mask.png`` where known,
+and ``objects.json`` listing the objects in label order.
+"""
+
+from pathlib import Path
+
+from PIL import Image
+
+from aoc_core import meshes, objects, store
+
+NAME = "objects"
+VERSION = 1
+PARAMS = ["group", "objects", "seed"]
+CODE = ["aoc_core.objects", "aoc_core.textures", "aoc_core.meshes"]
+
+
+def _files(obj) -> list[Path]:
+    mesh = Path(obj["mesh"])
+    found = [mesh, *meshes._referenced_files(mesh)] if mesh.is_file() else [mesh]
+    return found + ([Path(obj["diff_mask"])] if obj.get("diff_mask") else [])
+
+
+def key_material(params: dict) -> dict:
+    """File groups are keyed by the content of their files, not by where they lie."""
+    group = params["group"]
+    if group.get("source") != "files":
+        return params
+    objs = []
+    for obj in group["objects"]:
+        digests = [store.file_digest(p) if p.is_file() else f"missing:{p}" for p in _files(obj)]
+        objs.append({k: v for k, v in obj.items() if k not in ("mesh", "diff_mask")} | {"files": digests})
+    return params | {"group": group | {"objects": objs}}
+
+
+def run(ctx) -> dict:
+    group = ctx.cfg.group
+    listing = []
+    if group.source == "procedural":
+        variants = list(group.variants)
+        extra = dict(group.get("params") or {})
+        made, masks = objects.make_group(group.generator, variants, seed=ctx.cfg.seed, tex_px=ctx.cfg.objects.tex_px, **extra)
+        for name, mesh, mask in zip(variants, made, masks):
+            objects.write_obj(mesh, ctx.out / name)
+            Image.fromarray(mask).save(ctx.out / name / "diff_mask.png")
+            listing.append({"name": name, "units": "m", "diff_mask": True})
+    elif group.source == "files":
+        allow = bool(group.get("allow_external_textures", False))
+        for obj in group.objects:
+            mesh = meshes.check_mesh_file(Path(obj.mesh), allow_external_textures=allow)
+            meshes.export_textured(mesh, ctx.out / obj.name)
+            if obj.get("diff_mask"):
+                dm = Path(obj.diff_mask)
+                if not dm.is_file():
+                    raise FileNotFoundError(f"{dm}: difference mask of object {obj.name!r} not found")
+                Image.open(dm).convert("L").save(ctx.out / obj.name / "diff_mask.png")
+            listing.append({"name": obj.name, "units": obj.get("units", "auto"), "diff_mask": bool(obj.get("diff_mask"))})
+    else:
+        raise ValueError(f"group {group.name!r}: source must be 'procedural' or 'files', got {group.source!r}")
+    if len({o["name"] for o in listing}) != len(listing) or len(listing) < 2:
+        raise ValueError(f"group {group.name!r}: needs two or more objects with distinct names")
+    store.write_json(ctx.out / "objects.json", listing)
+    return {"objects": [o["name"] for o in listing]}
