@@ -51,7 +51,8 @@ def check_mesh_file(path: Path, allow_external_textures: bool = False):
     if path.suffix.lower() not in MESH_SUFFIXES:
         raise MeshError(f"{path}: unsupported mesh format {path.suffix!r}; use one of {MESH_SUFFIXES}")
     folder = path.parent.resolve()
-    for ref in _referenced_files(path):
+    refs = _referenced_files(path)
+    for ref in refs:
         if not allow_external_textures and os.path.commonpath([folder, ref.resolve()]) != str(folder):
             raise MeshError(f"{path}: refers to {ref}, outside the mesh's folder; move it beside the "
                             "mesh or set allow_external_textures=true in the group config")
@@ -67,6 +68,12 @@ def check_mesh_file(path: Path, allow_external_textures: bool = False):
     image = getattr(getattr(mesh.visual, "material", None), "image", None)
     if uv is None or len(uv) != len(mesh.vertices):
         raise MeshError(f"{path}: mesh has no UV coordinates; a textured mesh is needed")
+    maps = [r for r in refs if r.suffix.lower() != ".mtl"]
+    if image is None and maps and allow_external_textures:  # trimesh only looks beside the mesh
+        from PIL import Image
+
+        mesh.visual = trimesh.visual.TextureVisuals(uv=uv, image=Image.open(maps[0]))
+        image = mesh.visual.material.image
     if image is None:
         raise MeshError(f"{path}: mesh has UVs but no texture image")
     return mesh

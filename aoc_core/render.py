@@ -96,6 +96,22 @@ def load_textured(mesh_path: Path, diff_mask_path: Path | None = None):
             np.asarray(mesh.vertex_normals, np.float32), np.asarray(uv, np.float32), rgba)
 
 
+_OFFSCREEN: dict[int, object] = {}
+
+
+def offscreen(size: int):
+    """This process's ``OffscreenRenderer`` for ``size`` x ``size``, created once and reused.
+
+    Deleting one EGL renderer terminates the display that the others share, so they are never
+    deleted; the process's exit releases them.
+    """
+    if size not in _OFFSCREEN:
+        import pyrender
+
+        _OFFSCREEN[size] = pyrender.OffscreenRenderer(size, size)
+    return _OFFSCREEN[size]
+
+
 class Renderer:
     """Renders one object at a time into square crops; keep one per process and reuse it."""
 
@@ -122,7 +138,7 @@ class Renderer:
         f_full = settings.full_px / 2 / np.tan(settings.yfov / 2)
         c_full = settings.full_px / 2 - 0.5
         self.K_full = np.array([[f_full, 0, c_full], [0, f_full, c_full], [0, 0, 1.0]])
-        self.renderer = pyrender.OffscreenRenderer(settings.size, settings.size)
+        self.renderer = offscreen(settings.size)
 
     def crop_intrinsics(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
         """Intrinsics of the square crop around the projected hull under pose (R, t), ``(3, 3)``."""
@@ -155,7 +171,8 @@ class Renderer:
         return View(np.ascontiguousarray(color[..., :3]), mask, diff, K)
 
     def close(self) -> None:
-        self.renderer.delete()
+        """Release the scene; the process's OffscreenRenderer stays for the next object."""
+        self.scene.clear()
 
 
 # ---------------------------------------------------------------------------- batch rendering

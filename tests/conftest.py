@@ -1,0 +1,50 @@
+"""Shared fixtures: the real Hydra config made tiny, and a runner that records status lines."""
+
+import os
+from pathlib import Path
+
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
+
+import stages.run  # noqa: F401  (registers the ${aoc_root:} resolver)
+from aoc_core.pipeline import run_pipeline
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def make_cfg(artifacts: Path, *overrides: str, group: str = "foodboxes", preset: str = "tiny"):
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose("config", overrides=[f"group={group}", f"preset={preset}", f"artifacts_dir={artifacts}", *overrides])
+    GlobalHydra.instance().clear()
+    return cfg
+
+
+class Runner:
+    def __init__(self, artifacts: Path):
+        self.artifacts = artifacts
+        self.lines: list[str] = []
+
+    def __call__(self, target: str, *overrides: str, group: str = "foodboxes", dry_run=False, force=None, workers=1,
+                 group_cfg: dict | None = None):
+        cfg = make_cfg(self.artifacts, *overrides, group=group)
+        if group_cfg is not None:  # a group written by the test, as a user's conf/group/<name>.yaml
+            cfg.group = group_cfg
+        self.lines = []
+        return run_pipeline(cfg, ROOT / "pipeline.yaml", target=target, dry_run=dry_run, force=force,
+                            workers=workers, progress=False, echo=self.lines.append)
+
+
+@pytest.fixture
+def runner(tmp_path) -> Runner:
+    return Runner(tmp_path / "artifacts")
+
+
+@pytest.fixture(autouse=True)
+def _clear_hydra():
+    GlobalHydra.instance().clear()
+    yield
+    GlobalHydra.instance().clear()

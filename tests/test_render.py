@@ -1,0 +1,82 @@
+"""Real headless rendering of real meshes."""
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from aoc_core import geometry, objects, render
+from tests.helpers import FACE_COLOURS, FACE_DIRECTIONS, colour_box
+
+
+@pytest.fixture(scope="module")
+def box_renderer(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("colour_box")
+    path = objects.write_obj(colour_box(), folder)
+    r = render.Renderer(path, None, render.RenderSettings(size=64))
+    yield r
+    r.close()
+
+
+def _closest_face(rgb: np.ndarray) -> str:
+    c = rgb.astype(float) / max(rgb.max(), 1)
+    return min(FACE_COLOURS, key=lambda k: np.linalg.norm(c - np.array(FACE_COLOURS[k]) / 255.0))
+
+
+@pytest.mark.parametrize("face", list(FACE_COLOURS))
+def test_camera_on_an_axis_sees_that_face(box_renderer, face):
+    R = geometry.look_at_rotation(np.array(FACE_DIRECTIONS[face], float))
+    view = box_renderer.render(R)
+    assert view.mask[32, 32]
+    centre = view.rgb[28:36, 28:36].reshape(-1, 3).mean(0)
+    assert _closest_face(centre) == face
+
+
+def test_object_fills_the_crop_as_configured(box_renderer):
+    view = box_renderer.render(geometry.look_at_rotation(np.array([0.3, -1.0, 0.4])))
+    ys, xs = np.nonzero(view.mask)
+    longer = max(xs.max() - xs.min() + 1, ys.max() - ys.min() + 1)
+    assert abs(longer - 64 / 1.2) <= 2  # crop side = 1.2 x the longer side of the object's box
+    assert abs((xs.min() + xs.max()) / 2 - 31.5) <= 1.5 and abs((ys.min() + ys.max()) / 2 - 31.5) <= 1.5
+
+
+def test_inplane_step_of_90_degrees_rotates_the_image(box_renderer):
+    R0 = geometry.look_at_rotation(np.array([0.4, -1.0, 0.6]))
+    a = box_renderer.render(R0)
+    b = box_renderer.render(geometry.inplane_rotation(np.pi / 2) @ R0)
+    expected = np.rot90(a.rgb, k=-1)  # clockwise, as documented in aoc_core.geometry
+    same = np.all(np.abs(b.rgb.astype(int) - expected) <= 8, axis=-1).mean()
+    assert same > 0.98
+    assert (b.mask == np.rot90(a.mask, k=-1)).mean() > 0.97  # only silhouette pixels may differ
+    assert np.all(np.abs(b.rgb.astype(int) - np.rot90(a.rgb, k=1)) <= 8, axis=-1).mean() < 0.9
+
+
+@pytest.fixture(scope="module")
+def mustard_renderer(tmp_path_factory):
+    meshes, masks = objects.make_group("mustard", ["classic", "hot"], tex_px=512)
+    folder = tmp_path_factory.mktemp("mustard")
+    path = objects.write_obj(meshes[0], folder)
+    Image.fromarray(masks[0]).save(folder / "diff_mask.png")
+    r = render.Renderer(path, folder / "diff_mask.png", render.RenderSettings(size=64))
+    yield r
+    r.close()
+
+
+def test_diff_fraction_zero_from_the_back_positive_from_the_front(mustard_renderer):
+    for az in np.radians([-30, 0, 30]):
+        for el in np.radians([-20, 0, 30]):
+            back = np.array([np.sin(az) * np.cos(el), np.cos(az) * np.cos(el), np.sin(el)])
+            assert mustard_renderer.render(geometry.look_at_rotation(back)).diff_fraction == 0.0
+            front = back * [1, -1, 1]
+            assert mustard_renderer.render(geometry.look_at_rotation(front)).diff_fraction > 0.03
+
+
+def test_one_and_two_workers_give_identical_arrays(tmp_path):
+    path = objects.write_obj(colour_box(), tmp_path)
+    R, _, _ = geometry.view_grid(6, 2)
+    s = render.RenderSettings(size=32)
+    one = list(render.render_views(path, None, s, R, workers=1, chunk=4))
+    two = list(render.render_views(path, None, s, R, workers=2, chunk=4))
+    assert [p["start"] for p in one] == [p["start"] for p in two] == [0, 4, 8]
+    for p, q in zip(one, two):
+        for key in ("rgb", "mask", "diff_fraction", "K"):
+            np.testing.assert_array_equal(p[key], q[key])
