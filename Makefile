@@ -58,7 +58,7 @@ test-slow: setup
 	$(PY) -m pytest -q -m slow
 
 bench-render: setup
-	$(PY) bench/bench_render.py --group $(GROUP)
+	$(PY) -m bench.bench_render --group $(GROUP) --preset $(PRESET)
 
 bench: bench-render
 

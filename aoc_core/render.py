@@ -96,6 +96,14 @@ def load_textured(mesh_path: Path, diff_mask_path: Path | None = None):
             np.asarray(mesh.vertex_normals, np.float32), np.asarray(uv, np.float32), rgba)
 
 
+def camera_pose_gl(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """pyrender's camera-to-world pose (OpenGL axes) for object-to-camera ``R, t``, ``(4, 4)``."""
+    pose = np.eye(4)
+    pose[:3, :3] = R.T
+    pose[:3, 3] = -R.T @ t
+    return pose @ _GL_TO_CV
+
+
 _OFFSCREEN: dict[int, object] = {}
 
 
@@ -158,9 +166,7 @@ class Renderer:
         K = self.crop_intrinsics(R, t)
         self.camera.fx, self.camera.fy = K[0, 0], K[1, 1]
         self.camera.cx, self.camera.cy = K[0, 2] + 0.5, K[1, 2] + 0.5  # pyrender: pixel-edge coords
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = R, t
-        pose = np.linalg.inv(T) @ _GL_TO_CV
+        pose = camera_pose_gl(R, t)
         self.scene.set_pose(self.cam_node, pose)
         self.scene.set_pose(self.light_node, pose)
         self.light.intensity = self.s.light_intensity if light_intensity is None else light_intensity

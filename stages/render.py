@@ -5,6 +5,7 @@ Writes ``<object>/views.zarr`` (rgb, mask, R, direction/in-plane indices, diff_f
 """
 
 import json
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 from tqdm import tqdm
@@ -41,11 +42,14 @@ def run(ctx) -> dict:
         for key, value in {"R": R, "direction_index": di, "inplane_index": ki}.items():
             g.create_array(key, data=value, chunks=(min(chunk, n), *value.shape[1:]))
         bar = tqdm(total=n, desc=f"render {name}", unit="view", disable=not ctx.progress, leave=False)
-        for part in render.render_views(src / name / "mesh.obj", diff_mask, s, R, ctx.workers, chunk):
-            sl = slice(part["start"], part["start"] + len(part["rgb"]))
-            for key in arr:
-                arr[key][sl] = part[key]
-            bar.update(len(part["rgb"]))
+        with ThreadPoolExecutor(1) as writer:  # compress and write a chunk while the next one renders
+            pending = []
+            for part in render.render_views(src / name / "mesh.obj", diff_mask, s, R, ctx.workers, chunk):
+                sl = slice(part["start"], part["start"] + len(part["rgb"]))
+                pending += [writer.submit(arr[key].__setitem__, sl, part[key]) for key in arr]
+                bar.update(len(part["rgb"]))
+            for job in pending:
+                job.result()
         bar.close()
         g.attrs.update({"object": name, "distance_m": part["distance"], "K_full": part["K_full"].tolist(),
                         "rotation_convention": "object-to-camera, OpenCV axes (BOP cam_R_m2c)",
