@@ -13,3 +13,15 @@ stages:
     module: stages.render
     deps: [cleanup]
     description: clean views on the Fibonacci x in-plane grid, tight square crops
+  train_aae:
+    module: stages.train_aae
+    deps: [cleanup, render]
+    description: one joint Augmented Autoencoder per group (Lightning)
+  codebook:
+    module: stages.codebook
+    deps: [cleanup, render, train_aae]
+    description: per-object codebooks of AAE embeddings over a dense rotation grid
+  rank:
+    module: stages.rank
+    deps: [cleanup, render, train_aae, codebook]
+    description: ambiguity of every label view (codebook start + descent search), checked against the difference masks

@@ -51,6 +51,8 @@ class Context:
     workers: int = 1
     progress: bool = True
     gl_platform: str = "auto"
+    trainer: dict | None = None  # Lightning Trainer settings (devices, strategy ...): never in a key
+    work: Path | None = None  # scratch kept across failed attempts (e.g. checkpoints), removed on success
 
 
 @dataclass
@@ -152,7 +154,7 @@ def why_changed(material: dict, folder: Path) -> str:
 
 def run_pipeline(cfg: DictConfig, pipeline_file: Path, target: str = "all", dry_run: bool = False,
                  force: str | None = None, workers: int = 1, progress: bool = True, gl_platform: str = "auto",
-                 echo=print) -> list[Outcome]:
+                 trainer: dict | None = None, echo=print) -> list[Outcome]:
     """Run ``target`` and its upstream stages for ``cfg.group.name``; return one outcome each."""
     stages = load_pipeline(pipeline_file)
     order = execution_order(stages, target)
@@ -178,7 +180,7 @@ def run_pipeline(cfg: DictConfig, pipeline_file: Path, target: str = "all", dry_
                 outcome = Outcome(name, "would run", reason, keys[name], final)
             else:
                 ctx = Context(name, group, OmegaConf.create(params), {d: paths[d] for d in stages[name].deps},
-                              final, workers, progress, gl_platform)
+                              final, workers, progress, gl_platform, trainer)
                 outcome = _run_stage(module, params, material, ctx, reason)
         outcomes.append(outcome)
         wall = f" in {outcome.wall_s:.1f}s" if outcome.status == "ran" else ""
@@ -190,6 +192,7 @@ def _run_stage(module, params: dict, material: dict, ctx: Context, reason: str) 
     """Run one stage into a temporary folder beside its final one (``ctx.out``) and publish it."""
     final = ctx.out
     tmp = ctx.out = store.temporary_folder(final)
+    ctx.work = final.with_name(final.name + ".work")
     t0 = time.perf_counter()
     try:
         summary = module.run(ctx) or {}
@@ -207,4 +210,5 @@ def _run_stage(module, params: dict, material: dict, ctx: Context, reason: str) 
         "libraries": store.library_versions(), "python": platform.python_version(), "reason": reason,
     }
     store.publish(tmp, final, manifest)
+    shutil.rmtree(ctx.work, ignore_errors=True)
     return Outcome(ctx.stage, "ran", reason, final.name, final, wall)

@@ -28,7 +28,17 @@ from pathlib import Path
 
 import numpy as np
 
-_GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])  # OpenGL camera axes (y up, -z forward) <-> OpenCV
+_GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+def _import_pyrender():
+    """Import pyrender, after torch and Lightning: importing Lightning in a process that already
+    holds a Mesa (llvmpipe) GL context crashes it, the other order is fine."""
+    import pytorch_lightning  # noqa: F401
+    import torch  # noqa: F401
+    import pyrender
+
+    return pyrender  # OpenGL camera axes (y up, -z forward) <-> OpenCV
 
 
 def choose_gl_platform(preference: str = "auto") -> str:
@@ -64,6 +74,12 @@ class RenderSettings:
     light_intensity: float = 5.0  # directional light along the optical axis
     ambient: float = 0.35
     background: tuple = (255, 255, 255)
+
+
+def settings_from(params: dict) -> RenderSettings:
+    """RenderSettings from a ``render`` config subtree (extra keys such as grid sizes are ignored)."""
+    names = RenderSettings.__dataclass_fields__
+    return RenderSettings(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in params.items() if k in names})
 
 
 @dataclass
@@ -114,9 +130,7 @@ def offscreen(size: int):
     deleted; the process's exit releases them.
     """
     if size not in _OFFSCREEN:
-        import pyrender
-
-        _OFFSCREEN[size] = pyrender.OffscreenRenderer(size, size)
+        _OFFSCREEN[size] = _import_pyrender().OffscreenRenderer(size, size)
     return _OFFSCREEN[size]
 
 
@@ -124,9 +138,9 @@ class Renderer:
     """Renders one object at a time into square crops; keep one per process and reuse it."""
 
     def __init__(self, mesh_path: Path, diff_mask_path: Path | None, settings: RenderSettings):
-        import pyrender
         import trimesh
 
+        pyrender = _import_pyrender()
         self.pyrender, self.s = pyrender, settings
         v, f, n, uv, rgba = load_textured(mesh_path, diff_mask_path)
         self.hull = np.asarray(trimesh.Trimesh(v, f, process=False).convex_hull.vertices, np.float64)
@@ -160,15 +174,24 @@ class Renderer:
         c = (self.K_full[:2, 2] + 0.5 - corner) * scale - 0.5
         return np.array([[f, 0, c[0]], [0, f, c[1]], [0, 0, 1.0]])
 
-    def render(self, R: np.ndarray, light_intensity: float | None = None) -> View:
-        """The crop of the object seen with object-to-camera rotation ``R (3, 3)``."""
+    def render(self, R: np.ndarray, light_intensity: float | None = None, light_tilt: np.ndarray | None = None) -> View:
+        """The crop of the object seen with object-to-camera rotation ``R (3, 3)``.
+
+        The directional light shines along the optical axis unless ``light_tilt (3, 3)`` turns it
+        (a rotation in camera axes); ``light_intensity`` overrides the settings' intensity.
+        """
         t = np.array([0.0, 0.0, self.distance])
         K = self.crop_intrinsics(R, t)
         self.camera.fx, self.camera.fy = K[0, 0], K[1, 1]
         self.camera.cx, self.camera.cy = K[0, 2] + 0.5, K[1, 2] + 0.5  # pyrender: pixel-edge coords
         pose = camera_pose_gl(R, t)
         self.scene.set_pose(self.cam_node, pose)
-        self.scene.set_pose(self.light_node, pose)
+        if light_tilt is not None:
+            tilt = np.eye(4)
+            tilt[:3, :3] = _GL_TO_CV[:3, :3] @ light_tilt @ _GL_TO_CV[:3, :3]
+            self.scene.set_pose(self.light_node, pose @ tilt)
+        else:
+            self.scene.set_pose(self.light_node, pose)
         self.light.intensity = self.s.light_intensity if light_intensity is None else light_intensity
         color, depth = self.renderer.render(self.scene, flags=self.pyrender.RenderFlags.RGBA)
         mask = depth > 0
@@ -182,22 +205,38 @@ class Renderer:
 
 
 # ---------------------------------------------------------------------------- batch rendering
-_WORKER: dict = {}
+_RENDERERS: dict = {}
 
 
-def _worker_renderer(mesh_path, diff_mask_path, settings) -> Renderer:
+def cached_renderer(mesh_path, diff_mask_path, settings: RenderSettings) -> Renderer:
+    """This process's renderer of one object, made on first use (the scenes share one context)."""
     key = (str(mesh_path), str(diff_mask_path), settings)
-    if _WORKER.get("key") != key:
-        if "renderer" in _WORKER:
-            _WORKER["renderer"].close()
-        _WORKER.update(key=key, renderer=Renderer(mesh_path, diff_mask_path, settings))
-    return _WORKER["renderer"]
+    if key not in _RENDERERS:
+        _RENDERERS[key] = Renderer(mesh_path, diff_mask_path, settings)
+    return _RENDERERS[key]
 
 
-def render_range(mesh_path, diff_mask_path, settings: RenderSettings, R: np.ndarray, start: int, stop: int) -> dict:
-    """Render views ``start:stop`` of ``R (N, 3, 3)``; arrays keyed like the views store."""
-    r = _worker_renderer(mesh_path, diff_mask_path, settings)
-    views = [r.render(R[i]) for i in range(start, stop)]
+def random_lights(n: int, seed: int, intensity: tuple[float, float], max_tilt_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per-view light intensities ``(n,)`` and tilts ``(n, 3, 3)`` drawn from ``seed``: the light
+    turned away from the optical axis by up to ``max_tilt_deg`` in a random direction."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    power = rng.uniform(*intensity, size=n)
+    phi = rng.uniform(0, 2 * np.pi, size=n)
+    tilt = np.radians(max_tilt_deg) * np.sqrt(rng.uniform(0, 1, size=n))
+    axes = np.stack([np.cos(phi), np.sin(phi), np.zeros(n)], 1) * tilt[:, None]
+    return power, Rotation.from_rotvec(axes).as_matrix()
+
+
+def render_range(mesh_path, diff_mask_path, settings: RenderSettings, R: np.ndarray, start: int = 0,
+                 lights: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
+    """Render the views ``R (M, 3, 3)``, which are views ``start:start + M`` of a larger set.
+
+    ``lights``: optional per-view ``(intensity (M,), tilt (M, 3, 3))`` from :func:`random_lights`.
+    """
+    r = cached_renderer(mesh_path, diff_mask_path, settings)
+    views = [r.render(R[i], *((lights[0][i], lights[1][i]) if lights is not None else ())) for i in range(len(R))]
     return {
         "start": start,
         "rgb": np.stack([v.rgb for v in views]),
@@ -213,20 +252,22 @@ def _render_range_args(args):
     return render_range(*args)
 
 
-def render_views(mesh_path, diff_mask_path, settings: RenderSettings, R: np.ndarray, workers: int = 1, chunk: int = 64):
+def render_views(mesh_path, diff_mask_path, settings: RenderSettings, R: np.ndarray, workers: int = 1, chunk: int = 64,
+                 lights: tuple[np.ndarray, np.ndarray] | None = None):
     """Yield the chunks of :func:`render_range` over all of ``R`` in index order.
 
     The work is split into fixed index ranges of ``chunk`` views whatever the number of workers,
     and each view depends only on its own pose, so the arrays are identical for any ``workers``.
     """
     ranges = [(s, min(s + chunk, len(R))) for s in range(0, len(R), chunk)]
+    jobs = [(mesh_path, diff_mask_path, settings, R[s:e], s, None if lights is None else (lights[0][s:e], lights[1][s:e]))
+            for s, e in ranges]
     if workers <= 1:
-        for s, e in ranges:
-            yield render_range(mesh_path, diff_mask_path, settings, R, s, e)
+        for job in jobs:
+            yield render_range(*job)
         return
     import multiprocessing as mp
 
     # spawn: a forked child would inherit this process's GL state if it has rendered before
     with mp.get_context("spawn").Pool(workers) as pool:
-        jobs = [(mesh_path, diff_mask_path, settings, R, s, e) for s, e in ranges]
         yield from pool.imap(_render_range_args, jobs)

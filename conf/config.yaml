@@ -38,6 +38,59 @@ render:
   ambient: 0.35
   chunk: 64            # views per work unit and per zarr chunk
 
+aae:
+  filters: [32, 64, 64, 128]   # conv filters of the 4 encoder layers (kernel 5, stride 2); paper: 128/256/256/512
+  latent: 64
+  lr: 2.0e-4                   # Adam, as the reference code
+  batch_size: 64
+  max_steps: 1500
+  checkpoint_every: 250        # steps; an interrupted run resumes from the last checkpoint
+  bootstrap_ratio: 4           # loss = mean of the largest 1/ratio pixel errors (raise it for dark or thin objects)
+  bootstrap_per_image: true    # false: top-k over the whole batch (reference code)
+  light_variants: 3            # input renders per view, each under a random light
+  light_intensity: [2.0, 12.0] # uniform range of the input light (targets use render.light_intensity)
+  light_max_tilt_deg: 45       # the input light turns up to this far away from the optical axis
+  backgrounds: mixed           # skimage (real photographs shipped with scikit-image) | procedural | mixed | folder
+  background_folder: null      # with backgrounds=folder: a folder of .png/.jpg images
+  augment:
+    shift: 0.05                # of the image side
+    scale: [1.0, 1.2]
+    brightness: 0.3
+    contrast: 0.4
+    saturation: 0.3
+    hue: 0.03
+    blur_sigma: 1.2
+    noise_std: 0.03
+    invert_p: 0.0
+    erase_area: [0.05, 0.15]
+    erase_count: 3
+
+codebook:
+  n_directions: 600    # dense Fibonacci grid of the codebook (paper: 4000)
+  n_inplane: 12        # (paper: 40)
+  n_heldout: 100       # random rotations rendered to measure the codebook's orientation error
+  chunk: 256
+
+rank:
+  n_directions: 100    # sparse label grid, no in-plane steps (paper: 100-300)
+  steps: 5             # descent-search schedule; reference code: 5 steps, 6 points, 0.4 rad, shrink 1.5
+  points: 6
+  radius: 0.4
+  shrink: 1.5
+  starts: 1            # codebook best matches to start from
+  early_stop: 0.0      # stop a start when a step gains less than this (0: never)
+  normalize: linear    # linear (paper text) | rank (reference code: rank percentile)
+  smooth_k: 0          # with rank: median over the k nearest label views first (reference: 5-7)
+  chunk: 10            # label views per work unit
+
+# Lightning Trainer settings for the training stages: where and how, never what (not in cache keys)
+trainer:
+  accelerator: auto
+  devices: 1
+  num_nodes: 1
+  strategy: auto
+  precision: 32-true
+
 hydra:
   job:
     chdir: false

@@ -18,17 +18,11 @@ PARAMS = ["render"]
 CODE = ["aoc_core.render", "aoc_core.geometry", "aoc_core.report", "aoc_core.store"]
 
 
-def settings(cfg) -> render.RenderSettings:
-    c = cfg.render
-    return render.RenderSettings(size=c.size, crop_scale=c.crop_scale, distance_factor=c.distance_factor,
-                                 yfov=c.yfov, full_px=c.full_px, light_intensity=c.light_intensity, ambient=c.ambient)
-
-
 def run(ctx) -> dict:
     render.choose_gl_platform(ctx.gl_platform)
     src = ctx.inputs["cleanup"]
     listing = json.loads((src / "objects.json").read_text())
-    s = settings(ctx.cfg)
+    s = render.settings_from(ctx.cfg.render)
     R, di, ki = geometry.view_grid(ctx.cfg.render.n_directions, ctx.cfg.render.n_inplane)
     n, S, chunk = len(R), s.size, ctx.cfg.render.chunk
     sample = np.linspace(0, n - 1, min(12, n)).round().astype(int)
@@ -61,4 +55,5 @@ def run(ctx) -> dict:
         captions.append([f"d={df[i]:.2f}" for i in sample])
         summary[name] = {"views": n, "mean_diff_fraction": float(df.mean()), "views_showing_difference": int((df > 0).sum())}
     report.contact_sheet(rows, [o["name"] for o in listing], captions).save(ctx.out / "sheet.png")
+    store.write_json(ctx.out / "objects.json", listing)
     return summary

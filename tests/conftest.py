@@ -35,7 +35,7 @@ class Runner:
             cfg.group = group_cfg
         self.lines = []
         return run_pipeline(cfg, ROOT / "pipeline.yaml", target=target, dry_run=dry_run, force=force,
-                            workers=workers, progress=False, echo=self.lines.append)
+                            workers=workers, progress=False, trainer=dict(cfg.trainer), echo=self.lines.append)
 
 
 @pytest.fixture

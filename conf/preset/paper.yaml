@@ -7,3 +7,11 @@ render:
   n_inplane: 10
   size: 128
   chunk: 256
+aae:
+  filters: [128, 256, 256, 512]
+  latent: 128
+  batch_size: 64
+  max_steps: 30000
+  checkpoint_every: 1000
+  light_variants: 2
+  light_intensity: [2.0, 20.0]

@@ -7,3 +7,20 @@ render:
   n_inplane: 2
   size: 32
   chunk: 8
+aae:
+  filters: [8, 16, 16, 32]
+  latent: 16
+  batch_size: 8
+  max_steps: 4
+  checkpoint_every: 2
+  light_variants: 1
+codebook:
+  n_directions: 20
+  n_inplane: 2
+  n_heldout: 4
+  chunk: 16
+rank:
+  n_directions: 6
+  steps: 2
+  points: 2
+  chunk: 3

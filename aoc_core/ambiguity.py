@@ -1,0 +1,165 @@
+"""Ambiguity of views: how well the best view of another object imitates a view of this one.
+
+ambiguity(R_i, A) = max over the other objects B and their rotations R of
+cossim(enc(view_A(R_i)), enc(view_B(R))) (paper, Eq. 3). The max over R starts at B's codebook
+best match(es) and refines it by a *descent search* over Euler-angle offsets applied in the camera
+frame: at step s every combination of ``points`` offsets per axis in [-d_s, d_s],
+d_s = radius / shrink**s, is rendered and encoded, and the best candidate becomes the new centre.
+The search only moves to a better candidate, so it never lowers the similarity of its start.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+
+@dataclass(frozen=True)
+class Schedule:
+    steps: int = 5
+    points: int = 6  # offsets per axis and step
+    radius: float = 0.4  # radians, half-width of the first step's grid
+    shrink: float = 1.5
+    starts: int = 1  # codebook best matches to start from
+    early_stop: float = 0.0  # stop a start when a step improves the similarity by less than this
+
+    def offsets(self, step: int) -> np.ndarray:
+        """Euler offsets ``(points**3, 3)`` of one step, the centre included when ``points`` is odd."""
+        d = self.radius / self.shrink**step
+        axis = np.linspace(-d, d, self.points)
+        return np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
+
+    @property
+    def max_renders(self) -> int:
+        return self.starts * self.steps * self.points**3
+
+
+REFERENCE_SCHEDULE = Schedule(steps=5, points=6, radius=0.4, shrink=1.5, starts=1)
+
+
+def perturb(R: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """``E(offset) @ R`` for every offset: rotations ``(M, 3, 3)`` around ``R (3, 3)`` in camera axes."""
+    return Rotation.from_euler("xyz", offsets).as_matrix() @ R
+
+
+def descent_search(z_query: np.ndarray, starts_R: np.ndarray, starts_sim: np.ndarray, embed_views, schedule: Schedule):
+    """Maximise the similarity to ``z_query (D,)`` over rotations of the other object.
+
+    ``embed_views(R (M, 3, 3)) -> (M, D)`` renders and encodes the other object. Returns the best
+    similarity, its rotation, the number of renders used and the best similarity after each step
+    ``(steps + 1,)`` (entry 0: the codebook start).
+    """
+    best_sim, best_R = float(starts_sim[0]), starts_R[0]
+    history = np.full(schedule.steps + 1, best_sim)
+    renders = 0
+    for R0, s0 in zip(starts_R[: schedule.starts], starts_sim[: schedule.starts]):
+        cur_R, cur_sim = R0, float(s0)
+        for step in range(schedule.steps):
+            cand = perturb(cur_R, schedule.offsets(step))
+            sims = embed_views(cand) @ z_query
+            renders += len(cand)
+            j = int(np.argmax(sims))
+            gain = float(sims[j]) - cur_sim
+            if gain > 0:
+                cur_sim, cur_R = float(sims[j]), cand[j]
+            if cur_sim > best_sim:
+                best_sim, best_R = cur_sim, cur_R
+            history[step + 1] = max(history[step + 1], best_sim)
+            if schedule.early_stop and gain < schedule.early_stop:
+                break  # later steps keep this start's best (the running max below)
+    return best_sim, best_R, renders, np.maximum.accumulate(history)
+
+
+def normalize(sim: np.ndarray, method: str = "linear", directions: np.ndarray | None = None, smooth_k: int = 0) -> np.ndarray:
+    """Map raw similarities ``(N,)`` of one object's label views to ambiguity in [0, 1].
+
+    ``linear`` (the paper's text): (s - min) / (max - min). ``rank`` (the reference code): the rank
+    percentile, after an optional median over each view's ``smooth_k`` nearest views (needs
+    ``directions (N, 3)``).
+    """
+    s = np.asarray(sim, np.float64)
+    if smooth_k and smooth_k > 1:
+        if directions is None:
+            raise ValueError("smoothing needs the view directions")
+        near = np.argsort(-(directions @ directions.T), axis=1)[:, :smooth_k]
+        s = np.median(s[near], axis=1)
+    if method == "linear":
+        span = s.max() - s.min()
+        return (s - s.min()) / span if span > 0 else np.ones_like(s)
+    if method == "rank":
+        from scipy.stats import rankdata
+
+        return (rankdata(s) - 1) / max(len(s) - 1, 1)
+    raise ValueError(f"unknown normalisation {method!r}; use 'linear' or 'rank'")
+
+
+def ground_truth_metrics(ambiguity: np.ndarray, diff_fraction: np.ndarray) -> dict:
+    """How the ranking agrees with the difference masks: Spearman(ambiguity, -diff_fraction) and the
+    mean ambiguity of views that show no difference and of views where > 20% of the object differs."""
+    from scipy.stats import spearmanr
+
+    nondisc, disc = diff_fraction == 0, diff_fraction > 0.2
+    rho = spearmanr(ambiguity, -diff_fraction).statistic if np.ptp(diff_fraction) > 0 else float("nan")
+    return {
+        "spearman_gt": float(rho),
+        "mean_ambiguity_nondiscriminative": float(ambiguity[nondisc].mean()) if nondisc.any() else float("nan"),
+        "mean_ambiguity_discriminative": float(ambiguity[disc].mean()) if disc.any() else float("nan"),
+        "n_nondiscriminative": int(nondisc.sum()),
+        "n_discriminative": int(disc.sum()),
+    }
+
+
+# ------------------------------------------------------------------------ sharded search work
+_CACHE: dict = {}
+
+
+def _cached(key, make):
+    if key not in _CACHE:
+        _CACHE[key] = make()
+    return _CACHE[key]
+
+
+def search_range(job: dict) -> dict:
+    """Descent search of label-view embeddings ``job['z'] (M, D)`` against one other object.
+
+    ``job``: ``mesh`` (the other object's mesh), ``settings`` (RenderSettings), ``weights`` and
+    ``arch`` (the AAE encoder), ``codebook`` (its codebook.zarr), ``schedule``, ``start``. Each view
+    depends only on its own inputs, so any split into jobs gives the same arrays.
+    """
+    import torch
+
+    from aoc_core import aae, render, store
+    from aoc_core.codebook import Codebook
+
+    torch.set_num_threads(job.get("threads", 1))
+    arch = job["arch"]
+    encoder = _cached(("enc", str(job["weights"])), lambda: aae.load_encoder(job["weights"], arch["size"], arch["filters"], arch["latent"]))
+    book = _cached(("book", str(job["codebook"])), lambda: (lambda g: Codebook(g["embeddings"][:], g["R"][:]))(store.open_zarr(job["codebook"])))
+    renderer = render.cached_renderer(job["mesh"], None, job["settings"])
+
+    def embed(Rc):
+        return aae.encode(encoder, np.stack([renderer.render(r).rgb for r in Rc]), batch=len(Rc))
+
+    schedule: Schedule = job["schedule"]
+    z = job["z"]
+    starts_R, starts_sim, _ = book.topk(z, schedule.starts)
+    out = {"sim": [], "R": [], "renders": [], "history": []}
+    for i in range(len(z)):
+        s, Rb, n, hist = descent_search(z[i], starts_R[i], starts_sim[i], embed, schedule)
+        for k, v in zip(out, (s, Rb, n, hist)):
+            out[k].append(v)
+    return {"start": job["start"]} | {k: np.asarray(v) for k, v in out.items()}
+
+
+def search_all(jobs: list[dict], workers: int = 1):
+    """Yield :func:`search_range` results in job order, in ``workers`` processes."""
+    if workers <= 1:
+        for job in jobs:
+            yield search_range(job)
+        return
+    import multiprocessing as mp
+
+    with mp.get_context("spawn").Pool(workers) as pool:
+        yield from pool.imap(search_range, jobs)

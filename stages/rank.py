@@ -1,0 +1,98 @@
+"""Stage ``rank``: the ambiguity of every label view of every object (paper, Eq. 3).
+
+For each object A and each view on a sparse Fibonacci grid (no in-plane steps): the best
+similarity any other object B reaches, by descent search from B's codebook matches. Writes
+``<object>/rank.zarr`` (rgb, R, direction, diff_fraction, raw_similarity, matched_R,
+matched_object, renders, history, ambiguity), ``metrics.json`` (agreement with the difference
+masks, codebook orientation error), ``pairs_<object>.png`` and ``ambiguity.png``.
+"""
+
+import json
+
+import numpy as np
+from tqdm import tqdm
+
+from aoc_core import aae, ambiguity, geometry, render, report, store
+
+NAME = "rank"
+VERSION = 1
+PARAMS = ["rank"]
+CODE = ["aoc_core.ambiguity", "aoc_core.aae", "aoc_core.codebook", "aoc_core.render", "aoc_core.geometry", "aoc_core.report"]
+
+
+def schedule_from(c) -> ambiguity.Schedule:
+    return ambiguity.Schedule(steps=c.steps, points=c.points, radius=c.radius, shrink=c.shrink, starts=c.starts,
+                              early_stop=c.early_stop)
+
+
+def run(ctx) -> dict:
+    render.choose_gl_platform(ctx.gl_platform)
+    c = ctx.cfg.rank
+    listing = json.loads((ctx.inputs["render"] / "objects.json").read_text())
+    names = [o["name"] for o in listing]
+    settings = render.settings_from(store.read_manifest(ctx.inputs["render"])["params"]["render"])
+    train = ctx.inputs["train_aae"]
+    arch = json.loads((train / "model.json").read_text())
+    encoder = aae.load_encoder(train / "aae.pt", arch["size"], arch["filters"], arch["latent"])
+    directions = geometry.fibonacci_directions(c.n_directions)
+    R = geometry.look_at_rotation(directions)
+    schedule = schedule_from(c)
+    mesh = {n: ctx.inputs["cleanup"] / n / "mesh.obj" for n in names}
+    label = {}
+    for o in listing:  # the label views, with the difference mask for the ground truth
+        dm = ctx.inputs["cleanup"] / o["name"] / "diff_mask.png" if o["diff_mask"] else None
+        part = render.render_range(mesh[o["name"]], dm, settings, R)
+        label[o["name"]] = {"rgb": part["rgb"], "diff_fraction": part["diff_fraction"], "z": aae.encode(encoder, part["rgb"])}
+    results, bar = {}, tqdm(total=len(names) * (len(names) - 1) * len(R), desc="rank", unit="view", disable=not ctx.progress)
+    for a in names:
+        per_other = {}
+        for b in names:
+            if b == a:
+                continue
+            jobs = [{"mesh": mesh[b], "settings": settings, "weights": train / "aae.pt", "arch": arch,
+                     "codebook": ctx.inputs["codebook"] / b / "codebook.zarr", "schedule": schedule,
+                     "z": label[a]["z"][s:s + c.chunk], "start": s} for s in range(0, len(R), c.chunk)]
+            parts = []
+            for part in ambiguity.search_all(jobs, ctx.workers):
+                parts.append(part)
+                bar.update(len(part["sim"]))
+            per_other[b] = {k: np.concatenate([p[k] for p in parts]) for k in ("sim", "R", "renders", "history")}
+        others = list(per_other)
+        sims = np.stack([per_other[b]["sim"] for b in others])  # (B, N): the max over the other objects
+        best = sims.argmax(0)
+        pick = lambda key: np.stack([per_other[others[j]][key][i] for i, j in enumerate(best)])
+        results[a] = {"raw_similarity": sims.max(0), "matched_R": pick("R"), "history": pick("history"),
+                      "matched_object": np.array([names.index(others[j]) for j in best]),
+                      "renders": sum(per_other[b]["renders"] for b in others)}
+        results[a]["ambiguity"] = ambiguity.normalize(results[a]["raw_similarity"], c.normalize, directions, c.smooth_k)
+    bar.close()
+    return write_outputs(ctx, names, R, directions, label, results, mesh, settings, c)
+
+
+def write_outputs(ctx, names, R, directions, label, results, mesh, settings, c) -> dict:
+    heldout = store.read_manifest(ctx.inputs["codebook"])["summary"]
+    metrics = {}
+    for a in names:
+        res = results[a]
+        g = store.open_zarr(ctx.out / a / "rank.zarr", mode="w")
+        arrays = {"rgb": label[a]["rgb"], "R": R, "direction": directions, "diff_fraction": label[a]["diff_fraction"], **res}
+        for key, value in arrays.items():
+            g.create_array(key, data=np.asarray(value), chunks=(min(256, len(R)), *np.shape(value)[1:]))
+        g.attrs.update({"normalize": c.normalize, "smooth_k": c.smooth_k, "objects": names})
+        metrics[a] = ambiguity.ground_truth_metrics(res["ambiguity"], label[a]["diff_fraction"])
+        metrics[a]["orientation_median_error_deg"] = heldout[a]["heldout_median_error_deg"]
+        metrics[a]["mean_renders_per_view"] = float(res["renders"].mean())
+        metrics[a]["mean_raw_similarity"] = float(res["raw_similarity"].mean())
+        # the pairs of the paper's Fig. "tops": a view of A above its best imitation by another object
+        order = np.argsort(-res["ambiguity"], kind="stable")
+        picks = np.concatenate([order[:6], order[len(order) // 2 - 3:len(order) // 2 + 3], order[-6:]])
+        matches = [render.cached_renderer(mesh[names[res["matched_object"][i]]], None, settings).render(res["matched_R"][i]).rgb for i in picks]
+        captions = [[f"amb {res['ambiguity'][i]:.2f} d={label[a]['diff_fraction'][i]:.2f}" for i in picks],
+                    [f"{names[res['matched_object'][i]]} s={res['raw_similarity'][i]:.3f}" for i in picks]]
+        report.contact_sheet([[label[a]["rgb"][i] for i in picks], matches], [a, "best match"], captions,
+                             scale_to=112).save(ctx.out / f"pairs_{a}.png")
+    keys = ("spearman_gt", "mean_ambiguity_nondiscriminative", "mean_ambiguity_discriminative", "orientation_median_error_deg")
+    metrics["group_mean"] = {k: float(np.nanmean([metrics[a][k] for a in names])) for k in keys}
+    store.write_json(ctx.out / "metrics.json", metrics)
+    report.ambiguity_curves({a: results[a]["history"] for a in names}, c.normalize, ctx.out / "ambiguity.png")
+    return metrics

@@ -1,0 +1,72 @@
+"""Stage ``train_aae``: one joint Augmented Autoencoder for all objects of the group.
+
+Inputs are re-rendered here under ``aae.light_variants`` random lights per view (intensity and
+direction vary at render time); the rest of the augmentation is re-drawn for every sample.
+Writes ``aae.pt`` (weights, ``torch.load(..., weights_only=True)``), ``aae.ckpt`` (Lightning),
+``logs/`` (CSV), ``reconstructions.png`` (input / output / target) and images/s in the manifest.
+"""
+
+import json
+
+import numpy as np
+import torch
+
+from aoc_core import aae, backgrounds, render, report, store
+
+NAME = "train_aae"
+VERSION = 1
+PARAMS = ["aae", "seed"]
+CODE = ["aoc_core.aae", "aoc_core.backgrounds", "aoc_core.render"]
+
+
+def load_views(render_dir):
+    listing = json.loads((render_dir / "objects.json").read_text())
+    settings = render.settings_from(store.read_manifest(render_dir)["params"]["render"])
+    stores = [store.open_zarr(render_dir / o["name"] / "views.zarr") for o in listing]
+    return listing, settings, stores
+
+
+def run(ctx) -> dict:
+    render.choose_gl_platform(ctx.gl_platform)
+    c = ctx.cfg.aae
+    listing, settings, stores = load_views(ctx.inputs["render"])
+    mesh_dir = ctx.inputs["cleanup"]
+    inputs, masks, targets = [], [], []
+    for k, (obj, g) in enumerate(zip(listing, stores)):
+        R = g["R"][:]
+        variants_rgb, variants_mask = [], []
+        for v in range(c.light_variants):
+            lights = render.random_lights(len(R), seed=ctx.cfg.seed * 1000 + k * 100 + v,
+                                          intensity=tuple(c.light_intensity), max_tilt_deg=c.light_max_tilt_deg)
+            parts = list(render.render_views(mesh_dir / obj["name"] / "mesh.obj", None, settings, R, ctx.workers, 256, lights))
+            variants_rgb.append(np.concatenate([p["rgb"] for p in parts]))
+            variants_mask.append(np.concatenate([p["mask"] for p in parts]))
+        inputs.append(np.stack(variants_rgb, 1))
+        masks.append(np.stack(variants_mask, 1))
+        targets.append(g["rgb"][:])
+    data = aae.ViewPairs(np.concatenate(inputs), np.concatenate(masks), np.concatenate(targets))
+    bank = backgrounds.background_bank(c.backgrounds, settings.size, ctx.cfg.seed, c.get("background_folder"))
+    torch.manual_seed(ctx.cfg.seed)
+    module = aae.AAEModule(settings.size, list(c.filters), c.latent, lr=c.lr, bootstrap_ratio=c.bootstrap_ratio,
+                           bootstrap_per_image=c.bootstrap_per_image, augment=dict(c.augment), backgrounds=bank)
+    trainer_kwargs = dict(ctx.trainer) if ctx.trainer else {}
+    stats = aae.train(module, data, ctx.work, ctx.out, c.max_steps, c.batch_size, ctx.cfg.seed, c.checkpoint_every,
+                      trainer_kwargs, ctx.progress)
+    aae.save_weights(module, ctx.out / "aae.pt")
+    reconstruction_sheet(module, data, ctx.out / "reconstructions.png", ctx.cfg.seed)
+    store.write_json(ctx.out / "objects.json", listing)
+    store.write_json(ctx.out / "model.json", {"size": settings.size, "filters": list(c.filters), "latent": c.latent})
+    return {k: (round(v, 5) if isinstance(v, float) else v) for k, v in stats.items()} | {"train_views": len(data)}
+
+
+@torch.no_grad()
+def reconstruction_sheet(module, data, path, seed: int, n: int = 10) -> None:
+    module.eval()
+    idx = np.random.default_rng(seed).choice(len(data), size=min(n, len(data)), replace=False)
+    torch.manual_seed(seed)
+    batch = torch.utils.data.default_collate([data[int(i)] for i in idx])
+    x = module.make_input(batch)
+    y = module(x)
+    to_img = lambda t: (t.permute(0, 2, 3, 1).clamp(0, 1).numpy() * 255).astype(np.uint8)
+    rows = [list(to_img(x)), list(to_img(y)), list(to_img(batch["target"]))]
+    report.contact_sheet(rows, ["input", "output", "target"], scale_to=96).save(path)
