@@ -196,7 +196,7 @@ def train(module: AAEModule, data: ViewPairs, work_dir, out_dir, max_steps: int,
     trainer = pl.Trainer(
         max_steps=max_steps, logger=CSVLogger(str(out_dir), name="logs", version=0), enable_progress_bar=progress,
         callbacks=[ModelCheckpoint(dirpath=str(ckpt_dir), every_n_train_steps=checkpoint_every, save_last=True), first],
-        enable_model_summary=False, log_every_n_steps=10, deterministic=False, **(trainer_kwargs or {}))
+        enable_model_summary=False, log_every_n_steps=max(1, min(50, max_steps // 20)), deterministic=False, **(trainer_kwargs or {}))
     loader = torch.utils.data.DataLoader(data, batch_size=batch_size, shuffle=True, drop_last=len(data) > batch_size,
                                          generator=torch.Generator().manual_seed(seed))
     trainer.fit(module, loader, ckpt_path=str(last) if last.is_file() else None)

@@ -133,7 +133,7 @@ def search_range(job: dict) -> dict:
     from aoc_core import aae, render, store
     from aoc_core.codebook import Codebook
 
-    torch.set_num_threads(job.get("threads", 1))
+    torch.set_num_threads(1)  # the same arithmetic in every process, so any split gives the same bits
     arch = job["arch"]
     encoder = _cached(("enc", str(job["weights"])), lambda: aae.load_encoder(job["weights"], arch["size"], arch["filters"], arch["latent"]))
     book = _cached(("book", str(job["codebook"])), lambda: (lambda g: Codebook(g["embeddings"][:], g["R"][:]))(store.open_zarr(job["codebook"])))
@@ -156,8 +156,14 @@ def search_range(job: dict) -> dict:
 def search_all(jobs: list[dict], workers: int = 1):
     """Yield :func:`search_range` results in job order, in ``workers`` processes."""
     if workers <= 1:
-        for job in jobs:
-            yield search_range(job)
+        import torch
+
+        threads = torch.get_num_threads()  # every job encodes with one thread, here as in a worker
+        try:
+            for job in jobs:
+                yield search_range(job)
+        finally:
+            torch.set_num_threads(threads)
         return
     import multiprocessing as mp
 

@@ -104,11 +104,13 @@ def _counts(ms) -> dict:
 
 
 def clean_mesh(src: Path, dst_folder: Path, units: str = "auto", merge_fraction: float = 1e-5,
-               min_component_fraction: float = 0.02) -> dict:
+               min_component_fraction: float = 0.02, max_faces: int | None = None) -> dict:
     """Clean ``src`` (an OBJ with texture) into ``dst_folder/mesh.obj``; return counts and scale.
 
     ``merge_fraction`` and ``min_component_fraction`` are fractions of the bbox diagonal: vertices
     closer than the first are merged, connected pieces smaller than the second are removed.
+    ``max_faces``: decimate (quadric edge collapse, UVs kept) to at most this many faces; the
+    software renderer's speed is roughly proportional to the face count.
     """
     import pymeshlab as ml
 
@@ -129,6 +131,8 @@ def clean_mesh(src: Path, dst_folder: Path, units: str = "auto", merge_fraction:
     ms.meshing_remove_unreferenced_vertices()
     if ms.current_mesh().face_number() == 0:
         raise MeshError(f"{src}: nothing left after cleanup (every piece was below the size limit)")
+    if max_faces and ms.current_mesh().face_number() > max_faces:
+        ms.meshing_decimation_quadric_edge_collapse_with_texture(targetfacenum=int(max_faces), preserveboundary=True)
     scale = UNIT_SCALE[units]
     ms.compute_matrix_from_scaling_or_normalization(axisx=scale, axisy=scale, axisz=scale, uniformflag=True)
     ms.compute_matrix_from_translation(traslmethod="Center on Layer BBox", freeze=True)

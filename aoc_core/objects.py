@@ -98,8 +98,9 @@ def _paint_box(layout, tex_px, variant, seed, brand) -> np.ndarray:
         x0, y0, w, h = layout["front"]
         state = rng.bit_generator.state  # the flavour draws must not shift the shared artwork
         frng = np.random.default_rng([seed, sum(map(ord, variant))])
-        tx.flavour_picture(d, frng, (x0 + w // 8, y0 + h // 4, x0 + 7 * w // 8, y0 + 3 * h // 4), variant)
-        tx.fit_text(d, (x0 + w // 10, y0 + 4 * h // 5, x0 + 9 * w // 10, y0 + 19 * h // 20), tx.flavour(variant)["word"], (255, 255, 255))
+        d.rectangle((x0 + w // 20, y0 + h // 5, x0 + 19 * w // 20, y0 + 19 * h // 20), fill=tx.tint(variant))
+        tx.flavour_picture(d, frng, (x0 + w // 10, y0 + h // 4, x0 + 9 * w // 10, y0 + 3 * h // 4), variant)
+        tx.fit_text(d, (x0 + w // 10, y0 + 4 * h // 5, x0 + 9 * w // 10, y0 + 37 * h // 40), tx.flavour(variant)["word"], (30, 30, 30))
         rng.bit_generator.state = state
 
     return tx.to_image(draw, (tex_px, tex_px), base)
@@ -113,7 +114,7 @@ def foodbox(variant: str, size_m=(0.19, 0.07, 0.26), tex_px: int = 1024, seed: i
 
 
 # ------------------------------------------------------------------------------------ bottles
-def _label_texture(tex_px: int, variant: str, seed: int, brand: str, body, front_u=(0.62, 0.88), label_v=(0.25, 0.75)) -> np.ndarray:
+def _label_texture(tex_px: int, variant: str, seed: int, brand: str, body, front_u=(0.6, 0.9), label_v=(0.25, 0.75)) -> np.ndarray:
     """A wrap-around label: u is the angle around the bottle (0.75 faces -Y, the front)."""
     rng = np.random.default_rng(seed)
     S = tex_px
@@ -130,6 +131,7 @@ def _label_texture(tex_px: int, variant: str, seed: int, brand: str, body, front
         fx0, fx1 = int(front_u[0] * S), int(front_u[1] * S)
         frng = np.random.default_rng([seed, sum(map(ord, variant))])
         fy = ly0 + (ly1 - ly0) // 5
+        d.rectangle((fx0, fy - 4, fx1, ly1), fill=tx.tint(variant))
         tx.flavour_picture(d, frng, (fx0, fy, fx1, fy + (ly1 - fy) * 2 // 3), variant)
         tx.fit_text(d, (fx0, fy + (ly1 - fy) * 2 // 3 + 4, fx1, ly1 - 6), tx.flavour(variant)["word"], (30, 30, 30))
 
@@ -202,7 +204,7 @@ def mustard(variant: str, tex_px: int = 1024, seed: int = 0, brand: str = "MUSTA
     verts = np.asarray(m.vertices, dtype=np.float64)
     verts = verts - [*(verts.min(0) + verts.max(0))[:2] / 2, verts.min(0)[2]]
     v, f, uv = cylindrical_uv(verts, np.asarray(m.faces, dtype=np.int64))
-    tex = _label_texture(tex_px, variant, seed, brand, (235, 190, 20), front_u=(0.64, 0.86), label_v=(0.2, 0.62))
+    tex = _label_texture(tex_px, variant, seed, brand, (235, 190, 20), front_u=(0.6, 0.9), label_v=(0.2, 0.62))
     return TexturedMesh(v, f, uv, tex)
 
 

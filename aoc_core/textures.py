@@ -93,7 +93,7 @@ def flavour_picture(draw, rng: np.random.Generator, box: tuple, variant: str) ->
     """A picture of the flavour: its own shapes and colours, inside ``box``."""
     f = flavour(variant)
     x0, y0, x1, y1 = box
-    draw.rounded_rectangle(box, radius=(x1 - x0) // 10, fill=(250, 245, 230))
+    draw.rounded_rectangle(box, radius=(x1 - x0) // 10, fill=tint(variant))
     w, h = x1 - x0, y1 - y0
     for _ in range(14):
         cx, cy = x0 + rng.uniform(0.15, 0.85) * w, y0 + rng.uniform(0.15, 0.85) * h
@@ -108,6 +108,12 @@ def flavour_picture(draw, rng: np.random.Generator, box: tuple, variant: str) ->
         else:  # flame
             draw.polygon([(cx - r, cy + r), (cx, cy - 1.6 * r), (cx + r, cy + r)], fill=f["fg"])
             draw.polygon([(cx - r / 2, cy + r), (cx, cy - 0.6 * r), (cx + r / 2, cy + r)], fill=f["fg2"])
+
+
+def tint(variant: str) -> tuple[int, int, int]:
+    """A light background colour of the flavour, so its whole panel differs between flavours."""
+    fg = np.array(flavour(variant)["fg"], float)
+    return tuple(int(v) for v in 0.3 * fg + 0.7 * 255)
 
 
 def difference_masks(textures: list[np.ndarray], dilate_px: int = 1) -> list[np.ndarray]:

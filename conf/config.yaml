@@ -25,6 +25,7 @@ objects:
 cleanup:
   merge_fraction: 1.0e-5          # merge vertices closer than this fraction of the bbox diagonal
   min_component_fraction: 0.02    # drop pieces smaller than this fraction of the bbox diagonal
+  max_faces: 4000                 # decimate larger meshes (UVs kept) for render speed; null keeps every face
 
 render:
   n_directions: 300    # Fibonacci sphere directions
@@ -73,8 +74,8 @@ codebook:
 
 rank:
   n_directions: 100    # sparse label grid, no in-plane steps (paper: 100-300)
-  steps: 5             # descent-search schedule; reference code: 5 steps, 6 points, 0.4 rad, shrink 1.5
-  points: 6
+  steps: 6             # descent-search schedule; reference code: 5 steps, 6 points, 0.4 rad, shrink 1.5
+  points: 3            # offsets per axis and step: points**3 renders a step
   radius: 0.4
   shrink: 1.5
   starts: 1            # codebook best matches to start from

@@ -92,7 +92,8 @@ def write_outputs(ctx, names, R, directions, label, results, mesh, settings, c) 
         report.contact_sheet([[label[a]["rgb"][i] for i in picks], matches], [a, "best match"], captions,
                              scale_to=112).save(ctx.out / f"pairs_{a}.png")
     keys = ("spearman_gt", "mean_ambiguity_nondiscriminative", "mean_ambiguity_discriminative", "orientation_median_error_deg")
-    metrics["group_mean"] = {k: float(np.nanmean([metrics[a][k] for a in names])) for k in keys}
+    finite = lambda k: [metrics[a][k] for a in names if np.isfinite(metrics[a][k])]
+    metrics["group_mean"] = {k: float(np.mean(finite(k))) if finite(k) else float("nan") for k in keys}
     store.write_json(ctx.out / "metrics.json", metrics)
     report.ambiguity_curves({a: results[a]["history"] for a in names}, c.normalize, ctx.out / "ambiguity.png")
     return metrics

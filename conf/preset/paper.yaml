@@ -2,6 +2,8 @@
 # The paper's sizes (128 px crops, AAE 128/256/256/512); meant for a GPU workstation.
 objects:
   tex_px: 2048
+cleanup:
+  max_faces: null
 render:
   n_directions: 2000
   n_inplane: 10

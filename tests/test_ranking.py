@@ -1,0 +1,98 @@
+"""Codebooks and the ambiguity ranking on the real tiny pipeline (real renders, real training)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from aoc_core import ambiguity, store
+from aoc_core.codebook import Codebook
+from tests.conftest import ROOT, Runner
+
+SEARCH = ("rank.steps=4", "rank.points=3", "rank.n_directions=8", "rank.chunk=3")
+
+
+def test_codebook_topk_orders_and_finds_itself():
+    rng = np.random.default_rng(0)
+    emb = rng.normal(size=(50, 8)).astype(np.float32)
+    emb /= np.linalg.norm(emb, axis=1, keepdims=True)
+    R = np.tile(np.eye(3), (50, 1, 1)) * np.arange(50)[:, None, None]
+    book = Codebook(emb, R)
+    Rk, sims, idx = book.topk(emb[[3, 17]], k=5)
+    assert list(idx[:, 0]) == [3, 17] and np.allclose(sims[:, 0], 1.0)
+    assert np.all(np.diff(sims, axis=1) <= 0) and Rk.shape == (2, 5, 3, 3)
+    np.testing.assert_allclose(Rk[1, 0], R[17])
+
+
+def test_schedule_and_normalisation():
+    ref = ambiguity.REFERENCE_SCHEDULE
+    assert ref.max_renders == 1080 and len(ref.offsets(0)) == 216
+    assert np.isclose(np.abs(ref.offsets(2)).max(), 0.4 / 1.5**2)
+    s = np.array([0.2, 0.5, 0.9, 0.7])
+    np.testing.assert_allclose(ambiguity.normalize(s, "linear"), [0, 3 / 7, 1, 5 / 7])
+    np.testing.assert_allclose(ambiguity.normalize(s, "rank"), [0, 1 / 3, 1, 2 / 3])
+    with pytest.raises(ValueError):
+        ambiguity.normalize(s, "cubic")
+    m = ambiguity.ground_truth_metrics(np.array([1.0, 0.9, 0.2, 0.1]), np.array([0.0, 0.05, 0.3, 0.5]))
+    assert m["spearman_gt"] == pytest.approx(1.0)
+    assert m["mean_ambiguity_nondiscriminative"] == pytest.approx(1.0)
+    assert m["mean_ambiguity_discriminative"] == pytest.approx(0.15)
+
+
+@pytest.fixture(scope="module")
+def ranked(tmp_path_factory):
+    runner = Runner(tmp_path_factory.mktemp("rank") / "artifacts")
+    return runner("rank", *SEARCH), runner
+
+
+def test_rank_stage_outputs(ranked):
+    out, _ = ranked
+    assert [o.stage for o in out] == ["objects", "cleanup", "render", "train_aae", "codebook", "rank"]
+    folder = out[-1].path
+    metrics = json.loads((folder / "metrics.json").read_text())
+    for name in ("strawberry", "blueberry", "group_mean"):
+        for key in ("spearman_gt", "mean_ambiguity_nondiscriminative", "mean_ambiguity_discriminative",
+                    "orientation_median_error_deg"):
+            assert key in metrics[name]
+    g = store.open_zarr(folder / "strawberry" / "rank.zarr")
+    n = 8
+    assert g["raw_similarity"].shape == (n,) and g["matched_R"].shape == (n, 3, 3) and g["history"].shape == (n, 5)
+    amb = g["ambiguity"][:]
+    assert amb.min() == 0.0 and amb.max() == 1.0  # linear normalisation per object
+    assert np.all(g["matched_object"][:] == 1)  # the only other object
+    assert np.all(g["renders"][:] == 4 * 27)
+    for picture in ("pairs_strawberry.png", "pairs_blueberry.png", "ambiguity.png"):
+        assert (folder / picture).stat().st_size > 1000
+    train = out[3].path
+    assert (train / "aae.pt").is_file() and (train / "reconstructions.png").is_file()
+    assert store.read_manifest(train)["summary"]["images_per_s"] > 0
+
+
+def test_search_never_lowers_its_start(ranked):
+    out, _ = ranked
+    for name in ("strawberry", "blueberry"):
+        hist = store.open_zarr(out[-1].path / name / "rank.zarr")["history"][:]
+        assert np.all(np.diff(hist, axis=1) >= 0)
+        np.testing.assert_array_equal(hist[:, -1], store.open_zarr(out[-1].path / name / "rank.zarr")["raw_similarity"][:])
+
+
+def test_same_result_for_one_and_two_workers(ranked, tmp_path):
+    out, _ = ranked
+    other = Runner(tmp_path / "artifacts")("rank", *SEARCH, workers=2)
+    assert other[-1].key == out[-1].key
+    for name in ("strawberry", "blueberry"):
+        a = store.open_zarr(out[-1].path / name / "rank.zarr")
+        b = store.open_zarr(other[-1].path / name / "rank.zarr")
+        for key in ("raw_similarity", "matched_R", "history", "ambiguity"):
+            np.testing.assert_array_equal(a[key][:], b[key][:])
+
+
+def test_identical_objects_are_fully_ambiguous(tmp_path):
+    mesh = str(ROOT / "examples" / "mesh_group" / "juice_lemon" / "mesh.obj")
+    twins = {"name": "twins", "source": "files",
+             "objects": [{"name": "left", "mesh": mesh, "units": "mm"}, {"name": "right", "mesh": mesh, "units": "mm"}]}
+    out = Runner(tmp_path / "artifacts")("rank", "rank.steps=6", "rank.points=3", "rank.n_directions=6",
+                                         "codebook.n_directions=60", "codebook.n_inplane=8", group_cfg=twins)
+    for name in ("left", "right"):
+        sim = store.open_zarr(out[-1].path / name / "rank.zarr")["raw_similarity"][:]
+        assert sim.min() >= 0.999, sim
