@@ -8,11 +8,11 @@ ARTIFACTS ?= artifacts
 WORKERS ?= 1
 FORCE ?=
 ARGS ?=
-STAGES := objects cleanup render
+STAGES := objects cleanup render train_aae codebook rank
 RUN = $(PY) -m stages.run group=$(GROUP) preset=$(PRESET) artifacts_dir=$(abspath $(ARTIFACTS)) \
       workers=$(WORKERS) $(if $(FORCE),force=$(FORCE)) $(ARGS)
 
-.PHONY: help setup demo test test-slow all dry-run bench bench-render clean $(STAGES)
+.PHONY: help setup demo test test-slow all dry-run bench bench-render bench-rank clean $(STAGES)
 
 help:  ## list the targets
 	@echo "make setup                 create .venv and install the project (idempotent)"
@@ -23,6 +23,7 @@ help:  ## list the targets
 	@echo "make <stage>               one stage and everything upstream of it; stages: $(STAGES)"
 	@echo "make dry-run               for every stage: 'skipped (up to date)' or 'would run (reason)'"
 	@echo "make bench-render          render throughput: the stage with 1 and 2 workers vs the raw pyrender loop"
+	@echo "make bench-rank            descent search: reference schedule vs default (renders/view, similarity); AAE and codebook speed"
 	@echo "make bench                 every benchmark"
 	@echo "make clean                 remove ARTIFACTS (default: artifacts/)"
 	@echo ""
@@ -49,7 +50,7 @@ dry-run: setup
 
 demo: setup
 	$(RUN) target=all
-	@echo "pictures: $$(ls -d $(abspath $(ARTIFACTS))/$(GROUP)/render/*/sheet.png | head -n 3)"
+	@$(PY) -m stages.where $(abspath $(ARTIFACTS)) $(GROUP)
 
 test: setup
 	$(PY) -m pytest -q
@@ -60,7 +61,10 @@ test-slow: setup
 bench-render: setup
 	$(PY) -m bench.bench_render --group $(GROUP) --preset $(PRESET)
 
-bench: bench-render
+bench-rank: setup
+	$(PY) -m bench.bench_rank --group $(GROUP) --preset $(PRESET) --artifacts $(abspath $(ARTIFACTS))
+
+bench: bench-render bench-rank
 
 clean:
 	rm -rf $(ARTIFACTS)/*/

@@ -17,3 +17,10 @@ aae:
   checkpoint_every: 1000
   light_variants: 2
   light_intensity: [2.0, 20.0]
+codebook:
+  n_directions: 4000   # the reference code: 4000 x 40 = 160,000 entries per object
+  n_inplane: 40
+  n_heldout: 500
+  chunk: 1024
+rank:
+  n_directions: 300

@@ -1,0 +1,68 @@
+"""Descent search: the reference code's schedule against the project's default, on the same views.
+
+Needs the group's artifacts up to ``codebook`` (built if missing, with the chosen preset). For
+``--views`` label views of the first object against the second: renders per view and mean final
+similarity of each schedule. Also prints AAE training images/s and codebook views/s from the
+manifests. Prints figures; asserts nothing.
+"""
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+from aoc_core import aae, ambiguity, geometry, render, store
+from aoc_core.pipeline import run_pipeline
+from bench.common import ROOT, config, record
+from stages.rank import schedule_from
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--group", default="foodboxes")
+    ap.add_argument("--preset", default="cpu")
+    ap.add_argument("--artifacts", default=str(ROOT / "artifacts"))
+    ap.add_argument("--views", type=int, default=20)
+    args = ap.parse_args()
+    render.choose_gl_platform("auto")
+    cfg = config(f"group={args.group}", f"preset={args.preset}", f"artifacts_dir={args.artifacts}")
+    out = {o.stage: o for o in run_pipeline(cfg, ROOT / "pipeline.yaml", target="codebook", progress=True,
+                                            trainer=dict(cfg.trainer))}
+    listing = json.loads((out["render"].path / "objects.json").read_text())
+    a, b = listing[0]["name"], listing[1]["name"]
+    settings = render.settings_from(store.read_manifest(out["render"].path)["params"]["render"])
+    arch = json.loads((out["train_aae"].path / "model.json").read_text())
+    encoder = aae.load_encoder(out["train_aae"].path / "aae.pt", arch["size"], arch["filters"], arch["latent"])
+    dirs = geometry.fibonacci_directions(cfg.rank.n_directions)
+    pick = np.linspace(0, len(dirs) - 1, args.views).round().astype(int)
+    R = geometry.look_at_rotation(dirs[pick])
+    z = aae.encode(encoder, render.render_range(out["cleanup"].path / a / "mesh.obj", None, settings, R)["rgb"])
+    job = {"mesh": out["cleanup"].path / b / "mesh.obj", "settings": settings, "weights": out["train_aae"].path / "aae.pt",
+           "arch": arch, "codebook": out["codebook"].path / b / "codebook.zarr", "z": z, "start": 0}
+    rows = {}
+    for label, sched in (("reference", ambiguity.REFERENCE_SCHEDULE), ("default", schedule_from(cfg.rank))):
+        t0 = time.perf_counter()
+        res = ambiguity.search_range(job | {"schedule": sched})
+        rows[label] = {"renders_per_view": float(res["renders"].mean()), "mean_final_similarity": float(res["sim"].mean()),
+                       "mean_start_similarity": float(res["history"][:, 0].mean()), "seconds": time.perf_counter() - t0}
+    train = store.read_manifest(out["train_aae"].path)["summary"]
+    cb = store.read_manifest(out["codebook"].path)
+    cb_views = sum(v["entries"] + v["heldout_views"] for v in cb["summary"].values())
+    print(f"rank benchmark: group {args.group}, preset {args.preset}, {args.views} label views of {a} against {b}")
+    print(f"{'schedule':<12}{'renders/view':>14}{'start sim':>11}{'final sim':>11}{'seconds':>9}")
+    for label, r in rows.items():
+        print(f"{label:<12}{r['renders_per_view']:>14.0f}{r['mean_start_similarity']:>11.4f}{r['mean_final_similarity']:>11.4f}{r['seconds']:>9.1f}")
+    gap = rows["reference"]["mean_final_similarity"] - rows["default"]["mean_final_similarity"]
+    ratio = rows["default"]["renders_per_view"] / rows["reference"]["renders_per_view"]
+    print(f"default / reference renders: {ratio:.3f}; similarity gap (reference - default): {gap:+.4f}")
+    print(f"AAE training: {train['images_per_s']:.1f} images/s; codebook: {cb_views / cb['wall_s']:.1f} views/s (render + encode)")
+    record({"rank_renders_per_view": rows["default"]["renders_per_view"],
+            "rank_reference_renders_per_view": rows["reference"]["renders_per_view"],
+            "rank_mean_final_similarity": rows["default"]["mean_final_similarity"],
+            "rank_reference_mean_final_similarity": rows["reference"]["mean_final_similarity"],
+            "aae_train_img_per_s": round(train["images_per_s"], 1), "codebook_views_per_s": round(cb_views / cb["wall_s"], 1)})
+
+
+if __name__ == "__main__":
+    main()
