@@ -32,8 +32,7 @@ def main():
     listing = json.loads((out["render"].path / "objects.json").read_text())
     a, b = listing[0]["name"], listing[1]["name"]
     settings = render.settings_from(store.read_manifest(out["render"].path)["params"]["render"])
-    arch = json.loads((out["train_aae"].path / "model.json").read_text())
-    encoder = aae.load_encoder(out["train_aae"].path / "aae.pt", arch["size"], arch["filters"], arch["latent"])
+    encoder, arch = aae.load_trained(out["train_aae"].path)
     dirs = geometry.fibonacci_directions(cfg.rank.n_directions)
     pick = np.linspace(0, len(dirs) - 1, args.views).round().astype(int)
     R = geometry.look_at_rotation(dirs[pick])

@@ -17,22 +17,12 @@ PARAMS = ["codebook", "seed"]
 CODE = ["aoc_core.codebook", "aoc_core.aae", "aoc_core.render", "aoc_core.geometry"]
 
 
-def load_encoder(train_dir):
-    m = json.loads((train_dir / "model.json").read_text())
-    return aae.load_encoder(train_dir / "aae.pt", m["size"], m["filters"], m["latent"])
-
-
-def load_codebook(codebook_dir, name) -> Codebook:
-    g = store.open_zarr(codebook_dir / name / "codebook.zarr")
-    return Codebook(g["embeddings"][:], g["R"][:])
-
-
 def run(ctx) -> dict:
     render.choose_gl_platform(ctx.gl_platform)
     c = ctx.cfg.codebook
     listing = json.loads((ctx.inputs["render"] / "objects.json").read_text())
     settings = render.settings_from(store.read_manifest(ctx.inputs["render"])["params"]["render"])
-    encoder = load_encoder(ctx.inputs["train_aae"])
+    encoder, _ = aae.load_trained(ctx.inputs["train_aae"])
     R, di, ki = geometry.view_grid(c.n_directions, c.n_inplane)
     held = Rotation.random(c.n_heldout, random_state=ctx.cfg.seed).as_matrix()
     summary = {}

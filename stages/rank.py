@@ -32,8 +32,7 @@ def run(ctx) -> dict:
     names = [o["name"] for o in listing]
     settings = render.settings_from(store.read_manifest(ctx.inputs["render"])["params"]["render"])
     train = ctx.inputs["train_aae"]
-    arch = json.loads((train / "model.json").read_text())
-    encoder = aae.load_encoder(train / "aae.pt", arch["size"], arch["filters"], arch["latent"])
+    encoder, arch = aae.load_trained(train)
     directions = geometry.fibonacci_directions(c.n_directions)
     R = geometry.look_at_rotation(directions)
     schedule = schedule_from(c)
@@ -43,21 +42,21 @@ def run(ctx) -> dict:
         dm = ctx.inputs["cleanup"] / o["name"] / "diff_mask.png" if o["diff_mask"] else None
         part = render.render_range(mesh[o["name"]], dm, settings, R)
         label[o["name"]] = {"rgb": part["rgb"], "diff_fraction": part["diff_fraction"], "z": aae.encode(encoder, part["rgb"])}
-    results, bar = {}, tqdm(total=len(names) * (len(names) - 1) * len(R), desc="rank", unit="view", disable=not ctx.progress)
+    pairs = [(a, b) for a in names for b in names if b != a]
+    jobs = [{"mesh": mesh[b], "settings": settings, "weights": train / "aae.pt", "arch": arch,
+             "codebook": ctx.inputs["codebook"] / b / "codebook.zarr", "schedule": schedule,
+             "z": label[a]["z"][s:s + c.chunk], "start": s, "pair": (a, b)}
+            for a, b in pairs for s in range(0, len(R), c.chunk)]
+    found = {pair: [] for pair in pairs}
+    bar = tqdm(total=len(pairs) * len(R), desc="rank", unit="view", disable=not ctx.progress)
+    for job, part in zip(jobs, ambiguity.search_all(jobs, ctx.workers)):  # one pool for every pair
+        found[job["pair"]].append(part)
+        bar.update(len(part["sim"]))
+    results = {}
     for a in names:
-        per_other = {}
-        for b in names:
-            if b == a:
-                continue
-            jobs = [{"mesh": mesh[b], "settings": settings, "weights": train / "aae.pt", "arch": arch,
-                     "codebook": ctx.inputs["codebook"] / b / "codebook.zarr", "schedule": schedule,
-                     "z": label[a]["z"][s:s + c.chunk], "start": s} for s in range(0, len(R), c.chunk)]
-            parts = []
-            for part in ambiguity.search_all(jobs, ctx.workers):
-                parts.append(part)
-                bar.update(len(part["sim"]))
-            per_other[b] = {k: np.concatenate([p[k] for p in parts]) for k in ("sim", "R", "renders", "history")}
-        others = list(per_other)
+        others = [b for b in names if b != a]
+        per_other = {b: {k: np.concatenate([p[k] for p in found[(a, b)]]) for k in ("sim", "R", "renders", "history")}
+                     for b in others}
         sims = np.stack([per_other[b]["sim"] for b in others])  # (B, N): the max over the other objects
         best = sims.argmax(0)
         pick = lambda key: np.stack([per_other[others[j]][key][i] for i, j in enumerate(best)])
