@@ -44,7 +44,7 @@ aae:
   latent: 64
   lr: 2.0e-4                   # Adam, as the reference code
   batch_size: 64
-  max_steps: 1500
+  max_steps: 1200             # ~12 min on 2 CPU cores at 64 px
   checkpoint_every: 250        # steps; an interrupted run resumes from the last checkpoint
   bootstrap_ratio: 4           # loss = mean of the largest 1/ratio pixel errors (raise it for dark or thin objects)
   bootstrap_per_image: true    # false: top-k over the whole batch (reference code)
