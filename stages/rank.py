@@ -84,7 +84,8 @@ def write_outputs(ctx, names, R, directions, label, results, mesh, settings, c) 
         metrics[a]["mean_raw_similarity"] = float(res["raw_similarity"].mean())
         # the pairs of the paper's Fig. "tops": a view of A above its best imitation by another object
         order = np.argsort(-res["ambiguity"], kind="stable")
-        picks = np.concatenate([order[:6], order[len(order) // 2 - 3:len(order) // 2 + 3], order[-6:]])
+        picks = np.concatenate([order[:6], order[max(0, len(order) // 2 - 3):len(order) // 2 + 3], order[-6:]])
+        picks = np.array(list(dict.fromkeys(picks.tolist())))  # few label views: show each once
         matches = [render.cached_renderer(mesh[names[res["matched_object"][i]]], None, settings).render(res["matched_R"][i]).rgb for i in picks]
         captions = [[f"amb {res['ambiguity'][i]:.2f} d={label[a]['diff_fraction'][i]:.2f}" for i in picks],
                     [f"{names[res['matched_object'][i]]} s={res['raw_similarity'][i]:.3f}" for i in picks]]
