@@ -22,7 +22,7 @@ class MeshError(ValueError):
     """A mesh file that cannot be used; the message names the file and the problem."""
 
 
-def _referenced_files(path: Path) -> list[Path]:
+def referenced_files(path: Path) -> list[Path]:
     """Files an OBJ names: its MTL libraries and the texture maps inside them."""
     if path.suffix.lower() != ".obj":
         return []
@@ -51,7 +51,7 @@ def check_mesh_file(path: Path, allow_external_textures: bool = False):
     if path.suffix.lower() not in MESH_SUFFIXES:
         raise MeshError(f"{path}: unsupported mesh format {path.suffix!r}; use one of {MESH_SUFFIXES}")
     folder = path.parent.resolve()
-    refs = _referenced_files(path)
+    refs = referenced_files(path)
     for ref in refs:
         if not allow_external_textures and os.path.commonpath([folder, ref.resolve()]) != str(folder):
             raise MeshError(f"{path}: refers to {ref}, outside the mesh's folder; move it beside the "

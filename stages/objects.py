@@ -18,7 +18,7 @@ CODE = ["aoc_core.objects", "aoc_core.textures", "aoc_core.meshes"]
 
 def _files(obj) -> list[Path]:
     mesh = Path(obj["mesh"])
-    found = [mesh, *meshes._referenced_files(mesh)] if mesh.is_file() else [mesh]
+    found = [mesh, *meshes.referenced_files(mesh)] if mesh.is_file() else [mesh]
     return found + ([Path(obj["diff_mask"])] if obj.get("diff_mask") else [])
 
 
