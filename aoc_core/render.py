@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-_GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
+_GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])  # OpenGL camera axes (y up, -z forward) <-> OpenCV
 
 
 def _import_pyrender():
@@ -38,7 +38,7 @@ def _import_pyrender():
     import torch  # noqa: F401
     import pyrender
 
-    return pyrender  # OpenGL camera axes (y up, -z forward) <-> OpenCV
+    return pyrender
 
 
 def choose_gl_platform(preference: str = "auto") -> str:
