@@ -8,11 +8,13 @@ ARTIFACTS ?= artifacts
 WORKERS ?= 1
 FORCE ?=
 ARGS ?=
-STAGES := objects cleanup render train_aae codebook rank
-RUN = $(PY) -m stages.run group=$(GROUP) preset=$(PRESET) artifacts_dir=$(abspath $(ARTIFACTS)) \
-      workers=$(WORKERS) $(if $(FORCE),force=$(FORCE)) $(ARGS)
+THRESHOLDS ?= 0.15,0.35,0.55,0.75,0.95,1.0
+STAGES := objects cleanup render train_aae codebook rank record split classifier validate
+CONF = group=$(GROUP) preset=$(PRESET) artifacts_dir=$(abspath $(ARTIFACTS))
+RUN_ARGS = $(CONF) workers=$(WORKERS) $(if $(FORCE),force=$(FORCE)) $(ARGS)
+RUN = $(PY) -m stages.run $(RUN_ARGS)
 
-.PHONY: help setup demo test test-slow all dry-run bench bench-render bench-rank clean $(STAGES)
+.PHONY: help setup demo test test-slow all dry-run sweep summary bench bench-render bench-rank clean $(STAGES)
 
 help:  ## list the targets
 	@echo "make setup                 create .venv and install the project (idempotent)"
@@ -21,6 +23,8 @@ help:  ## list the targets
 	@echo "make test-slow             the longer end-to-end tests"
 	@echo "make all                   every stage of the DAG for GROUP/PRESET"
 	@echo "make <stage>               one stage and everything upstream of it; stages: $(STAGES)"
+	@echo "make sweep                 split -> classifier -> validate for every THRESHOLDS (Hydra multirun), then the summary"
+	@echo "make summary               accuracy vs training threshold (figure, table, summary.json) from the sweep's results"
 	@echo "make dry-run               for every stage: 'skipped (up to date)' or 'would run (reason)'"
 	@echo "make bench-render          render throughput: the stage with 1 and 2 workers vs the raw pyrender loop"
 	@echo "make bench-rank            descent search: reference schedule vs default (renders/view, similarity); AAE and codebook speed"
@@ -28,6 +32,7 @@ help:  ## list the targets
 	@echo "make clean                 remove ARTIFACTS (default: artifacts/)"
 	@echo ""
 	@echo "variables: GROUP=$(GROUP) PRESET=$(PRESET) ARTIFACTS=$(ARTIFACTS) WORKERS=$(WORKERS) FORCE=<stage> ARGS='<hydra overrides>'"
+	@echo "           THRESHOLDS=$(THRESHOLDS)"
 	@echo "groups:  $(basename $(notdir $(wildcard conf/group/*.yaml)))"
 	@echo "presets: $(basename $(notdir $(wildcard conf/preset/*.yaml)))"
 	@echo "example: make render GROUP=foodboxes PRESET=tiny ARTIFACTS=/tmp/a ARGS='render.n_inplane=3'"
@@ -47,6 +52,13 @@ all: setup
 
 dry-run: setup
 	$(RUN) target=all dry_run=true
+
+sweep: setup
+	$(PY) -m stages.run -m $(RUN_ARGS) target=validate split.threshold=$(THRESHOLDS)
+	$(PY) -m stages.summary $(CONF) 'sweep.thresholds=[$(THRESHOLDS)]' $(ARGS)
+
+summary: setup
+	$(PY) -m stages.summary $(CONF) 'sweep.thresholds=[$(THRESHOLDS)]' $(ARGS)
 
 demo: setup
 	$(RUN) target=all

@@ -25,3 +25,19 @@ stages:
     module: stages.rank
     deps: [cleanup, render, train_aae, codebook]
     description: ambiguity of every label view (codebook start + descent search), checked against the difference masks
+  record:
+    module: stages.record
+    deps: [objects, cleanup]
+    description: simulated robot-camera recordings (circles around each object on a table), BOP format
+  split:
+    module: stages.split
+    deps: [render, rank]
+    description: the training views with ambiguity <= split.threshold
+  classifier:
+    module: stages.classifier
+    deps: [cleanup, render, split]
+    description: ResNet-18 fine-tuned (Lightning) on the split's views, augmented as the AAE's inputs
+  validate:
+    module: stages.validate
+    deps: [cleanup, render, rank, record, classifier]
+    description: classifier accuracy on the recorded frames, by the ambiguity of the true view

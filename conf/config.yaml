@@ -84,6 +84,55 @@ rank:
   smooth_k: 0          # with rank: median over the k nearest label views first (reference: 5-7)
   chunk: 10            # label views per work unit
 
+split:
+  threshold: 0.5       # train the classifier on views with ambiguity <= this (1.0: every view)
+
+classifier:            # torchvision ResNet-18, Lightning
+  weights: null        # path to a torchvision resnet18 state dict (e.g. ImageNet); null: random init
+  lr: 1.0e-3           # AdamW with a one-cycle schedule
+  weight_decay: 1.0e-4
+  batch_size: 32
+  max_steps: 300
+  checkpoint_every: 100
+  val_fraction: 0.1    # of the kept views, held out for the per-class validation accuracy
+  light_variants: 2    # extra renders of every kept view under random light
+  light_intensity: ${aae.light_intensity}
+  light_max_tilt_deg: ${aae.light_max_tilt_deg}
+  backgrounds: ${aae.backgrounds}
+  background_folder: ${aae.background_folder}
+  augment: ${aae.augment}
+
+validate:
+  bop_split: null      # a BOP split folder of your own recordings; null: the record stage's test_classification
+  obj_ids: null        # with bop_split: {obj_id: object name}; null: obj_id k is the k-th object of the group
+  crop: pose           # pose: crop from the object's known pose (paper) | mask: from its visible-mask box
+  buckets: [0.25, 0.5, 0.75]   # accuracy on views with ambiguity below each edge, and on all
+
+sweep:
+  thresholds: [0.15, 0.35, 0.55, 0.75, 0.95, 1.0]   # split.threshold values of `make sweep`
+
+record:                # simulated robot-camera recordings in the BOP format
+  camera:              # RealSense D415-like colour camera at 640 x 480
+    width: 640
+    height: 480
+    fx: 615.0
+    fy: 615.0
+    cx: 319.5
+    cy: 239.5
+  placements: 4        # yaw placements of each object on the table (evenly spaced, +-10 deg jitter)
+  offset_m: 0.02       # random shift of the object on the table
+  trajectories:        # parallel circles of constant elevation, all looking at the object centre
+    classification: {radius_m: 0.5, elevations_deg: [20, 40, 60], azimuths: 32}     # paper: 3 x 128
+    active: {radius_m: 0.4, elevations_deg: [10, 25, 40, 55, 70], azimuths: 32}    # paper: 5 x 32 at 0.3 m
+  mesh: source         # source: the uncleaned source mesh (a small sim-to-real gap) | clean
+  table_texture: mixed # skimage | procedural | mixed
+  distractors: 0       # random boxes on the table 0.2-0.4 m from the object
+  light_intensity: [2.0, 8.0]   # room light (directional, from the upper hemisphere), per scene
+  ambient: [0.2, 0.45]
+  noise_std: 0.02      # colour noise, of the full range
+  blur_sigma: 0.6      # pixels
+  depth_noise: 0.003   # depth noise std = depth_noise * z^2 (metres)
+
 # Lightning Trainer settings for the training stages: where and how, never what (not in cache keys)
 trainer:
   accelerator: auto

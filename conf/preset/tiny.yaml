@@ -24,3 +24,15 @@ rank:
   steps: 2
   points: 2
   chunk: 3
+record:
+  camera: {width: 160, height: 120, fx: 153.75, fy: 153.75, cx: 79.5, cy: 59.5}
+  placements: 2
+  trajectories:
+    classification: {radius_m: 0.5, elevations_deg: [30], azimuths: 4}
+    active: {radius_m: 0.4, elevations_deg: [20, 50], azimuths: 3}
+  distractors: 1
+classifier:
+  batch_size: 8
+  max_steps: 3
+  checkpoint_every: 2
+  light_variants: 1

@@ -1,0 +1,216 @@
+"""Reading and writing recordings in the BOP dataset format, and cropping objects from frames.
+
+A BOP split folder holds scenes ``<split>/<scene_id:06d>/`` with ``scene_camera.json``
+(per image: ``cam_K`` 3x3 row-major, ``depth_scale`` in mm per unit, ``cam_R_w2c`` and
+``cam_t_w2c`` in mm), ``scene_gt.json`` (per image: a list of ``obj_id``, ``cam_R_m2c``,
+``cam_t_m2c`` in mm), optional ``scene_gt_info.json``, and the images ``rgb/<im_id:06d>.png``
+(or ``.jpg``), ``depth/<im_id:06d>.png`` (uint16) and ``mask[_visib]/<im_id:06d>_<gt:06d>.png``.
+See https://github.com/thodan/bop_toolkit/blob/master/docs/bop_datasets_format.md.
+
+Here translations are returned in metres. Rotations follow :mod:`aoc_core.geometry` (OpenCV
+camera axes), the same as BOP's ``cam_R_m2c``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterator
+
+import numpy as np
+
+
+class BopError(ValueError):
+    """A BOP folder is missing a file or holds a value of the wrong shape; says which."""
+
+
+@dataclass
+class Annotation:
+    obj_id: int
+    R_m2c: np.ndarray  # (3, 3)
+    t_m2c: np.ndarray  # (3,) metres
+
+
+@dataclass
+class Frame:
+    scene: Path
+    im_id: int
+    rgb: np.ndarray  # (H, W, 3) uint8
+    K: np.ndarray  # (3, 3)
+    R_w2c: np.ndarray | None  # (3, 3), None when the recording has no world frame
+    t_w2c: np.ndarray | None  # (3,) metres
+    gt: list[Annotation] = field(default_factory=list)
+    depth: np.ndarray | None = None  # (H, W) float32 metres, 0 = no measurement
+
+    def camera_in_world(self) -> tuple[np.ndarray, np.ndarray]:
+        """The camera-to-world rotation and the camera centre in the world, ``(3, 3), (3,)``."""
+        if self.R_w2c is None:
+            raise BopError(f"{self.scene}: image {self.im_id} has no cam_R_w2c/cam_t_w2c")
+        return self.R_w2c.T, -self.R_w2c.T @ self.t_w2c
+
+
+def _load_json(path: Path) -> dict:
+    if not path.is_file():
+        raise BopError(f"{path}: missing (every BOP scene needs scene_camera.json and scene_gt.json)")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise BopError(f"{path}: not valid JSON ({e})") from e
+
+
+def _matrix(value, shape: tuple, where: str) -> np.ndarray:
+    a = np.asarray(value, dtype=np.float64)
+    if a.size != int(np.prod(shape)):
+        raise BopError(f"{where}: expected {int(np.prod(shape))} numbers for a {shape} array, got shape {a.shape}")
+    return a.reshape(shape)
+
+
+class BopScene:
+    """One scene folder; ``frames()`` yields its images with camera and object poses."""
+
+    def __init__(self, folder: Path):
+        self.folder = Path(folder)
+        if not self.folder.is_dir():
+            raise BopError(f"{self.folder}: not a folder")
+        cams = _load_json(self.folder / "scene_camera.json")
+        gts = _load_json(self.folder / "scene_gt.json")
+        self.camera, self.gt = {}, {}
+        for key, cam in cams.items():
+            where = f"{self.folder / 'scene_camera.json'}[{key}]"
+            if "cam_K" not in cam:
+                raise BopError(f"{where}: no cam_K")
+            entry = {"K": _matrix(cam["cam_K"], (3, 3), where + ".cam_K"), "depth_scale": float(cam.get("depth_scale", 1.0))}
+            if "cam_R_w2c" in cam:
+                entry["R_w2c"] = _matrix(cam["cam_R_w2c"], (3, 3), where + ".cam_R_w2c")
+                entry["t_w2c"] = _matrix(cam.get("cam_t_w2c"), (3,), where + ".cam_t_w2c") / 1000.0
+            self.camera[int(key)] = entry
+        for key, anns in gts.items():
+            where = f"{self.folder / 'scene_gt.json'}[{key}]"
+            if not isinstance(anns, list):
+                raise BopError(f"{where}: expected a list of annotations")
+            out = []
+            for j, a in enumerate(anns):
+                for k in ("obj_id", "cam_R_m2c", "cam_t_m2c"):
+                    if k not in a:
+                        raise BopError(f"{where}[{j}]: no {k}")
+                out.append(Annotation(int(a["obj_id"]), _matrix(a["cam_R_m2c"], (3, 3), f"{where}[{j}].cam_R_m2c"),
+                                      _matrix(a["cam_t_m2c"], (3,), f"{where}[{j}].cam_t_m2c") / 1000.0))
+            self.gt[int(key)] = out
+        missing = sorted(set(self.gt) - set(self.camera))
+        if missing:
+            raise BopError(f"{self.folder}: images {missing[:5]} have ground truth but no entry in scene_camera.json")
+        self.im_ids = sorted(self.camera)
+
+    def image_path(self, im_id: int, kind: str = "rgb") -> Path:
+        for ext in (".png", ".jpg", ".tif"):
+            p = self.folder / kind / f"{im_id:06d}{ext}"
+            if p.is_file():
+                return p
+        raise BopError(f"{self.folder / kind}: no image {im_id:06d}.png/.jpg")
+
+    def frame(self, im_id: int, depth: bool = False) -> Frame:
+        from PIL import Image
+
+        cam = self.camera[im_id]
+        rgb = np.asarray(Image.open(self.image_path(im_id)).convert("RGB"))
+        d = None
+        if depth:
+            d = np.asarray(Image.open(self.image_path(im_id, "depth")), dtype=np.float32) * cam["depth_scale"] / 1000.0
+            if d.shape != rgb.shape[:2]:
+                raise BopError(f"{self.folder}: depth {im_id:06d} is {d.shape}, rgb is {rgb.shape[:2]}")
+        return Frame(self.folder, im_id, rgb, cam["K"], cam.get("R_w2c"), cam.get("t_w2c"), self.gt.get(im_id, []), d)
+
+    def frames(self, depth: bool = False) -> Iterator[Frame]:
+        for im_id in self.im_ids:
+            yield self.frame(im_id, depth)
+
+
+def scenes(split_folder: Path) -> list[BopScene]:
+    """Every scene (six-digit folder) of a BOP split folder, in id order."""
+    split_folder = Path(split_folder)
+    if not split_folder.is_dir():
+        raise BopError(f"{split_folder}: BOP split folder not found")
+    found = [BopScene(p) for p in sorted(split_folder.iterdir()) if p.is_dir() and p.name.isdigit()]
+    if not found:
+        raise BopError(f"{split_folder}: no scene folders (six-digit names such as 000001/)")
+    return found
+
+
+# ---------------------------------------------------------------------------- writing
+def _flat(a) -> list[float]:
+    return [float(x) for x in np.asarray(a, dtype=np.float64).ravel()]
+
+
+def camera_entry(K, R_w2c, t_w2c_m, depth_scale: float = 1.0) -> dict:
+    return {"cam_K": _flat(K), "cam_R_w2c": _flat(R_w2c), "cam_t_w2c": _flat(np.asarray(t_w2c_m) * 1000.0),
+            "depth_scale": depth_scale}
+
+
+def gt_entry(obj_id: int, R_m2c, t_m2c_m) -> dict:
+    return {"obj_id": int(obj_id), "cam_R_m2c": _flat(R_m2c), "cam_t_m2c": _flat(np.asarray(t_m2c_m) * 1000.0)}
+
+
+def write_json(path: Path, obj) -> None:
+    Path(path).write_text(json.dumps({str(k): v for k, v in obj.items()}, indent=1) + "\n")
+
+
+# ---------------------------------------------------------------------------- cropping
+def box_from_pose(K: np.ndarray, R_m2c: np.ndarray, t_m2c: np.ndarray, points: np.ndarray, crop_scale: float) -> np.ndarray:
+    """The square ``(x0, y0, x1, y1)`` (pixel-edge coordinates) around the projection of the
+    model ``points (N, 3)`` under the pose, ``crop_scale`` times its longer side: the same crop
+    as the training renders (:meth:`aoc_core.render.Renderer.crop_intrinsics`)."""
+    p = points @ R_m2c.T + t_m2c
+    uv = p[:, :2] / p[:, 2:3] * np.array([K[0, 0], K[1, 1]]) + K[:2, 2] + 0.5
+    lo, hi = uv.min(0), uv.max(0)
+    side = crop_scale * float((hi - lo).max())
+    c = (lo + hi) / 2
+    return np.array([c[0] - side / 2, c[1] - side / 2, c[0] + side / 2, c[1] + side / 2])
+
+
+def box_from_mask(mask: np.ndarray, crop_scale: float) -> np.ndarray:
+    """The square around a binary mask's bounding box, ``crop_scale`` times its longer side."""
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        raise ValueError("empty mask: nothing to crop")
+    lo, hi = np.array([xs.min(), ys.min()], float), np.array([xs.max() + 1, ys.max() + 1], float)
+    side = crop_scale * float((hi - lo).max())
+    c = (lo + hi) / 2
+    return np.array([c[0] - side / 2, c[1] - side / 2, c[0] + side / 2, c[1] + side / 2])
+
+
+def crop_square(rgb: np.ndarray, box: np.ndarray, size: int, fill: int = 0) -> np.ndarray:
+    """``(size, size, 3) uint8``: the ``box`` of ``rgb`` resampled (area-averaged when shrinking);
+    parts of the box outside the frame are ``fill``."""
+    from PIL import Image
+
+    x0, y0, x1, y1 = (int(round(v)) for v in box)
+    h, w = rgb.shape[:2]
+    canvas = np.full((y1 - y0, x1 - x0, 3), fill, np.uint8)
+    sx0, sy0, sx1, sy1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+    if sx1 > sx0 and sy1 > sy0:
+        canvas[sy0 - y0:sy1 - y0, sx0 - x0:sx1 - x0] = rgb[sy0:sy1, sx0:sx1]
+    return np.asarray(Image.fromarray(canvas).resize((size, size), Image.BOX if canvas.shape[0] > size else Image.BILINEAR))
+
+
+# A detector takes a frame and an annotation (which object to look for, where it is known to be)
+# and returns a crop box; swap in a learned detector by passing another callable.
+Detector = Callable[[Frame, Annotation], np.ndarray]
+
+
+def known_pose_detector(points: dict[int, np.ndarray], crop_scale: float) -> Detector:
+    """The crop from the object's known pose, as in the paper's recorded tests. ``points``: per
+    obj_id, model points in metres (the convex hull of the mesh)."""
+
+    def detect(frame: Frame, ann: Annotation) -> np.ndarray:
+        if ann.obj_id not in points:
+            raise BopError(f"{frame.scene}: image {frame.im_id} shows obj_id {ann.obj_id}, which no object of the group has")
+        return box_from_pose(frame.K, ann.R_m2c, ann.t_m2c, points[ann.obj_id], crop_scale)
+
+    return detect
+
+
+def view_direction(R_m2c: np.ndarray, t_m2c: np.ndarray) -> np.ndarray:
+    """The unit direction from the object's centre to the camera, in the object's frame."""
+    c = -R_m2c.T @ t_m2c
+    return c / np.linalg.norm(c)

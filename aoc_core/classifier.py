@@ -1,0 +1,153 @@
+"""The object classifier: torchvision's ResNet-18 fine-tuned with Lightning on rendered crops.
+
+Trained on the views that the threshold split keeps, rendered under random lights and augmented
+exactly as the AAE's inputs (:class:`aoc_core.aae.Augment`: backgrounds, colour, blur, noise,
+occlusions, shift and scale), classes drawn equally often. Pretrained weights come only from a
+file the user names (nothing is downloaded): a torchvision ``resnet18`` state dict, e.g. the
+ImageNet one; its ``fc`` layer is replaced for the group's classes.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytorch_lightning as pl
+import torch
+import torch.nn.functional as F
+
+from aoc_core.aae import Augment
+
+MEAN = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)  # ImageNet statistics, as torchvision's weights
+STD = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+
+
+def resnet18(n_classes: int, weights_path: str | None = None) -> torch.nn.Module:
+    """ResNet-18 with ``n_classes`` outputs, from ``weights_path`` (a state dict) or random."""
+    import torchvision
+
+    model = torchvision.models.resnet18(weights=None)
+    if weights_path:
+        path = Path(weights_path)
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: classifier weights file not found (classifier.weights)")
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        state = state.get("state_dict", state)
+        state = {k.removeprefix("model."): v for k, v in state.items() if not k.removeprefix("model.").startswith("fc.")}
+        missing, unexpected = model.load_state_dict(state, strict=False)
+        if [k for k in missing if not k.startswith("fc.")] or unexpected:
+            raise ValueError(f"{path}: not a torchvision resnet18 state dict (missing {missing[:3]}, unexpected {unexpected[:3]})")
+    model.fc = torch.nn.Linear(model.fc.in_features, n_classes)
+    return model
+
+
+def to_input(rgb: torch.Tensor) -> torch.Tensor:
+    """``(B, 3, H, W)`` floats in [0, 1] -> the normalised network input."""
+    return (rgb - MEAN.to(rgb.device)) / STD.to(rgb.device)
+
+
+class LabelledViews(torch.utils.data.Dataset):
+    """Rendered views with labels; a random light variant of the view per sample."""
+
+    def __init__(self, rgb: np.ndarray, mask: np.ndarray, labels: np.ndarray):
+        # rgb (N, V, S, S, 3) uint8 under V lights, mask (N, V, S, S) bool, labels (N,)
+        self.rgb, self.mask, self.labels = rgb, mask, labels
+
+    def __len__(self) -> int:
+        return len(self.labels)
+
+    def __getitem__(self, i: int) -> dict:
+        v = int(torch.randint(self.rgb.shape[1], ()))
+        return {"rgb": torch.from_numpy(self.rgb[i, v]).permute(2, 0, 1).float() / 255.0,
+                "mask": torch.from_numpy(self.mask[i, v]), "label": int(self.labels[i])}
+
+
+class ClassifierModule(pl.LightningModule):
+    def __init__(self, n_classes: int, lr: float = 1e-3, weight_decay: float = 1e-4, weights_path: str | None = None,
+                 augment: dict | None = None, backgrounds: np.ndarray | None = None, size: int = 64):
+        super().__init__()
+        self.save_hyperparameters(ignore=["backgrounds"])
+        self.model = resnet18(n_classes, weights_path)
+        bg = backgrounds if backgrounds is not None else np.full((1, size, size, 3), 127, np.uint8)
+        self.augment = Augment(bg, augment) if augment else None
+        self._images, self._t0 = 0, None
+
+    def forward(self, rgb: torch.Tensor) -> torch.Tensor:
+        return self.model(to_input(rgb))
+
+    def make_input(self, batch) -> torch.Tensor:
+        return self.augment(batch["rgb"], batch["mask"]) if self.augment is not None else batch["rgb"]
+
+    def training_step(self, batch, batch_idx):
+        with torch.no_grad():
+            x = self.make_input(batch)
+        logits = self(x)
+        loss = F.cross_entropy(logits, batch["label"])
+        self.log("train/loss", loss, prog_bar=True)
+        self.log("train/acc", (logits.argmax(1) == batch["label"]).float().mean())
+        self._images += len(x)
+        return loss
+
+    def on_train_start(self):
+        self._t0, self._images = time.perf_counter(), 0
+
+    def images_per_second(self) -> float:
+        return self._images / max(time.perf_counter() - self._t0, 1e-9) if self._t0 else 0.0
+
+    def configure_optimizers(self):
+        opt = torch.optim.AdamW(self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
+        total = max(1, self.trainer.max_steps)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": torch.optim.lr_scheduler.OneCycleLR(opt, self.hparams.lr, total_steps=total),
+                                                   "interval": "step"}}
+
+
+def train(module: ClassifierModule, data: LabelledViews, work_dir, out_dir, max_steps: int, batch_size: int, seed: int,
+          checkpoint_every: int, trainer_kwargs: dict | None = None, progress: bool = True) -> dict:
+    """Fit for ``max_steps`` batches drawn class-balanced; resumes from ``work_dir`` like the AAE."""
+    from pytorch_lightning.callbacks import ModelCheckpoint
+    from pytorch_lightning.loggers import CSVLogger
+
+    for name in ("pytorch_lightning", "lightning.pytorch", "lightning_fabric"):
+        logging.getLogger(name).setLevel(logging.WARNING)
+    warnings.filterwarnings("ignore", message=".*(LeafSpec|log_every_n_steps|litlogger|weights_only|num_workers).*")
+    pl.seed_everything(seed, workers=True, verbose=False)
+    counts = np.bincount(data.labels, minlength=module.hparams.n_classes).astype(float)
+    weights = torch.from_numpy(1.0 / counts[data.labels])
+    sampler = torch.utils.data.WeightedRandomSampler(weights, num_samples=max_steps * batch_size, replacement=True,
+                                                     generator=torch.Generator().manual_seed(seed))
+    loader = torch.utils.data.DataLoader(data, batch_size=batch_size, sampler=sampler, drop_last=True)
+    last = Path(work_dir) / "checkpoints" / "last.ckpt"
+    trainer = pl.Trainer(max_steps=max_steps, max_epochs=-1, logger=CSVLogger(str(out_dir), name="logs", version=0),
+                         enable_progress_bar=progress, enable_model_summary=False,
+                         callbacks=[ModelCheckpoint(dirpath=str(last.parent), every_n_train_steps=checkpoint_every, save_last=True)],
+                         log_every_n_steps=max(1, min(50, max_steps // 20)), **(trainer_kwargs or {}))
+    trainer.fit(module, loader, ckpt_path=str(last) if last.is_file() else None)
+    return {"images_per_s": module.images_per_second(), "steps": trainer.global_step,
+            "final_loss": float(trainer.callback_metrics.get("train/loss", float("nan")))}
+
+
+@torch.no_grad()
+def predict(model: torch.nn.Module, images: np.ndarray, batch: int = 128) -> np.ndarray:
+    """Class probabilities ``(N, C)`` of ``(N, S, S, 3) uint8`` crops; ``model``: the ResNet
+    (``ClassifierModule.model`` or :func:`load`)."""
+    model.eval()
+    out = []
+    for s in range(0, len(images), batch):
+        x = torch.from_numpy(np.ascontiguousarray(images[s:s + batch])).permute(0, 3, 1, 2).float() / 255.0
+        out.append(F.softmax(model(to_input(x)), 1).numpy())
+    return np.concatenate(out) if out else np.zeros((0, 0), np.float32)
+
+
+def save_weights(module: ClassifierModule, path) -> None:
+    """The ResNet's state dict (``torch.load(..., weights_only=True)``)."""
+    torch.save({k: v.detach().cpu() for k, v in module.model.state_dict().items()}, path)
+
+
+def load(path, n_classes: int) -> torch.nn.Module:
+    """A classifier written by :func:`save_weights`, ready for :func:`predict`."""
+    model = resnet18(n_classes)
+    model.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
+    return model.eval()

@@ -1,0 +1,51 @@
+"""Stage ``split``: the training views whose ambiguity is at most ``split.threshold``.
+
+Every rendered view (``render`` stage) takes the ambiguity of the nearest label view of the
+``rank`` stage (same object, nearest viewing direction; ambiguity does not depend on the
+in-plane angle). Writes ``<object>/split.zarr`` (``index`` of the kept views in ``views.zarr``,
+``ambiguity`` of every view) and the counts in the manifest. A threshold that leaves an object
+with no views is an error: the classifier could not learn it.
+"""
+
+import json
+
+import numpy as np
+
+from aoc_core import geometry, store
+
+NAME = "split"
+VERSION = 1
+PARAMS = ["split"]
+CODE = ["aoc_core.geometry"]
+
+
+def view_ambiguity(render_dir, rank_dir, name: str) -> np.ndarray:
+    """The ambiguity of every rendered view of object ``name``, ``(N,)``."""
+    n_dir = store.read_manifest(render_dir)["params"]["render"]["n_directions"]
+    views = store.open_zarr(render_dir / name / "views.zarr")
+    rank = store.open_zarr(rank_dir / name / "rank.zarr")
+    dirs = geometry.fibonacci_directions(n_dir)[views["direction_index"][:]]
+    nearest = np.argmax(dirs @ rank["direction"][:].T, axis=1)
+    return rank["ambiguity"][:][nearest]
+
+
+def run(ctx) -> dict:
+    t = float(ctx.cfg.split.threshold)
+    if not 0.0 <= t <= 1.0:
+        raise ValueError(f"split.threshold must be in [0, 1] (1 keeps every view), got {t}")
+    listing = json.loads((ctx.inputs["render"] / "objects.json").read_text())
+    counts, empty = {}, []
+    for obj in listing:
+        amb = view_ambiguity(ctx.inputs["render"], ctx.inputs["rank"], obj["name"])
+        keep = np.nonzero(amb <= t + 1e-9)[0]
+        if len(keep) == 0:
+            empty.append(f"{obj['name']} (least ambiguous view: {amb.min():.3f})")
+        g = store.open_zarr(ctx.out / obj["name"] / "split.zarr", mode="w")
+        g.create_array("index", data=keep.astype(np.int64), chunks=(max(1, min(4096, len(keep))),))
+        g.create_array("ambiguity", data=amb.astype(np.float32), chunks=(min(4096, len(amb)),))
+        g.attrs.update({"threshold": t, "object": obj["name"]})
+        counts[obj["name"]] = {"kept": int(len(keep)), "of": int(len(amb)), "fraction": round(len(keep) / len(amb), 4)}
+    if empty:
+        raise ValueError(f"split.threshold={t} leaves no training views for: {', '.join(empty)}; raise the threshold")
+    store.write_json(ctx.out / "objects.json", listing)
+    return {"threshold": t, "views": counts}

@@ -1,0 +1,157 @@
+"""Stage ``validate``: the classifier on recorded frames, by the ambiguity of the view.
+
+Reads a BOP split (the ``record`` stage's ``test_classification`` by default, or a user's own
+recordings: ``validate.bop_split`` with ``validate.obj_ids``), crops each annotated object from
+its known pose (``validate.crop=pose``, the paper's setting) or from its visible-mask box
+(``crop=mask``, a perfect detector), classifies the crop, and looks up the ambiguity of the
+ground-truth view: the rank stage's label view of the true object nearest to the camera's
+direction. Writes ``metrics.json`` (accuracy and confusion matrix per bucket ``lt_0.25``,
+``lt_0.5``, ``lt_0.75``, ``all``; the largest fraction of predictions given to one class),
+``predictions.csv``, ``confusion.png`` and ``crops.png``.
+"""
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from aoc_core import bop, classifier, render, report, store
+
+NAME = "validate"
+VERSION = 1
+PARAMS = ["validate"]
+CODE = ["aoc_core.bop", "aoc_core.classifier"]
+
+
+def key_material(params: dict) -> dict:
+    """A user's recordings are keyed by the content of their annotation files."""
+    split = params["validate"].get("bop_split")
+    if not split:
+        return params
+    files = sorted(Path(split).glob("*/scene_*.json"))
+    return params | {"recordings": [store.file_digest(p) for p in files] or f"missing:{split}"}
+
+
+def bucket_names(edges) -> list[str]:
+    return [f"lt_{e:g}" for e in edges] + ["all"]
+
+
+def bucket_metrics(truth, pred, amb, edges, n_classes) -> list[dict]:
+    rows = []
+    for name, sel in zip(bucket_names(edges), [amb < e for e in edges] + [np.ones(len(truth), bool)]):
+        cm = np.zeros((n_classes, n_classes), int)
+        np.add.at(cm, (truth[sel], pred[sel]), 1)
+        rows.append({"bucket": name, "n": int(sel.sum()), "accuracy": float((truth[sel] == pred[sel]).mean()) if sel.any() else None,
+                     "confusion": cm.tolist()})
+    return rows
+
+
+def run(ctx) -> dict:
+    import trimesh
+
+    c = ctx.cfg.validate
+    listing = json.loads((ctx.inputs["classifier"] / "objects.json").read_text())
+    names = [o["name"] for o in listing]
+    model_info = json.loads((ctx.inputs["classifier"] / "model.json").read_text())
+    net = classifier.load(ctx.inputs["classifier"] / "classifier.pt", len(names))
+    settings = render.settings_from(store.read_manifest(ctx.inputs["render"])["params"]["render"])
+    split = Path(c.bop_split) if c.bop_split else ctx.inputs["record"] / "bop" / "test_classification"
+    obj_ids = {int(k): v for k, v in c.obj_ids.items()} if c.obj_ids else {k + 1: n for k, n in enumerate(names)}
+    unknown = sorted(set(obj_ids.values()) - set(names))
+    if unknown:
+        raise ValueError(f"validate.obj_ids names objects {unknown} that the group does not have ({names})")
+    hulls = {i: np.asarray(trimesh.load(ctx.inputs["cleanup"] / n / "mesh.obj", force="mesh").convex_hull.vertices)
+             for i, n in obj_ids.items()}
+    detect = bop.known_pose_detector(hulls, settings.crop_scale)
+    rank = {n: store.open_zarr(ctx.inputs["rank"] / n / "rank.zarr") for n in names}
+    rank = {n: (g["direction"][:], g["ambiguity"][:]) for n, g in rank.items()}
+    crops, truth, amb, rows = [], [], [], []
+    scenes = bop.scenes(split)
+    bar = tqdm(total=sum(len(s.im_ids) for s in scenes), desc="validate", unit="frame", disable=not ctx.progress)
+    for sc in scenes:
+        for frame in sc.frames():
+            for j, ann in enumerate(frame.gt):
+                if ann.obj_id not in obj_ids:
+                    continue
+                if c.crop == "pose":
+                    box = detect(frame, ann)
+                elif c.crop == "mask":
+                    box = bop.box_from_mask(np.asarray(_mask(sc, frame.im_id, j)), settings.crop_scale)
+                else:
+                    raise ValueError(f"validate.crop must be 'pose' or 'mask', got {c.crop!r}")
+                name = obj_ids[ann.obj_id]
+                dirs, ambiguity = rank[name]
+                crops.append(bop.crop_square(frame.rgb, box, model_info["size"]))
+                truth.append(names.index(name))
+                amb.append(float(ambiguity[np.argmax(dirs @ bop.view_direction(ann.R_m2c, ann.t_m2c))]))
+                rows.append({"scene": sc.folder.name, "im_id": frame.im_id, "object": name})
+            bar.update(1)
+    bar.close()
+    if not crops:
+        raise ValueError(f"{split}: no annotated object of the group ({sorted(obj_ids)}) in any frame")
+    crops, truth, amb = np.stack(crops), np.array(truth), np.array(amb)
+    probs = classifier.predict(net, crops)
+    pred = probs.argmax(1)
+    buckets = bucket_metrics(truth, pred, amb, list(c.buckets), len(names))
+    share = np.bincount(pred, minlength=len(names)) / len(pred)
+    metrics = {"classes": names, "buckets": buckets, "accuracy": {b["bucket"]: b["accuracy"] for b in buckets},
+               "n": {b["bucket"]: b["n"] for b in buckets}, "one_class_fraction": float(share.max()),
+               "prediction_share": dict(zip(names, share.tolist())), "split": str(split), "crop": c.crop,
+               "per_class_accuracy": {n: float((pred[truth == k] == k).mean()) if (truth == k).any() else None for k, n in enumerate(names)}}
+    store.write_json(ctx.out / "metrics.json", metrics)
+    with open(ctx.out / "predictions.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["scene", "im_id", "object", "predicted", "confidence", "ambiguity"])
+        for r, p, pr, a in zip(rows, pred, probs, amb):
+            w.writerow([r["scene"], r["im_id"], r["object"], names[p], f"{pr[p]:.4f}", f"{a:.4f}"])
+    confusion_figure(buckets, names, ctx.out / "confusion.png")
+    crops_sheet(crops, truth, pred, probs, amb, names, ctx.out / "crops.png")
+    return {k: metrics[k] for k in ("accuracy", "n", "one_class_fraction")}
+
+
+def _mask(sc, im_id, j):
+    from PIL import Image
+
+    return Image.open(sc.folder / "mask_visib" / f"{im_id:06d}_{j:06d}.png").convert("L")
+
+
+def confusion_figure(buckets, names, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(buckets), figsize=(3.2 * len(buckets), 3.2), squeeze=False)
+    for ax, b in zip(axes[0], buckets):
+        cm = np.array(b["confusion"])
+        ax.imshow(cm, cmap="Blues")
+        for (i, j), v in np.ndenumerate(cm):
+            ax.text(j, i, str(v), ha="center", va="center", fontsize=8)
+        acc = "n/a" if b["accuracy"] is None else f"{b['accuracy']:.3f}"
+        ax.set_title(f"{b['bucket']}: acc {acc} (n={b['n']})", fontsize=9)
+        ax.set_xticks(range(len(names)), names, rotation=45, fontsize=7)
+        ax.set_yticks(range(len(names)), names, fontsize=7)
+        ax.set_xlabel("predicted", fontsize=8)
+    axes[0][0].set_ylabel("true", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def crops_sheet(crops, truth, pred, probs, amb, names, path, n: int = 10) -> None:
+    """Rows: correct crops of low ambiguity, correct of high ambiguity, mistakes (most confident first)."""
+    groups = [("right, amb<0.5", (pred == truth) & (amb < 0.5)), ("right, amb>=0.5", (pred == truth) & (amb >= 0.5)),
+              ("wrong", pred != truth)]
+    rows, labels, caps = [], [], []
+    rng = np.random.default_rng(0)
+    for label, sel in groups:
+        idx = np.nonzero(sel)[0]
+        if not len(idx):
+            continue
+        idx = idx[np.argsort(-probs[idx, pred[idx]])][:n] if label == "wrong" else rng.choice(idx, min(n, len(idx)), replace=False)
+        rows.append([crops[i] for i in idx])
+        labels.append(label)
+        caps.append([f"{names[pred[i]][:7]} {amb[i]:.2f}" for i in idx])
+    report.contact_sheet(rows, labels, caps, scale_to=96).save(path)
