@@ -1,0 +1,160 @@
+"""Recordings, threshold split, classifier and validation on the real tiny pipeline (real renders,
+real Lightning training, real BOP files), and the threshold sweep through Hydra multirun."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from omegaconf import OmegaConf
+from PIL import Image
+
+from aoc_core import bop, store
+from aoc_core.pipeline import Context
+from stages import split as split_stage
+from tests.conftest import ROOT, Runner
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    runner = Runner(tmp_path_factory.mktemp("cls") / "artifacts")
+    out = {o.stage: o for o in runner("validate")}
+    return runner, out
+
+
+def test_record_writes_a_bop_dataset_that_reads_back(tiny):
+    runner, out = tiny
+    root = out["record"].path / "bop"
+    assert json.loads((root / "objects.json").read_text()) == [{"obj_id": 1, "name": "strawberry"}, {"obj_id": 2, "name": "blueberry"}]
+    assert (root / "models" / "obj_000002.ply").is_file()
+    info = json.loads((root / "models" / "models_info.json").read_text())
+    assert info["1"]["size_z"] == pytest.approx(260.0, rel=1e-3)  # the foodbox is 0.26 m tall, in mm
+    cls = bop.scenes(root / "test_classification")
+    assert len(cls) == 4 and len(bop.scenes(root / "test_active")) == 4  # 2 objects x 2 placements
+    scenes = json.loads((root / "scenes.json").read_text())
+    for sc in cls:
+        assert len(sc.im_ids) == 4  # tiny: 1 circle x 4 azimuths
+        obj = scenes["classification"][str(int(sc.folder.name))]
+        for frame in sc.frames(depth=True):
+            assert frame.rgb.shape == (120, 160, 3)
+            [ann] = frame.gt
+            assert ann.obj_id == obj["obj_id"]
+            mask = np.asarray(Image.open(sc.folder / "mask" / f"{frame.im_id:06d}_000000.png")) > 0
+            visib = np.asarray(Image.open(sc.folder / "mask_visib" / f"{frame.im_id:06d}_000000.png")) > 0
+            assert visib.sum() > 200 and not (visib & ~mask).any()
+            # the ground-truth pose is right: the object centre projects into its mask, and the
+            # depth there is nearer than the centre by at most half the box's diagonal (0.165 m)
+            u, v = (frame.K @ ann.t_m2c)[:2] / ann.t_m2c[2]
+            assert mask[int(round(v)), int(round(u))]
+            d = frame.depth[int(round(v)), int(round(u))]
+            assert d == 0 or ann.t_m2c[2] - 0.165 < d < ann.t_m2c[2]
+            # the camera is on the trajectory's circle: 0.5 m from the object centre
+            assert np.linalg.norm(ann.t_m2c) == pytest.approx(0.5, abs=1e-6)
+    assert (out["record"].path / "frames.png").stat().st_size > 0
+
+
+def test_split_keeps_views_at_or_below_the_threshold(tiny):
+    runner, out = tiny
+    summary = store.read_manifest(out["split"].path)["summary"]
+    for name in ("strawberry", "blueberry"):
+        g = store.open_zarr(out["split"].path / name / "split.zarr")
+        amb, index = g["ambiguity"][:], g["index"][:]
+        assert len(amb) == 24 and np.array_equal(index, np.nonzero(amb <= 0.5 + 1e-9)[0])
+        assert summary["views"][name]["kept"] == len(index) > 0
+        rank = store.open_zarr(out["rank"].path / name / "rank.zarr")
+        assert (np.abs(amb[:, None] - rank["ambiguity"][:][None]).min(1) < 1e-6).all()  # each view takes a label view's value
+
+
+def test_split_that_leaves_an_object_without_views_is_an_error(tiny, tmp_path):
+    runner, out = tiny
+    rank = tmp_path / "rank"
+    for name in ("strawberry", "blueberry"):  # a ranking where every view of blueberry is ambiguous
+        src = store.open_zarr(out["rank"].path / name / "rank.zarr")
+        g = store.open_zarr(rank / name / "rank.zarr", mode="w")
+        g.create_array("direction", data=src["direction"][:])
+        g.create_array("ambiguity", data=np.full(src["ambiguity"].shape[0], 0.9 if name == "blueberry" else 0.1, np.float32))
+    ctx = Context("split", "foodboxes", OmegaConf.create({"split": {"threshold": 0.5}}),
+                  {"render": out["render"].path, "rank": rank}, tmp_path / "out")
+    with pytest.raises(ValueError, match=r"leaves no training views for: blueberry \(least ambiguous view: 0.900\)"):
+        split_stage.run(ctx)
+    ctx.cfg.split.threshold = 1.5
+    with pytest.raises(ValueError, match=r"must be in \[0, 1\]"):
+        split_stage.run(ctx)
+
+
+def test_classifier_writes_weights_that_load_and_is_seeded(tiny):
+    runner, out = tiny
+    folder = out["classifier"].path
+    model = json.loads((folder / "model.json").read_text())
+    assert model["classes"] == ["strawberry", "blueberry"] and model["size"] == 32
+    state = torch.load(folder / "classifier.pt", weights_only=True)
+    assert state["fc.weight"].shape == (2, 512)
+    summary = store.read_manifest(folder)["summary"]
+    assert summary["steps"] == 3 and summary["images_per_s"] > 0 and set(summary["val"]["per_class"]) == set(model["classes"])
+    assert (folder / "inputs.png").is_file() and list((folder / "logs").rglob("metrics.csv"))
+    again = runner("classifier", force="classifier")[-1]
+    assert again.status == "ran" and again.key == out["classifier"].key
+    state2 = torch.load(again.path / "classifier.pt", weights_only=True)
+    assert all(torch.equal(state[k], state2[k]) for k in state)
+
+
+def test_validate_reports_buckets_and_confusion(tiny):
+    runner, out = tiny
+    m = json.loads((out["validate"].path / "metrics.json").read_text())
+    assert [b["bucket"] for b in m["buckets"]] == ["lt_0.25", "lt_0.5", "lt_0.75", "all"]
+    n = [b["n"] for b in m["buckets"]]
+    assert n[-1] == 16 and n == sorted(n)  # 2 objects x 2 placements x 4 frames; buckets nest
+    for b in m["buckets"]:
+        cm = np.array(b["confusion"])
+        assert cm.sum() == b["n"]
+        if b["n"]:
+            assert b["accuracy"] == pytest.approx(np.trace(cm) / cm.sum())
+    assert 0.5 <= m["one_class_fraction"] <= 1.0
+    lines = (out["validate"].path / "predictions.csv").read_text().splitlines()
+    assert len(lines) == 17 and lines[0].startswith("scene,im_id,object,predicted")
+    for name in ("confusion.png", "crops.png"):
+        assert (out["validate"].path / name).stat().st_size > 0
+
+
+def test_validate_reads_the_users_own_recordings(tiny, tmp_path):
+    """Recordings from elsewhere: a BOP split folder and an obj_id -> object map."""
+    import shutil
+
+    runner, out = tiny
+    mine = tmp_path / "my_recordings"
+    shutil.copytree(out["record"].path / "bop" / "test_classification" / "000003", mine / "000042")  # blueberry
+    gt = json.loads((mine / "000042" / "scene_gt.json").read_text())
+    for anns in gt.values():
+        anns[0]["obj_id"] = 7
+    (mine / "000042" / "scene_gt.json").write_text(json.dumps(gt))
+    res = runner("validate", f"validate.bop_split={mine}", "+validate.obj_ids={7: blueberry}")[-1]
+    m = json.loads((res.path / "metrics.json").read_text())
+    assert res.status == "ran" and m["n"]["all"] == 4 and m["split"] == str(mine)
+    assert m["per_class_accuracy"]["strawberry"] is None
+    with pytest.raises(Exception, match="does not have"):
+        runner("validate", f"validate.bop_split={mine}", "+validate.obj_ids={7: cornflakes}")
+
+
+def test_sweep_runs_every_threshold_shares_upstream_and_summarises(tmp_path):
+    art = tmp_path / "artifacts"
+    common = ["preset=tiny", f"artifacts_dir={art}", "progress=false"]
+    run = lambda *a: subprocess.run([sys.executable, "-m", *a], cwd=ROOT, capture_output=True, text=True)
+    sweep = run("stages.run", "-m", "target=validate", "split.threshold=0.5,1.0", *common)
+    assert sweep.returncode == 0, sweep.stderr[-2000:]
+    for stage in ("render", "rank", "record"):  # computed once, shared by both jobs
+        assert len([p for p in (art / "foodboxes" / stage).iterdir() if not p.name.endswith(".work")]) == 1
+    for stage in ("split", "classifier", "validate"):  # one each per threshold
+        assert len(list((art / "foodboxes" / stage).glob("*/manifest.json"))) == 2
+    res = run("stages.summary", "sweep.thresholds=[0.5,1.0]", *common)
+    assert res.returncode == 0, res.stderr[-2000:]
+    [folder] = list((art / "foodboxes" / "summary").glob("*/summary.json"))
+    summary = json.loads(folder.read_text())
+    assert summary["best_threshold"] in (0.5, 1.0)
+    assert {(r["threshold"], r["bucket"]) for r in summary["rows"]} == {
+        (t, b) for t in (0.5, 1.0) for b in ("lt_0.25", "lt_0.5", "lt_0.75", "all")}
+    assert all(set(r) == {"threshold", "bucket", "accuracy", "n"} for r in summary["rows"])
+    assert (folder.parent / "accuracy.png").stat().st_size > 0 and "| 0.5 |" in (folder.parent / "table.md").read_text()
+    missing = run("stages.summary", "sweep.thresholds=[0.5,0.7]", *common)
+    assert missing.returncode == 1 and "no validate result for split.threshold=[0.7]" in missing.stderr
