@@ -9,7 +9,7 @@ WORKERS ?= 1
 FORCE ?=
 ARGS ?=
 THRESHOLDS ?= 0.15,0.35,0.55,0.75,0.95,1.0
-STAGES := objects cleanup render train_aae codebook rank record split classifier validate
+STAGES := objects cleanup render train_aae codebook rank record split classifier validate reachability active
 CONF = group=$(GROUP) preset=$(PRESET) artifacts_dir=$(abspath $(ARTIFACTS))
 RUN_ARGS = $(CONF) workers=$(WORKERS) $(if $(FORCE),force=$(FORCE)) $(ARGS)
 RUN = $(PY) -m stages.run $(RUN_ARGS)
@@ -25,6 +25,7 @@ help:  ## list the targets
 	@echo "make <stage>               one stage and everything upstream of it; stages: $(STAGES)"
 	@echo "make sweep                 split -> classifier -> validate for every THRESHOLDS (Hydra multirun), then the summary"
 	@echo "make summary               accuracy vs training threshold (figure, table, summary.json) from the sweep's results"
+	@echo "make active                active classification: offline on the recordings and online in simulation (metrics.json, figures)"
 	@echo "make dry-run               for every stage: 'skipped (up to date)' or 'would run (reason)'"
 	@echo "make bench-render          render throughput: the stage with 1 and 2 workers vs the raw pyrender loop"
 	@echo "make bench-rank            descent search: reference schedule vs default (renders/view, similarity); AAE and codebook speed"

@@ -41,3 +41,11 @@ stages:
     module: stages.validate
     deps: [cleanup, render, rank, record, classifier]
     description: classifier accuracy on the recorded frames, by the ambiguity of the true view
+  reachability:
+    module: stages.reachability
+    deps: [cleanup, record]
+    description: which candidate and recorded camera poses the robot (Franka Panda in PyBullet) reaches
+  active:
+    module: stages.active
+    deps: [objects, cleanup, render, train_aae, codebook, rank, classifier, record, reachability]
+    description: active classification evaluated offline on the recordings and online in simulation

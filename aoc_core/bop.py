@@ -190,7 +190,7 @@ def crop_square(rgb: np.ndarray, box: np.ndarray, size: int, fill: int = 0) -> n
     sx0, sy0, sx1, sy1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
     if sx1 > sx0 and sy1 > sy0:
         canvas[sy0 - y0:sy1 - y0, sx0 - x0:sx1 - x0] = rgb[sy0:sy1, sx0:sx1]
-    return np.asarray(Image.fromarray(canvas).resize((size, size), Image.BOX if canvas.shape[0] > size else Image.BILINEAR))
+    return np.array(Image.fromarray(canvas).resize((size, size), Image.BOX if canvas.shape[0] > size else Image.BILINEAR))
 
 
 # A detector takes a frame and an annotation (which object to look for, where it is known to be)

@@ -89,6 +89,17 @@ def table_image(kind: str, rng: np.random.Generator) -> np.ndarray:
     return backgrounds.procedural(1, 256, int(rng.integers(1 << 30)))[0]
 
 
+def sensor_noise(color: np.ndarray, rng: np.random.Generator, noise_std: float, blur_sigma: float) -> np.ndarray:
+    """A camera's look: random exposure gain, slight defocus blur, Gaussian pixel noise."""
+    import cv2
+
+    img = color.astype(np.float32) * rng.uniform(0.9, 1.1)
+    if blur_sigma > 0:
+        img = cv2.GaussianBlur(img, (0, 0), blur_sigma)
+    img += rng.normal(0.0, 255.0 * noise_std, img.shape).astype(np.float32)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
 _OFFSCREEN: dict[tuple[int, int], object] = {}
 
 
@@ -171,16 +182,16 @@ class TableScene:
         return R_w2c @ self.R_w2o, R_w2c @ self.t_w2o + t_w2c
 
     def capture(self, R_w2c: np.ndarray, t_w2c: np.ndarray, rng: np.random.Generator, noise_std: float = 0.02,
-                blur_sigma: float = 0.6, depth_noise: float = 0.003) -> dict:
+                blur_sigma: float = 0.6, depth_noise: float = 0.003, masks: bool = True) -> dict:
         """One frame: ``rgb (H, W, 3) uint8`` with noise, ``depth (H, W) uint16`` mm (0 = none),
         ``mask`` and ``mask_visib (H, W) bool`` of the object."""
-        import cv2
-
         pyrender = self.pyrender
         pose = render.camera_pose_gl(R_w2c, t_w2c)
         self.scene.set_pose(self.cam_node, pose)
         r = _offscreen(self.camera_model.width, self.camera_model.height)
         color, depth = r.render(self.scene)
+        if not masks:  # colour only (the online loop): one render pass
+            return {"rgb": sensor_noise(color, rng, noise_std, blur_sigma)}
         for node in self.other_nodes:
             node.mesh.is_visible = False
         obj_depth = r.render(self.scene, flags=pyrender.RenderFlags.DEPTH_ONLY)
@@ -188,13 +199,10 @@ class TableScene:
             node.mesh.is_visible = True
         mask = obj_depth > 0
         visib = mask & (np.abs(depth - obj_depth) < 1e-3)
-        img = color.astype(np.float32) * rng.uniform(0.9, 1.1)  # exposure
-        if blur_sigma > 0:
-            img = cv2.GaussianBlur(img, (0, 0), blur_sigma)
-        img += rng.normal(0.0, 255.0 * noise_std, img.shape).astype(np.float32)
+        rgb = sensor_noise(color, rng, noise_std, blur_sigma)
         d = depth + rng.normal(0.0, 1.0, depth.shape).astype(np.float32) * depth_noise * depth ** 2
         d[(depth <= 0) | (rng.random(depth.shape) < 0.01)] = 0.0  # holes
-        return {"rgb": np.clip(img, 0, 255).astype(np.uint8), "depth": np.round(d * 1000.0).clip(0, 65535).astype(np.uint16),
+        return {"rgb": rgb, "depth": np.round(d * 1000.0).clip(0, 65535).astype(np.uint16),
                 "mask": mask, "mask_visib": visib}
 
     def close(self) -> None:

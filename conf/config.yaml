@@ -111,6 +111,33 @@ validate:
 sweep:
   thresholds: [0.15, 0.35, 0.55, 0.75, 0.95, 1.0]   # split.threshold values of `make sweep`
 
+active:                # active classification (inference loop, next best view, evaluation)
+  threshold: 0.4       # classify when the view's ambiguity is below this (paper: 0.4), else move
+  top_k: 3             # orientation hypotheses per object's codebook
+  aggregate: mean      # expected ambiguity over hypotheses: mean (paper) | max (reference code)
+  motion_cost: 0.0     # added to a candidate's expected ambiguity per metre of camera motion
+  max_moves: 3
+  candidates:          # next-view candidates: circles of constant elevation around the object
+    radius_m: 0.4
+    elevations_deg: [10, 25, 40, 55, 70]
+    azimuths: 32
+  robot:
+    kind: panda        # panda: Franka Panda in PyBullet | workspace: elevation/azimuth limits only
+    base_xyz: [-0.6, 0.0, 0.0]    # on the table, the object at the origin; azimuth 180 faces the robot
+    base_yaw_deg: 0.0
+    camera_xyz: [0.0, -0.06, 0.03]  # camera on the flange (panda_link8), its +z along the flange's +z
+    camera_rpy_deg: [0.0, 0.0, 0.0]
+    pos_tol_m: 0.01
+    rot_tol_deg: 3.0
+    restarts: 4        # IK restarts from random joint angles
+    elevation_deg: [5, 80]      # kind=workspace: the reachable elevations
+    azimuth_deg: [90, 270]      # kind=workspace: the reachable azimuths (the robot's side)
+  offline:
+    thresholds: [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9]
+    random_runs: 20    # random next-view runs per start pose
+  online:
+    trials: 230
+
 record:                # simulated robot-camera recordings in the BOP format
   camera:              # RealSense D415-like colour camera at 640 x 480
     width: 640

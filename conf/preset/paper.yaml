@@ -24,3 +24,11 @@ codebook:
   chunk: 1024
 rank:
   n_directions: 300
+record:
+  trajectories:   # the paper: 3 x 128 for the classification test, 5 x 32 at 0.3 m for active vision
+    classification: {radius_m: 0.5, elevations_deg: [20, 40, 60], azimuths: 128}
+    active: {radius_m: 0.3, elevations_deg: [10, 25, 40, 55, 70], azimuths: 32}
+classifier:
+  batch_size: 64
+  max_steps: 5000
+  checkpoint_every: 500

@@ -36,3 +36,8 @@ classifier:
   max_steps: 3
   checkpoint_every: 2
   light_variants: 1
+active:
+  candidates: {radius_m: 0.4, elevations_deg: [20, 50], azimuths: 6}
+  robot: {restarts: 2}
+  offline: {random_runs: 3}
+  online: {trials: 4}

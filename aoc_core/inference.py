@@ -1,0 +1,156 @@
+"""The object a robot program calls: classify the current view, or say where to move next.
+
+    clf = ActiveClassifier.from_artifacts(paths)          # paths from stages.active.artifact_paths
+    decision = clf.step(rgb, K, R_w2c, t_w2c, object_position, candidates)
+    if decision.kind == "classify": print(decision.label, decision.confidence)
+    else: move the camera to (decision.next_R_w2c, decision.next_t_w2c) and call step again
+
+One step: crop the object (from its known position by default; pass ``detector`` for another),
+encode the crop with the group's AAE, take the top-k orientation hypotheses of every object's
+codebook, and compute the view's ambiguity (the mean over the hypotheses of the ambiguity of
+their label views, as in the paper). Below ``threshold`` the classifier decides; otherwise the
+next best view among ``candidates`` (:mod:`aoc_core.nbv`). With ``fuse=True`` the decision uses
+the classifier's posteriors over every view visited since :meth:`reset`, each weighted by
+``1 - its ambiguity``, instead of the last view alone.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from aoc_core import aae, bop, classifier, nbv, render, store
+from aoc_core.codebook import Codebook
+
+
+@dataclass
+class Decision:
+    kind: str  # "classify" or "move"
+    ambiguity: float  # of the current view
+    probs: np.ndarray  # classifier posteriors of the current view (fused ones when fuse=True)
+    label: str | None = None
+    confidence: float | None = None
+    hypotheses: list = field(default_factory=list)  # (object, R_m2c (3, 3), similarity), best first per object
+    next_index: int | None = None  # into the candidates
+    next_R_w2c: np.ndarray | None = None
+    next_t_w2c: np.ndarray | None = None
+    expected_ambiguity: np.ndarray | None = None  # per candidate
+
+
+def axis_correction(t: np.ndarray) -> np.ndarray:
+    """The rotation taking the optical axis to the ray through ``t``: a codebook rotation (object on
+    the axis) becomes the object's rotation in the camera when it is off-axis."""
+    from scipy.spatial.transform import Rotation
+
+    z = np.array([0.0, 0.0, 1.0])
+    ray = t / np.linalg.norm(t)
+    axis = np.cross(z, ray)
+    s = np.linalg.norm(axis)
+    if s < 1e-12:
+        return np.eye(3)
+    return Rotation.from_rotvec(axis / s * np.arctan2(s, z @ ray)).as_matrix()
+
+
+class ActiveClassifier:
+    def __init__(self, names, encoder, codebooks, labels, net, hulls, size: int, crop_scale: float, threshold: float = 0.4,
+                 top_k: int = 3, aggregate: str = "mean", motion_cost: float = 0.0, fuse: bool = False):
+        self.names, self.encoder, self.codebooks, self.labels, self.net = names, encoder, codebooks, labels, net
+        self.hulls, self.size, self.crop_scale = hulls, size, crop_scale
+        self.threshold, self.top_k, self.aggregate, self.motion_cost, self.fuse = threshold, top_k, aggregate, motion_cost, fuse
+        self.radius = max(float(np.linalg.norm(h, axis=1).max()) for h in hulls)
+        self.reset()
+
+    @classmethod
+    def from_artifacts(cls, paths: dict[str, Path], **options) -> "ActiveClassifier":
+        """From the artifact folders of one group: ``cleanup``, ``render``, ``train_aae``,
+        ``codebook``, ``rank`` and ``classifier`` (see ``stages.active.artifact_paths``)."""
+        import trimesh
+
+        names = json.loads((Path(paths["classifier"]) / "model.json").read_text())["classes"]
+        encoder, arch = aae.load_trained(paths["train_aae"])
+        settings = render.settings_from(store.read_manifest(paths["render"])["params"]["render"])
+        books, labels, hulls = [], [], []
+        for n in names:
+            g = store.open_zarr(Path(paths["codebook"]) / n / "codebook.zarr")
+            books.append(Codebook(g["embeddings"][:], g["R"][:]))
+            r = store.open_zarr(Path(paths["rank"]) / n / "rank.zarr")
+            labels.append((r["direction"][:], r["ambiguity"][:]))
+            mesh = trimesh.load(Path(paths["cleanup"]) / n / "mesh.obj", force="mesh")
+            hulls.append(np.asarray(mesh.convex_hull.vertices))
+        net = classifier.load(Path(paths["classifier"]) / "classifier.pt", len(names))
+        return cls(names, encoder, books, labels, net, hulls, arch["size"], settings.crop_scale, **options)
+
+    def reset(self) -> None:
+        """Forget the views of the previous object (for ``fuse``)."""
+        self._log_evidence = np.zeros(len(self.names))
+
+    # ------------------------------------------------------------------ pieces of a step
+    def crop(self, rgb: np.ndarray, K: np.ndarray, t_obj_cam: np.ndarray) -> tuple[np.ndarray, list]:
+        """Crop from the known position: a first box from the bounding sphere, then the box of
+        the hull under the best orientation hypothesis (what the training crops are)."""
+        z = t_obj_cam[2]
+        c = (K[:2, :2] @ t_obj_cam[:2]) / z + K[:2, 2] + 0.5
+        half = self.crop_scale * K[0, 0] * self.radius / z * 0.8
+        first = bop.crop_square(rgb, np.array([c[0] - half, c[1] - half, c[0] + half, c[1] + half]), self.size)
+        hyps = self.hypotheses(first, t_obj_cam)
+        j, R, _ = max(hyps, key=lambda h: h[2])
+        box = bop.box_from_pose(K, R, t_obj_cam, self.hulls[self.names.index(j)], self.crop_scale)
+        return bop.crop_square(rgb, box, self.size), hyps
+
+    def hypotheses(self, crop: np.ndarray, t_obj_cam: np.ndarray) -> list:
+        """Top-k (object, R_m2c, similarity) of every object's codebook for one crop."""
+        z = aae.encode(self.encoder, crop[None])
+        fix = axis_correction(t_obj_cam)
+        out = []
+        for n, book in zip(self.names, self.codebooks):
+            Rk, sims, _ = book.topk(z, self.top_k)
+            out += [(n, fix @ Rk[0, i], float(sims[0, i])) for i in range(len(sims[0]))]
+        return out
+
+    def view_ambiguity(self, hyps: list, R_c2w: np.ndarray, cam_centre: np.ndarray, target: np.ndarray) -> float:
+        """Mean ambiguity of the current view under the hypotheses (the paper's Eq. for inference)."""
+        objs, R_wo = self._world_hypotheses(hyps, R_c2w)
+        return float(nbv.expected_ambiguity(objs, R_wo, cam_centre[None], target, self.labels, "mean")[0])
+
+    def _world_hypotheses(self, hyps, R_c2w):
+        return np.array([self.names.index(h[0]) for h in hyps]), np.stack([R_c2w @ h[1] for h in hyps])
+
+    # ------------------------------------------------------------------ the step
+    def observe(self, rgb: np.ndarray, K: np.ndarray, R_w2c: np.ndarray, t_w2c: np.ndarray, object_position: np.ndarray) -> dict:
+        """What one view says, before any decision: the crop, the hypotheses (object, R_m2c,
+        similarity), the view's ambiguity and the classifier's posteriors."""
+        R_c2w, centre = R_w2c.T, -R_w2c.T @ t_w2c
+        t_obj = R_w2c @ object_position + t_w2c
+        crop, _ = self.crop(rgb, K, t_obj)
+        hyps = self.hypotheses(crop, t_obj)
+        return {"crop": crop, "hypotheses": hyps, "ambiguity": self.view_ambiguity(hyps, R_c2w, centre, object_position),
+                "probs": classifier.predict(self.net, crop[None])[0], "R_c2w": R_c2w, "centre": centre}
+
+    def expected(self, obs: dict, candidates: nbv.Candidates, object_position: np.ndarray) -> np.ndarray:
+        """Expected ambiguity of every candidate under the view's hypotheses."""
+        objs, R_wo = self._world_hypotheses(obs["hypotheses"], obs["R_c2w"])
+        return nbv.expected_ambiguity(objs, R_wo, candidates.centres, object_position, self.labels, self.aggregate)
+
+    def step(self, rgb: np.ndarray, K: np.ndarray, R_w2c: np.ndarray, t_w2c: np.ndarray, object_position: np.ndarray,
+             candidates: nbv.Candidates | None = None) -> Decision:
+        """One observation: ``rgb (H, W, 3)``, intrinsics, world-to-camera pose (m), the object's
+        centre in the world (m), and the reachable candidate poses for the next view."""
+        obs = self.observe(rgb, K, R_w2c, t_w2c, object_position)
+        amb, probs = obs["ambiguity"], obs["probs"]
+        self._log_evidence += (1.0 - amb) * np.log(np.clip(probs, 1e-6, 1.0))
+        if self.fuse:
+            p = np.exp(self._log_evidence - self._log_evidence.max())
+            probs = p / p.sum()
+        decision = Decision("classify", amb, probs, hypotheses=obs["hypotheses"])
+        if candidates is not None and len(candidates) and amb >= self.threshold:
+            exp = self.expected(obs, candidates, object_position)
+            best = nbv.choose(exp, candidates.centres, obs["centre"], self.motion_cost)
+            if np.linalg.norm(candidates.centres[best] - obs["centre"]) > 1e-3:  # not the current pose: move
+                decision = Decision("move", amb, probs, hypotheses=obs["hypotheses"], next_index=best,
+                                    next_R_w2c=candidates.R_w2c[best], next_t_w2c=candidates.t_w2c[best], expected_ambiguity=exp)
+        k = int(np.argmax(decision.probs))
+        decision.label, decision.confidence = self.names[k], float(decision.probs[k])
+        return decision

@@ -1,0 +1,122 @@
+"""Which camera poses a Franka Panda with a camera on its flange can reach (PyBullet).
+
+The robot (``pybullet_data/franka_panda/panda.urdf``) stands on the table top (``z = 0``) at
+``base_xyz`` facing the object; the camera is fixed to the flange (``panda_link8``) at
+``camera_xyz`` and ``camera_rpy_deg`` (its +z = the optical axis, OpenCV axes). A pose is
+reachable when inverse kinematics (several restarts) finds joints within their limits whose
+forward kinematics put the camera within ``pos_tol_m`` and ``rot_tol_deg`` of the pose, with no
+collision of the arm with itself, the table or the object's bounding box.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+FLANGE = 7  # link index of panda_link8
+ARM = list(range(7))  # the seven revolute joints
+
+
+@dataclass
+class Reach:
+    ok: bool
+    q: np.ndarray  # (7,) joint angles, rad
+    pos_err_m: float
+    rot_err_deg: float
+    reason: str  # "ok", "ik", "limits", "self-collision", "table", "object"
+
+
+class Panda:
+    def __init__(self, base_xyz=(-0.6, 0.0, 0.0), base_yaw_deg: float = 0.0, camera_xyz=(0.0, -0.06, 0.03),
+                 camera_rpy_deg=(0.0, 0.0, 0.0), object_box: tuple | None = None, pos_tol_m: float = 0.01,
+                 rot_tol_deg: float = 3.0, restarts: int = 4, seed: int = 0):
+        import pybullet as p
+        import pybullet_data
+
+        self.p = p
+        self.cid = p.connect(p.DIRECT)
+        p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=self.cid)
+        orn = p.getQuaternionFromEuler([0, 0, np.radians(base_yaw_deg)])
+        self.robot = p.loadURDF("franka_panda/panda.urdf", list(base_xyz), orn, useFixedBase=True, physicsClientId=self.cid)
+        info = [p.getJointInfo(self.robot, j, physicsClientId=self.cid) for j in range(p.getNumJoints(self.robot, physicsClientId=self.cid))]
+        self.movable = [j for j, i in enumerate(info) if i[2] != p.JOINT_FIXED]
+        self.lower = np.array([info[j][8] for j in self.movable])
+        self.upper = np.array([info[j][9] for j in self.movable])
+        table = p.createCollisionShape(p.GEOM_BOX, halfExtents=[2, 2, 0.01], physicsClientId=self.cid)
+        self.table = p.createMultiBody(0, table, basePosition=[0, 0, -0.011], physicsClientId=self.cid)
+        self.object = None
+        if object_box is not None:  # (centre (3,), half extents (3,)) of the object, world
+            shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=list(object_box[1]), physicsClientId=self.cid)
+            self.object = p.createMultiBody(0, shape, basePosition=list(object_box[0]), physicsClientId=self.cid)
+        R = Rotation.from_euler("xyz", camera_rpy_deg, degrees=True).as_matrix()
+        self.T_flange_cam = np.eye(4)
+        self.T_flange_cam[:3, :3], self.T_flange_cam[:3, 3] = R, camera_xyz
+        self.pos_tol, self.rot_tol, self.restarts = pos_tol_m, rot_tol_deg, restarts
+        self.rng = np.random.default_rng(seed)
+        self.home = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8] + [0.02] * (len(self.movable) - 7))
+        links = list(range(-1, p.getNumJoints(self.robot, physicsClientId=self.cid)))
+        self._set(self.home)
+        touching_at_home = {(a, b) for a in links for b in links if a < b and self._touch(self.robot, self.robot, a, b)}
+        # pairs that touch in the home pose are neighbours by construction (e.g. the hand and its fingers)
+        self.pairs = [(a, b) for a in links for b in links if b > a + 1 and (a, b) not in touching_at_home]
+
+    def _set(self, q) -> None:
+        for j, v in zip(self.movable, q):
+            self.p.resetJointState(self.robot, j, float(v), physicsClientId=self.cid)
+
+    def _touch(self, A, B, la=-1, lb=-1, margin: float = 0.0) -> bool:
+        kw = {"linkIndexA": la, "linkIndexB": lb} if A == B or la != -1 or lb != -1 else {}
+        return bool(self.p.getClosestPoints(A, B, margin, physicsClientId=self.cid, **kw))
+
+    def camera_pose(self, q) -> np.ndarray:
+        """World pose ``(4, 4)`` of the camera for joint angles ``q (7,)``."""
+        self._set(np.concatenate([q, self.home[7:]]))
+        s = self.p.getLinkState(self.robot, FLANGE, computeForwardKinematics=True, physicsClientId=self.cid)
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_quat(s[5]).as_matrix()  # the URDF link frame
+        T[:3, 3] = s[4]
+        return T @ self.T_flange_cam
+
+    def reach(self, R_w2c: np.ndarray, t_w2c: np.ndarray) -> Reach:
+        """Can the camera be put at the world-to-camera pose ``R_w2c, t_w2c``?"""
+        T_wc = np.eye(4)
+        T_wc[:3, :3], T_wc[:3, 3] = R_w2c.T, -R_w2c.T @ t_w2c
+        T_wf = T_wc @ np.linalg.inv(self.T_flange_cam)
+        target_pos, target_orn = T_wf[:3, 3].tolist(), Rotation.from_matrix(T_wf[:3, :3]).as_quat().tolist()
+        best = None
+        for attempt in range(self.restarts):
+            rest = self.home if attempt == 0 else self.rng.uniform(self.lower, self.upper)
+            self._set(rest)
+            q = np.array(self.p.calculateInverseKinematics(
+                self.robot, FLANGE, target_pos, target_orn, lowerLimits=self.lower.tolist(), upperLimits=self.upper.tolist(),
+                jointRanges=(self.upper - self.lower).tolist(), restPoses=rest.tolist(), maxNumIterations=200,
+                residualThreshold=1e-5, physicsClientId=self.cid))[:7]
+            r = self._check(q, T_wc)
+            if r.ok:
+                return r
+            if best is None or (r.pos_err_m, r.rot_err_deg) < (best.pos_err_m, best.rot_err_deg):
+                best = r
+        return best
+
+    def _check(self, q, T_wc) -> Reach:
+        T = self.camera_pose(q)
+        pos = float(np.linalg.norm(T[:3, 3] - T_wc[:3, 3]))
+        rot = float(np.degrees(Rotation.from_matrix(T[:3, :3].T @ T_wc[:3, :3]).magnitude()))
+        if pos > self.pos_tol or rot > self.rot_tol:
+            return Reach(False, q, pos, rot, "ik")
+        if (q < self.lower[:7] - 1e-6).any() or (q > self.upper[:7] + 1e-6).any():
+            return Reach(False, q, pos, rot, "limits")
+        self.p.performCollisionDetection(physicsClientId=self.cid)
+        if any(self._touch(self.robot, self.robot, a, b) for a, b in self.pairs):
+            return Reach(False, q, pos, rot, "self-collision")
+        links = range(1, self.p.getNumJoints(self.robot, physicsClientId=self.cid))  # link0 stands on the table
+        if any(self.p.getClosestPoints(self.robot, self.table, 0.0, linkIndexA=l, physicsClientId=self.cid) for l in links):
+            return Reach(False, q, pos, rot, "table")
+        if self.object is not None and self.p.getClosestPoints(self.robot, self.object, 0.0, physicsClientId=self.cid):
+            return Reach(False, q, pos, rot, "object")
+        return Reach(True, q, pos, rot, "ok")
+
+    def close(self) -> None:
+        self.p.disconnect(physicsClientId=self.cid)

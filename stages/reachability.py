@@ -1,0 +1,124 @@
+"""Stage ``reachability``: which candidate camera poses the robot can reach, per object.
+
+Candidates are camera poses on circles of constant elevation around the object's centre
+(``active.candidates``), plus every pose of the recorded ``test_active`` scenes. With
+``active.robot.kind=panda`` a Franka Panda in PyBullet decides (IK within joint limits, pose
+error under tolerance, no collision with itself, the table or the object's box); with
+``kind=workspace`` elevation and azimuth limits do. Writes ``<object>/reach.zarr``
+(``R_w2c``, ``t_w2c``, ``elevation_deg``, ``azimuth_deg``, ``reachable``, ``q``) and
+``recorded.zarr`` (``scene``, ``im_id``, ``reachable``, ``q`` of the recorded poses), and
+``reach.png`` (reachable candidates over elevation x azimuth).
+"""
+
+import json
+
+import numpy as np
+from tqdm import tqdm
+
+from aoc_core import bop, nbv, reachability, store
+
+NAME = "reachability"
+VERSION = 1
+PARAMS = ["active.candidates", "active.robot", "seed"]
+CODE = ["aoc_core.reachability", "aoc_core.nbv", "aoc_core.scene", "aoc_core.bop"]
+
+
+def object_box(cleanup_dir, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """Centre and half extents of the object standing upright at the world origin."""
+    extent = np.array(store.read_manifest(cleanup_dir)["summary"]["meshes"][name]["extent_m"])
+    return np.array([0.0, 0.0, extent[2] / 2]), extent / 2
+
+
+def checker(robot, box, seed: int):
+    """A function candidates -> list of Reach, and a function releasing the robot model.
+    ``box``: (centre, half extents) of the object in the world."""
+    if robot.kind == "panda":
+        panda = reachability.Panda(tuple(robot.base_xyz), robot.base_yaw_deg, tuple(robot.camera_xyz), tuple(robot.camera_rpy_deg),
+                                   object_box=box,
+                                   pos_tol_m=robot.pos_tol_m, rot_tol_deg=robot.rot_tol_deg, restarts=robot.restarts, seed=seed)
+        return lambda c: [panda.reach(R, t) for R, t in zip(c.R_w2c, c.t_w2c)], panda.close
+    if robot.kind == "workspace":
+        def check(c):
+            ok = nbv.geometric_workspace(c, tuple(robot.elevation_deg), tuple(robot.azimuth_deg))
+            return [reachability.Reach(bool(o), np.zeros(7), 0.0, 0.0, "ok" if o else "workspace") for o in ok]
+        return check, lambda: None
+    raise ValueError(f"active.robot.kind must be 'panda' or 'workspace', got {robot.kind!r}")
+
+
+def run(ctx) -> dict:
+    c, robot = ctx.cfg.active.candidates, ctx.cfg.active.robot
+    listing = json.loads((ctx.inputs["cleanup"] / "objects.json").read_text())
+    summary = {}
+    for obj in listing:
+        centre, half = object_box(ctx.inputs["cleanup"], obj["name"])
+        check, close = checker(robot, (centre, half), ctx.cfg.seed)
+        cand = nbv.sphere_candidates(centre, c.radius_m, list(c.elevations_deg), c.azimuths)
+        res = check(cand)
+        close()
+        g = store.open_zarr(ctx.out / obj["name"] / "reach.zarr", mode="w")
+        for key, value in {"R_w2c": cand.R_w2c, "t_w2c": cand.t_w2c, "elevation_deg": cand.elevation_deg,
+                           "azimuth_deg": cand.azimuth_deg, "reachable": np.array([r.ok for r in res]),
+                           "q": np.stack([r.q for r in res])}.items():
+            g.create_array(key, data=value)
+        reasons = {}
+        for r in res:
+            reasons[r.reason] = reasons.get(r.reason, 0) + 1
+        summary[obj["name"]] = {"candidates": len(cand), "reachable": int(sum(r.ok for r in res)), "reasons": reasons}
+    summary["recorded"] = recorded(ctx, listing, robot)
+    reach_figure(ctx.out, [o["name"] for o in listing], ctx.out / "reach.png")
+    return summary
+
+
+def recorded(ctx, listing, robot) -> dict:
+    """Reachability of every pose of the recorded active-vision scenes (placed objects, world frame)."""
+    root = ctx.inputs["record"] / "bop"
+    scenes = json.loads((root / "scenes.json").read_text())["active"]
+    rows = {"scene": [], "im_id": [], "reachable": [], "q": []}
+    bar = tqdm(total=sum(len(s["images"]) for s in scenes.values()), desc="reach (recorded)", disable=not ctx.progress)
+    for sid, info in scenes.items():
+        sc = bop.BopScene(root / "test_active" / f"{int(sid):06d}")
+        _, half = object_box(ctx.inputs["cleanup"], info["object"])
+        frame0 = sc.frame(sc.im_ids[0])
+        # the object's centre in the world from the first frame's poses
+        R_c2w, cam = frame0.camera_in_world()
+        centre = R_c2w @ frame0.gt[0].t_m2c + cam
+        check, close = checker(robot, (centre, half), ctx.cfg.seed)
+        poses = nbv.Candidates(np.stack([sc.camera[i]["R_w2c"] for i in sc.im_ids]), np.stack([sc.camera[i]["t_w2c"] for i in sc.im_ids]),
+                               np.zeros(len(sc.im_ids)), np.zeros(len(sc.im_ids)))
+        if robot.kind == "workspace":  # elevation/azimuth of the recorded poses about the object
+            d = poses.centres - centre
+            poses.elevation_deg = np.degrees(np.arctan2(d[:, 2], np.linalg.norm(d[:, :2], axis=1)))
+            poses.azimuth_deg = np.degrees(np.arctan2(d[:, 1], d[:, 0])) % 360.0
+        res = check(poses)
+        close()
+        rows["scene"] += [int(sid)] * len(res)
+        rows["im_id"] += list(sc.im_ids)
+        rows["reachable"] += [r.ok for r in res]
+        rows["q"] += [r.q for r in res]
+        bar.update(len(res))
+    bar.close()
+    g = store.open_zarr(ctx.out / "recorded.zarr", mode="w")
+    for key, value in rows.items():
+        g.create_array(key, data=np.asarray(value))
+    return {"poses": len(rows["scene"]), "reachable": int(np.sum(rows["reachable"]))}
+
+
+def reach_figure(folder, names, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 2.6), squeeze=False)
+    for ax, n in zip(axes[0], names):
+        g = store.open_zarr(folder / n / "reach.zarr")
+        ok, el, az = g["reachable"][:], g["elevation_deg"][:], g["azimuth_deg"][:]
+        ax.scatter(az[ok], el[ok], s=12, c="tab:green", label="reachable")
+        ax.scatter(az[~ok], el[~ok], s=12, c="tab:red", marker="x", label="not reachable")
+        ax.set_title(f"{n}: {ok.sum()}/{len(ok)} reachable", fontsize=9)
+        ax.set_xlabel("azimuth (deg; robot at 180)")
+        ax.set_ylabel("elevation (deg)")
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
