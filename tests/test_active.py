@@ -1,0 +1,122 @@
+"""Next best view, Franka Panda reachability, the ActiveClassifier and the active stage."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from aoc_core import geometry, inference, nbv, reachability
+from stages.active import best_unvisited, replay
+from tests.conftest import Runner
+
+
+def test_next_best_view_goes_where_the_hypothesis_says_the_label_is():
+    # one object whose only unambiguous side is its +Y face; hypothesis: object turned 90 deg about Z
+    dirs = geometry.fibonacci_directions(200)
+    amb = np.where(dirs[:, 1] > 0.9, 0.0, 1.0)
+    R_wo = Rotation.from_euler("z", 90, degrees=True).as_matrix()  # object +Y points along world -X
+    cands = nbv.sphere_candidates([0, 0, 0], 0.5, [0.0], 8)  # azimuth 0 = +X ... 180 = -X
+    exp = nbv.expected_ambiguity(np.array([0]), R_wo[None], cands.centres, np.zeros(3), [(dirs, amb)])
+    best = nbv.choose(exp, cands.centres, cands.centres[0])
+    assert cands.azimuth_deg[best] == pytest.approx(180.0) and exp[best] == 0.0
+    # two hypotheses disagreeing: mean averages them, max takes the worse
+    R2 = Rotation.from_euler("z", -90, degrees=True).as_matrix()
+    both = (np.array([0, 0]), np.stack([R_wo, R2]))
+    mean = nbv.expected_ambiguity(*both, cands.centres, np.zeros(3), [(dirs, amb)], "mean")
+    worst = nbv.expected_ambiguity(*both, cands.centres, np.zeros(3), [(dirs, amb)], "max")
+    assert mean[4] == pytest.approx(0.5) and mean[0] == pytest.approx(0.5) and worst[4] == 1.0
+    # a motion cost makes the nearer of two equal candidates win
+    assert nbv.choose(mean, cands.centres, cands.centres[1], motion_cost=0.1) == 0
+    with pytest.raises(ValueError, match="mean' or 'max"):
+        nbv.expected_ambiguity(*both, cands.centres, np.zeros(3), [(dirs, amb)], "median")
+
+
+def test_geometric_workspace_limits():
+    c = nbv.sphere_candidates([0, 0, 0.1], 0.4, [10, 50, 85], 8)
+    ok = nbv.geometric_workspace(c, (5, 60), (90, 270))
+    assert set(c.elevation_deg[ok]) == {10, 50}
+    assert ((c.azimuth_deg[ok] >= 90) & (c.azimuth_deg[ok] <= 270)).all() and ok.sum() == 2 * 5
+    wrap = nbv.geometric_workspace(c, (0, 90), (300, 60))  # across 0 degrees
+    assert set(c.azimuth_deg[wrap]) == {0.0, 45.0, 315.0}
+
+
+def test_replay_stops_when_unambiguous_or_out_of_moves_and_never_revisits():
+    amb = np.array([0.9, 0.8, 0.1, 0.7])
+    cost = np.array([[0.5, 0.4, 0.45, 0.9], [0.3, 0.6, 0.9, 0.2], [0, 0, 0, 0], [0.1, 0.2, 0.05, 0.3]])
+    nxt = lambda p: best_unvisited(cost[p[-1]], p)
+    assert replay(0, amb, 0.5, 0, nxt) == [0]
+    assert replay(0, amb, 0.5, 3, nxt) == [0, 1, 3, 2]  # 1's best (0) is visited: its next best, 3
+    assert replay(2, amb, 0.5, 3, nxt) == [2]  # unambiguous at once
+    assert replay(0, amb, 0.95, 3, nxt) == [0]  # the threshold is above every view
+    assert best_unvisited(np.array([0.3, 0.1, 0.5]), [1]) is None  # the current pose is the best: stop
+
+
+def test_panda_reaches_what_its_own_kinematics_reach_and_not_beyond():
+    panda = reachability.Panda(restarts=3)
+    q = np.array([0.3, 0.2, -0.1, -2.0, 0.1, 2.2, 0.7])
+    T = panda.camera_pose(q)
+    R_w2c = T[:3, :3].T
+    r = panda.reach(R_w2c, -R_w2c @ T[:3, 3])
+    assert r.ok and r.pos_err_m < 0.01 and r.rot_err_deg < 3.0 and r.reason == "ok"
+    far = panda.reach(R_w2c, -R_w2c @ (T[:3, 3] + [3.0, 0, 0]))
+    assert not far.ok and far.reason == "ik"
+    low = panda.reach(R_w2c, -R_w2c @ np.array([T[0, 3], T[1, 3], -0.05]))  # the camera under the table top
+    assert not low.ok
+    panda.close()
+
+
+@pytest.fixture(scope="module")
+def tiny_active(tmp_path_factory):
+    runner = Runner(tmp_path_factory.mktemp("active") / "artifacts")
+    return runner, {o.stage: o for o in runner("active")}
+
+
+def test_active_classifier_classifies_or_asks_to_move(tiny_active):
+    from aoc_core import bop
+
+    runner, out = tiny_active
+    paths = {k: out[k].path for k in ("cleanup", "render", "train_aae", "codebook", "rank", "classifier")}
+    sc = bop.scenes(out["record"].path / "bop" / "test_active")[0]
+    f = sc.frame(sc.im_ids[0])
+    R_c2w, cam = f.camera_in_world()
+    position = R_c2w @ f.gt[0].t_m2c + cam
+    cands = nbv.Candidates(np.stack([sc.camera[i]["R_w2c"] for i in sc.im_ids]), np.stack([sc.camera[i]["t_w2c"] for i in sc.im_ids]),
+                           np.zeros(len(sc.im_ids)), np.zeros(len(sc.im_ids)))
+    never = inference.ActiveClassifier.from_artifacts(paths, threshold=1.01)
+    d = never.step(f.rgb, f.K, f.R_w2c, f.t_w2c, position, cands)
+    assert d.kind == "classify" and d.label in ("strawberry", "blueberry") and 0.5 <= d.confidence <= 1.0
+    assert 0.0 <= d.ambiguity <= 1.0 and len(d.hypotheses) == 2 * 3  # top-3 of each object's codebook
+    assert all(np.allclose(h[1] @ h[1].T, np.eye(3), atol=1e-6) for h in d.hypotheses)
+    always = inference.ActiveClassifier.from_artifacts(paths, threshold=0.0)
+    d = always.step(f.rgb, f.K, f.R_w2c, f.t_w2c, position, cands)
+    if d.kind == "move":
+        assert d.next_index != 0 and np.allclose(d.next_R_w2c, cands.R_w2c[d.next_index])
+        assert d.expected_ambiguity.shape == (len(cands),) and d.expected_ambiguity.argmin() == d.next_index
+    else:  # the current pose is the best candidate
+        assert d.expected_ambiguity is None
+
+
+def test_active_stage_writes_the_metrics_and_trial_log(tiny_active):
+    runner, out = tiny_active
+    m = json.loads((out["active"].path / "metrics.json").read_text())
+    for key in ("online_accuracy", "online_mean_moves", "online_random_accuracy", "online_nomove_accuracy", "online_fused_accuracy"):
+        assert 0.0 <= m[key] <= (3 if "moves" in key else 1)
+    for key in ("offline_nbv_success", "offline_random_success"):
+        assert len(m[key]) == 4 and all(0.0 <= v <= 1.0 for v in m[key])
+    assert m["n_trials"] == 4
+    rows = list(csv.DictReader(open(out["active"].path / "trials.csv")))
+    assert len(rows) == 8 and {r["policy"] for r in rows} == {"nbv", "random"}
+    for r in rows:
+        path = [int(x) for x in r["path"].split()]
+        assert len(path) == int(r["moves"]) + 1 <= 4 and len(set(path)) == len(path)  # no pose visited twice
+        assert len(r["ambiguities"].split()) == len(path)
+        amb = [float(x) for x in r["ambiguities"].split()]
+        assert all(a >= 0.4 for a in amb[:-1])  # it moved only away from ambiguous views
+    for t in range(4):  # both policies start from the same pose and see the same first picture
+        nbv_row, rnd_row = [r for r in rows if int(r["trial"]) == t]
+        assert nbv_row["start"] == rnd_row["start"] and nbv_row["ambiguities"].split()[0] == rnd_row["ambiguities"].split()[0]
+    reach = json.loads((out["reachability"].path / "manifest.json").read_text())["summary"]
+    assert 0 < reach["strawberry"]["reachable"] < reach["strawberry"]["candidates"] == 12
+    assert (out["active"].path / "offline.png").stat().st_size > 0 and (out["reachability"].path / "reach.png").is_file()
