@@ -8,7 +8,7 @@ ARTIFACTS ?= artifacts
 WORKERS ?= 1
 FORCE ?=
 ARGS ?=
-THRESHOLDS ?= 0.15,0.35,0.55,0.75,0.95,1.0
+THRESHOLDS ?= 0.15,0.3,0.5,0.7,0.9,1.0
 STAGES := objects cleanup render train_aae codebook rank record split classifier validate reachability active
 CONF = group=$(GROUP) preset=$(PRESET) artifacts_dir=$(abspath $(ARTIFACTS))
 RUN_ARGS = $(CONF) workers=$(WORKERS) $(if $(FORCE),force=$(FORCE)) $(ARGS)

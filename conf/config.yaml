@@ -109,7 +109,7 @@ validate:
   buckets: [0.25, 0.5, 0.75]   # accuracy on views with ambiguity below each edge, and on all
 
 sweep:
-  thresholds: [0.15, 0.35, 0.55, 0.75, 0.95, 1.0]   # split.threshold values of `make sweep`
+  thresholds: [0.15, 0.3, 0.5, 0.7, 0.9, 1.0]   # split.threshold values of `make sweep`
 
 active:                # active classification (inference loop, next best view, evaluation)
   threshold: 0.4       # classify when the view's ambiguity is below this (paper: 0.4), else move
