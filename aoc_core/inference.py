@@ -1,6 +1,6 @@
 """The object a robot program calls: classify the current view, or say where to move next.
 
-    clf = ActiveClassifier.from_artifacts(paths)          # paths from stages.active.artifact_paths
+    clf = ActiveClassifier.from_config("foodboxes", preset="cpu")   # the artifacts of that config
     decision = clf.step(rgb, K, R_w2c, t_w2c, object_position, candidates)
     if decision.kind == "classify": print(decision.label, decision.confidence)
     else: move the camera to (decision.next_R_w2c, decision.next_t_w2c) and call step again
@@ -64,9 +64,22 @@ class ActiveClassifier:
         self.reset()
 
     @classmethod
+    def from_config(cls, group: str, preset: str = "cpu", overrides: tuple[str, ...] = (), **options) -> "ActiveClassifier":
+        """From the artifacts that ``make classifier GROUP=<group> PRESET=<preset> ARGS='<overrides>'``
+        computed (found by their cache keys; nothing is run). ``options``: threshold, top_k, ..."""
+        from aoc_core.pipeline import artifact_paths
+
+        paths = artifact_paths(group, preset, "classifier", list(overrides))
+        missing = [s for s, (p, done) in paths.items() if not done]
+        if missing:
+            raise FileNotFoundError(f"no complete artifact of {missing} for group={group} preset={preset} {list(overrides)}; "
+                                    f"run `make classifier GROUP={group} PRESET={preset}` first")
+        return cls.from_artifacts({s: p for s, (p, _) in paths.items()}, **options)
+
+    @classmethod
     def from_artifacts(cls, paths: dict[str, Path], **options) -> "ActiveClassifier":
         """From the artifact folders of one group: ``cleanup``, ``render``, ``train_aae``,
-        ``codebook``, ``rank`` and ``classifier`` (see ``stages.active.artifact_paths``)."""
+        ``codebook``, ``rank`` and ``classifier``."""
         import trimesh
 
         names = json.loads((Path(paths["classifier"]) / "model.json").read_text())["classes"]

@@ -212,3 +212,21 @@ def _run_stage(module, params: dict, material: dict, ctx: Context, reason: str) 
     store.publish(tmp, final, manifest)
     shutil.rmtree(ctx.work, ignore_errors=True)
     return Outcome(ctx.stage, "ran", reason, final.name, final, wall)
+
+
+def artifact_paths(group: str, preset: str, target: str, overrides: list[str] | None = None,
+                   conf_dir: Path | None = None) -> dict[str, tuple[Path, bool]]:
+    """For ``target`` and its upstream stages under a Hydra config (``conf/``, group, preset and
+    overrides): the artifact folder each would use and whether it is complete. Runs nothing."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    import stages.run  # noqa: F401  (registers the ${aoc_root:} resolver)
+
+    root = Path(stages.run.ROOT)
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(conf_dir or root / "conf"), version_base="1.3"):
+        cfg = compose("config", overrides=[f"group={group}", f"preset={preset}", *(overrides or [])])
+    GlobalHydra.instance().clear()
+    outcomes = run_pipeline(cfg, root / "pipeline.yaml", target=target, dry_run=True, echo=lambda *a: None)
+    return {o.stage: (o.path, o.status == "skipped") for o in outcomes}

@@ -120,3 +120,12 @@ def test_active_stage_writes_the_metrics_and_trial_log(tiny_active):
     reach = json.loads((out["reachability"].path / "manifest.json").read_text())["summary"]
     assert 0 < reach["strawberry"]["reachable"] < reach["strawberry"]["candidates"] == 12
     assert (out["active"].path / "offline.png").stat().st_size > 0 and (out["reachability"].path / "reach.png").is_file()
+
+
+def test_from_config_finds_the_artifacts_by_their_keys(tiny_active):
+    runner, out = tiny_active
+    overrides = (f"artifacts_dir={runner.artifacts}",)
+    clf = inference.ActiveClassifier.from_config("foodboxes", preset="tiny", overrides=overrides, threshold=0.3)
+    assert clf.names == ["strawberry", "blueberry"] and clf.threshold == 0.3
+    with pytest.raises(FileNotFoundError, match="run `make classifier GROUP=foodboxes PRESET=tiny` first"):
+        inference.ActiveClassifier.from_config("foodboxes", preset="tiny", overrides=(*overrides, "classifier.lr=0.5"))
