@@ -14,7 +14,7 @@ CONF = group=$(GROUP) preset=$(PRESET) artifacts_dir=$(abspath $(ARTIFACTS))
 RUN_ARGS = $(CONF) workers=$(WORKERS) $(if $(FORCE),force=$(FORCE)) $(ARGS)
 RUN = $(PY) -m stages.run $(RUN_ARGS)
 
-.PHONY: help setup demo test test-slow all dry-run sweep summary bench bench-render bench-rank clean $(STAGES)
+.PHONY: help setup demo test test-slow all dry-run sweep summary bench bench-render bench-rank bench-active clean $(STAGES)
 
 help:  ## list the targets
 	@echo "make setup                 create .venv and install the project (idempotent)"
@@ -29,6 +29,7 @@ help:  ## list the targets
 	@echo "make dry-run               for every stage: 'skipped (up to date)' or 'would run (reason)'"
 	@echo "make bench-render          render throughput: the stage with 1 and 2 workers vs the raw pyrender loop"
 	@echo "make bench-rank            descent search: reference schedule vs default (renders/view, similarity); AAE and codebook speed"
+	@echo "make bench-active          classifier training images/s, inference step latency, wall time of every stage"
 	@echo "make bench                 every benchmark"
 	@echo "make clean                 remove ARTIFACTS (default: artifacts/)"
 	@echo ""
@@ -77,7 +78,10 @@ bench-render: setup
 bench-rank: setup
 	$(PY) -m bench.bench_rank --group $(GROUP) --preset $(PRESET) --artifacts $(abspath $(ARTIFACTS))
 
-bench: bench-render bench-rank
+bench-active: setup
+	$(PY) -m bench.bench_active --group $(GROUP) --preset $(PRESET) --artifacts $(abspath $(ARTIFACTS))
+
+bench: bench-render bench-rank bench-active
 
 clean:
 	rm -rf $(ARTIFACTS)/*/
