@@ -158,6 +158,12 @@ def run_pipeline(cfg: DictConfig, pipeline_file: Path, target: str = "all", dry_
     """Run ``target`` and its upstream stages for ``cfg.group.name``; return one outcome each."""
     stages = load_pipeline(pipeline_file)
     order = execution_order(stages, target)
+    if trainer and "spawn" in str(trainer.get("strategy", "")):
+        import torch.multiprocessing
+
+        # spawned DDP workers receive the model through shared memory; the default file-descriptor
+        # strategy cannot pass empty tensors (some modules hold them)
+        torch.multiprocessing.set_sharing_strategy("file_system")
     if force and force not in stages:
         raise ValueError(f"FORCE names unknown stage {force!r}; stages are: {', '.join(stages)}")
     group = cfg.group.name
@@ -206,7 +212,7 @@ def _run_stage(module, params: dict, material: dict, ctx: Context, reason: str) 
     manifest = {
         "stage": ctx.stage, "group": ctx.group, "key": final.name, "key_material": material, "params": params,
         "inputs": {d: {"key": p.name, "path": str(p)} for d, p in ctx.inputs.items()},
-        "summary": summary, "wall_s": round(wall, 3), "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "summary": summary, "wall_s": round(wall, 3), "trainer": ctx.trainer, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "libraries": store.library_versions(), "python": platform.python_version(), "reason": reason,
     }
     store.publish(tmp, final, manifest)

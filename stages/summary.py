@@ -70,7 +70,7 @@ def figure(rows: list[dict], group: str, best: float, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(5.5, 3.8))
     for b in dict.fromkeys(r["bucket"] for r in rows):
         pts = sorted((r["threshold"], r["accuracy"]) for r in rows if r["bucket"] == b and r["accuracy"] is not None)
-        ax.plot(*zip(*pts), "o-", label=f"test views {b.replace('lt_', 'ambiguity < ')}")
+        ax.plot(*zip(*pts), "o-", label="all test views" if b == "all" else f"test views with ambiguity < {b[3:]}")
     ax.axvline(best, color="grey", ls=":", label=f"best threshold {best:g}")
     ax.set_xlabel("training threshold (views with ambiguity <= t)")
     ax.set_ylabel("accuracy on recorded frames")

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from aoc_core import aae
+from aoc_core import aae, store
 
 
 def test_bootstrapped_loss_takes_the_largest_errors_of_each_image():
@@ -80,3 +80,19 @@ def test_real_training_writes_weights_and_resumes(tmp_path):
     assert z.shape == (5, 12)
     np.testing.assert_allclose(np.linalg.norm(z, axis=1), 1.0, rtol=1e-5)
     np.testing.assert_allclose(z, aae.encode(m.encoder, data.targets[:5]), rtol=1e-5, atol=1e-6)
+
+
+def test_ddp_training_on_two_cpu_processes(runner):
+    """Lightning's trainer settings come from config: DDP over 2 CPU processes (gloo) trains the
+    same stage and writes the same kind of artifact."""
+    out = runner("train_aae", "trainer.accelerator=cpu", "trainer.devices=2", "trainer.strategy=ddp_spawn")[-1]
+    manifest = store.read_manifest(out.path)
+    assert out.status == "ran"
+    logged = [l.split(",") for l in (out.path / "logs" / "version_0" / "metrics.csv").read_text().splitlines()[1:]]
+    assert max(int(row[1]) for row in logged) == 3  # rank 0 logged the 4 steps
+    assert manifest["trainer"]["devices"] == 2 and manifest["trainer"]["strategy"] == "ddp_spawn"
+    trained = torch.load(out.path / "aae.pt", weights_only=True)
+    torch.manual_seed(0)  # the stage's initial weights (seed 0, tiny sizes)
+    init = aae.AAEModule(32, [8, 16, 16, 32], 16).state_dict()
+    assert not torch.equal(trained["encoder.fc.weight"], init["encoder.fc.weight"])  # the workers' training came back
+    assert runner("train_aae", dry_run=True)[-1].key == out.key  # where and how it trains is not part of the key
