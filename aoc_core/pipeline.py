@@ -24,7 +24,7 @@ from pathlib import Path
 import yaml
 from omegaconf import DictConfig, OmegaConf
 
-from aoc_core import store
+from aoc_core import shards, store
 
 
 class StageFailed(RuntimeError):
@@ -154,8 +154,12 @@ def why_changed(material: dict, folder: Path) -> str:
 
 def run_pipeline(cfg: DictConfig, pipeline_file: Path, target: str = "all", dry_run: bool = False,
                  force: str | None = None, workers: int = 1, progress: bool = True, gl_platform: str = "auto",
-                 trainer: dict | None = None, echo=print) -> list[Outcome]:
-    """Run ``target`` and its upstream stages for ``cfg.group.name``; return one outcome each."""
+                 trainer: dict | None = None, shard: tuple[int, int] | None = None, echo=print) -> list[Outcome]:
+    """Run ``target`` and its upstream stages for ``cfg.group.name``; return one outcome each.
+
+    ``shard=(index, count)``: compute only that shard of ``target`` (:mod:`aoc_core.shards`); its
+    upstream artifacts must be complete. The next ordinary run assembles a complete set of shards.
+    """
     stages = load_pipeline(pipeline_file)
     order = execution_order(stages, target)
     if trainer and "spawn" in str(trainer.get("strategy", "")):
@@ -180,6 +184,16 @@ def run_pipeline(cfg: DictConfig, pipeline_file: Path, target: str = "all", dry_
         final = paths[name] = root / name / keys[name]
         if store.is_complete(final) and force != name:
             outcome = Outcome(name, "skipped", "up to date", keys[name], final)
+        elif shard is not None and not dry_run:
+            if name != target:
+                raise ValueError(f"stage {name!r} is not complete; shard jobs need complete upstream artifacts: "
+                                 f"run `make {name}` first")
+            if not shards.shardable(module):
+                raise ValueError(f"stage {name!r} cannot be sharded (it has no units/compute/assemble)")
+            ctx = Context(name, group, OmegaConf.create(params), {d: paths[d] for d in stages[name].deps},
+                          final, workers, progress, gl_platform, trainer)
+            status, part = shards.run_shard(module, ctx, *shard, workers=workers)
+            outcome = Outcome(name, status, f"shard {shard[0]} of {shard[1]}", keys[name], part)
         else:
             reason = "forced" if force == name and store.is_complete(final) else why_changed(material, root / name)
             if dry_run:
@@ -200,8 +214,11 @@ def _run_stage(module, params: dict, material: dict, ctx: Context, reason: str) 
     tmp = ctx.out = store.temporary_folder(final)
     ctx.work = final.with_name(final.name + ".work")
     t0 = time.perf_counter()
+    parts = shards.complete_parts(final) if shards.shardable(module) else None
+    if parts:
+        reason = f"{reason}; assembled from {len(parts)} shards"
     try:
-        summary = module.run(ctx) or {}
+        summary = (module.assemble(ctx, shards.load_results(parts)) if parts else module.run(ctx)) or {}
     except BaseException as e:
         shutil.rmtree(tmp, ignore_errors=True)
         if isinstance(e, (KeyboardInterrupt, SystemExit)):
@@ -217,6 +234,8 @@ def _run_stage(module, params: dict, material: dict, ctx: Context, reason: str) 
     }
     store.publish(tmp, final, manifest)
     shutil.rmtree(ctx.work, ignore_errors=True)
+    if parts:
+        shutil.rmtree(shards.parts_folder(final), ignore_errors=True)
     return Outcome(ctx.stage, "ran", reason, final.name, final, wall)
 
 

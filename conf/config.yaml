@@ -11,6 +11,9 @@ target: all            # a stage name from pipeline.yaml, or "all"; upstream sta
 dry_run: false         # say for every stage whether it would run and why, run nothing
 force: null            # a stage name to rerun even if its artifact is complete
 workers: 1             # processes for render work; results are identical for any number
+shard:                 # run one index range of a shardable target (render, codebook, rank) as its own job
+  index: null          # null: no sharding; the next ordinary run assembles a complete set of shards
+  count: 1
 progress: true         # progress bars
 gl_platform: auto      # auto (EGL, else OSMesa), egl or osmesa
 root: ${aoc_root:}     # the project folder; relative paths in configs are resolved against the cwd

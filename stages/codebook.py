@@ -1,6 +1,8 @@
 """Stage ``codebook``: per object, AAE embeddings of clean views over a dense Fibonacci x in-plane
 grid, with their rotations (``<object>/codebook.zarr``), and the orientation error of the codebook
-on held-out random rotations (``heldout`` in the manifest summary)."""
+on held-out random rotations (``heldout`` in the manifest summary). Shardable
+(:mod:`aoc_core.shards`): one unit is one chunk of ``codebook.chunk`` views of one object.
+"""
 
 import json
 
@@ -8,7 +10,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
-from aoc_core import aae, geometry, render, store
+from aoc_core import aae, geometry, render, shards, store
 from aoc_core.codebook import Codebook
 
 NAME = "codebook"
@@ -17,30 +19,80 @@ PARAMS = ["codebook", "seed"]
 CODE = ["aoc_core.codebook", "aoc_core.aae", "aoc_core.render", "aoc_core.geometry"]
 
 
-def run(ctx) -> dict:
-    render.choose_gl_platform(ctx.gl_platform)
+def _grids(ctx):
+    c = ctx.cfg.codebook
+    R, di, ki = geometry.view_grid(c.n_directions, c.n_inplane)
+    return R, di, ki, Rotation.random(c.n_heldout, random_state=ctx.cfg.seed).as_matrix()
+
+
+def units(ctx) -> list[dict]:
+    """Chunks of the codebook grid, then chunks of the held-out rotations, object by object."""
     c = ctx.cfg.codebook
     listing = json.loads((ctx.inputs["render"] / "objects.json").read_text())
     settings = render.settings_from(store.read_manifest(ctx.inputs["render"])["params"]["render"])
-    encoder, _ = aae.load_trained(ctx.inputs["train_aae"])
-    R, di, ki = geometry.view_grid(c.n_directions, c.n_inplane)
-    held = Rotation.random(c.n_heldout, random_state=ctx.cfg.seed).as_matrix()
-    summary = {}
+    R, _, _, held = _grids(ctx)
+    arch = json.loads((ctx.inputs["train_aae"] / "model.json").read_text())
+    out = []
     for obj in listing:
-        mesh = ctx.inputs["cleanup"] / obj["name"] / "mesh.obj"
+        for kind, rots in (("grid", R), ("heldout", held)):
+            for start in range(0, len(rots), c.chunk):
+                out.append({"object": obj["name"], "kind": kind, "start": start, "R": rots[start:start + c.chunk],
+                            "mesh": ctx.inputs["cleanup"] / obj["name"] / "mesh.obj", "settings": settings,
+                            "weights": ctx.inputs["train_aae"] / "aae.pt", "arch": arch, "gl_platform": ctx.gl_platform})
+    return out
+
+
+_ENCODERS: dict = {}
+
+
+def compute(unit: dict) -> dict:
+    """Render one chunk of views and encode them."""
+    render.choose_gl_platform(unit["gl_platform"])
+    key = str(unit["weights"])
+    if key not in _ENCODERS:
+        a = unit["arch"]
+        _ENCODERS[key] = aae.load_encoder(unit["weights"], a["size"], a["filters"], a["latent"])
+    rgb = render.render_range(unit["mesh"], None, unit["settings"], unit["R"], unit["start"])["rgb"]
+    return {k: unit[k] for k in ("object", "kind", "start")} | {"z": aae.encode(_ENCODERS[key], rgb)}
+
+
+def run(ctx) -> dict:
+    work = units(ctx)
+    bar = tqdm(total=sum(len(u["R"]) for u in work), desc="codebook", unit="view", disable=not ctx.progress, leave=False)
+
+    def progress(results):
+        for r in results:
+            bar.update(len(r["z"]))
+            yield r
+
+    summary = assemble(ctx, progress(shards.map_units(compute, work, ctx.workers)))
+    bar.close()
+    return summary
+
+
+def assemble(ctx, results) -> dict:
+    c = ctx.cfg.codebook
+    listing = json.loads((ctx.inputs["render"] / "objects.json").read_text())
+    R, di, ki, held = _grids(ctx)
+    latent = json.loads((ctx.inputs["train_aae"] / "model.json").read_text())["latent"]
+    groups, heldout_z = {}, {o["name"]: np.zeros((len(held), latent), np.float32) for o in listing}
+    for obj in listing:
         g = store.open_zarr(ctx.out / obj["name"] / "codebook.zarr", mode="w")
-        emb = g.create_array("embeddings", shape=(len(R), encoder.fc.out_features), chunks=(c.chunk, encoder.fc.out_features), dtype="float32")
+        emb = g.create_array("embeddings", shape=(len(R), latent), chunks=(c.chunk, latent), dtype="float32")
         for key, value in {"R": R, "direction_index": di, "inplane_index": ki}.items():
             g.create_array(key, data=value, chunks=(min(c.chunk, len(R)), *value.shape[1:]))
-        bar = tqdm(total=len(R), desc=f"codebook {obj['name']}", unit="view", disable=not ctx.progress, leave=False)
-        for part in render.render_views(mesh, None, settings, R, ctx.workers, c.chunk):
-            emb[part["start"]:part["start"] + len(part["rgb"])] = aae.encode(encoder, part["rgb"])
-            bar.update(len(part["rgb"]))
-        bar.close()
         g.attrs.update({"object": obj["name"], "n_directions": c.n_directions, "n_inplane": c.n_inplane})
-        book = Codebook(emb[:], R)
-        crops = np.concatenate([p["rgb"] for p in render.render_views(mesh, None, settings, held, 1, c.chunk)])
-        est, _, _ = book.estimate(crops, encoder, k=1)
+        groups[obj["name"]] = emb
+    for part in results:
+        sl = slice(part["start"], part["start"] + len(part["z"]))
+        if part["kind"] == "grid":
+            groups[part["object"]][sl] = part["z"]
+        else:
+            heldout_z[part["object"]][sl] = part["z"]
+    summary = {}
+    for obj in listing:
+        book = Codebook(groups[obj["name"]][:], R)
+        est, _, _ = book.topk(heldout_z[obj["name"]], k=1)
         err = geometry.rotation_angle_deg(est[:, 0], held)
         summary[obj["name"]] = {"entries": len(R), "heldout_median_error_deg": float(np.median(err)),
                                 "heldout_mean_error_deg": float(err.mean()), "heldout_views": len(held)}

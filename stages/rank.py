@@ -4,7 +4,8 @@ For each object A and each view on a sparse Fibonacci grid (no in-plane steps): 
 similarity any other object B reaches, by descent search from B's codebook matches. Writes
 ``<object>/rank.zarr`` (rgb, R, direction, diff_fraction, raw_similarity, matched_R,
 matched_object, renders, history, ambiguity), ``metrics.json`` (agreement with the difference
-masks, codebook orientation error), ``pairs_<object>.png`` and ``ambiguity.png``.
+masks, codebook orientation error), ``pairs_<object>.png`` and ``ambiguity.png``. Shardable
+(:mod:`aoc_core.shards`): one unit is ``rank.chunk`` label views of one object searched in another.
 """
 
 import json
@@ -25,33 +26,61 @@ def schedule_from(c) -> ambiguity.Schedule:
                               early_stop=c.early_stop)
 
 
-def run(ctx) -> dict:
+def _setup(ctx):
+    """Names, settings, label rotations and directions, meshes, and the label views of every
+    object (rgb, diff_fraction for the ground truth, AAE embedding)."""
     render.choose_gl_platform(ctx.gl_platform)
     c = ctx.cfg.rank
     listing = json.loads((ctx.inputs["render"] / "objects.json").read_text())
     names = [o["name"] for o in listing]
     settings = render.settings_from(store.read_manifest(ctx.inputs["render"])["params"]["render"])
-    train = ctx.inputs["train_aae"]
-    encoder, arch = aae.load_trained(train)
+    encoder, arch = aae.load_trained(ctx.inputs["train_aae"])
     directions = geometry.fibonacci_directions(c.n_directions)
     R = geometry.look_at_rotation(directions)
-    schedule = schedule_from(c)
     mesh = {n: ctx.inputs["cleanup"] / n / "mesh.obj" for n in names}
     label = {}
-    for o in listing:  # the label views, with the difference mask for the ground truth
+    for o in listing:
         dm = ctx.inputs["cleanup"] / o["name"] / "diff_mask.png" if o["diff_mask"] else None
         part = render.render_range(mesh[o["name"]], dm, settings, R)
         label[o["name"]] = {"rgb": part["rgb"], "diff_fraction": part["diff_fraction"], "z": aae.encode(encoder, part["rgb"])}
-    pairs = [(a, b) for a in names for b in names if b != a]
-    jobs = [{"mesh": mesh[b], "settings": settings, "weights": train / "aae.pt", "arch": arch,
-             "codebook": ctx.inputs["codebook"] / b / "codebook.zarr", "schedule": schedule,
-             "z": label[a]["z"][s:s + c.chunk], "start": s, "pair": (a, b)}
-            for a, b in pairs for s in range(0, len(R), c.chunk)]
-    found = {pair: [] for pair in pairs}
-    bar = tqdm(total=len(pairs) * len(R), desc="rank", unit="view", disable=not ctx.progress)
-    for job, part in zip(jobs, ambiguity.search_all(jobs, ctx.workers)):  # one pool for every pair
-        found[job["pair"]].append(part)
-        bar.update(len(part["sim"]))
+    return names, settings, arch, directions, R, mesh, label
+
+
+def units(ctx) -> list[dict]:
+    """One unit: ``rank.chunk`` label views of object A searched in object B."""
+    c = ctx.cfg.rank
+    names, settings, arch, _, R, mesh, label = _setup(ctx)
+    return [{"mesh": mesh[b], "settings": settings, "weights": ctx.inputs["train_aae"] / "aae.pt", "arch": arch,
+             "codebook": ctx.inputs["codebook"] / b / "codebook.zarr", "schedule": schedule_from(c),
+             "z": label[a]["z"][s:s + c.chunk], "start": s, "pair": (a, b), "gl_platform": ctx.gl_platform}
+            for a in names for b in names if b != a for s in range(0, len(R), c.chunk)]
+
+
+def compute(unit: dict) -> dict:
+    render.choose_gl_platform(unit["gl_platform"])
+    return {"pair": unit["pair"]} | ambiguity.search_range(unit)
+
+
+def run(ctx) -> dict:
+    jobs = units(ctx)
+    bar = tqdm(total=sum(len(j["z"]) for j in jobs), desc="rank", unit="view", disable=not ctx.progress)
+
+    def progress(results):
+        for job, part in zip(jobs, results):  # one pool for every pair
+            bar.update(len(part["sim"]))
+            yield {"pair": job["pair"]} | part
+
+    summary = assemble(ctx, progress(ambiguity.search_all(jobs, ctx.workers)))
+    bar.close()
+    return summary
+
+
+def assemble(ctx, results) -> dict:
+    c = ctx.cfg.rank
+    names, settings, _, directions, R, mesh, label = _setup(ctx)
+    found = {(a, b): [] for a in names for b in names if b != a}
+    for part in results:
+        found[tuple(part["pair"])].append(part)
     results = {}
     for a in names:
         others = [b for b in names if b != a]
@@ -64,7 +93,6 @@ def run(ctx) -> dict:
                       "matched_object": np.array([names.index(others[j]) for j in best]),
                       "renders": sum(per_other[b]["renders"] for b in others)}
         results[a]["ambiguity"] = ambiguity.normalize(results[a]["raw_similarity"], c.normalize, directions, c.smooth_k)
-    bar.close()
     return write_outputs(ctx, names, R, directions, label, results, mesh, settings, c)
 
 

@@ -1,16 +1,16 @@
 """Stage ``render``: clean views of every object on the Fibonacci x in-plane grid.
 
 Writes ``<object>/views.zarr`` (rgb, mask, R, direction/in-plane indices, diff_fraction, K) and
-``sheet.png``, a contact sheet with the objects in rows and the same poses in columns.
+``sheet.png``, a contact sheet with the objects in rows and the same poses in columns. Shardable
+(:mod:`aoc_core.shards`): one unit is one chunk of ``render.chunk`` views of one object.
 """
 
 import json
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 from tqdm import tqdm
 
-from aoc_core import geometry, render, report, store
+from aoc_core import geometry, render, report, shards, store
 
 NAME = "render"
 VERSION = 1
@@ -18,34 +18,63 @@ PARAMS = ["render"]
 CODE = ["aoc_core.render", "aoc_core.geometry", "aoc_core.report", "aoc_core.store"]
 
 
-def run(ctx) -> dict:
-    render.choose_gl_platform(ctx.gl_platform)
+def units(ctx) -> list[dict]:
     src = ctx.inputs["cleanup"]
-    listing = json.loads((src / "objects.json").read_text())
+    s = render.settings_from(ctx.cfg.render)
+    R, _, _ = geometry.view_grid(ctx.cfg.render.n_directions, ctx.cfg.render.n_inplane)
+    out = []
+    for obj in json.loads((src / "objects.json").read_text()):
+        diff_mask = src / obj["name"] / "diff_mask.png" if obj["diff_mask"] else None
+        for start in range(0, len(R), ctx.cfg.render.chunk):
+            out.append({"object": obj["name"], "mesh": src / obj["name"] / "mesh.obj", "diff_mask": diff_mask, "settings": s,
+                        "R": R[start:start + ctx.cfg.render.chunk], "start": start, "gl_platform": ctx.gl_platform})
+    return out
+
+
+def compute(unit: dict) -> dict:
+    render.choose_gl_platform(unit["gl_platform"])
+    return {"object": unit["object"]} | render.render_range(unit["mesh"], unit["diff_mask"], unit["settings"], unit["R"], unit["start"])
+
+
+def run(ctx) -> dict:
+    work = units(ctx)
+    bar = tqdm(total=sum(len(u["R"]) for u in work), desc="render", unit="view", disable=not ctx.progress, leave=False)
+
+    def progress(results):
+        for r in results:
+            bar.update(len(r["rgb"]))
+            yield r
+
+    summary = assemble(ctx, progress(shards.map_units(compute, work, ctx.workers)))
+    bar.close()
+    return summary
+
+
+def assemble(ctx, results) -> dict:
+    """Write every object's views.zarr from the unit results (in order), the sheet and summary."""
+    listing = json.loads((ctx.inputs["cleanup"] / "objects.json").read_text())
     s = render.settings_from(ctx.cfg.render)
     R, di, ki = geometry.view_grid(ctx.cfg.render.n_directions, ctx.cfg.render.n_inplane)
     n, S, chunk = len(R), s.size, ctx.cfg.render.chunk
+    arrays, last = {}, {}
+    for obj in listing:
+        g = store.open_zarr(ctx.out / obj["name"] / "views.zarr", mode="w")
+        arrays[obj["name"]] = (g, store.create_arrays(g, {"rgb": ((n, S, S, 3), "uint8"), "mask": ((n, S, S), "bool"),
+                                                          "diff_fraction": ((n,), "float32"), "K": ((n, 3, 3), "float64")}, chunk))
+        for key, value in {"R": R, "direction_index": di, "inplane_index": ki}.items():
+            g.create_array(key, data=value, chunks=(min(chunk, n), *value.shape[1:]))
+    for part in results:
+        _, arr = arrays[part["object"]]
+        sl = slice(part["start"], part["start"] + len(part["rgb"]))
+        for key in arr:
+            arr[key][sl] = part[key]
+        last[part["object"]] = part
     sample = np.linspace(0, n - 1, min(12, n)).round().astype(int)
     rows, captions, summary = [], [], {}
     for obj in listing:
         name = obj["name"]
-        diff_mask = src / name / "diff_mask.png" if obj["diff_mask"] else None
-        g = store.open_zarr(ctx.out / name / "views.zarr", mode="w")
-        arr = store.create_arrays(g, {"rgb": ((n, S, S, 3), "uint8"), "mask": ((n, S, S), "bool"),
-                                      "diff_fraction": ((n,), "float32"), "K": ((n, 3, 3), "float64")}, chunk)
-        for key, value in {"R": R, "direction_index": di, "inplane_index": ki}.items():
-            g.create_array(key, data=value, chunks=(min(chunk, n), *value.shape[1:]))
-        bar = tqdm(total=n, desc=f"render {name}", unit="view", disable=not ctx.progress, leave=False)
-        with ThreadPoolExecutor(1) as writer:  # compress and write a chunk while the next one renders
-            pending = []
-            for part in render.render_views(src / name / "mesh.obj", diff_mask, s, R, ctx.workers, chunk):
-                sl = slice(part["start"], part["start"] + len(part["rgb"]))
-                pending += [writer.submit(arr[key].__setitem__, sl, part[key]) for key in arr]
-                bar.update(len(part["rgb"]))
-            for job in pending:
-                job.result()
-        bar.close()
-        g.attrs.update({"object": name, "distance_m": part["distance"], "K_full": part["K_full"].tolist(),
+        g, arr = arrays[name]
+        g.attrs.update({"object": name, "distance_m": last[name]["distance"], "K_full": last[name]["K_full"].tolist(),
                         "rotation_convention": "object-to-camera, OpenCV axes (BOP cam_R_m2c)",
                         "light_intensity": s.light_intensity, "ambient": s.ambient, "crop_scale": s.crop_scale,
                         "n_directions": ctx.cfg.render.n_directions, "n_inplane": ctx.cfg.render.n_inplane,

@@ -23,7 +23,8 @@ def main(cfg: DictConfig) -> None:
     try:
         run_pipeline(cfg, ROOT / "pipeline.yaml", target=cfg.target, dry_run=cfg.dry_run, force=cfg.force,
                      workers=cfg.workers, progress=cfg.progress, gl_platform=cfg.gl_platform,
-                     trainer=OmegaConf.to_container(cfg.trainer, resolve=True))
+                     trainer=OmegaConf.to_container(cfg.trainer, resolve=True),
+                     shard=None if cfg.shard.index is None else (int(cfg.shard.index), int(cfg.shard.count)))
     except (StageFailed, MeshError, ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(1)

@@ -29,13 +29,13 @@ class Runner:
         self.lines: list[str] = []
 
     def __call__(self, target: str, *overrides: str, group: str = "foodboxes", dry_run=False, force=None, workers=1,
-                 group_cfg: dict | None = None):
+                 group_cfg: dict | None = None, shard: tuple[int, int] | None = None):
         cfg = make_cfg(self.artifacts, *overrides, group=group)
         if group_cfg is not None:  # a group written by the test, as a user's conf/group/<name>.yaml
             cfg.group = group_cfg
         self.lines = []
         return run_pipeline(cfg, ROOT / "pipeline.yaml", target=target, dry_run=dry_run, force=force,
-                            workers=workers, progress=False, trainer=dict(cfg.trainer), echo=self.lines.append)
+                            workers=workers, progress=False, trainer=dict(cfg.trainer), shard=shard, echo=self.lines.append)
 
 
 @pytest.fixture

@@ -1,0 +1,99 @@
+"""Sharded stages: the same work split into index ranges that run as separate jobs.
+
+A stage that can be sharded defines three functions besides ``run``:
+
+* ``units(ctx) -> list``: its work units in a fixed order (picklable, e.g. one chunk of views),
+* ``compute(unit) -> dict``: the result of one unit, depending on nothing else,
+* ``assemble(ctx, results) -> summary``: writes the artifact from every unit's result, in order.
+
+``run`` is ``assemble(ctx, map_units(compute, units(ctx), workers))``. Shard ``i`` of ``n``
+computes the units ``[i * N // n, (i + 1) * N // n)`` and saves their results under
+``<key>.parts/<i>-of-<n>/`` (atomically, with a small manifest); once all ``n`` parts exist, the
+next ordinary run of the stage assembles them instead of computing. Since every unit's result
+depends only on the unit, the artifact is bit-identical for any number of shards and workers.
+Shards run as Hydra multirun jobs (``-m shard.count=4 shard.index=0,1,2,3``) on any launcher:
+the basic one, ``hydra/launcher=joblib`` (local processes) or ``submitit_slurm`` (a cluster).
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import shutil
+from pathlib import Path
+
+from aoc_core import store
+
+
+def shardable(module) -> bool:
+    return all(hasattr(module, f) for f in ("units", "compute", "assemble"))
+
+
+def map_units(compute, units: list, workers: int = 1):
+    """Yield ``compute(unit)`` for every unit, in order, in ``workers`` spawned processes."""
+    if workers <= 1:
+        yield from map(compute, units)
+        return
+    import multiprocessing as mp
+
+    with mp.get_context("spawn").Pool(workers) as pool:
+        yield from pool.imap(compute, units)
+
+
+def parts_folder(final: Path) -> Path:
+    return final.with_name(final.name + ".parts")
+
+
+def part_path(final: Path, index: int, count: int) -> Path:
+    return parts_folder(final) / f"{index:04d}-of-{count:04d}"
+
+
+def unit_range(n_units: int, index: int, count: int) -> range:
+    if not (count >= 1 and 0 <= index < count):
+        raise ValueError(f"shard.index must be in [0, shard.count), got index={index} count={count}")
+    return range(index * n_units // count, (index + 1) * n_units // count)
+
+
+def run_shard(module, ctx, index: int, count: int, workers: int = 1) -> tuple[str, Path]:
+    """Compute shard ``index`` of ``count`` of the stage for ``ctx`` (``ctx.out`` = the final folder)."""
+    final = ctx.out
+    dest = part_path(final, index, count)
+    if (dest / store.MANIFEST).is_file():
+        return "skipped", dest
+    units = module.units(ctx)
+    mine = unit_range(len(units), index, count)
+    results = list(map_units(module.compute, [units[i] for i in mine], workers))
+    tmp = dest.with_name(f"{dest.name}.tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    with open(tmp / "results.pkl", "wb") as f:
+        pickle.dump(results, f, protocol=pickle.HIGHEST_PROTOCOL)
+    store.write_json(tmp / store.MANIFEST, {"stage": ctx.stage, "key": final.name, "index": index, "count": count,
+                                            "units": [mine.start, mine.stop], "of_units": len(units)})
+    if (dest / store.MANIFEST).is_file():  # a duplicate job finished first
+        shutil.rmtree(tmp)
+    else:
+        shutil.rmtree(dest, ignore_errors=True)
+        os.replace(tmp, dest)
+    return "ran", dest
+
+
+def complete_parts(final: Path) -> list[Path] | None:
+    """The part folders of one complete set of shards of ``final``, in order, or None."""
+    folder = parts_folder(final)
+    if not folder.is_dir():
+        return None
+    done = [p for p in folder.iterdir() if (p / store.MANIFEST).is_file()]
+    for count in sorted({int(p.name.split("-of-")[1]) for p in done}):
+        parts = [part_path(final, i, count) for i in range(count)]
+        if all((p / store.MANIFEST).is_file() for p in parts):
+            return parts
+    return None
+
+
+def load_results(parts: list[Path]) -> list:
+    results = []
+    for p in parts:
+        with open(p / "results.pkl", "rb") as f:
+            results += pickle.load(f)
+    return results

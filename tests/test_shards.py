@@ -1,0 +1,68 @@
+"""Sharded stages give the artifact of one unsharded run, bit for bit, on any launcher."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from aoc_core import store
+from tests.conftest import ROOT, Runner
+
+
+def arrays(folder, name, store_name):
+    g = store.open_zarr(folder / name / store_name)
+    return {k: g[k][:] for k in g.array_keys()}
+
+
+def same(a, b):
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_shards_in_process_assemble_to_the_single_run(tmp_path):
+    one, sharded = Runner(tmp_path / "one"), Runner(tmp_path / "sharded")
+    ref = {o.stage: o for o in one("codebook")}
+    sharded("cleanup")
+    for stage, store_name in (("render", "views.zarr"), ("codebook", "codebook.zarr")):
+        if stage == "codebook":
+            sharded("train_aae")
+        for i in (2, 0, 1):  # any order; each a job of its own
+            out = sharded(stage, shard=(i, 3))[-1]
+            assert out.status == "ran" and out.reason == f"shard {i} of 3"
+        assert sharded(stage, shard=(1, 3))[-1].status == "skipped"  # a rerun job finds its part
+        done = sharded(stage)[-1]
+        assert "assembled from 3 shards" in done.reason and done.key == ref[stage].key
+        assert not (done.path.parent / f"{done.key}.parts").exists()
+        for name in ("strawberry", "blueberry"):
+            same(arrays(ref[stage].path, name, store_name), arrays(done.path, name, store_name))
+    assert store.read_manifest(done.path)["summary"] == store.read_manifest(ref["codebook"].path)["summary"]
+
+
+def test_shard_needs_complete_upstream_and_a_shardable_stage(tmp_path):
+    r = Runner(tmp_path / "a")
+    with pytest.raises(ValueError, match=r"stage 'objects' is not complete; .* run `make objects` first"):
+        r("render", shard=(0, 2))
+    r("cleanup")
+    with pytest.raises(ValueError, match="stage 'cleanup' cannot be sharded"):
+        r("cleanup", "cleanup.max_faces=3000", shard=(0, 2))
+    with pytest.raises(ValueError, match=r"shard.index must be in \[0, shard.count\)"):
+        r("render", shard=(2, 2))
+
+
+def test_rank_shards_through_submitit_local_executor(tmp_path):
+    art = tmp_path / "artifacts"
+    r = Runner(art)
+    r("codebook")
+    common = ["preset=tiny", f"artifacts_dir={art}", "progress=false"]
+    jobs = subprocess.run([sys.executable, "-m", "stages.run", "-m", "target=rank", "shard.count=2", "shard.index=0,1",
+                           "hydra/launcher=submitit_local", *common], cwd=ROOT, capture_output=True, text=True)
+    assert jobs.returncode == 0, jobs.stderr[-2000:]
+    assembled = r("rank")[-1]
+    assert "assembled from 2 shards" in assembled.reason
+    got = {n: arrays(assembled.path, n, "rank.zarr") for n in ("strawberry", "blueberry")}
+    single = r("rank", force="rank")[-1]  # the same key computed in one process
+    assert single.key == assembled.key and single.reason == "forced"
+    for n in got:
+        same(got[n], arrays(single.path, n, "rank.zarr"))
