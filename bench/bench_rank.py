@@ -49,9 +49,10 @@ def main():
     cb = store.read_manifest(out["codebook"].path)
     cb_views = sum(v["entries"] + v["heldout_views"] for v in cb["summary"].values())
     print(f"rank benchmark: group {args.group}, preset {args.preset}, {args.views} label views of {a} against {b}")
-    print(f"{'schedule':<12}{'renders/view':>14}{'start sim':>11}{'final sim':>11}{'seconds':>9}")
+    print(f"{'schedule':<12}{'renders/view':>14}{'start sim':>11}{'final sim':>11}{'seconds':>9}{'views/s':>9}")
     for label, r in rows.items():
-        print(f"{label:<12}{r['renders_per_view']:>14.0f}{r['mean_start_similarity']:>11.4f}{r['mean_final_similarity']:>11.4f}{r['seconds']:>9.1f}")
+        print(f"{label:<12}{r['renders_per_view']:>14.0f}{r['mean_start_similarity']:>11.4f}{r['mean_final_similarity']:>11.4f}"
+              f"{r['seconds']:>9.1f}{args.views / r['seconds']:>9.2f}")
     gap = rows["reference"]["mean_final_similarity"] - rows["default"]["mean_final_similarity"]
     ratio = rows["default"]["renders_per_view"] / rows["reference"]["renders_per_view"]
     print(f"default / reference renders: {ratio:.3f}; similarity gap (reference - default): {gap:+.4f}")
@@ -60,6 +61,8 @@ def main():
             "rank_reference_renders_per_view": rows["reference"]["renders_per_view"],
             "rank_mean_final_similarity": rows["default"]["mean_final_similarity"],
             "rank_reference_mean_final_similarity": rows["reference"]["mean_final_similarity"],
+            "rank_label_views_per_s": round(args.views / rows["default"]["seconds"], 3),
+            "rank_reference_label_views_per_s": round(args.views / rows["reference"]["seconds"], 3),
             "aae_train_img_per_s": round(train["images_per_s"], 1), "codebook_views_per_s": round(cb_views / cb["wall_s"], 1)})
 
 
