@@ -9,12 +9,13 @@ WORKERS ?= 1
 FORCE ?=
 ARGS ?=
 THRESHOLDS ?= 0.15,0.3,0.5,0.7,0.9,1.0
+GROUPS ?= foodboxes,bottles
 STAGES := objects cleanup render train_aae codebook rank record split classifier validate reachability active
 CONF = group=$(GROUP) preset=$(PRESET) artifacts_dir=$(abspath $(ARTIFACTS))
 RUN_ARGS = $(CONF) workers=$(WORKERS) $(if $(FORCE),force=$(FORCE)) $(ARGS)
 RUN = $(PY) -m stages.run $(RUN_ARGS)
 
-.PHONY: help setup demo test test-slow all dry-run sweep summary bench bench-render bench-rank bench-active clean $(STAGES)
+.PHONY: help setup demo test test-slow all dry-run sweep summary groups bench bench-render bench-rank bench-active clean $(STAGES)
 
 help:  ## list the targets
 	@echo "make setup                 create .venv and install the project (idempotent)"
@@ -25,6 +26,7 @@ help:  ## list the targets
 	@echo "make <stage>               one stage and everything upstream of it; stages: $(STAGES)"
 	@echo "make sweep                 split -> classifier -> validate for every THRESHOLDS (Hydra multirun), then the summary"
 	@echo "make summary               accuracy vs training threshold (figure, table, summary.json) from the sweep's results"
+	@echo "make groups                the group classifier over GROUPS=$(GROUPS) (their render stages must exist)"
 	@echo "make active                active classification: offline on the recordings and online in simulation (metrics.json, figures)"
 	@echo "make dry-run               for every stage: 'skipped (up to date)' or 'would run (reason)'"
 	@echo "make bench-render          render throughput: the stage with 1 and 2 workers vs the raw pyrender loop"
@@ -58,6 +60,9 @@ dry-run: setup
 sweep: setup
 	$(PY) -m stages.run -m $(RUN_ARGS) target=validate split.threshold=$(THRESHOLDS)
 	$(PY) -m stages.summary $(CONF) 'sweep.thresholds=[$(THRESHOLDS)]' $(ARGS)
+
+groups: setup
+	$(PY) -m stages.groups preset=$(PRESET) artifacts_dir=$(abspath $(ARTIFACTS)) 'groups=[$(GROUPS)]' $(ARGS)
 
 summary: setup
 	$(PY) -m stages.summary $(CONF) 'sweep.thresholds=[$(THRESHOLDS)]' $(ARGS)

@@ -18,6 +18,7 @@ progress: true         # progress bars
 gl_platform: auto      # auto (EGL, else OSMesa), egl or osmesa
 root: ${aoc_root:}     # the project folder; relative paths in configs are resolved against the cwd
 artifacts_dir: ${root}/artifacts
+groups: []             # stages.groups: the groups the group classifier tells apart
 
 # --- what the stages compute (their declared subtrees enter the cache keys) ------------------
 seed: 0

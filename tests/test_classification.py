@@ -158,3 +158,23 @@ def test_sweep_runs_every_threshold_shares_upstream_and_summarises(tmp_path):
     assert (folder.parent / "accuracy.png").stat().st_size > 0 and "| 0.5 |" in (folder.parent / "table.md").read_text()
     missing = run("stages.summary", "sweep.thresholds=[0.5,0.7]", *common)
     assert missing.returncode == 1 and "no validate result for split.threshold=[0.7]" in missing.stderr
+
+
+def test_group_classifier_over_two_groups(tmp_path):
+    art = tmp_path / "artifacts"
+    runner = Runner(art)
+    runner("render", group="foodboxes")
+    run = lambda *a: subprocess.run([sys.executable, "-m", "stages.groups", "preset=tiny", f"artifacts_dir={art}",
+                                     "progress=false", *a], cwd=ROOT, capture_output=True, text=True)
+    missing = run("groups=[foodboxes,bottles]")
+    assert missing.returncode == 1 and "group 'bottles' has no render artifact" in missing.stderr
+    runner("render", group="bottles")
+    done = run("groups=[foodboxes,bottles]")
+    assert done.returncode == 0, done.stderr[-2000:]
+    [folder] = list((art / "_groups").glob("*/manifest.json"))
+    model = json.loads((folder.parent / "model.json").read_text())
+    assert model["classes"] == ["foodboxes", "bottles"]
+    summary = json.loads(folder.read_text())["summary"]
+    assert summary["views"] == 2 * 2 * 24 and set(summary["val_per_group"]) <= {"foodboxes", "bottles"}
+    assert torch.load(folder.parent / "classifier.pt", weights_only=True)["fc.weight"].shape == (2, 512)
+    assert "skipped (up to date)" in run("groups=[foodboxes,bottles]").stdout

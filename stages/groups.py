@@ -1,0 +1,101 @@
+"""The group classifier: ``python -m stages.groups 'groups=[foodboxes,bottles]' preset=cpu``.
+
+When several object groups are in use, a standard classifier first tells which group a view
+belongs to (the objects of different groups are not ambiguous with each other, so every view is
+used). ResNet-18 as in the ``classifier`` stage, trained on the rendered views of every group
+(their ``render`` artifacts must exist: ``make render GROUP=<name>``), with the same
+augmentation. Written to ``<artifacts>/_groups/<key>/``: ``classifier.pt``, ``model.json``
+(``classes`` = the group names), ``logs/`` and the per-group validation accuracy in the manifest.
+The key covers the groups' render keys and the ``classifier`` config.
+"""
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import hydra
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from aoc_core import backgrounds, classifier, render, store
+from stages.run import ROOT
+
+
+def group_views(cfg: DictConfig, names: list[str]):
+    """rgb ``(N, 1, S, S, 3)``, masks and group labels of every rendered view of every group."""
+    from aoc_core.pipeline import artifact_paths
+
+    rgbs, masks, labels, keys, size = [], [], [], {}, None
+    for k, name in enumerate(names):
+        overrides = [f"artifacts_dir={cfg.artifacts_dir}"]
+        path, done = artifact_paths(name, cfg.preset_name, "render", overrides)["render"]
+        if not done:
+            raise FileNotFoundError(f"group {name!r} has no render artifact for preset {cfg.preset_name!r}; "
+                                    f"run `make render GROUP={name} PRESET={cfg.preset_name}` first")
+        keys[name] = path.name
+        for obj in json.loads((path / "objects.json").read_text()):
+            g = store.open_zarr(path / obj["name"] / "views.zarr")
+            rgbs.append(g["rgb"][:][:, None])
+            masks.append(g["mask"][:][:, None])
+            labels.append(np.full(len(rgbs[-1]), k))
+            size = rgbs[-1].shape[2] if size is None else size
+            if rgbs[-1].shape[2] != size:
+                raise ValueError(f"group {name!r} renders {rgbs[-1].shape[2]} px crops, the others {size} px")
+    return np.concatenate(rgbs), np.concatenate(masks), np.concatenate(labels), keys, size
+
+
+@hydra.main(config_path="../conf", config_name="config", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    from hydra.core.hydra_config import HydraConfig
+
+    OmegaConf.set_struct(cfg, False)
+    names = list(cfg.get("groups") or [])
+    if len(names) < 2:
+        print("error: name two or more groups: 'groups=[foodboxes,bottles]'", file=sys.stderr)
+        sys.exit(1)
+    cfg.preset_name = HydraConfig.get().runtime.choices["preset"]
+    render.choose_gl_platform(cfg.gl_platform)
+    try:
+        rgb, mask, labels, keys, size = group_views(cfg, names)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(1)
+    c = cfg.classifier
+    params = OmegaConf.to_container(c, resolve=True)
+    key = store.digest({"groups": keys, "classifier": params, "seed": cfg.seed, "code": Path(__file__).read_text()})[:16]
+    final = Path(cfg.artifacts_dir) / "_groups" / key
+    if store.is_complete(final):
+        print(f"[groups] skipped (up to date)  {final}")
+        return
+    tmp = store.temporary_folder(final)
+    rng = np.random.default_rng(cfg.seed)
+    held = rng.random(len(labels)) < c.val_fraction
+    bank = backgrounds.background_bank(c.backgrounds, size, cfg.seed, c.get("background_folder"))
+    torch.manual_seed(cfg.seed)
+    module = classifier.ClassifierModule(len(names), lr=c.lr, weight_decay=c.weight_decay, weights_path=c.weights,
+                                         augment=dict(c.augment), backgrounds=bank, size=size)
+    t0 = time.perf_counter()
+    stats = classifier.train(module, classifier.LabelledViews(rgb[~held], mask[~held], labels[~held]), tmp / "work", tmp,
+                             c.max_steps, c.batch_size, cfg.seed, c.checkpoint_every, OmegaConf.to_container(cfg.trainer), cfg.progress)
+    torch.manual_seed(cfg.seed + 1)
+    x = torch.from_numpy(rgb[held, 0]).permute(0, 3, 1, 2).float() / 255.0
+    with torch.no_grad():
+        aug = (module.augment(x, torch.from_numpy(mask[held, 0])) * 255).round().byte().permute(0, 2, 3, 1).numpy()
+    pred = classifier.predict(module.model, aug).argmax(1)
+    truth = labels[held]
+    val = {n: float((pred[truth == k] == k).mean()) for k, n in enumerate(names) if (truth == k).any()}
+    classifier.save_weights(module, tmp / "classifier.pt")
+    store.write_json(tmp / "model.json", {"classes": names, "size": int(size), "arch": "resnet18"})
+    import shutil
+
+    shutil.rmtree(tmp / "work", ignore_errors=True)
+    summary = {k: (round(v, 5) if isinstance(v, float) else v) for k, v in stats.items()} | {"val_per_group": val, "views": int(len(labels))}
+    store.publish(tmp, final, {"stage": "groups", "key": key, "groups": keys, "params": params, "summary": summary,
+                               "wall_s": round(time.perf_counter() - t0, 3), "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+    print(f"[groups] ran: {names}, validation accuracy per group {val}  {final}")
+
+
+if __name__ == "__main__":
+    main()
