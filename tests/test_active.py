@@ -33,6 +33,28 @@ def test_next_best_view_goes_where_the_hypothesis_says_the_label_is():
         nbv.expected_ambiguity(*both, cands.centres, np.zeros(3), [(dirs, amb)], "median")
 
 
+def test_next_best_view_picks_the_front_of_the_mustard_from_its_back(tmp_path):
+    """Real renders of mustard_ideal: label-view ambiguity from the difference mask (the ground
+    truth), the true pose as the one hypothesis; from behind, NBV goes to the label."""
+    from aoc_core import render
+
+    runner = Runner(tmp_path / "artifacts")
+    cleanup = runner("cleanup", group="mustard_ideal")[-1].path
+    dirs = geometry.fibonacci_directions(60)
+    part = render.render_range(cleanup / "classic" / "mesh.obj", cleanup / "classic" / "diff_mask.png",
+                               render.RenderSettings(size=48), geometry.look_at_rotation(dirs))
+    amb = 1.0 - part["diff_fraction"] / part["diff_fraction"].max()
+    front = dirs[np.argmin(amb)]  # where the label is, in the object's frame
+    assert front[1] < -0.5  # the generated label faces -Y
+    cands = nbv.sphere_candidates([0, 0, 0.1], 0.4, [0.0, 30.0], 16)
+    R_wo = np.eye(3)  # the object stands unrotated at the origin
+    back = np.argmax(cands.centres[:, 1])  # the camera behind the bottle (+Y side)
+    exp = nbv.expected_ambiguity(np.array([0]), R_wo[None], cands.centres, np.array([0, 0, 0.1]), [(dirs, amb)])
+    best = nbv.choose(exp, cands.centres, cands.centres[back])
+    d = cands.centres[best] - [0, 0, 0.1]
+    assert exp[back] > 0.9 and exp[best] < 0.2 and d[1] / np.linalg.norm(d) < -0.6  # it looks at the front
+
+
 def test_geometric_workspace_limits():
     c = nbv.sphere_candidates([0, 0, 0.1], 0.4, [10, 50, 85], 8)
     ok = nbv.geometric_workspace(c, (5, 60), (90, 270))
@@ -51,6 +73,21 @@ def test_replay_stops_when_unambiguous_or_out_of_moves_and_never_revisits():
     assert replay(2, amb, 0.5, 3, nxt) == [2]  # unambiguous at once
     assert replay(0, amb, 0.95, 3, nxt) == [0]  # the threshold is above every view
     assert best_unvisited(np.array([0.3, 0.1, 0.5]), [1]) is None  # the current pose is the best: stop
+
+
+def test_panda_reaches_in_front_of_it_not_behind_its_base_or_under_the_table():
+    from aoc_core.scene import look_at_w2c
+
+    panda = reachability.Panda(object_box=([0, 0, 0.13], [0.1, 0.1, 0.13]))  # base at x = -0.6, the object at 0
+    target = np.array([0.0, 0.0, 0.13])
+    front = look_at_w2c(target + 0.4 * np.array([np.cos(np.radians(40)) * np.cos(np.radians(225)),
+                                                  np.cos(np.radians(40)) * np.sin(np.radians(225)), np.sin(np.radians(40))]), target)
+    assert panda.reach(*front).ok  # between the robot and the object, 40 deg above the table
+    behind = panda.reach(*look_at_w2c(np.array([-1.6, 0.0, 0.3]), target))  # a metre behind the base
+    assert not behind.ok and behind.reason == "ik"
+    under = panda.reach(*look_at_w2c(np.array([-0.2, 0.1, -0.05]), target))  # below the table top
+    assert not under.ok
+    panda.close()
 
 
 def test_panda_reaches_what_its_own_kinematics_reach_and_not_beyond():
