@@ -69,7 +69,7 @@ summary: setup
 
 demo: setup
 	$(RUN) target=all
-	@$(PY) -m stages.where $(abspath $(ARTIFACTS)) $(GROUP)
+	@$(PY) -m stages.where $(abspath $(ARTIFACTS)) $(GROUP) $(PRESET)
 
 test: setup
 	$(PY) -m pytest -q

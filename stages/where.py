@@ -1,21 +1,28 @@
-"""``python -m stages.where ARTIFACTS GROUP``: print where the newest pictures and metrics of a group are."""
+"""``python -m stages.where ARTIFACTS GROUP [PRESET]``: print where the pictures and metrics of a
+group's current config are (the artifacts its cache keys point to; nothing is run)."""
 
 import sys
-from pathlib import Path
 
-PICTURES = ("render/*/sheet.png", "train_aae/*/reconstructions.png", "rank/*/pairs_*.png", "rank/*/ambiguity.png",
-            "rank/*/metrics.json")
+from aoc_core.pipeline import artifact_paths
+
+PICTURES = {"render": ["sheet.png"], "train_aae": ["reconstructions.png"], "rank": ["pairs_*.png", "ambiguity.png", "metrics.json"],
+            "record": ["frames.png"], "classifier": ["inputs.png"], "validate": ["crops.png", "confusion.png", "metrics.json"],
+            "reachability": ["reach.png"], "active": ["offline.png", "trial.png", "metrics.json"]}
 
 
-def main(artifacts: str, group: str) -> None:
-    root = Path(artifacts) / group
-    print(f"results of group {group!r}:")
-    for pattern in PICTURES:
-        found = sorted((p for p in root.glob(pattern) if (p.parent / "manifest.json").is_file()), key=lambda p: p.stat().st_mtime)
-        newest = [p for p in found if p.parent == found[-1].parent] if found else []
-        for p in newest:
-            print(f"  {p}")
+def main(artifacts: str, group: str, preset: str = "cpu") -> None:
+    paths = artifact_paths(group, preset, "all", [f"artifacts_dir={artifacts}"])
+    print(f"results of group {group!r} (preset {preset}):")
+    for stage, patterns in PICTURES.items():
+        folder, done = paths.get(stage, (None, False))
+        if not done:
+            print(f"  {stage}: not run yet")
+            continue
+        for pattern in patterns:
+            for p in sorted(folder.glob(pattern)):
+                print(f"  {p}")
+    print("threshold sweep: `make summary` prints its table and folder")
 
 
 if __name__ == "__main__":
-    main(*sys.argv[1:3])
+    main(*sys.argv[1:4])

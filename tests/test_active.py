@@ -166,3 +166,17 @@ def test_from_config_finds_the_artifacts_by_their_keys(tiny_active):
     assert clf.names == ["strawberry", "blueberry"] and clf.threshold == 0.3
     with pytest.raises(FileNotFoundError, match="run `make classifier GROUP=foodboxes PRESET=tiny` first"):
         inference.ActiveClassifier.from_config("foodboxes", preset="tiny", overrides=(*overrides, "classifier.lr=0.5"))
+
+
+def test_where_prints_the_pictures_of_the_current_config(tiny_active):
+    import subprocess
+    import sys
+
+    from tests.conftest import ROOT
+
+    runner, out = tiny_active
+    res = subprocess.run([sys.executable, "-m", "stages.where", str(runner.artifacts), "foodboxes", "tiny"], cwd=ROOT,
+                         capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert str(out["active"].path / "offline.png") in res.stdout and str(out["validate"].path / "crops.png") in res.stdout
+    assert "not run yet" not in res.stdout
