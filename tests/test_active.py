@@ -178,5 +178,5 @@ def test_where_prints_the_pictures_of_the_current_config(tiny_active):
     res = subprocess.run([sys.executable, "-m", "stages.where", str(runner.artifacts), "foodboxes", "tiny"], cwd=ROOT,
                          capture_output=True, text=True)
     assert res.returncode == 0, res.stderr[-2000:]
-    assert str(out["active"].path / "offline.png") in res.stdout and str(out["validate"].path / "crops.png") in res.stdout
-    assert "not run yet" not in res.stdout
+    assert str(out["active"].path / "offline.png") in res.stdout and str(out["classifier"].path / "inputs.png") in res.stdout
+    assert "validate: not run yet" in res.stdout  # `make active` does not need it
