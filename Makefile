@@ -15,13 +15,12 @@ CONF = group=$(GROUP) preset=$(PRESET) artifacts_dir=$(abspath $(ARTIFACTS))
 RUN_ARGS = $(CONF) workers=$(WORKERS) $(if $(FORCE),force=$(FORCE)) $(ARGS)
 RUN = $(PY) -m stages.run $(RUN_ARGS)
 
-.PHONY: help setup demo test test-slow all dry-run sweep summary groups bench bench-render bench-rank bench-active clean $(STAGES)
+.PHONY: help setup demo test all dry-run sweep summary groups bench bench-render bench-rank bench-active clean $(STAGES)
 
 help:  ## list the targets
 	@echo "make setup                 create .venv and install the project (idempotent)"
 	@echo "make demo                  set up, then run the whole pipeline on the example group 'foodboxes'"
 	@echo "make test                  set up, then run the test suite"
-	@echo "make test-slow             the longer end-to-end tests"
 	@echo "make all                   every stage of the DAG for GROUP/PRESET"
 	@echo "make <stage>               one stage and everything upstream of it; stages: $(STAGES)"
 	@echo "make sweep                 split -> classifier -> validate for every THRESHOLDS (Hydra multirun), then the summary"
@@ -73,9 +72,6 @@ demo: setup
 
 test: setup
 	$(PY) -m pytest -q
-
-test-slow: setup
-	$(PY) -m pytest -q -m slow
 
 bench-render: setup
 	$(PY) -m bench.bench_render --group $(GROUP) --preset $(PRESET)
