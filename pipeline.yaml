@@ -49,3 +49,7 @@ stages:
     module: stages.active
     deps: [objects, cleanup, render, train_aae, codebook, rank, classifier, record, reachability]
     description: active classification evaluated offline on the recordings and online in simulation
+  compare:
+    module: stages.compare
+    deps: [cleanup, render, train_aae, rank]
+    description: the AAE metric against pixel MSE, SIFT and a CNN embedding; stability under other lights
