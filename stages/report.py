@@ -1,0 +1,127 @@
+"""One HTML page per group: ``python -m stages.report group=<name> preset=<name>`` (``make report``).
+
+Collects the pictures and figures of the group's current config (the artifacts its cache keys
+point to; nothing is run) into ``<artifacts>/<group>/report/``: ``index.html`` plus the images
+beside it (no network needed), and ``<artifacts>/index.html`` listing every group's page.
+A section whose stage has not run says so and names the make target.
+"""
+
+import html
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig
+
+from aoc_core.pipeline import artifact_paths
+
+SECTIONS = [  # (id, title, stage, pictures, what to run)
+    ("objects", "Objects and sample views", "render", ["sheet.png"], "render"),
+    ("ranking", "Ambiguity ranking", "rank", ["ambiguity.png", "pairs_*.png"], "rank"),
+    ("ground-truth", "Ground-truth check", "rank", [], "rank"),
+    ("comparison", "Other similarity metrics", "compare", ["compare.png"], "compare"),
+    ("reconstructions", "AAE reconstructions", "train_aae", ["reconstructions.png"], "train_aae"),
+    ("recordings", "Recorded frames", "record", ["frames.png"], "record"),
+    ("validation", "Classifier on the recordings", "validate", ["crops.png", "confusion.png"], "validate"),
+    ("sweep", "Accuracy vs training threshold", None, [], "sweep"),
+    ("active", "Active classification", "active", ["offline.png", "trial.png"], "active"),
+    ("timings", "Stage timings", None, [], "all"),
+]
+
+
+def _table(rows: list[list], head: list[str]) -> str:
+    cell = lambda v: html.escape(f"{v:.3f}" if isinstance(v, float) else str(v))
+    return ("<table><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in head) + "</tr>"
+            + "".join("<tr>" + "".join(f"<td>{cell(v)}</td>" for v in r) + "</tr>" for r in rows) + "</table>")
+
+
+def section_body(sid, folder, out: Path, cfg) -> str:
+    """The HTML of one section whose stage has run (pictures copied next to the page)."""
+    parts = []
+    if sid == "ground-truth":
+        m = json.loads((folder / "metrics.json").read_text())
+        keys = ["spearman_gt", "mean_ambiguity_nondiscriminative", "mean_ambiguity_discriminative", "orientation_median_error_deg"]
+        parts.append(_table([[o] + [m[o].get(k) for k in keys] for o in m], ["object"] + keys))
+    if sid == "comparison":
+        m = json.loads((folder / "metrics.json").read_text())
+        rows = [[o, k, v["spearman_vs_aae_ambiguity"], v["spearman_vs_ground_truth"]]
+                for o in m if o != "cnn_weights" for k, v in m[o].items() if k != "light_stability_spearman"]
+        parts.append(_table(rows, ["object", "metric", "Spearman vs AAE ambiguity", "Spearman vs ground truth"]))
+    if sid == "validation":
+        m = json.loads((folder / "metrics.json").read_text())
+        parts.append(_table([[b["bucket"], b["accuracy"], b["n"]] for b in m["buckets"]], ["test views", "accuracy", "n"]))
+    if sid == "active":
+        m = json.loads((folder / "metrics.json").read_text())
+        keys = [k for k in m if k.startswith("online") or k == "n_trials"]
+        parts.append(_table([[k, m[k]] for k in keys], ["online", "value"]))
+        parts.append(_table([["NBV"] + m["offline_nbv_success"], ["random"] + m["offline_random_success"]],
+                            ["offline success", "0 moves", "1", "2", "3"]))
+    return "\n".join(parts)
+
+
+def build(cfg: DictConfig, preset: str) -> Path:
+    group = cfg.group.name
+    paths = artifact_paths(group, preset, "all", [f"artifacts_dir={cfg.artifacts_dir}"])
+    out = Path(cfg.artifacts_dir) / group / "report"
+    tmp = out.with_name("report.tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    body = []
+    for sid, title, stage, pictures, target in SECTIONS:
+        body.append(f'<section id="{sid}"><h2>{html.escape(title)}</h2>')
+        folder, done = paths.get(stage, (None, False)) if stage else (None, True)
+        if sid == "sweep":
+            found = sorted((Path(cfg.artifacts_dir) / group / "summary").glob("*/summary.json"), key=lambda p: p.stat().st_mtime)
+            done, folder = bool(found), found[-1].parent if found else None
+            if done:
+                shutil.copyfile(folder / "accuracy.png", tmp / "sweep_accuracy.png")
+                s = json.loads((folder / "summary.json").read_text())
+                body.append(f'<img src="sweep_accuracy.png" alt="accuracy vs threshold"><p>best threshold: {s["best_threshold"]}</p>')
+                rows = sorted({(r["threshold"], r["bucket"], r["accuracy"], r["n"]) for r in s["rows"]})
+                body.append(_table([list(r) for r in rows], ["threshold", "bucket", "accuracy", "n"]))
+        elif sid == "timings":
+            rows = []
+            for st, (p, ok) in paths.items():
+                if ok:
+                    rows.append([st, json.loads((p / "manifest.json").read_text())["wall_s"], p.name])
+            body.append(_table(rows, ["stage", "wall s", "key"]) if rows else "")
+            done = bool(rows)
+        elif done:
+            for pattern in pictures:
+                for pic in sorted(folder.glob(pattern)):
+                    name = f"{stage}_{pic.name}"
+                    shutil.copyfile(pic, tmp / name)
+                    body.append(f'<figure><img src="{name}" alt="{html.escape(pic.name)}"><figcaption>{html.escape(pic.name)}</figcaption></figure>')
+            body.append(section_body(sid, folder, tmp, cfg))
+        if not done:
+            body.append(f'<p class="missing">not run yet: <code>make {target} GROUP={group}</code></p>')
+        body.append("</section>")
+    style = ("body{font-family:sans-serif;max-width:1200px;margin:auto}img{max-width:100%}table{border-collapse:collapse}"
+             "td,th{border:1px solid #ccc;padding:2px 6px}.missing{color:#a00}")
+    page = (f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(group)}</title><style>{style}</style></head>"
+            f"<body><h1>Group {html.escape(group)} (preset {html.escape(preset)})</h1>" + "\n".join(body) + "</body></html>")
+    (tmp / "index.html").write_text(page)
+    shutil.rmtree(out, ignore_errors=True)
+    tmp.rename(out)
+    groups = sorted(p.parent.parent.name for p in Path(cfg.artifacts_dir).glob("*/report/index.html"))
+    (Path(cfg.artifacts_dir) / "index.html").write_text(
+        "<!doctype html><html><head><meta charset='utf-8'><title>groups</title></head><body><h1>Groups</h1><ul>"
+        + "".join(f'<li><a href="{g}/report/index.html">{html.escape(g)}</a></li>' for g in groups) + "</ul></body></html>")
+    return out / "index.html"
+
+
+@hydra.main(config_path="../conf", config_name="config", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    try:
+        page = build(cfg, HydraConfig.get().runtime.choices["preset"])
+    except (FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(1)
+    print(f"report: {page}")
+
+
+if __name__ == "__main__":
+    main()

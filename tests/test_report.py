@@ -1,0 +1,44 @@
+"""The report page on the tiny preset: every section present, every image beside it and loadable."""
+
+import subprocess
+import sys
+from html.parser import HTMLParser
+
+from PIL import Image
+
+from stages.report import SECTIONS
+from tests.conftest import ROOT
+
+
+class Page(HTMLParser):
+    def __init__(self):
+        super().__init__()
+        self.images, self.sections = [], []
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        if tag == "img":
+            self.images.append(a["src"])
+        if tag == "section":
+            self.sections.append(a["id"])
+
+
+def test_report_page_has_every_section_and_its_images(runner):
+    runner("validate")
+    runner("compare")
+    res = subprocess.run([sys.executable, "-m", "stages.report", "preset=tiny", f"artifacts_dir={runner.artifacts}"],
+                         cwd=ROOT, capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr[-2000:]
+    page_path = runner.artifacts / "foodboxes" / "report" / "index.html"
+    assert str(page_path) in res.stdout
+    text = page_path.read_text()
+    page = Page()
+    page.feed(text)
+    assert page.sections == [s[0] for s in SECTIONS]
+    assert len(page.images) >= 8 and not any(src.startswith(("http", "/")) for src in page.images)  # no network, relative
+    for src in page.images:
+        with Image.open(page_path.parent / src) as im:
+            im.load()
+            assert im.width > 0 and im.height > 0
+    assert "not run yet: <code>make active GROUP=foodboxes</code>" in text and "not run yet: <code>make sweep" in text
+    assert 'href="foodboxes/report/index.html"' in (runner.artifacts / "index.html").read_text()
