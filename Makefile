@@ -78,6 +78,8 @@ demo: setup
 	@$(PY) -m stages.report $(CONF)
 
 test: setup
+	@command -v chromium >/dev/null || timeout 120 apt-get install -y --no-install-recommends chromium >/dev/null 2>&1 \
+	  || echo "chromium could not be installed: the browser test of the report page will be skipped"
 	$(PY) -m pytest -q
 
 bench-render: setup

@@ -101,7 +101,9 @@ def build(cfg: DictConfig, preset: str) -> Path:
         body.append("</section>")
     style = ("body{font-family:sans-serif;max-width:1200px;margin:auto}img{max-width:100%}table{border-collapse:collapse}"
              "td,th{border:1px solid #ccc;padding:2px 6px}.missing{color:#a00}")
-    page = (f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(group)}</title><style>{style}</style></head>"
+    check = ("<script>window.addEventListener('load',()=>{const i=[...document.images];document.body.setAttribute("
+             "'data-images-loaded',i.filter(x=>x.complete&&x.naturalWidth>0).length+'/'+i.length)})</script>")
+    page = (f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(group)}</title><style>{style}</style>{check}</head>"
             f"<body><h1>Group {html.escape(group)} (preset {html.escape(preset)})</h1>" + "\n".join(body) + "</body></html>")
     (tmp / "index.html").write_text(page)
     shutil.rmtree(out, ignore_errors=True)

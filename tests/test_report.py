@@ -42,3 +42,29 @@ def test_report_page_has_every_section_and_its_images(runner):
             assert im.width > 0 and im.height > 0
     assert "not run yet: <code>make active GROUP=foodboxes</code>" in text and "not run yet: <code>make sweep" in text
     assert 'href="foodboxes/report/index.html"' in (runner.artifacts / "index.html").read_text()
+
+
+def test_report_opens_in_headless_chromium_with_every_image_loaded(runner):
+    import re
+    import shutil
+
+    import pytest
+
+    browser = shutil.which("chromium") or shutil.which("chromium-browser")
+    if browser is None:
+        pytest.skip("chromium is not installed (make test installs Debian's chromium when apt-get can)")
+    runner("compare")
+    subprocess.run([sys.executable, "-m", "stages.report", "preset=tiny", f"artifacts_dir={runner.artifacts}"], cwd=ROOT, check=True,
+                   capture_output=True)
+    page = runner.artifacts / "foodboxes" / "report" / "index.html"
+
+    def loaded():
+        dom = subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu", "--virtual-time-budget=5000", "--dump-dom",
+                              page.as_uri()], capture_output=True, text=True, timeout=120).stdout
+        return re.search(r'data-images-loaded="(\d+)/(\d+)"', dom).groups(), re.findall(r'<section id="([^"]+)"', dom)
+
+    (ok, total), sections = loaded()
+    assert ok == total and int(total) >= 6 and sections == [s[0] for s in SECTIONS]
+    next(page.parent.glob("rank_pairs_*.png")).unlink()  # a broken image is seen as one
+    (ok2, total2), _ = loaded()
+    assert int(ok2) == int(total2) - 1
