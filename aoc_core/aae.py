@@ -87,7 +87,31 @@ class Augment(nn.Module):
         return x
 
 
-class AAEModule(pl.LightningModule):
+class CountsImages:
+    """Mixin for a LightningModule: training images/s since fitting started (``_images`` is
+    incremented by ``training_step``)."""
+
+    _images, _t0 = 0, None
+
+    def on_train_start(self):
+        self._t0, self._images = time.perf_counter(), 0
+
+    def images_per_second(self) -> float:
+        return self._images / max(time.perf_counter() - self._t0, 1e-9) if self._t0 else 0.0
+
+
+def prepare_fit(seed: int) -> None:
+    """Quiet Lightning's banners and known warnings, and seed everything, before a fit."""
+    import logging
+    import warnings
+
+    for name in ("pytorch_lightning", "lightning.pytorch", "lightning_fabric"):
+        logging.getLogger(name).setLevel(logging.WARNING)  # no "GPU available" banners
+    warnings.filterwarnings("ignore", message=".*(LeafSpec|log_every_n_steps|litlogger|weights_only|num_workers).*")
+    pl.seed_everything(seed, workers=True, verbose=False)
+
+
+class AAEModule(CountsImages, pl.LightningModule):
     """Encoder + decoder trained with the bootstrapped L2 loss on augmented inputs."""
 
     def __init__(self, size: int, filters: list[int], latent: int, lr: float = 2e-4, bootstrap_ratio: int = 4,
@@ -98,7 +122,6 @@ class AAEModule(pl.LightningModule):
         self.decoder = Decoder(size, tuple(filters), latent)
         bg = backgrounds if backgrounds is not None else np.full((1, size, size, 3), 127, np.uint8)
         self.augment = Augment(bg, augment) if augment else None
-        self._images, self._t0 = 0, None
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.decoder(self.encoder(x))
@@ -114,12 +137,6 @@ class AAEModule(pl.LightningModule):
         self.log("train/loss", loss, prog_bar=True)
         self._images += len(x)
         return loss
-
-    def on_train_start(self):
-        self._t0, self._images = time.perf_counter(), 0
-
-    def images_per_second(self) -> float:
-        return self._images / max(time.perf_counter() - self._t0, 1e-9) if self._t0 else 0.0
 
     def configure_optimizers(self):
         return torch.optim.Adam(self.parameters(), lr=self.hparams.lr)
@@ -189,16 +206,10 @@ def train(module: AAEModule, data: ViewPairs, work_dir, out_dir, max_steps: int,
     ``work_dir/checkpoints/last.ckpt`` resumes from it. CSV logs go to ``out_dir/logs``."""
     from pathlib import Path
 
-    import logging
-    import warnings
-
     from pytorch_lightning.callbacks import ModelCheckpoint
     from pytorch_lightning.loggers import CSVLogger
 
-    for name in ("pytorch_lightning", "lightning.pytorch", "lightning_fabric"):
-        logging.getLogger(name).setLevel(logging.WARNING)  # no "GPU available" banners
-    warnings.filterwarnings("ignore", message=".*(LeafSpec|log_every_n_steps|litlogger|weights_only).*")
-    pl.seed_everything(seed, workers=True, verbose=False)
+    prepare_fit(seed)
     ckpt_dir = Path(work_dir) / "checkpoints"
     last = ckpt_dir / "last.ckpt"
     first = _FirstStep()

@@ -49,6 +49,11 @@ class Frame:
             raise BopError(f"{self.scene}: image {self.im_id} has no cam_R_w2c/cam_t_w2c")
         return self.R_w2c.T, -self.R_w2c.T @ self.t_w2c
 
+    def object_position(self, j: int = 0) -> np.ndarray:
+        """The centre of the ``j``-th annotated object in the world, ``(3,)`` metres."""
+        R_c2w, centre = self.camera_in_world()
+        return R_c2w @ self.gt[j].t_m2c + centre
+
 
 def _load_json(path: Path) -> dict:
     if not path.is_file():

@@ -9,9 +9,6 @@ ImageNet one; its ``fc`` layer is replaced for the group's classes.
 
 from __future__ import annotations
 
-import logging
-import time
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +16,7 @@ import pytorch_lightning as pl
 import torch
 import torch.nn.functional as F
 
-from aoc_core.aae import Augment
+from aoc_core.aae import Augment, CountsImages, prepare_fit
 
 MEAN = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)  # ImageNet statistics, as torchvision's weights
 STD = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
@@ -65,7 +62,7 @@ class LabelledViews(torch.utils.data.Dataset):
                 "mask": torch.from_numpy(self.mask[i, v]), "label": int(self.labels[i])}
 
 
-class ClassifierModule(pl.LightningModule):
+class ClassifierModule(CountsImages, pl.LightningModule):
     def __init__(self, n_classes: int, lr: float = 1e-3, weight_decay: float = 1e-4, weights_path: str | None = None,
                  augment: dict | None = None, backgrounds: np.ndarray | None = None, size: int = 64):
         super().__init__()
@@ -73,7 +70,6 @@ class ClassifierModule(pl.LightningModule):
         self.model = resnet18(n_classes, weights_path)
         bg = backgrounds if backgrounds is not None else np.full((1, size, size, 3), 127, np.uint8)
         self.augment = Augment(bg, augment) if augment else None
-        self._images, self._t0 = 0, None
 
     def forward(self, rgb: torch.Tensor) -> torch.Tensor:
         return self.model(to_input(rgb))
@@ -91,12 +87,6 @@ class ClassifierModule(pl.LightningModule):
         self._images += len(x)
         return loss
 
-    def on_train_start(self):
-        self._t0, self._images = time.perf_counter(), 0
-
-    def images_per_second(self) -> float:
-        return self._images / max(time.perf_counter() - self._t0, 1e-9) if self._t0 else 0.0
-
     def configure_optimizers(self):
         opt = torch.optim.AdamW(self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
         total = max(1, self.trainer.max_steps)
@@ -110,10 +100,7 @@ def train(module: ClassifierModule, data: LabelledViews, work_dir, out_dir, max_
     from pytorch_lightning.callbacks import ModelCheckpoint
     from pytorch_lightning.loggers import CSVLogger
 
-    for name in ("pytorch_lightning", "lightning.pytorch", "lightning_fabric"):
-        logging.getLogger(name).setLevel(logging.WARNING)
-    warnings.filterwarnings("ignore", message=".*(LeafSpec|log_every_n_steps|litlogger|weights_only|num_workers).*")
-    pl.seed_everything(seed, workers=True, verbose=False)
+    prepare_fit(seed)
     counts = np.bincount(data.labels, minlength=module.hparams.n_classes).astype(float)
     weights = torch.from_numpy(1.0 / counts[data.labels])
     sampler = torch.utils.data.WeightedRandomSampler(weights, num_samples=max_steps * batch_size, replacement=True,

@@ -36,6 +36,14 @@ class Candidates:
     def __len__(self) -> int:
         return len(self.R_w2c)
 
+    @classmethod
+    def from_scene(cls, sc, ids=None) -> "Candidates":
+        """The recorded camera poses of a :class:`aoc_core.bop.BopScene` (all, or images ``ids``);
+        elevation and azimuth are unknown there (zeros)."""
+        ids = sc.im_ids if ids is None else ids
+        return cls(np.stack([sc.camera[i]["R_w2c"] for i in ids]), np.stack([sc.camera[i]["t_w2c"] for i in ids]),
+                   np.zeros(len(ids)), np.zeros(len(ids)))
+
 
 def sphere_candidates(center, radius: float, elevations_deg, n_azimuths: int) -> Candidates:
     """Camera poses on circles of constant elevation around ``center`` (the recordings' layout)."""

@@ -6,7 +6,7 @@ A stage that can be sharded defines three functions besides ``run``:
 * ``compute(unit) -> dict``: the result of one unit, depending on nothing else,
 * ``assemble(ctx, results) -> summary``: writes the artifact from every unit's result, in order.
 
-``run`` is ``assemble(ctx, map_units(compute, units(ctx), workers))``. Shard ``i`` of ``n``
+``run`` is ``assemble(ctx, map_units(compute, units(ctx), workers))`` (:func:`run_all`). Shard ``i`` of ``n``
 computes the units ``[i * N // n, (i + 1) * N // n)`` and saves their results under
 ``<key>.parts/<i>-of-<n>/`` (atomically, with a small manifest); once all ``n`` parts exist, the
 next ordinary run of the stage assembles them instead of computing. Since every unit's result
@@ -38,6 +38,27 @@ def map_units(compute, units: list, workers: int = 1):
 
     with mp.get_context("spawn").Pool(workers) as pool:
         yield from pool.imap(compute, units)
+
+
+def run_all(module, ctx, desc: str, size, mapper=None):
+    """``module.assemble(ctx, ...)`` over the results of every unit, computed in ``ctx.workers``
+    processes behind a progress bar; ``size(unit)`` counts a unit's views. ``mapper(units, workers)``
+    replaces :func:`map_units` where a stage computes its units another way."""
+    from tqdm import tqdm
+
+    work = module.units(ctx)
+    results = mapper(work, ctx.workers) if mapper else map_units(module.compute, work, ctx.workers)
+    bar = tqdm(total=sum(map(size, work)), desc=desc, unit="view", disable=not ctx.progress, leave=False)
+
+    def counted():
+        for unit, result in zip(work, results):
+            bar.update(size(unit))
+            yield result
+
+    try:
+        return module.assemble(ctx, counted())
+    finally:
+        bar.close()
 
 
 def parts_folder(final: Path) -> Path:

@@ -48,13 +48,11 @@ def main():
     clf = inference.ActiveClassifier.from_artifacts({k: out[k].path for k in ("cleanup", "render", "train_aae", "codebook", "rank", "classifier")},
                                                     threshold=cfg.active.threshold, top_k=cfg.active.top_k)
     sc = bop.scenes(out["record"].path / "bop" / "test_active")[0]
-    cands = nbv.Candidates(np.stack([sc.camera[i]["R_w2c"] for i in sc.im_ids]), np.stack([sc.camera[i]["t_w2c"] for i in sc.im_ids]),
-                           np.zeros(len(sc.im_ids)), np.zeros(len(sc.im_ids)))
+    cands = nbv.Candidates.from_scene(sc)
     times = []
     for i in sc.im_ids[:args.frames]:
         f = sc.frame(i)
-        R_c2w, cam = f.camera_in_world()
-        position = R_c2w @ f.gt[0].t_m2c + cam
+        position = f.object_position()
         t0 = time.perf_counter()
         clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, position, cands)
         times.append(time.perf_counter() - t0)

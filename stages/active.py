@@ -85,13 +85,11 @@ def offline(ctx, clf) -> dict:
         if len(ids) < 2:
             continue
         truth = clf.names.index(info["object"])
-        cands = nbv.Candidates(np.stack([sc.camera[i]["R_w2c"] for i in ids]), np.stack([sc.camera[i]["t_w2c"] for i in ids]),
-                               np.zeros(len(ids)), np.zeros(len(ids)))
+        cands = nbv.Candidates.from_scene(sc, ids)
         amb, probs, cost = np.zeros(len(ids)), np.zeros((len(ids), len(clf.names))), np.zeros((len(ids), len(ids)))
         for n, i in enumerate(ids):
             f = sc.frame(i)
-            R_c2w, cam = f.camera_in_world()
-            position = R_c2w @ f.gt[0].t_m2c + cam  # the object's known position
+            position = f.object_position()  # the object's known position
             obs = clf.observe(f.rgb, f.K, f.R_w2c, f.t_w2c, position)
             amb[n], probs[n] = obs["ambiguity"], obs["probs"]
             cost[n] = clf.expected(obs, cands, position) + a.motion_cost * np.linalg.norm(cands.centres - obs["centre"], axis=1)

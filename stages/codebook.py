@@ -5,10 +5,10 @@ on held-out random rotations (``heldout`` in the manifest summary). Shardable
 """
 
 import json
+import sys
 
 import numpy as np
 from scipy.spatial.transform import Rotation
-from tqdm import tqdm
 
 from aoc_core import aae, geometry, render, shards, store
 from aoc_core.codebook import Codebook
@@ -57,17 +57,7 @@ def compute(unit: dict) -> dict:
 
 
 def run(ctx) -> dict:
-    work = units(ctx)
-    bar = tqdm(total=sum(len(u["R"]) for u in work), desc="codebook", unit="view", disable=not ctx.progress, leave=False)
-
-    def progress(results):
-        for r in results:
-            bar.update(len(r["z"]))
-            yield r
-
-    summary = assemble(ctx, progress(shards.map_units(compute, work, ctx.workers)))
-    bar.close()
-    return summary
+    return shards.run_all(sys.modules[__name__], ctx, "codebook", lambda u: len(u["R"]))
 
 
 def assemble(ctx, results) -> dict:

@@ -9,11 +9,11 @@ masks, codebook orientation error), ``pairs_<object>.png`` and ``ambiguity.png``
 """
 
 import json
+import sys
 
 import numpy as np
-from tqdm import tqdm
 
-from aoc_core import aae, ambiguity, geometry, render, report, store
+from aoc_core import aae, ambiguity, geometry, render, report, shards, store
 
 NAME = "rank"
 VERSION = 1
@@ -62,17 +62,10 @@ def compute(unit: dict) -> dict:
 
 
 def run(ctx) -> dict:
-    jobs = units(ctx)
-    bar = tqdm(total=sum(len(j["z"]) for j in jobs), desc="rank", unit="view", disable=not ctx.progress)
+    def search(jobs, workers):  # one pool for every pair; one torch thread per job (bit-identical splits)
+        return ({"pair": job["pair"]} | part for job, part in zip(jobs, ambiguity.search_all(jobs, workers)))
 
-    def progress(results):
-        for job, part in zip(jobs, results):  # one pool for every pair
-            bar.update(len(part["sim"]))
-            yield {"pair": job["pair"]} | part
-
-    summary = assemble(ctx, progress(ambiguity.search_all(jobs, ctx.workers)))
-    bar.close()
-    return summary
+    return shards.run_all(sys.modules[__name__], ctx, "rank", lambda u: len(u["z"]), search)
 
 
 def assemble(ctx, results) -> dict:

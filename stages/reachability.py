@@ -78,13 +78,9 @@ def recorded(ctx, listing, robot) -> dict:
     for sid, info in scenes.items():
         sc = bop.BopScene(root / "test_active" / f"{int(sid):06d}")
         _, half = object_box(ctx.inputs["cleanup"], info["object"])
-        frame0 = sc.frame(sc.im_ids[0])
-        # the object's centre in the world from the first frame's poses
-        R_c2w, cam = frame0.camera_in_world()
-        centre = R_c2w @ frame0.gt[0].t_m2c + cam
+        centre = sc.frame(sc.im_ids[0]).object_position()  # from the first frame's poses
         check, close = checker(robot, (centre, half), ctx.cfg.seed)
-        poses = nbv.Candidates(np.stack([sc.camera[i]["R_w2c"] for i in sc.im_ids]), np.stack([sc.camera[i]["t_w2c"] for i in sc.im_ids]),
-                               np.zeros(len(sc.im_ids)), np.zeros(len(sc.im_ids)))
+        poses = nbv.Candidates.from_scene(sc)
         if robot.kind == "workspace":  # elevation/azimuth of the recorded poses about the object
             d = poses.centres - centre
             poses.elevation_deg = np.degrees(np.arctan2(d[:, 2], np.linalg.norm(d[:, :2], axis=1)))

@@ -16,7 +16,7 @@ import json
 import numpy as np
 from tqdm import tqdm
 
-from aoc_core import bop, render, report, scene, store
+from aoc_core import bop, render, report, scene, shards, store
 
 NAME = "record"
 VERSION = 1
@@ -133,7 +133,7 @@ def run(ctx) -> dict:
     n_frames = sum(len(t["elevations_deg"]) * t["azimuths"] for t in c["trajectories"].values()) * c["placements"] * len(names)
     bar = tqdm(total=n_frames, desc="record", unit="frame", disable=not ctx.progress)
     index, visib = {t: {} for t in c["trajectories"]}, []
-    for job, res in zip(jobs, _map(record_scene, jobs, ctx.workers)):
+    for job, res in zip(jobs, shards.map_units(record_scene, jobs, ctx.workers)):
         index[job["trajectory"]][job["scene_id"]] = {"object": job["name"], "obj_id": job["obj_id"], "placement": job["placement"],
                                                      "yaw_deg": job["yaw_deg"], "images": res["rows"]}
         visib += res["visib_fract"]
@@ -144,16 +144,6 @@ def run(ctx) -> dict:
     _sheet(root, c, names, ctx.out / "frames.png")
     return {"frames": n_frames, "scenes": len(jobs), "splits": [f"test_{t}" for t in c["trajectories"]],
             "mean_visib_fract": float(np.mean(visib)), "min_visib_fract": float(np.min(visib))}
-
-
-def _map(fn, jobs, workers):
-    if workers <= 1:
-        yield from map(fn, jobs)
-        return
-    import multiprocessing as mp
-
-    with mp.get_context("spawn").Pool(workers) as pool:  # one scene per task: identical for any workers
-        yield from pool.imap(fn, jobs)
 
 
 def _sheet(root, c, names, path) -> None:

@@ -6,9 +6,9 @@ Writes ``<object>/views.zarr`` (rgb, mask, R, direction/in-plane indices, diff_f
 """
 
 import json
+import sys
 
 import numpy as np
-from tqdm import tqdm
 
 from aoc_core import geometry, render, report, shards, store
 
@@ -37,17 +37,7 @@ def compute(unit: dict) -> dict:
 
 
 def run(ctx) -> dict:
-    work = units(ctx)
-    bar = tqdm(total=sum(len(u["R"]) for u in work), desc="render", unit="view", disable=not ctx.progress, leave=False)
-
-    def progress(results):
-        for r in results:
-            bar.update(len(r["rgb"]))
-            yield r
-
-    summary = assemble(ctx, progress(shards.map_units(compute, work, ctx.workers)))
-    bar.close()
-    return summary
+    return shards.run_all(sys.modules[__name__], ctx, "render", lambda u: len(u["R"]))
 
 
 def assemble(ctx, results) -> dict:

@@ -117,10 +117,8 @@ def test_active_classifier_classifies_or_asks_to_move(tiny_active):
     paths = {k: out[k].path for k in ("cleanup", "render", "train_aae", "codebook", "rank", "classifier")}
     sc = bop.scenes(out["record"].path / "bop" / "test_active")[0]
     f = sc.frame(sc.im_ids[0])
-    R_c2w, cam = f.camera_in_world()
-    position = R_c2w @ f.gt[0].t_m2c + cam
-    cands = nbv.Candidates(np.stack([sc.camera[i]["R_w2c"] for i in sc.im_ids]), np.stack([sc.camera[i]["t_w2c"] for i in sc.im_ids]),
-                           np.zeros(len(sc.im_ids)), np.zeros(len(sc.im_ids)))
+    position = f.object_position()
+    cands = nbv.Candidates.from_scene(sc)
     never = inference.ActiveClassifier.from_artifacts(paths, threshold=1.01)
     d = never.step(f.rgb, f.K, f.R_w2c, f.t_w2c, position, cands)
     assert d.kind == "classify" and d.label in ("strawberry", "blueberry") and 0.5 <= d.confidence <= 1.0
