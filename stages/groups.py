@@ -20,7 +20,8 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from aoc_core import backgrounds, classifier, render, store
-from stages.run import ROOT
+from stages import classifier as classifier_stage
+from stages.run import ROOT  # noqa: F401  (registers the ${aoc_root:} resolver)
 
 
 def group_views(cfg: DictConfig, names: list[str]):
@@ -79,13 +80,7 @@ def main(cfg: DictConfig) -> None:
     t0 = time.perf_counter()
     stats = classifier.train(module, classifier.LabelledViews(rgb[~held], mask[~held], labels[~held]), tmp / "work", tmp,
                              c.max_steps, c.batch_size, cfg.seed, c.checkpoint_every, OmegaConf.to_container(cfg.trainer), cfg.progress)
-    torch.manual_seed(cfg.seed + 1)
-    x = torch.from_numpy(rgb[held, 0]).permute(0, 3, 1, 2).float() / 255.0
-    with torch.no_grad():
-        aug = (module.augment(x, torch.from_numpy(mask[held, 0])) * 255).round().byte().permute(0, 2, 3, 1).numpy()
-    pred = classifier.predict(module.model, aug).argmax(1)
-    truth = labels[held]
-    val = {n: float((pred[truth == k] == k).mean()) for k, n in enumerate(names) if (truth == k).any()}
+    val = classifier_stage.validation(module, rgb[held], mask[held], labels[held], names, cfg.seed)["per_class"]
     classifier.save_weights(module, tmp / "classifier.pt")
     store.write_json(tmp / "model.json", {"classes": names, "size": int(size), "arch": "resnet18"})
     import shutil
