@@ -167,10 +167,7 @@ def box_from_pose(K: np.ndarray, R_m2c: np.ndarray, t_m2c: np.ndarray, points: n
     as the training renders (:meth:`aoc_core.render.Renderer.crop_intrinsics`)."""
     p = points @ R_m2c.T + t_m2c
     uv = p[:, :2] / p[:, 2:3] * np.array([K[0, 0], K[1, 1]]) + K[:2, 2] + 0.5
-    lo, hi = uv.min(0), uv.max(0)
-    side = crop_scale * float((hi - lo).max())
-    c = (lo + hi) / 2
-    return np.array([c[0] - side / 2, c[1] - side / 2, c[0] + side / 2, c[1] + side / 2])
+    return square_box(np.concatenate([uv.min(0), uv.max(0)]), crop_scale)
 
 
 def box_from_mask(mask: np.ndarray, crop_scale: float) -> np.ndarray:
@@ -178,7 +175,12 @@ def box_from_mask(mask: np.ndarray, crop_scale: float) -> np.ndarray:
     ys, xs = np.nonzero(mask)
     if len(xs) == 0:
         raise ValueError("empty mask: nothing to crop")
-    lo, hi = np.array([xs.min(), ys.min()], float), np.array([xs.max() + 1, ys.max() + 1], float)
+    return square_box(np.array([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], float), crop_scale)
+
+
+def square_box(box: np.ndarray, crop_scale: float) -> np.ndarray:
+    """The square with the centre of ``box (x0, y0, x1, y1)``, ``crop_scale`` times its longer side."""
+    lo, hi = np.asarray(box[:2], float), np.asarray(box[2:], float)
     side = crop_scale * float((hi - lo).max())
     c = (lo + hi) / 2
     return np.array([c[0] - side / 2, c[1] - side / 2, c[0] + side / 2, c[1] + side / 2])

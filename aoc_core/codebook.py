@@ -31,6 +31,11 @@ class Codebook:
         idx = np.take_along_axis(idx, order, axis=1)
         return self.R[idx], np.take_along_axis(sims, idx, axis=1), idx
 
+    def nearest(self, R: np.ndarray) -> np.ndarray:
+        """Index of the entry whose rotation is closest to each of ``R (M, 3, 3)`` (largest trace of
+        ``R_entry^T R``, i.e. the smallest angle)."""
+        return np.argmax(np.einsum("nij,mij->mn", self.R, np.asarray(R, self.R.dtype)), axis=1)
+
     def estimate(self, crops: np.ndarray, encoder, k: int = 1):
         """Orientation hypotheses for image crops ``(B, S, S, 3) uint8`` through ``encoder``."""
         from aoc_core.aae import encode

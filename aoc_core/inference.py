@@ -5,13 +5,21 @@
     if decision.kind == "classify": print(decision.label, decision.confidence)
     else: move the camera to (decision.next_R_w2c, decision.next_t_w2c) and call step again
 
-One step: crop the object (from its known position by default; pass ``detector`` for another),
+One step: crop the object (from its known position by default; pass ``detector``, e.g.
+:func:`aoc_core.detection.faster_rcnn`, to find it in the image instead),
 encode the crop with the group's AAE, take the top-k orientation hypotheses of every object's
 codebook, and compute the view's ambiguity (the mean over the hypotheses of the ambiguity of
 their label views, as in the paper). Below ``threshold`` the classifier decides; otherwise the
 next best view among ``candidates`` (:mod:`aoc_core.nbv`). With ``fuse=True`` the decision uses
 the classifier's posteriors over every view visited since :meth:`reset`, each weighted by
-``1 - its ambiguity``, instead of the last view alone.
+``1 - its ambiguity``, instead of the last view alone. With ``memory=True`` the orientation
+hypotheses are checked against every view since :meth:`reset` (the object does not move): the
+hypotheses of all those views are pooled in the world frame, each is scored by the mean cosine
+similarity between each view's embedding and its codebook's entry for the rotation that hypothesis
+predicts in that view, and the top-k per object by that score replace the current view's own.
+
+Several groups at once: :class:`GroupedActiveClassifier` lets the group classifier (``make
+groups``) tell which group the object belongs to, and that group's ActiveClassifier do the rest.
 """
 
 from __future__ import annotations
@@ -24,6 +32,7 @@ import numpy as np
 
 from aoc_core import aae, bop, classifier, nbv, render, store
 from aoc_core.codebook import Codebook
+from aoc_core.detection import Detector, NoObjectFound
 
 
 @dataclass
@@ -38,6 +47,8 @@ class Decision:
     next_R_w2c: np.ndarray | None = None
     next_t_w2c: np.ndarray | None = None
     expected_ambiguity: np.ndarray | None = None  # per candidate
+    group: str | None = None  # with GroupedActiveClassifier: the group the object was taken for
+    group_confidence: float | None = None
 
 
 def axis_correction(t: np.ndarray) -> np.ndarray:
@@ -56,10 +67,12 @@ def axis_correction(t: np.ndarray) -> np.ndarray:
 
 class ActiveClassifier:
     def __init__(self, names, encoder, codebooks, labels, net, hulls, size: int, crop_scale: float, threshold: float = 0.4,
-                 top_k: int = 3, aggregate: str = "mean", motion_cost: float = 0.0, fuse: bool = False):
+                 top_k: int = 3, aggregate: str = "mean", motion_cost: float = 0.0, fuse: bool = False,
+                 detector: Detector | None = None, memory: bool = False):
         self.names, self.encoder, self.codebooks, self.labels, self.net = names, encoder, codebooks, labels, net
-        self.hulls, self.size, self.crop_scale = hulls, size, crop_scale
+        self.hulls, self.size, self.crop_scale, self.detector = hulls, size, crop_scale, detector
         self.threshold, self.top_k, self.aggregate, self.motion_cost, self.fuse = threshold, top_k, aggregate, motion_cost, fuse
+        self.memory = memory
         self.radius = max(float(np.linalg.norm(h, axis=1).max()) for h in hulls)
         self.reset()
 
@@ -97,30 +110,64 @@ class ActiveClassifier:
         return cls(names, encoder, books, labels, net, hulls, arch["size"], settings.crop_scale, **options)
 
     def reset(self) -> None:
-        """Forget the views of the previous object (for ``fuse``)."""
+        """Forget the views of the previous object (for ``fuse`` and ``memory``)."""
         self._log_evidence = np.zeros(len(self.names))
+        self._views, self._pool = [], []  # (z, R_w2c, axis correction) per view; (object, R_wo) hypotheses
 
     # ------------------------------------------------------------------ pieces of a step
-    def crop(self, rgb: np.ndarray, K: np.ndarray, t_obj_cam: np.ndarray) -> tuple[np.ndarray, list]:
-        """Crop from the known position: a first box from the bounding sphere, then the box of
-        the hull under the best orientation hypothesis (what the training crops are)."""
+    def first_box(self, rgb: np.ndarray, K: np.ndarray, t_obj_cam: np.ndarray) -> np.ndarray:
+        """The detector's box squared as the training crops are, or without a detector a square
+        around the projection of the object's bounding sphere."""
+        if self.detector is not None:
+            box = self.detector(rgb)
+            if box is None:
+                raise NoObjectFound("the detector found no object in the image; move the camera or lower its score_threshold")
+            return bop.square_box(np.asarray(box, float), self.crop_scale)
         z = t_obj_cam[2]
         c = (K[:2, :2] @ t_obj_cam[:2]) / z + K[:2, 2] + 0.5
         half = self.crop_scale * K[0, 0] * self.radius / z * 0.8
-        first = bop.crop_square(rgb, np.array([c[0] - half, c[1] - half, c[0] + half, c[1] + half]), self.size)
+        return np.array([c[0] - half, c[1] - half, c[0] + half, c[1] + half])
+
+    def crop(self, rgb: np.ndarray, K: np.ndarray, t_obj_cam: np.ndarray) -> tuple[np.ndarray, list]:
+        """The crop the AAE and the classifier see: the detector's box, or from the known position
+        a first box from the bounding sphere, then the box of the hull under the best orientation
+        hypothesis (what the training crops are)."""
+        first = bop.crop_square(rgb, self.first_box(rgb, K, t_obj_cam), self.size)
         hyps = self.hypotheses(first, t_obj_cam)
+        if self.detector is not None:
+            return first, hyps
         j, R, _ = max(hyps, key=lambda h: h[2])
         box = bop.box_from_pose(K, R, t_obj_cam, self.hulls[self.names.index(j)], self.crop_scale)
         return bop.crop_square(rgb, box, self.size), hyps
 
-    def hypotheses(self, crop: np.ndarray, t_obj_cam: np.ndarray) -> list:
-        """Top-k (object, R_m2c, similarity) of every object's codebook for one crop."""
-        z = aae.encode(self.encoder, crop[None])
+    def hypotheses(self, crop: np.ndarray, t_obj_cam: np.ndarray, z: np.ndarray | None = None) -> list:
+        """Top-k (object, R_m2c, similarity) of every object's codebook for one crop (or its
+        embedding ``z (1, D)``)."""
+        z = aae.encode(self.encoder, crop[None]) if z is None else z
         fix = axis_correction(t_obj_cam)
         out = []
         for n, book in zip(self.names, self.codebooks):
             Rk, sims, _ = book.topk(z, self.top_k)
             out += [(n, fix @ Rk[0, i], float(sims[0, i])) for i in range(len(sims[0]))]
+        return out
+
+    def verified_hypotheses(self, R_w2c: np.ndarray) -> list:
+        """The top-k (object, R_m2c in the current view, score) per object among the pooled
+        hypotheses of every view since :meth:`reset`, scored against all those views."""
+        objs = np.array([self.names.index(n) for n, _ in self._pool])
+        R_wo = np.stack([R for _, R in self._pool])
+        score = np.zeros(len(objs))
+        for z, Rw2c, fix in self._views:
+            for j, book in enumerate(self.codebooks):
+                sel = objs == j
+                idx = book.nearest(fix.T @ Rw2c @ R_wo[sel])
+                score[sel] += book.embeddings[idx] @ z
+        score /= len(self._views)
+        out = []
+        for j, n in enumerate(self.names):
+            sel = np.flatnonzero(objs == j)
+            best = sel[np.argsort(-score[sel], kind="stable")[: self.top_k]]
+            out += [(n, R_w2c @ R_wo[i], float(score[i])) for i in best]
         return out
 
     def view_ambiguity(self, hyps: list, R_c2w: np.ndarray, cam_centre: np.ndarray, target: np.ndarray) -> float:
@@ -138,7 +185,12 @@ class ActiveClassifier:
         R_c2w, centre = R_w2c.T, -R_w2c.T @ t_w2c
         t_obj = R_w2c @ object_position + t_w2c
         crop, _ = self.crop(rgb, K, t_obj)
-        hyps = self.hypotheses(crop, t_obj)
+        z = aae.encode(self.encoder, crop[None])
+        hyps = self.hypotheses(crop, t_obj, z)
+        if self.memory:
+            self._views.append((z[0], R_w2c, axis_correction(t_obj)))
+            self._pool += [(n, R_c2w @ R) for n, R, _ in hyps]
+            hyps = self.verified_hypotheses(R_w2c)
         return {"crop": crop, "hypotheses": hyps, "ambiguity": self.view_ambiguity(hyps, R_c2w, centre, object_position),
                 "probs": classifier.predict(self.net, crop[None])[0], "R_c2w": R_c2w, "centre": centre}
 
@@ -167,3 +219,57 @@ class ActiveClassifier:
         k = int(np.argmax(decision.probs))
         decision.label, decision.confidence = self.names[k], float(decision.probs[k])
         return decision
+
+
+class GroupedActiveClassifier:
+    """Several groups: the group classifier (``make groups``) decides which group the object
+    belongs to, from the evidence of every view since :meth:`reset` (the sum of its log
+    posteriors, each view cropped as that group would crop it); that group's ActiveClassifier
+    then classifies or asks to move. :meth:`step` takes the same arguments."""
+
+    def __init__(self, group_net, members: dict[str, ActiveClassifier]):
+        self.group_net, self.members, self.groups = group_net, members, list(members)
+        self.size = {m.size for m in members.values()}.pop()
+        self.reset()
+
+    @classmethod
+    def from_config(cls, groups: list[str], preset: str = "cpu", overrides: tuple[str, ...] = (), **options) -> "GroupedActiveClassifier":
+        """From the artifacts of ``make groups GROUPS=<a,b>`` and of ``make classifier`` of every
+        group (found by their cache keys; nothing is run)."""
+        from stages.groups import locate
+
+        path, done = locate(groups, preset, list(overrides))
+        if not done:
+            raise FileNotFoundError(f"no complete group classifier for {groups} preset={preset} {list(overrides)}; "
+                                    f"run `make groups GROUPS={','.join(groups)} PRESET={preset}` first")
+        members = {g: ActiveClassifier.from_config(g, preset, overrides, **options) for g in groups}
+        return cls.from_artifacts(path, members)
+
+    @classmethod
+    def from_artifacts(cls, group_classifier: Path, members: dict[str, ActiveClassifier]) -> "GroupedActiveClassifier":
+        names = json.loads((Path(group_classifier) / "model.json").read_text())["classes"]
+        if sorted(names) != sorted(members):
+            raise ValueError(f"the group classifier in {group_classifier} tells {names} apart, not {sorted(members)}")
+        net = classifier.load(Path(group_classifier) / "classifier.pt", len(names))
+        return cls(net, {n: members[n] for n in names})
+
+    def reset(self) -> None:
+        self._log_evidence = np.zeros(len(self.groups))
+        for m in self.members.values():
+            m.reset()
+
+    def group_probs(self, rgb: np.ndarray, K: np.ndarray, t_obj_cam: np.ndarray) -> np.ndarray:
+        """Group posteriors of one view: group g's probability on the crop group g would take."""
+        crops = np.stack([bop.crop_square(rgb, m.first_box(rgb, K, t_obj_cam), self.size) for m in self.members.values()])
+        p = classifier.predict(self.group_net, crops)
+        return np.diag(p) / np.diag(p).sum()
+
+    def step(self, rgb: np.ndarray, K: np.ndarray, R_w2c: np.ndarray, t_w2c: np.ndarray, object_position: np.ndarray,
+             candidates: nbv.Candidates | None = None) -> Decision:
+        p = self.group_probs(rgb, K, R_w2c @ object_position + t_w2c)
+        self._log_evidence += np.log(np.clip(p, 1e-6, 1.0))
+        q = np.exp(self._log_evidence - self._log_evidence.max())
+        k = int(np.argmax(q))
+        d = self.members[self.groups[k]].step(rgb, K, R_w2c, t_w2c, object_position, candidates)
+        d.group, d.group_confidence = self.groups[k], float(q[k] / q.sum())
+        return d

@@ -124,6 +124,7 @@ active:                # active classification (inference loop, next best view, 
   top_k: 3             # orientation hypotheses per object's codebook
   aggregate: mean      # expected ambiguity over hypotheses: mean (paper) | max (reference code)
   motion_cost: 0.0     # added to a candidate's expected ambiguity per metre of camera motion
+  memory: false        # online: check the hypotheses against every view of the object so far (false: the paper, the current view alone)
   max_moves: 3
   candidates:          # next-view candidates: circles of constant elevation around the object
     radius_m: 0.4

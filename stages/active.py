@@ -37,7 +37,7 @@ CODE = ["aoc_core.inference", "aoc_core.nbv", "aoc_core.scene", "aoc_core.bop", 
 def make_classifier(ctx, fuse: bool = False) -> inference.ActiveClassifier:
     a = ctx.cfg.active
     return inference.ActiveClassifier.from_artifacts(ctx.inputs, threshold=a.threshold, top_k=a.top_k, aggregate=a.aggregate,
-                                                     motion_cost=a.motion_cost, fuse=fuse)
+                                                     motion_cost=a.motion_cost, fuse=fuse, memory=a.memory)
 
 
 def run(ctx) -> dict:
@@ -90,6 +90,7 @@ def offline(ctx, clf) -> dict:
         for n, i in enumerate(ids):
             f = sc.frame(i)
             position = f.object_position()  # the object's known position
+            clf.reset()  # offline paths are replayed from a table of single views: no memory across views
             obs = clf.observe(f.rgb, f.K, f.R_w2c, f.t_w2c, position)
             amb[n], probs[n] = obs["ambiguity"], obs["probs"]
             cost[n] = clf.expected(obs, cands, position) + a.motion_cost * np.linalg.norm(cands.centres - obs["centre"], axis=1)
@@ -168,6 +169,7 @@ def online(ctx, clf):
             prng = np.random.default_rng([seed, 1 if policy == "random" else 0])
             path, decisions = [start], []
             fuse = np.zeros(len(names))
+            clf.reset()
             while True:
                 cur = path[-1]
                 # the same pose gives the same picture under either policy (a static scene, seeded noise)

@@ -21,21 +21,40 @@ from omegaconf import DictConfig, OmegaConf
 
 from aoc_core import backgrounds, classifier, render, store
 from stages import classifier as classifier_stage
-from stages.run import ROOT  # noqa: F401  (registers the ${aoc_root:} resolver)
+from stages.run import ROOT  # (importing it registers the ${aoc_root:} resolver)
 
 
-def group_views(cfg: DictConfig, names: list[str]):
-    """rgb ``(N, 1, S, S, 3)``, masks and group labels of every rendered view of every group."""
+def render_paths(names: list[str], preset: str, overrides: list[str]) -> dict[str, tuple[Path, bool]]:
+    """The render artifact of every group under the same preset and overrides, and whether it is complete."""
     from aoc_core.pipeline import artifact_paths
 
-    rgbs, masks, labels, keys, size = [], [], [], {}, None
-    for k, name in enumerate(names):
-        overrides = [f"artifacts_dir={cfg.artifacts_dir}"]
-        path, done = artifact_paths(name, cfg.preset_name, "render", overrides)["render"]
-        if not done:
-            raise FileNotFoundError(f"group {name!r} has no render artifact for preset {cfg.preset_name!r}; "
-                                    f"run `make render GROUP={name} PRESET={cfg.preset_name}` first")
-        keys[name] = path.name
+    return {n: artifact_paths(n, preset, "render", overrides)["render"] for n in names}
+
+
+def artifact_key(cfg: DictConfig, render_keys: dict[str, str]) -> str:
+    params = OmegaConf.to_container(cfg.classifier, resolve=True)
+    return store.digest({"groups": render_keys, "classifier": params, "seed": cfg.seed, "code": Path(__file__).read_text()})[:16]
+
+
+def locate(names: list[str], preset: str, overrides: list[str]) -> tuple[Path, bool]:
+    """The group classifier's folder for ``names`` under ``preset`` and Hydra ``overrides``, and
+    whether it is complete (runs nothing)."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(Path(ROOT) / "conf"), version_base="1.3"):
+        cfg = compose("config", overrides=[f"group={names[0]}", f"preset={preset}", *overrides])
+    GlobalHydra.instance().clear()
+    keys = {n: p.name for n, (p, _) in render_paths(names, preset, overrides).items()}
+    final = Path(cfg.artifacts_dir) / "_groups" / artifact_key(cfg, keys)
+    return final, store.is_complete(final)
+
+
+def group_views(paths: dict[str, Path]):
+    """rgb ``(N, 1, S, S, 3)``, masks and group labels of every rendered view of every group."""
+    rgbs, masks, labels, size = [], [], [], None
+    for k, (name, path) in enumerate(paths.items()):
         for obj in json.loads((path / "objects.json").read_text()):
             g = store.open_zarr(path / obj["name"] / "views.zarr")
             rgbs.append(g["rgb"][:][:, None])
@@ -44,7 +63,7 @@ def group_views(cfg: DictConfig, names: list[str]):
             size = rgbs[-1].shape[2] if size is None else size
             if rgbs[-1].shape[2] != size:
                 raise ValueError(f"group {name!r} renders {rgbs[-1].shape[2]} px crops, the others {size} px")
-    return np.concatenate(rgbs), np.concatenate(masks), np.concatenate(labels), keys, size
+    return np.concatenate(rgbs), np.concatenate(masks), np.concatenate(labels), size
 
 
 @hydra.main(config_path="../conf", config_name="config", version_base="1.3")
@@ -56,16 +75,24 @@ def main(cfg: DictConfig) -> None:
     if len(names) < 2:
         print("error: name two or more groups: 'groups=[foodboxes,bottles]'", file=sys.stderr)
         sys.exit(1)
-    cfg.preset_name = HydraConfig.get().runtime.choices["preset"]
+    preset = HydraConfig.get().runtime.choices["preset"]
+    overrides = [o for o in HydraConfig.get().overrides.task if o.split("=")[0].lstrip("+~") not in ("groups", "preset", "group")]
     render.choose_gl_platform(cfg.gl_platform)
+    paths = render_paths(names, preset, overrides)
+    for name, (path, done) in paths.items():
+        if not done:
+            print(f"error: group {name!r} has no render artifact for preset {preset!r}; "
+                  f"run `make render GROUP={name} PRESET={preset}` first", file=sys.stderr)
+            sys.exit(1)
     try:
-        rgb, mask, labels, keys, size = group_views(cfg, names)
-    except (FileNotFoundError, ValueError) as e:
+        rgb, mask, labels, size = group_views({n: p for n, (p, _) in paths.items()})
+    except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(1)
     c = cfg.classifier
     params = OmegaConf.to_container(c, resolve=True)
-    key = store.digest({"groups": keys, "classifier": params, "seed": cfg.seed, "code": Path(__file__).read_text()})[:16]
+    keys = {n: p.name for n, (p, _) in paths.items()}
+    key = artifact_key(cfg, keys)
     final = Path(cfg.artifacts_dir) / "_groups" / key
     if store.is_complete(final):
         print(f"[groups] skipped (up to date)  {final}")

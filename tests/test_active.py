@@ -178,3 +178,124 @@ def test_where_prints_the_pictures_of_the_current_config(tiny_active):
     assert res.returncode == 0, res.stderr[-2000:]
     assert str(out["active"].path / "offline.png") in res.stdout and str(out["classifier"].path / "inputs.png") in res.stdout
     assert "validate: not run yet" in res.stdout  # `make active` does not need it
+
+
+def test_faster_rcnn_detector_loads_a_weights_file_and_feeds_the_crop(tiny_active, tmp_path):
+    """The detector interface with torchvision's real Faster R-CNN. No trained detector ships
+    (nothing can be downloaded), so its weights here are a random initialisation saved to a file:
+    what is tested is the loading, the box it returns and the crop taken from a detector's box."""
+    import torch
+    import torchvision
+
+    from aoc_core import bop, detection
+
+    runner, out = tiny_active
+    sc = bop.scenes(out["record"].path / "bop" / "test_active")[0]
+    f = sc.frame(sc.im_ids[0])
+    torch.manual_seed(0)
+    net = torchvision.models.detection.fasterrcnn_mobilenet_v3_large_fpn(weights=None, weights_backbone=None, num_classes=3)
+    torch.save(net.state_dict(), tmp_path / "det.pt")
+    with pytest.raises(FileNotFoundError, match="detector weights not found"):
+        detection.faster_rcnn(tmp_path / "nope.pt", "mobilenet_v3_large_fpn")
+    torch.save({"fc.weight": torch.zeros(2, 3)}, tmp_path / "resnet.pt")
+    with pytest.raises(ValueError, match="not a torchvision Faster R-CNN state dict"):
+        detection.faster_rcnn(tmp_path / "resnet.pt")
+    with pytest.raises(ValueError, match="does not fit torchvision's fasterrcnn_resnet50_fpn"):
+        detection.faster_rcnn(tmp_path / "det.pt", "resnet50_fpn")
+    detect = detection.faster_rcnn(tmp_path / "det.pt", "mobilenet_v3_large_fpn", score_threshold=0.0)
+    raw = detect.model([torch.from_numpy(np.array(f.rgb, np.float32)).permute(2, 0, 1) / 255.0])[0]
+    assert len(raw["scores"]) > 0  # a random head still proposes boxes at score_threshold 0
+    box = detect(f.rgb)
+    h, w = f.rgb.shape[:2]
+    assert np.allclose(box, raw["boxes"][raw["scores"].argmax()].detach().numpy(), atol=1e-4)  # the best-scoring box
+    assert 0 <= box[0] < box[2] <= w and 0 <= box[1] < box[3] <= h
+    assert detection.faster_rcnn(tmp_path / "det.pt", "mobilenet_v3_large_fpn", score_threshold=1.01)(f.rgb) is None
+
+    paths = {k: out[k].path for k in ("cleanup", "render", "train_aae", "codebook", "rank", "classifier")}
+    from PIL import Image
+
+    mask = np.asarray(Image.open(sc.folder / "mask_visib" / f"{f.im_id:06d}_000000.png")) > 0
+    mask_box = bop.box_from_mask(mask, 1.0)  # a detector that is exactly right
+    clf = inference.ActiveClassifier.from_artifacts(paths, detector=lambda rgb: mask_box)
+    t_obj = f.R_w2c @ f.object_position() + f.t_w2c
+    crop, hyps = clf.crop(f.rgb, f.K, t_obj)
+    assert np.array_equal(crop, bop.crop_square(f.rgb, bop.square_box(mask_box, clf.crop_scale), clf.size))
+    blind = inference.ActiveClassifier.from_artifacts(paths, detector=lambda rgb: None)
+    with pytest.raises(detection.NoObjectFound, match="found no object"):
+        blind.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position())
+
+
+def test_grouped_active_classifier_picks_a_group_from_the_evidence_of_every_view(tiny_active):
+    import subprocess
+    import sys
+
+    from aoc_core import bop
+    from tests.conftest import ROOT
+
+    runner, out = tiny_active
+    overrides = (f"artifacts_dir={runner.artifacts}",)
+    runner("classifier", group="bottles")
+    with pytest.raises(FileNotFoundError, match="run `make groups GROUPS=foodboxes,bottles PRESET=tiny` first"):
+        inference.GroupedActiveClassifier.from_config(["foodboxes", "bottles"], preset="tiny", overrides=overrides)
+    res = subprocess.run([sys.executable, "-m", "stages.groups", "preset=tiny", *overrides, "progress=false",
+                          "groups=[foodboxes,bottles]"], cwd=ROOT, capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr[-2000:]
+    clf = inference.GroupedActiveClassifier.from_config(["foodboxes", "bottles"], preset="tiny", overrides=overrides, threshold=0.0)
+    assert clf.groups == ["foodboxes", "bottles"] and clf.members["bottles"].names == ["lemon", "strawberry"]
+    sc = bop.scenes(out["record"].path / "bop" / "test_active")[0]
+    frames = [sc.frame(i) for i in sc.im_ids[:2]]
+    cands = nbv.Candidates.from_scene(sc)
+    views = [clf.group_probs(f.rgb, f.K, f.R_w2c @ f.object_position() + f.t_w2c) for f in frames]
+    assert all(p.shape == (2,) and np.isclose(p.sum(), 1.0) for p in views)
+    for f in frames:
+        d = clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), cands)
+    evidence = np.log(views[0]) + np.log(views[1])  # the group of both views together
+    assert d.group == clf.groups[int(np.argmax(evidence))]
+    assert d.group_confidence == pytest.approx(np.exp(evidence).max() / np.exp(evidence).sum(), rel=1e-5)
+    assert d.label in clf.members[d.group].names
+    clf.reset()
+    d = clf.step(frames[1].rgb, frames[1].K, frames[1].R_w2c, frames[1].t_w2c, frames[1].object_position(), cands)
+    assert d.group == clf.groups[int(np.argmax(views[1]))]  # reset forgets the first view
+
+
+def test_memory_keeps_the_hypothesis_that_explains_every_view():
+    """A symmetric first view: codebook entries 0 and 4 (object turned 180 degrees) look the same.
+    The second view, from 90 degrees further round, shows what only entry 0 predicts there."""
+    from aoc_core.codebook import Codebook
+
+    Rz = lambda deg: Rotation.from_euler("z", deg, degrees=True).as_matrix()
+    R = np.stack([Rz(45 * k) for k in range(8)])
+    E = np.eye(8, dtype=np.float32)
+    E[4] = E[0]  # the front and the back look alike
+    book = Codebook(E, R)
+    clf = inference.ActiveClassifier(["a"], None, [book], [None], None, [np.ones((1, 3))], 32, 1.2, top_k=1, memory=True)
+    clf._views = [(E[0], np.eye(3), np.eye(3))]
+    clf._pool = [("a", R[0]), ("a", R[4])]
+    first = clf.verified_hypotheses(np.eye(3))
+    assert first[0][2] == pytest.approx(1.0)  # either hypothesis explains one view alone
+    for hypothesis in ([("a", R[4]), ("a", R[0])], [("a", R[0]), ("a", R[4])]):  # whatever the pool's order
+        clf._pool = hypothesis
+        clf._views = [(E[0], np.eye(3), np.eye(3)), (E[2], Rz(90), np.eye(3))]  # the camera went 90 deg round
+        [(name, R_m2c, score)] = clf.verified_hypotheses(Rz(90))
+        assert np.allclose(R_m2c, R[2]) and score == pytest.approx(1.0)  # entry 0's hypothesis, seen from view 2
+    assert np.allclose(book.nearest(Rz(44)[None] @ np.eye(3)), [1])  # the entry at 45 deg is the nearest to 44
+
+
+def test_memory_of_one_view_is_the_view_alone(tiny_active):
+    from aoc_core import bop
+
+    runner, out = tiny_active
+    paths = {k: out[k].path for k in ("cleanup", "render", "train_aae", "codebook", "rank", "classifier")}
+    sc = bop.scenes(out["record"].path / "bop" / "test_active")[0]
+    f = sc.frame(sc.im_ids[1])
+    plain = inference.ActiveClassifier.from_artifacts(paths).observe(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position())
+    mem = inference.ActiveClassifier.from_artifacts(paths, memory=True)
+    first = mem.observe(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position())
+    assert first["ambiguity"] == pytest.approx(plain["ambiguity"], abs=1e-6)
+    for (n1, R1, s1), (n2, R2, s2) in zip(plain["hypotheses"], first["hypotheses"]):
+        assert n1 == n2 and np.allclose(R1, R2, atol=1e-5) and s1 == pytest.approx(s2, abs=1e-5)
+    g = sc.frame(sc.im_ids[2])
+    second = mem.observe(g.rgb, g.K, g.R_w2c, g.t_w2c, g.object_position())
+    assert len(mem._pool) == 2 * len(plain["hypotheses"]) and len(second["hypotheses"]) == len(plain["hypotheses"])
+    mem.reset()
+    assert mem._pool == [] and mem._views == []
