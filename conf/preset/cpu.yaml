@@ -7,3 +7,8 @@ render:
   n_inplane: 8
   size: 64
   chunk: 64
+rank:
+  # 216 renders a view (a fifth of the reference schedule's 1080), spent on small steps: the first
+  # two steps of the 0.4-rad schedule rarely improve on the codebook start, and its last steps still gain
+  steps: 8
+  radius: 0.18
