@@ -128,17 +128,16 @@ class ActiveClassifier:
         half = self.crop_scale * K[0, 0] * self.radius / z * 0.8
         return np.array([c[0] - half, c[1] - half, c[0] + half, c[1] + half])
 
-    def crop(self, rgb: np.ndarray, K: np.ndarray, t_obj_cam: np.ndarray) -> tuple[np.ndarray, list]:
+    def crop(self, rgb: np.ndarray, K: np.ndarray, t_obj_cam: np.ndarray) -> np.ndarray:
         """The crop the AAE and the classifier see: the detector's box, or from the known position
         a first box from the bounding sphere, then the box of the hull under the best orientation
-        hypothesis (what the training crops are)."""
+        hypothesis of that first crop (what the training crops are)."""
         first = bop.crop_square(rgb, self.first_box(rgb, K, t_obj_cam), self.size)
-        hyps = self.hypotheses(first, t_obj_cam)
         if self.detector is not None:
-            return first, hyps
-        j, R, _ = max(hyps, key=lambda h: h[2])
+            return first
+        j, R, _ = max(self.hypotheses(first, t_obj_cam), key=lambda h: h[2])
         box = bop.box_from_pose(K, R, t_obj_cam, self.hulls[self.names.index(j)], self.crop_scale)
-        return bop.crop_square(rgb, box, self.size), hyps
+        return bop.crop_square(rgb, box, self.size)
 
     def hypotheses(self, crop: np.ndarray, t_obj_cam: np.ndarray, z: np.ndarray | None = None) -> list:
         """Top-k (object, R_m2c, similarity) of every object's codebook for one crop (or its
@@ -184,7 +183,7 @@ class ActiveClassifier:
         similarity), the view's ambiguity and the classifier's posteriors."""
         R_c2w, centre = R_w2c.T, -R_w2c.T @ t_w2c
         t_obj = R_w2c @ object_position + t_w2c
-        crop, _ = self.crop(rgb, K, t_obj)
+        crop = self.crop(rgb, K, t_obj)
         z = aae.encode(self.encoder, crop[None])
         hyps = self.hypotheses(crop, t_obj, z)
         if self.memory:

@@ -218,7 +218,7 @@ def test_faster_rcnn_detector_loads_a_weights_file_and_feeds_the_crop(tiny_activ
     mask_box = bop.box_from_mask(mask, 1.0)  # a detector that is exactly right
     clf = inference.ActiveClassifier.from_artifacts(paths, detector=lambda rgb: mask_box)
     t_obj = f.R_w2c @ f.object_position() + f.t_w2c
-    crop, hyps = clf.crop(f.rgb, f.K, t_obj)
+    crop = clf.crop(f.rgb, f.K, t_obj)
     assert np.array_equal(crop, bop.crop_square(f.rgb, bop.square_box(mask_box, clf.crop_scale), clf.size))
     blind = inference.ActiveClassifier.from_artifacts(paths, detector=lambda rgb: None)
     with pytest.raises(detection.NoObjectFound, match="found no object"):
