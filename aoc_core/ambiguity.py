@@ -6,6 +6,12 @@ best match(es) and refines it by a *descent search* over Euler-angle offsets app
 frame: at step s every combination of ``points`` offsets per axis in [-d_s, d_s],
 d_s = radius / shrink**s, is rendered and encoded, and the best candidate becomes the new centre.
 The search only moves to a better candidate, so it never lowers the similarity of its start.
+
+Beyond the paper, ``Schedule.same_pose`` also renders B at the label view's own rotation R_i (one
+render) and lets it compete with the codebook matches for the start: when the objects' meshes share
+a frame (variants of one product, as in the example groups) a view that shows no difference then
+reaches its true maximum (B at R_i looks the same), which a search from a codebook entry up to half a
+grid step away often misses; when they do not, that start is simply worse than the codebook's.
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ class Schedule:
     shrink: float = 1.5
     starts: int = 1  # codebook best matches to start from
     early_stop: float = 0.0  # stop a start when a step improves the similarity by less than this
+    same_pose: bool = False  # let B at the label view's own rotation compete for the start (one render)
 
     def offsets(self, step: int) -> np.ndarray:
         """Euler offsets ``(points**3, 3)`` of one step, the centre included when ``points`` is odd."""
@@ -33,7 +40,7 @@ class Schedule:
 
     @property
     def max_renders(self) -> int:
-        return self.starts * self.steps * self.points**3
+        return self.starts * self.steps * self.points**3 + int(self.same_pose)
 
 
 REFERENCE_SCHEDULE = Schedule(steps=5, points=6, radius=0.4, shrink=1.5, starts=1)
@@ -125,8 +132,9 @@ def search_range(job: dict) -> dict:
     """Descent search of label-view embeddings ``job['z'] (M, D)`` against one other object.
 
     ``job``: ``mesh`` (the other object's mesh), ``settings`` (RenderSettings), ``weights`` and
-    ``arch`` (the AAE encoder), ``codebook`` (its codebook.zarr), ``schedule``, ``start``. Each view
-    depends only on its own inputs, so any split into jobs gives the same arrays.
+    ``arch`` (the AAE encoder), ``codebook`` (its codebook.zarr), ``schedule``, ``start``, and with
+    ``schedule.same_pose`` the label views' rotations ``R (M, 3, 3)``. Each view depends only on its
+    own inputs, so any split into jobs gives the same arrays.
     """
     import torch
 
@@ -145,9 +153,17 @@ def search_range(job: dict) -> dict:
     schedule: Schedule = job["schedule"]
     z = job["z"]
     starts_R, starts_sim, _ = book.topk(z, schedule.starts)
+    if schedule.same_pose:  # B at A's own rotation joins the candidates; the best `starts` of them are searched
+        R_same = np.asarray(job["R"], starts_R.dtype)
+        sim_same = np.sum(embed(R_same) * z, axis=1)
+        cand_R = np.concatenate([starts_R, R_same[:, None]], axis=1)
+        cand_sim = np.concatenate([starts_sim, sim_same[:, None].astype(starts_sim.dtype)], axis=1)
+        order = np.argsort(-cand_sim, axis=1, kind="stable")[:, : schedule.starts]
+        starts_R, starts_sim = np.take_along_axis(cand_R, order[..., None, None], 1), np.take_along_axis(cand_sim, order, 1)
     out = {"sim": [], "R": [], "renders": [], "history": []}
     for i in range(len(z)):
         s, Rb, n, hist = descent_search(z[i], starts_R[i], starts_sim[i], embed, schedule)
+        n += int(schedule.same_pose)
         for k, v in zip(out, (s, Rb, n, hist)):
             out[k].append(v)
     return {"start": job["start"]} | {k: np.asarray(v) for k, v in out.items()}

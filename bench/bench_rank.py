@@ -2,11 +2,13 @@
 
 Needs the group's artifacts up to ``codebook`` (built if missing, with the chosen preset). For
 ``--views`` label views of the first object against the second: renders per view and mean final
-similarity of each schedule. Also prints AAE training images/s and codebook views/s from the
+similarity of each schedule (the default also without its same-pose start, so the search itself is
+compared on equal terms). Also prints AAE training images/s and codebook views/s from the
 manifests. Prints figures; asserts nothing.
 """
 
 import argparse
+import dataclasses
 import json
 import time
 
@@ -38,9 +40,13 @@ def main():
     R = geometry.look_at_rotation(dirs[pick])
     z = aae.encode(encoder, render.render_range(out["cleanup"].path / a / "mesh.obj", None, settings, R)["rgb"])
     job = {"mesh": out["cleanup"].path / b / "mesh.obj", "settings": settings, "weights": out["train_aae"].path / "aae.pt",
-           "arch": arch, "codebook": out["codebook"].path / b / "codebook.zarr", "z": z, "start": 0}
+           "arch": arch, "codebook": out["codebook"].path / b / "codebook.zarr", "z": z, "R": R, "start": 0}
     rows = {}
-    for label, sched in (("reference", ambiguity.REFERENCE_SCHEDULE), ("default", schedule_from(cfg.rank))):
+    default = schedule_from(cfg.rank)
+    schedules = {"reference": ambiguity.REFERENCE_SCHEDULE, "default": default}
+    if default.same_pose:
+        schedules["no same-pose"] = dataclasses.replace(default, same_pose=False)
+    for label, sched in schedules.items():
         t0 = time.perf_counter()
         res = ambiguity.search_range(job | {"schedule": sched})
         rows[label] = {"renders_per_view": float(res["renders"].mean()), "mean_final_similarity": float(res["sim"].mean()),
@@ -49,13 +55,15 @@ def main():
     cb = store.read_manifest(out["codebook"].path)
     cb_views = sum(v["entries"] + v["heldout_views"] for v in cb["summary"].values())
     print(f"rank benchmark: group {args.group}, preset {args.preset}, {args.views} label views of {a} against {b}")
-    print(f"{'schedule':<12}{'renders/view':>14}{'start sim':>11}{'final sim':>11}{'seconds':>9}{'views/s':>9}")
+    print(f"{'schedule':<14}{'renders/view':>14}{'start sim':>11}{'final sim':>11}{'seconds':>9}{'views/s':>9}")
     for label, r in rows.items():
-        print(f"{label:<12}{r['renders_per_view']:>14.0f}{r['mean_start_similarity']:>11.4f}{r['mean_final_similarity']:>11.4f}"
+        print(f"{label:<14}{r['renders_per_view']:>14.0f}{r['mean_start_similarity']:>11.4f}{r['mean_final_similarity']:>11.4f}"
               f"{r['seconds']:>9.1f}{args.views / r['seconds']:>9.2f}")
     gap = rows["reference"]["mean_final_similarity"] - rows["default"]["mean_final_similarity"]
     ratio = rows["default"]["renders_per_view"] / rows["reference"]["renders_per_view"]
     print(f"default / reference renders: {ratio:.3f}; similarity gap (reference - default): {gap:+.4f}")
+    if "no same-pose" in rows:
+        print(f"without the same-pose start: gap {rows['reference']['mean_final_similarity'] - rows['no same-pose']['mean_final_similarity']:+.4f}")
     print(f"AAE training: {train['images_per_s']:.1f} images/s; codebook: {cb_views / cb['wall_s']:.1f} views/s (render + encode)")
     record({"rank_renders_per_view": rows["default"]["renders_per_view"],
             "rank_reference_renders_per_view": rows["reference"]["renders_per_view"],

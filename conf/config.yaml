@@ -83,6 +83,7 @@ rank:
   radius: 0.4
   shrink: 1.5
   starts: 1            # codebook best matches to start from
+  same_pose_start: true   # also try B at the label view's own rotation as a start (1 render; beyond the paper)
   early_stop: 0.0      # stop a start when a step gains less than this (0: never)
   normalize: linear    # linear (paper text) | rank (reference code: rank percentile)
   smooth_k: 0          # with rank: median over the k nearest label views first (reference: 5-7)

@@ -23,7 +23,7 @@ CODE = ["aoc_core.ambiguity", "aoc_core.aae", "aoc_core.codebook", "aoc_core.ren
 
 def schedule_from(c) -> ambiguity.Schedule:
     return ambiguity.Schedule(steps=c.steps, points=c.points, radius=c.radius, shrink=c.shrink, starts=c.starts,
-                              early_stop=c.early_stop)
+                              early_stop=c.early_stop, same_pose=bool(c.same_pose_start))
 
 
 def _setup(ctx):
@@ -52,7 +52,7 @@ def units(ctx) -> list[dict]:
     names, settings, arch, _, R, mesh, label = _setup(ctx)
     return [{"mesh": mesh[b], "settings": settings, "weights": ctx.inputs["train_aae"] / "aae.pt", "arch": arch,
              "codebook": ctx.inputs["codebook"] / b / "codebook.zarr", "schedule": schedule_from(c),
-             "z": label[a]["z"][s:s + c.chunk], "start": s, "pair": (a, b), "gl_platform": ctx.gl_platform}
+             "z": label[a]["z"][s:s + c.chunk], "R": R[s:s + c.chunk], "start": s, "pair": (a, b), "gl_platform": ctx.gl_platform}
             for a in names for b in names if b != a for s in range(0, len(R), c.chunk)]
 
 

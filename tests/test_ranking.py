@@ -60,7 +60,7 @@ def test_rank_stage_outputs(ranked):
     amb = g["ambiguity"][:]
     assert amb.min() == 0.0 and amb.max() == 1.0  # linear normalisation per object
     assert np.all(g["matched_object"][:] == 1)  # the only other object
-    assert np.all(g["renders"][:] == 4 * 27)
+    assert np.all(g["renders"][:] == 4 * 27 + 1)  # and B at the view's own rotation (rank.same_pose_start)
     for picture in ("pairs_strawberry.png", "pairs_blueberry.png", "ambiguity.png"):
         assert (folder / picture).stat().st_size > 1000
     train = out[3].path
@@ -91,8 +91,14 @@ def test_identical_objects_are_fully_ambiguous(tmp_path):
     mesh = str(ROOT / "examples" / "mesh_group" / "juice_lemon" / "mesh.obj")
     twins = {"name": "twins", "source": "files",
              "objects": [{"name": "left", "mesh": mesh, "units": "mm"}, {"name": "right", "mesh": mesh, "units": "mm"}]}
-    out = Runner(tmp_path / "artifacts")("rank", "rank.steps=6", "rank.points=3", "rank.n_directions=6",
-                                         "codebook.n_directions=60", "codebook.n_inplane=8", group_cfg=twins)
+    runner = Runner(tmp_path / "artifacts")
+    args = ("rank.steps=6", "rank.points=3", "rank.n_directions=6", "codebook.n_directions=60", "codebook.n_inplane=8")
+    searched = runner("rank", *args, "rank.same_pose_start=false", group_cfg=twins)[-1].path  # the search alone
+    same = runner("rank", *args, group_cfg=twins)[-1].path  # the same pose competes for the start
     for name in ("left", "right"):
-        sim = store.open_zarr(out[-1].path / name / "rank.zarr")["raw_similarity"][:]
+        sim = store.open_zarr(searched / name / "rank.zarr")["raw_similarity"][:]
         assert sim.min() >= 0.999, sim
+        g = store.open_zarr(same / name / "rank.zarr")
+        # the twin at the view's own rotation renders the same image: the start is already the maximum
+        np.testing.assert_allclose(g["raw_similarity"][:], 1.0, atol=1e-5)
+        assert np.all(g["history"][:, 0] >= sim - 1e-6) and np.all(g["renders"][:] == 6 * 27 + 1)
