@@ -11,7 +11,10 @@ view (``active.offline.random_runs`` per start).
 pose; at every step the scene is rendered from the current camera pose as in the recordings and
 the full loop runs (:class:`aoc_core.inference.ActiveClassifier`), up to ``active.max_moves``
 moves. The same trials are run with a random next view; "no move" is the first view's answer;
-"fused" weighs the posteriors of all views visited by (1 - ambiguity).
+"fused" weighs the posteriors of all views visited by (1 - ambiguity). Each trial also logs the
+true ambiguity of every view visited (its true object and placement, no estimate) and of the best
+reachable candidate: ``online_reachable_unambiguous`` is the share of trials where some reachable
+pose shows a view below the threshold at all, a ceiling on what any next-view policy can reach.
 
 Writes ``metrics.json``, ``trials.csv`` (one row per online trial and policy), ``offline.png``
 (success vs stop threshold for 0..3 extra moves) and ``trial.png`` (the views of a few trials).
@@ -153,7 +156,7 @@ def online(ctx, clf):
     rng = np.random.default_rng([ctx.cfg.seed, 7])
     rows, shown = [], []
     acc = {p: [] for p in ("nbv", "random", "nomove", "fused")}
-    moves, lengths, rmoves = [], [], []
+    moves, lengths, rmoves, reachable_ok = [], [], [], []
     bar = tqdm(total=a.online.trials, desc="active (online)", unit="trial", disable=not ctx.progress)
     for trial in range(a.online.trials):
         j = int(rng.integers(len(names)))
@@ -165,6 +168,8 @@ def online(ctx, clf):
         shift = np.array([offset[0], offset[1], 0.0])
         cands = nbv.Candidates(c.R_w2c, c.t_w2c - np.einsum("nij,j->ni", c.R_w2c, shift), c.elevation_deg, c.azimuth_deg)
         start = int(rng.integers(len(cands)))
+        true_amb = nbv.expected_ambiguity(np.array([j]), tab.R_w2o[None], cands.centres, tab.center, clf.labels)
+        reachable_ok.append(bool(true_amb.min() < a.threshold))
         for policy in ("nbv", "random"):
             prng = np.random.default_rng([seed, 1 if policy == "random" else 0])
             path, decisions = [start], []
@@ -206,14 +211,17 @@ def online(ctx, clf):
                          "start": start, "path": " ".join(map(str, path)), "moves": len(path) - 1,
                          "path_length_m": round(length, 4), "predicted": names[pred], "correct": pred == j,
                          "ambiguities": " ".join(f"{d['ambiguity']:.3f}" for d in decisions),
-                         "fused_predicted": names[int(np.argmax(fuse))]})
+                         "fused_predicted": names[int(np.argmax(fuse))],
+                         "true_ambiguities": " ".join(f"{true_amb[i]:.3f}" for i in path),
+                         "best_reachable_true_ambiguity": round(float(true_amb.min()), 6)})
         tab.close()
         bar.update(1)
     bar.close()
     mean = lambda x: float(np.mean(x)) if len(x) else float("nan")
     return ({"online_accuracy": mean(acc["nbv"]), "online_mean_moves": mean(moves), "online_mean_path_length_m": mean(lengths),
              "online_random_accuracy": mean(acc["random"]), "online_random_mean_moves": mean(rmoves),
-             "online_nomove_accuracy": mean(acc["nomove"]), "online_fused_accuracy": mean(acc["fused"])}, rows, shown)
+             "online_nomove_accuracy": mean(acc["nomove"]), "online_fused_accuracy": mean(acc["fused"]),
+             "online_reachable_unambiguous": mean(reachable_ok)}, rows, shown)
 
 
 _MODELS: dict = {}

@@ -136,7 +136,8 @@ def test_active_classifier_classifies_or_asks_to_move(tiny_active):
 def test_active_stage_writes_the_metrics_and_trial_log(tiny_active):
     runner, out = tiny_active
     m = json.loads((out["active"].path / "metrics.json").read_text())
-    for key in ("online_accuracy", "online_mean_moves", "online_random_accuracy", "online_nomove_accuracy", "online_fused_accuracy"):
+    for key in ("online_accuracy", "online_mean_moves", "online_random_accuracy", "online_nomove_accuracy", "online_fused_accuracy",
+                "online_reachable_unambiguous"):
         assert 0.0 <= m[key] <= (3 if "moves" in key else 1)
     for key in ("offline_nbv_success", "offline_random_success"):
         assert len(m[key]) == 4 and all(0.0 <= v <= 1.0 for v in m[key])
@@ -149,6 +150,11 @@ def test_active_stage_writes_the_metrics_and_trial_log(tiny_active):
         assert len(r["ambiguities"].split()) == len(path)
         amb = [float(x) for x in r["ambiguities"].split()]
         assert all(a >= 0.4 for a in amb[:-1])  # it moved only away from ambiguous views
+        true = [float(x) for x in r["true_ambiguities"].split()]
+        best = float(r["best_reachable_true_ambiguity"])
+        assert len(true) == len(path) and 0.0 <= best <= min(true) + 1e-3 <= 1.001  # the best reachable one is a ceiling
+    trials = [r for r in rows if r["policy"] == "nbv"]
+    assert m["online_reachable_unambiguous"] == np.mean([float(r["best_reachable_true_ambiguity"]) < 0.4 for r in trials])
     for t in range(4):  # both policies start from the same pose and see the same first picture
         nbv_row, rnd_row = [r for r in rows if int(r["trial"]) == t]
         assert nbv_row["start"] == rnd_row["start"] and nbv_row["ambiguities"].split()[0] == rnd_row["ambiguities"].split()[0]
