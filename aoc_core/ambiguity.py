@@ -4,7 +4,8 @@ ambiguity(R_i, A) = max over the other objects B and their rotations R of
 cossim(enc(view_A(R_i)), enc(view_B(R))) (paper, Eq. 3). The max over R starts at B's codebook
 best match(es) and refines it by a *descent search* over Euler-angle offsets applied in the camera
 frame: at step s every combination of ``points`` offsets per axis in [-d_s, d_s],
-d_s = radius / shrink**s, is rendered and encoded, and the best candidate becomes the new centre.
+d_s = radius / shrink**s, is rendered and encoded (except the zero offset, the current pose, whose
+similarity is known), and the best candidate becomes the new centre if it is better.
 The search only moves to a better candidate, so it never lowers the similarity of its start.
 
 Beyond the paper, ``Schedule.same_pose`` also renders B at the label view's own rotation R_i (one
@@ -33,14 +34,22 @@ class Schedule:
     same_pose: bool = False  # let B at the label view's own rotation compete for the start (one render)
 
     def offsets(self, step: int) -> np.ndarray:
-        """Euler offsets ``(points**3, 3)`` of one step, the centre included when ``points`` is odd."""
+        """Euler offsets of one step: ``points**3`` combinations, less the zero offset (the current
+        pose) when ``points`` is odd."""
         d = self.radius / self.shrink**step
         axis = np.linspace(-d, d, self.points)
-        return np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
+        if self.points % 2:
+            axis[self.points // 2] = 0.0  # exactly, whatever linspace's rounding
+        grid = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
+        return grid[np.any(grid != 0.0, axis=1)]
+
+    @property
+    def renders_per_step(self) -> int:
+        return self.points**3 - self.points % 2
 
     @property
     def max_renders(self) -> int:
-        return self.starts * self.steps * self.points**3 + int(self.same_pose)
+        return self.starts * self.steps * self.renders_per_step + int(self.same_pose)
 
 
 REFERENCE_SCHEDULE = Schedule(steps=5, points=6, radius=0.4, shrink=1.5, starts=1)

@@ -79,7 +79,7 @@ codebook:
 rank:
   n_directions: 100    # sparse label grid, no in-plane steps (paper: 100-300)
   steps: 6             # descent-search schedule; reference code: 5 steps, 6 points, 0.4 rad, shrink 1.5
-  points: 3            # offsets per axis and step: points**3 renders a step
+  points: 3            # offsets per axis and step: points**3 renders a step (less the current pose when odd)
   radius: 0.4
   shrink: 1.5
   starts: 1            # codebook best matches to start from

@@ -28,6 +28,9 @@ def test_schedule_and_normalisation():
     ref = ambiguity.REFERENCE_SCHEDULE
     assert ref.max_renders == 1080 and len(ref.offsets(0)) == 216
     assert np.isclose(np.abs(ref.offsets(2)).max(), 0.4 / 1.5**2)
+    odd = ambiguity.Schedule(steps=8, points=3, radius=0.18, same_pose=True)
+    assert len(odd.offsets(0)) == 26 and np.all(np.any(odd.offsets(3) != 0, axis=1))  # the current pose is not re-rendered
+    assert odd.max_renders == 8 * 26 + 1 <= ref.max_renders / 5
     s = np.array([0.2, 0.5, 0.9, 0.7])
     np.testing.assert_allclose(ambiguity.normalize(s, "linear"), [0, 3 / 7, 1, 5 / 7])
     np.testing.assert_allclose(ambiguity.normalize(s, "rank"), [0, 1 / 3, 1, 2 / 3])
@@ -60,7 +63,7 @@ def test_rank_stage_outputs(ranked):
     amb = g["ambiguity"][:]
     assert amb.min() == 0.0 and amb.max() == 1.0  # linear normalisation per object
     assert np.all(g["matched_object"][:] == 1)  # the only other object
-    assert np.all(g["renders"][:] == 4 * 27 + 1)  # and B at the view's own rotation (rank.same_pose_start)
+    assert np.all(g["renders"][:] == 4 * 26 + 1)  # 3**3 offsets less the current pose; B at the view's own rotation
     for picture in ("pairs_strawberry.png", "pairs_blueberry.png", "ambiguity.png"):
         assert (folder / picture).stat().st_size > 1000
     train = out[3].path
@@ -101,4 +104,4 @@ def test_identical_objects_are_fully_ambiguous(tmp_path):
         g = store.open_zarr(same / name / "rank.zarr")
         # the twin at the view's own rotation renders the same image: the start is already the maximum
         np.testing.assert_allclose(g["raw_similarity"][:], 1.0, atol=1e-5)
-        assert np.all(g["history"][:, 0] >= sim - 1e-6) and np.all(g["renders"][:] == 6 * 27 + 1)
+        assert np.all(g["history"][:, 0] >= sim - 1e-6) and np.all(g["renders"][:] == 6 * 26 + 1)

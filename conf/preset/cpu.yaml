@@ -8,7 +8,7 @@ render:
   size: 64
   chunk: 64
 rank:
-  # 216 renders a view (a fifth of the reference schedule's 1080), spent on small steps: the first
+  # 8 x 26 + 1 = 209 renders a view (under a fifth of the reference schedule's 1080), spent on small steps: the first
   # two steps of the 0.4-rad schedule rarely improve on the codebook start, and its last steps still gain
   steps: 8
   radius: 0.18
