@@ -115,24 +115,29 @@ class ActiveClassifier:
         self._views, self._pool = [], []  # (z, R_w2c, axis correction) per view; (object, R_wo) hypotheses
 
     # ------------------------------------------------------------------ pieces of a step
-    def first_box(self, rgb: np.ndarray, K: np.ndarray, t_obj_cam: np.ndarray) -> np.ndarray:
-        """The detector's box squared as the training crops are, or without a detector a square
-        around the projection of the object's bounding sphere."""
+    def detect(self, rgb: np.ndarray) -> np.ndarray:
+        """The detector's box ``(x0, y0, x1, y1)`` in one image; :class:`NoObjectFound` if none."""
+        box = self.detector(rgb)
+        if box is None:
+            raise NoObjectFound("the detector found no object in the image; move the camera or lower its score_threshold")
+        return np.asarray(box, float)
+
+    def first_box(self, rgb: np.ndarray, K: np.ndarray, t_obj_cam: np.ndarray, box: np.ndarray | None = None) -> np.ndarray:
+        """The detector's box (``box`` when it already ran on this image) squared as the training
+        crops are, or without a detector a square around the projection of the object's bounding
+        sphere."""
         if self.detector is not None:
-            box = self.detector(rgb)
-            if box is None:
-                raise NoObjectFound("the detector found no object in the image; move the camera or lower its score_threshold")
-            return bop.square_box(np.asarray(box, float), self.crop_scale)
+            return bop.square_box(self.detect(rgb) if box is None else np.asarray(box, float), self.crop_scale)
         z = t_obj_cam[2]
         c = (K[:2, :2] @ t_obj_cam[:2]) / z + K[:2, 2] + 0.5
         half = self.crop_scale * K[0, 0] * self.radius / z * 0.8
         return np.array([c[0] - half, c[1] - half, c[0] + half, c[1] + half])
 
-    def crop(self, rgb: np.ndarray, K: np.ndarray, t_obj_cam: np.ndarray) -> np.ndarray:
+    def crop(self, rgb: np.ndarray, K: np.ndarray, t_obj_cam: np.ndarray, box: np.ndarray | None = None) -> np.ndarray:
         """The crop the AAE and the classifier see: the detector's box, or from the known position
         a first box from the bounding sphere, then the box of the hull under the best orientation
         hypothesis of that first crop (what the training crops are)."""
-        first = bop.crop_square(rgb, self.first_box(rgb, K, t_obj_cam), self.size)
+        first = bop.crop_square(rgb, self.first_box(rgb, K, t_obj_cam, box), self.size)
         if self.detector is not None:
             return first
         j, R, _ = max(self.hypotheses(first, t_obj_cam), key=lambda h: h[2])
@@ -178,12 +183,13 @@ class ActiveClassifier:
         return np.array([self.names.index(h[0]) for h in hyps]), np.stack([R_c2w @ h[1] for h in hyps])
 
     # ------------------------------------------------------------------ the step
-    def observe(self, rgb: np.ndarray, K: np.ndarray, R_w2c: np.ndarray, t_w2c: np.ndarray, object_position: np.ndarray) -> dict:
+    def observe(self, rgb: np.ndarray, K: np.ndarray, R_w2c: np.ndarray, t_w2c: np.ndarray, object_position: np.ndarray,
+                box: np.ndarray | None = None) -> dict:
         """What one view says, before any decision: the crop, the hypotheses (object, R_m2c,
         similarity), the view's ambiguity and the classifier's posteriors."""
         R_c2w, centre = R_w2c.T, -R_w2c.T @ t_w2c
         t_obj = R_w2c @ object_position + t_w2c
-        crop = self.crop(rgb, K, t_obj)
+        crop = self.crop(rgb, K, t_obj, box)
         z = aae.encode(self.encoder, crop[None])
         hyps = self.hypotheses(crop, t_obj, z)
         if self.memory:
@@ -199,10 +205,11 @@ class ActiveClassifier:
         return nbv.expected_ambiguity(objs, R_wo, candidates.centres, object_position, self.labels, self.aggregate)
 
     def step(self, rgb: np.ndarray, K: np.ndarray, R_w2c: np.ndarray, t_w2c: np.ndarray, object_position: np.ndarray,
-             candidates: nbv.Candidates | None = None) -> Decision:
+             candidates: nbv.Candidates | None = None, box: np.ndarray | None = None) -> Decision:
         """One observation: ``rgb (H, W, 3)``, intrinsics, world-to-camera pose (m), the object's
-        centre in the world (m), and the reachable candidate poses for the next view."""
-        obs = self.observe(rgb, K, R_w2c, t_w2c, object_position)
+        centre in the world (m), and the reachable candidate poses for the next view; ``box``: the
+        detector's box in this image if it already ran (it is not run again)."""
+        obs = self.observe(rgb, K, R_w2c, t_w2c, object_position, box)
         amb, probs = obs["ambiguity"], obs["probs"]
         self._log_evidence += (1.0 - amb) * np.log(np.clip(probs, 1e-6, 1.0))
         if self.fuse:
@@ -257,18 +264,29 @@ class GroupedActiveClassifier:
         for m in self.members.values():
             m.reset()
 
-    def group_probs(self, rgb: np.ndarray, K: np.ndarray, t_obj_cam: np.ndarray) -> np.ndarray:
+    def detections(self, rgb: np.ndarray) -> dict:
+        """Per group, its detector's box in this image (None without a detector); a detector that
+        several groups share runs once."""
+        found = {}
+        for m in self.members.values():
+            if m.detector is not None and id(m.detector) not in found:
+                found[id(m.detector)] = m.detect(rgb)
+        return {g: found[id(m.detector)] if m.detector is not None else None for g, m in self.members.items()}
+
+    def group_probs(self, rgb: np.ndarray, K: np.ndarray, t_obj_cam: np.ndarray, boxes: dict | None = None) -> np.ndarray:
         """Group posteriors of one view: group g's probability on the crop group g would take."""
-        crops = np.stack([bop.crop_square(rgb, m.first_box(rgb, K, t_obj_cam), self.size) for m in self.members.values()])
+        boxes = self.detections(rgb) if boxes is None else boxes
+        crops = np.stack([bop.crop_square(rgb, m.first_box(rgb, K, t_obj_cam, boxes[g]), self.size) for g, m in self.members.items()])
         p = classifier.predict(self.group_net, crops)
         return np.diag(p) / np.diag(p).sum()
 
     def step(self, rgb: np.ndarray, K: np.ndarray, R_w2c: np.ndarray, t_w2c: np.ndarray, object_position: np.ndarray,
              candidates: nbv.Candidates | None = None) -> Decision:
-        p = self.group_probs(rgb, K, R_w2c @ object_position + t_w2c)
+        boxes = self.detections(rgb)
+        p = self.group_probs(rgb, K, R_w2c @ object_position + t_w2c, boxes)
         self._log_evidence += np.log(np.clip(p, 1e-6, 1.0))
         q = np.exp(self._log_evidence - self._log_evidence.max())
         k = int(np.argmax(q))
-        d = self.members[self.groups[k]].step(rgb, K, R_w2c, t_w2c, object_position, candidates)
+        d = self.members[self.groups[k]].step(rgb, K, R_w2c, t_w2c, object_position, candidates, boxes[self.groups[k]])
         d.group, d.group_confidence = self.groups[k], float(q[k] / q.sum())
         return d

@@ -262,6 +262,15 @@ def test_grouped_active_classifier_picks_a_group_from_the_evidence_of_every_view
     clf.reset()
     d = clf.step(frames[1].rgb, frames[1].K, frames[1].R_w2c, frames[1].t_w2c, frames[1].object_position(), cands)
     assert d.group == clf.groups[int(np.argmax(views[1]))]  # reset forgets the first view
+    calls = []
+    from PIL import Image
+
+    mask = np.asarray(Image.open(sc.folder / "mask_visib" / f"{frames[0].im_id:06d}_000000.png")) > 0
+    mask_box = bop.box_from_mask(mask, 1.0)
+    shared = inference.GroupedActiveClassifier.from_config(["foodboxes", "bottles"], preset="tiny", overrides=overrides,
+                                                           detector=lambda rgb: calls.append(1) or mask_box)
+    d = shared.step(frames[0].rgb, frames[0].K, frames[0].R_w2c, frames[0].t_w2c, frames[0].object_position(), cands)
+    assert len(calls) == 1 and d.group in shared.groups  # one detector pass serves every group and the step
 
 
 def test_memory_keeps_the_hypothesis_that_explains_every_view():
