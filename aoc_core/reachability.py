@@ -5,7 +5,10 @@ The robot (``pybullet_data/franka_panda/panda.urdf``) stands on the table top (`
 ``camera_xyz`` and ``camera_rpy_deg`` (its +z = the optical axis, OpenCV axes). A pose is
 reachable when inverse kinematics (several restarts) finds joints within their limits whose
 forward kinematics put the camera within ``pos_tol_m`` and ``rot_tol_deg`` of the pose, with no
-collision of the arm with itself, the table or the object's bounding box.
+collision of the arm with itself, the table or the object's bounding box. The view a camera gets
+from a viewpoint does not depend on its roll about the optical axis, except for an in-plane
+rotation of the image (which the codebooks and classifiers are trained with), so
+:meth:`Panda.reach_any_roll` also tries the pose turned about that axis.
 """
 
 from __future__ import annotations
@@ -54,7 +57,7 @@ class Panda:
         self.T_flange_cam = np.eye(4)
         self.T_flange_cam[:3, :3], self.T_flange_cam[:3, 3] = R, camera_xyz
         self.pos_tol, self.rot_tol, self.restarts = pos_tol_m, rot_tol_deg, restarts
-        self.rng = np.random.default_rng(seed)
+        self.seed = seed
         self.home = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8] + [0.02] * (len(self.movable) - 7))
         links = list(range(-1, p.getNumJoints(self.robot, physicsClientId=self.cid)))
         self._set(self.home)
@@ -85,9 +88,9 @@ class Panda:
         T_wc[:3, :3], T_wc[:3, 3] = R_w2c.T, -R_w2c.T @ t_w2c
         T_wf = T_wc @ np.linalg.inv(self.T_flange_cam)
         target_pos, target_orn = T_wf[:3, 3].tolist(), Rotation.from_matrix(T_wf[:3, :3]).as_quat().tolist()
-        best = None
+        best, rng = None, np.random.default_rng(self.seed)  # the same restarts for every pose: order does not matter
         for attempt in range(self.restarts):
-            rest = self.home if attempt == 0 else self.rng.uniform(self.lower, self.upper)
+            rest = self.home if attempt == 0 else rng.uniform(self.lower, self.upper)
             self._set(rest)
             q = np.array(self.p.calculateInverseKinematics(
                 self.robot, FLANGE, target_pos, target_orn, lowerLimits=self.lower.tolist(), upperLimits=self.upper.tolist(),
@@ -99,6 +102,22 @@ class Panda:
             if best is None or (r.pos_err_m, r.rot_err_deg) < (best.pos_err_m, best.rot_err_deg):
                 best = r
         return best
+
+    def reach_any_roll(self, R_w2c: np.ndarray, t_w2c: np.ndarray, rolls: int = 1):
+        """The pose, or the pose turned about its optical axis in ``360 / rolls`` degree steps (the
+        smallest turns first: 0, +step, -step, +2 step, ...), whichever the robot reaches first.
+        Returns ``(Reach, R_w2c, t_w2c, roll_deg)`` of that pose, else of the unturned one."""
+        steps = [0] + [s for k in range(1, rolls // 2 + 1) for s in (k, -k)][: max(rolls, 1) - 1]
+        first = None
+        for k in steps:
+            roll = 360.0 * k / rolls
+            Rz = Rotation.from_euler("z", roll, degrees=True).as_matrix()
+            R, t = Rz @ R_w2c, Rz @ t_w2c  # the same camera centre and optical axis
+            r = self.reach(R, t)
+            if r.ok:
+                return r, R, t, roll
+            first = first or (r, R, t, roll)
+        return first
 
     def _check(self, q, T_wc) -> Reach:
         T = self.camera_pose(q)

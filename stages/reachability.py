@@ -3,9 +3,11 @@
 Candidates are camera poses on circles of constant elevation around the object's centre
 (``active.candidates``), plus every pose of the recorded ``test_active`` scenes. With
 ``active.robot.kind=panda`` a Franka Panda in PyBullet decides (IK within joint limits, pose
-error under tolerance, no collision with itself, the table or the object's box); with
-``kind=workspace`` elevation and azimuth limits do. Writes ``<object>/reach.zarr``
-(``R_w2c``, ``t_w2c``, ``elevation_deg``, ``azimuth_deg``, ``reachable``, ``q``) and
+error under tolerance, no collision with itself, the table or the object's box), trying each
+candidate also turned about its optical axis (``active.robot.rolls`` angles; the view is the same
+but for an in-plane rotation); with ``kind=workspace`` elevation and azimuth limits do. Writes
+``<object>/reach.zarr`` (``R_w2c``, ``t_w2c`` of the pose reached, ``roll_deg``,
+``elevation_deg``, ``azimuth_deg``, ``reachable``, ``q``) and
 ``recorded.zarr`` (``scene``, ``im_id``, ``reachable``, ``q`` of the recorded poses), and
 ``reach.png`` (reachable candidates over elevation x azimuth).
 """
@@ -29,18 +31,24 @@ def object_box(cleanup_dir, name: str) -> tuple[np.ndarray, np.ndarray]:
     return np.array([0.0, 0.0, extent[2] / 2]), extent / 2
 
 
-def checker(robot, box, seed: int):
-    """A function candidates -> list of Reach, and a function releasing the robot model.
-    ``box``: (centre, half extents) of the object in the world."""
+def checker(robot, box, seed: int, rolls: int = 1):
+    """A function candidates -> (list of Reach, the candidates as reached: turned about their
+    optical axis by up to ``rolls`` angles, and the roll of each in degrees), and a function
+    releasing the robot model. ``box``: (centre, half extents) of the object in the world."""
     if robot.kind == "panda":
         panda = reachability.Panda(tuple(robot.base_xyz), robot.base_yaw_deg, tuple(robot.camera_xyz), tuple(robot.camera_rpy_deg),
                                    object_box=box,
                                    pos_tol_m=robot.pos_tol_m, rot_tol_deg=robot.rot_tol_deg, restarts=robot.restarts, seed=seed)
-        return lambda c: [panda.reach(R, t) for R, t in zip(c.R_w2c, c.t_w2c)], panda.close
+
+        def check(c):
+            res = [panda.reach_any_roll(R, t, rolls) for R, t in zip(c.R_w2c, c.t_w2c)]
+            turned = nbv.Candidates(np.stack([r[1] for r in res]), np.stack([r[2] for r in res]), c.elevation_deg, c.azimuth_deg)
+            return [r[0] for r in res], turned, np.array([r[3] for r in res])
+        return check, panda.close
     if robot.kind == "workspace":
         def check(c):
             ok = nbv.geometric_workspace(c, tuple(robot.elevation_deg), tuple(robot.azimuth_deg))
-            return [reachability.Reach(bool(o), np.zeros(7), 0.0, 0.0, "ok" if o else "workspace") for o in ok]
+            return [reachability.Reach(bool(o), np.zeros(7), 0.0, 0.0, "ok" if o else "workspace") for o in ok], c, np.zeros(len(c))
         return check, lambda: None
     raise ValueError(f"active.robot.kind must be 'panda' or 'workspace', got {robot.kind!r}")
 
@@ -51,19 +59,19 @@ def run(ctx) -> dict:
     summary = {}
     for obj in listing:
         centre, half = object_box(ctx.inputs["cleanup"], obj["name"])
-        check, close = checker(robot, (centre, half), ctx.cfg.seed)
-        cand = nbv.sphere_candidates(centre, c.radius_m, list(c.elevations_deg), c.azimuths)
-        res = check(cand)
+        check, close = checker(robot, (centre, half), ctx.cfg.seed, robot.rolls)
+        res, cand, roll = check(nbv.sphere_candidates(centre, c.radius_m, list(c.elevations_deg), c.azimuths))
         close()
         g = store.open_zarr(ctx.out / obj["name"] / "reach.zarr", mode="w")
-        for key, value in {"R_w2c": cand.R_w2c, "t_w2c": cand.t_w2c, "elevation_deg": cand.elevation_deg,
+        for key, value in {"R_w2c": cand.R_w2c, "t_w2c": cand.t_w2c, "roll_deg": roll, "elevation_deg": cand.elevation_deg,
                            "azimuth_deg": cand.azimuth_deg, "reachable": np.array([r.ok for r in res]),
                            "q": np.stack([r.q for r in res])}.items():
             g.create_array(key, data=value)
         reasons = {}
         for r in res:
             reasons[r.reason] = reasons.get(r.reason, 0) + 1
-        summary[obj["name"]] = {"candidates": len(cand), "reachable": int(sum(r.ok for r in res)), "reasons": reasons}
+        summary[obj["name"]] = {"candidates": len(cand), "reachable": int(sum(r.ok for r in res)),
+                                "reachable_unturned": int(sum(r.ok for r, t in zip(res, roll) if t == 0)), "reasons": reasons}
     summary["recorded"] = recorded(ctx, listing, robot)
     reach_figure(ctx.out, [o["name"] for o in listing], ctx.out / "reach.png")
     return summary
@@ -85,7 +93,7 @@ def recorded(ctx, listing, robot) -> dict:
             d = poses.centres - centre
             poses.elevation_deg = np.degrees(np.arctan2(d[:, 2], np.linalg.norm(d[:, :2], axis=1)))
             poses.azimuth_deg = np.degrees(np.arctan2(d[:, 1], d[:, 0])) % 360.0
-        res = check(poses)
+        res = check(poses)[0]  # as recorded: no turn about the optical axis
         close()
         rows["scene"] += [int(sid)] * len(res)
         rows["im_id"] += list(sc.im_ids)

@@ -104,6 +104,22 @@ def test_panda_reaches_what_its_own_kinematics_reach_and_not_beyond():
     panda.close()
 
 
+def test_a_camera_turned_about_its_optical_axis_reaches_more_along_the_same_line_of_sight():
+    panda = reachability.Panda(object_box=([0, 0, 0.13], [0.1, 0.04, 0.13]))
+    c = nbv.sphere_candidates([0, 0, 0.13], 0.4, [70.0], 16)  # high above the object, all around it
+    upright = [panda.reach(R, t).ok for R, t in zip(c.R_w2c, c.t_w2c)]
+    turned = [panda.reach_any_roll(R, t, 8) for R, t in zip(c.R_w2c, c.t_w2c)]
+    assert sum(r[0].ok for r in turned) > sum(upright) > 0
+    for (r, R2, t2, roll), R, t, ok in zip(turned, c.R_w2c, c.t_w2c, upright):
+        assert np.allclose(-R2.T @ t2, -R.T @ t) and np.allclose(R2[2], R[2])  # same centre, same optical axis
+        assert (roll == 0.0 and r.ok) if ok else (r.ok == (roll != 0.0))  # upright first; a turn only where it reaches
+        if r.ok:  # the arm's joints really put the camera at the turned pose
+            T = panda.camera_pose(r.q)
+            assert np.linalg.norm(T[:3, 3] - (-R2.T @ t2)) < 0.01
+            assert np.degrees(Rotation.from_matrix(T[:3, :3].T @ R2.T).magnitude()) < 3.0
+    panda.close()
+
+
 @pytest.fixture(scope="module")
 def tiny_active(tmp_path_factory):
     runner = Runner(tmp_path_factory.mktemp("active") / "artifacts")
