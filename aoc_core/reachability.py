@@ -57,7 +57,7 @@ class Panda:
         self.T_flange_cam = np.eye(4)
         self.T_flange_cam[:3, :3], self.T_flange_cam[:3, 3] = R, camera_xyz
         self.pos_tol, self.rot_tol, self.restarts = pos_tol_m, rot_tol_deg, restarts
-        self.seed = seed
+        self.rng = np.random.default_rng(seed)
         self.home = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8] + [0.02] * (len(self.movable) - 7))
         links = list(range(-1, p.getNumJoints(self.robot, physicsClientId=self.cid)))
         self._set(self.home)
@@ -88,9 +88,9 @@ class Panda:
         T_wc[:3, :3], T_wc[:3, 3] = R_w2c.T, -R_w2c.T @ t_w2c
         T_wf = T_wc @ np.linalg.inv(self.T_flange_cam)
         target_pos, target_orn = T_wf[:3, 3].tolist(), Rotation.from_matrix(T_wf[:3, :3]).as_quat().tolist()
-        best, rng = None, np.random.default_rng(self.seed)  # the same restarts for every pose: order does not matter
+        best = None
         for attempt in range(self.restarts):
-            rest = self.home if attempt == 0 else rng.uniform(self.lower, self.upper)
+            rest = self.home if attempt == 0 else self.rng.uniform(self.lower, self.upper)
             self._set(rest)
             q = np.array(self.p.calculateInverseKinematics(
                 self.robot, FLANGE, target_pos, target_orn, lowerLimits=self.lower.tolist(), upperLimits=self.upper.tolist(),

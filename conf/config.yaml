@@ -140,7 +140,7 @@ active:                # active classification (inference loop, next best view, 
     pos_tol_m: 0.01
     rot_tol_deg: 3.0
     restarts: 4        # IK restarts from random joint angles
-    rolls: 8           # a candidate is reachable when the camera turned about its optical axis by one of 360/rolls deg steps is (1: upright only)
+    rolls: 1           # >1: a candidate is also reachable with the camera turned about its optical axis in 360/rolls deg steps (1: upright only)
     elevation_deg: [5, 80]      # kind=workspace: the reachable elevations
     azimuth_deg: [90, 270]      # kind=workspace: the reachable azimuths (the robot's side)
   offline:

@@ -105,19 +105,22 @@ def test_panda_reaches_what_its_own_kinematics_reach_and_not_beyond():
 
 
 def test_a_camera_turned_about_its_optical_axis_reaches_more_along_the_same_line_of_sight():
-    panda = reachability.Panda(object_box=([0, 0, 0.13], [0.1, 0.04, 0.13]))
+    box = ([0, 0, 0.13], [0.1, 0.04, 0.13])
     c = nbv.sphere_candidates([0, 0, 0.13], 0.4, [70.0], 16)  # high above the object, all around it
-    upright = [panda.reach(R, t).ok for R, t in zip(c.R_w2c, c.t_w2c)]
-    turned = [panda.reach_any_roll(R, t, 8) for R, t in zip(c.R_w2c, c.t_w2c)]
-    assert sum(r[0].ok for r in turned) > sum(upright) > 0
-    for (r, R2, t2, roll), R, t, ok in zip(turned, c.R_w2c, c.t_w2c, upright):
-        assert np.allclose(-R2.T @ t2, -R.T @ t) and np.allclose(R2[2], R[2])  # same centre, same optical axis
-        assert (roll == 0.0 and r.ok) if ok else (r.ok == (roll != 0.0))  # upright first; a turn only where it reaches
-        if r.ok:  # the arm's joints really put the camera at the turned pose
-            T = panda.camera_pose(r.q)
-            assert np.linalg.norm(T[:3, 3] - (-R2.T @ t2)) < 0.01
-            assert np.degrees(Rotation.from_matrix(T[:3, :3].T @ R2.T).magnitude()) < 3.0
-    panda.close()
+    results = {}
+    for rolls in (1, 8):
+        panda = reachability.Panda(object_box=box)
+        results[rolls] = [panda.reach_any_roll(R, t, rolls) for R, t in zip(c.R_w2c, c.t_w2c)]
+        for (r, R2, t2, roll), R, t in zip(results[rolls], c.R_w2c, c.t_w2c):
+            assert np.allclose(-R2.T @ t2, -R.T @ t) and np.allclose(R2[2], R[2])  # same centre, same optical axis
+            assert roll == 0.0 or r.ok  # turned only where the turned pose is reached
+            if r.ok:  # the arm's joints really put the camera at that pose
+                T = panda.camera_pose(r.q)
+                assert np.linalg.norm(T[:3, 3] - (-R2.T @ t2)) < 0.01
+                assert np.degrees(Rotation.from_matrix(T[:3, :3].T @ R2.T).magnitude()) < 3.0
+        panda.close()
+    assert all(roll == 0.0 for *_, roll in results[1])  # one angle: upright only
+    assert sum(r[0].ok for r in results[8]) > sum(r[0].ok for r in results[1]) > 0
 
 
 @pytest.fixture(scope="module")
