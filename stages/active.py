@@ -14,7 +14,8 @@ moves. The same trials are run with a random next view; "no move" is the first v
 "fused" weighs the posteriors of all views visited by (1 - ambiguity). Each trial also logs the
 true ambiguity of every view visited (its true object and placement, no estimate) and of the best
 reachable candidate: ``online_reachable_unambiguous`` is the share of trials where some reachable
-pose shows a view below the threshold at all, a ceiling on what any next-view policy can reach.
+pose shows a view below the threshold at all, a ceiling on what any next-view policy can reach,
+and ``online_accuracy_reachable`` the accuracy over those trials alone.
 
 Writes ``metrics.json``, ``trials.csv`` (one row per online trial and policy), ``offline.png``
 (success vs stop threshold for 0..3 extra moves) and ``trial.png`` (the views of a few trials).
@@ -221,7 +222,8 @@ def online(ctx, clf):
     return ({"online_accuracy": mean(acc["nbv"]), "online_mean_moves": mean(moves), "online_mean_path_length_m": mean(lengths),
              "online_random_accuracy": mean(acc["random"]), "online_random_mean_moves": mean(rmoves),
              "online_nomove_accuracy": mean(acc["nomove"]), "online_fused_accuracy": mean(acc["fused"]),
-             "online_reachable_unambiguous": mean(reachable_ok)}, rows, shown)
+             "online_reachable_unambiguous": mean(reachable_ok),
+             "online_accuracy_reachable": mean([ok for ok, r in zip(acc["nbv"], reachable_ok) if r])}, rows, shown)
 
 
 _MODELS: dict = {}

@@ -173,7 +173,10 @@ def test_active_stage_writes_the_metrics_and_trial_log(tiny_active):
         best = float(r["best_reachable_true_ambiguity"])
         assert len(true) == len(path) and 0.0 <= best <= min(true) + 1e-3 <= 1.001  # the best reachable one is a ceiling
     trials = [r for r in rows if r["policy"] == "nbv"]
-    assert m["online_reachable_unambiguous"] == np.mean([float(r["best_reachable_true_ambiguity"]) < 0.4 for r in trials])
+    reached = [float(r["best_reachable_true_ambiguity"]) < 0.4 for r in trials]
+    assert m["online_reachable_unambiguous"] == np.mean(reached)
+    right = [r["correct"] == "True" for r, ok in zip(trials, reached) if ok]
+    assert (m["online_accuracy_reachable"] == np.mean(right)) if right else np.isnan(m["online_accuracy_reachable"])
     for t in range(4):  # both policies start from the same pose and see the same first picture
         nbv_row, rnd_row = [r for r in rows if int(r["trial"]) == t]
         assert nbv_row["start"] == rnd_row["start"] and nbv_row["ambiguities"].split()[0] == rnd_row["ambiguities"].split()[0]
