@@ -15,7 +15,7 @@ CONF = group=$(GROUP) preset=$(PRESET) artifacts_dir=$(abspath $(ARTIFACTS))
 RUN_ARGS = $(CONF) workers=$(WORKERS) $(if $(FORCE),force=$(FORCE)) $(ARGS)
 RUN = $(PY) -m stages.run $(RUN_ARGS)
 
-.PHONY: help setup demo test all dry-run sweep summary groups report bench bench-render bench-rank bench-active clean $(STAGES)
+.PHONY: help setup demo test all dry-run sweep summary groups report hypotheses bench bench-render bench-rank bench-active clean $(STAGES)
 
 help:  ## list the targets
 	@echo "make setup                 create .venv and install the project (idempotent)"
@@ -28,6 +28,7 @@ help:  ## list the targets
 	@echo "make groups                the group classifier over GROUPS=$(GROUPS) (their render stages must exist)"
 	@echo "make active                active classification: offline on the recordings and online in simulation (metrics.json, figures)"
 	@echo "make report                one HTML page of the group's pictures, tables and timings (artifacts/<group>/report/index.html)"
+	@echo "make hypotheses            how good the orientation hypotheses are on the recorded active frames (a table)"
 	@echo "make dry-run               for every stage: 'skipped (up to date)' or 'would run (reason)'"
 	@echo "make bench-render          render throughput: the stage with 1 and 2 workers vs the raw pyrender loop"
 	@echo "make bench-rank            descent search: reference schedule vs default (renders/view, similarity); AAE and codebook speed"
@@ -68,6 +69,9 @@ groups: setup
 
 report: setup
 	$(PY) -m stages.report $(CONF) $(ARGS)
+
+hypotheses: setup
+	$(PY) -m stages.hypotheses $(CONF) $(ARGS)
 
 summary: setup
 	$(PY) -m stages.summary $(CONF) 'sweep.thresholds=[$(THRESHOLDS)]' $(ARGS)

@@ -149,6 +149,10 @@ active:                # active classification (inference loop, next best view, 
   online:
     trials: 230
 
+hypotheses:            # `make hypotheses`: the orientation hypotheses on the recordings (prints a table, writes nothing)
+  ks: [1, 3, 10]       # the best hypothesis of the k best, and the estimated ambiguity from k per object
+  every: 3            # every n-th recorded active frame
+
 record:                # simulated robot-camera recordings in the BOP format
   camera:              # RealSense D415-like colour camera at 640 x 480
     width: 640

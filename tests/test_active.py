@@ -336,3 +336,35 @@ def test_memory_of_one_view_is_the_view_alone(tiny_active):
     assert len(mem._pool) == 2 * len(plain["hypotheses"]) and len(second["hypotheses"]) == len(plain["hypotheses"])
     mem.reset()
     assert mem._pool == [] and mem._views == []
+
+
+def test_hypotheses_command_measures_the_codebooks_on_the_recorded_frames(tiny_active):
+    import subprocess
+    import sys
+
+    from aoc_core import bop
+    from stages.hypotheses import measure
+    from tests.conftest import ROOT
+
+    runner, out = tiny_active
+    paths = {k: out[k].path for k in ("cleanup", "render", "train_aae", "codebook", "rank", "classifier")}
+    root = out["record"].path / "bop"
+    res = measure(inference.ActiveClassifier.from_artifacts(paths), root, ks=(1, 2), every=2)
+    assert res["views"] == len(res["per_view"]) == sum(len(sc.im_ids[::2]) for sc in bop.scenes(root / "test_active"))
+    for d in res["objects"].values():  # the best of more hypotheses is never worse; an axis turns by at most the rotation
+        assert d["median_best_of_1_deg"] == d["median_total_deg"] and d["median_best_of_2_deg"] <= d["median_best_of_1_deg"]
+        assert 0.0 <= d["median_axis_deg"] <= d["median_total_deg"] + 1e-6
+    v = res["per_view"][-1]
+    f = bop.BopScene(root / "test_active" / f"{v['scene']:06d}").frame(v["im_id"])
+    for k in (1, 2):  # the estimate from k per object is what an ActiveClassifier with top_k=k says of that frame
+        obs = inference.ActiveClassifier.from_artifacts(paths, top_k=k).observe(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position())
+        assert v["estimated"][k] == pytest.approx(obs["ambiguity"])
+    labels = inference.ActiveClassifier.from_artifacts(paths).labels[["strawberry", "blueberry"].index(v["object"])]
+    assert v["true"] == pytest.approx(nbv.view_ambiguity(*labels, bop.view_direction(f.gt[0].R_m2c, f.gt[0].t_m2c)))
+    cmd = [sys.executable, "-m", "stages.hypotheses", "group=foodboxes", "preset=tiny", f"artifacts_dir={runner.artifacts}",
+           "progress=false", "hypotheses.ks=[1,2]"]
+    res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "recorded views" in res.stdout and "\nstrawberry |" in res.stdout and "\n2 |" in res.stdout
+    res = subprocess.run(cmd + ["classifier.lr=0.5"], cwd=ROOT, capture_output=True, text=True)
+    assert res.returncode == 1 and "no complete artifact of ['classifier']" in res.stderr

@@ -1,0 +1,112 @@
+"""How good the orientation hypotheses are on the recordings: ``python -m stages.hypotheses
+group=<name> [preset=...] [hypotheses.every=3]`` (``make hypotheses GROUP=...``).
+
+On the recorded ``test_active`` frames (every ``hypotheses.every``-th), the artifacts the
+``active`` stage would use (found by their cache keys; nothing is run) give every frame its
+hypotheses, as in :class:`aoc_core.inference.ActiveClassifier`. Printed per object of the true
+class: the median angle between the true rotation and the best hypothesis of its own codebook,
+the median of the best of its ``k`` best for each ``hypotheses.ks``, and the median angle of the
+model's z axis under the best hypothesis (the axis of a revolved object such as ``bottles``: a
+small axis error with a large total one is a turn about that axis). Then, for each k, how the
+view's estimated ambiguity (mean over the k best hypotheses of every object, the inference rule)
+follows its true one (the ambiguity of the true view; Spearman) and how often each side of
+``active.threshold`` is estimated right.
+"""
+
+import json
+import sys
+
+import hydra
+import numpy as np
+from omegaconf import DictConfig
+from tqdm import tqdm
+
+from aoc_core import bop, inference, nbv, render
+from stages.run import ROOT
+
+
+def angle_deg(A: np.ndarray, B: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(A.T @ B) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def measure(clf: inference.ActiveClassifier, bop_root, ks=(1, 3, 10), every: int = 3, threshold: float = 0.4,
+            progress: bool = False) -> dict:
+    """The figures the module docstring lists, for the ``ActiveClassifier`` ``clf`` (its ``top_k``
+    is raised to ``max(ks)``) on the recordings under ``bop_root``; ``per_view``: each frame's true
+    and estimated ambiguities."""
+    from scipy.stats import spearmanr
+
+    ks = sorted(int(k) for k in ks)
+    clf.top_k, clf.memory = ks[-1], False
+    scenes = json.loads((bop_root / "scenes.json").read_text())["active"]
+    per_obj = {n: {"total": [], "axis": [], **{f"best_of_{k}": [] for k in ks}} for n in clf.names}
+    true_amb, est, views = [], {k: [] for k in ks}, []
+    jobs = [(sid, info["object"]) for sid, info in scenes.items()]
+    for sid, obj in tqdm(jobs, desc="hypotheses", unit="scene", disable=not progress):
+        sc = bop.BopScene(bop_root / "test_active" / f"{int(sid):06d}")
+        j = clf.names.index(obj)
+        for i in sc.im_ids[::every]:
+            f = sc.frame(i)
+            position = f.object_position()
+            clf.reset()
+            obs = clf.observe(f.rgb, f.K, f.R_w2c, f.t_w2c, position)
+            R_true = f.gt[0].R_m2c
+            true_amb.append(float(nbv.view_ambiguity(*clf.labels[j], bop.view_direction(R_true, f.gt[0].t_m2c))))
+            hyps = obs["hypotheses"]  # ks[-1] per object, best first
+            own = [R for n, R, _ in hyps if n == obj]
+            errors = [angle_deg(R, R_true) for R in own]
+            d = per_obj[obj]
+            d["total"].append(errors[0])
+            d["axis"].append(float(np.degrees(np.arccos(np.clip(own[0][:, 2] @ R_true[:, 2], -1.0, 1.0)))))
+            for k in ks:
+                d[f"best_of_{k}"].append(min(errors[:k]))
+                first_k = [h for n in clf.names for h in [h for h in hyps if h[0] == n][:k]]
+                est[k].append(clf.view_ambiguity(first_k, obs["R_c2w"], obs["centre"], position))
+            views.append({"scene": int(sid), "im_id": int(i), "object": obj, "true": true_amb[-1],
+                          "estimated": {k: est[k][-1] for k in ks}})
+    if not true_amb:
+        raise ValueError(f"no recorded active frame under {bop_root}")
+    t = np.array(true_amb)
+    out = {"views": len(t), "truly_unambiguous": int((t < threshold).sum()), "threshold": threshold,
+           "per_view": views, "objects": {n: {"views": len(d["total"]), **{f"median_{m}_deg": float(np.median(v)) for m, v in d.items()}}
+                       for n, d in per_obj.items() if d["total"]}, "estimate": {}}
+    for k in ks:
+        e = np.array(est[k])
+        out["estimate"][k] = {"spearman": float(spearmanr(e, t)[0]) if np.ptp(e) > 0 and np.ptp(t) > 0 else float("nan"),
+                              "below_when_below": float((e[t < threshold] < threshold).mean()) if (t < threshold).any() else float("nan"),
+                              "above_when_above": float((e[t >= threshold] >= threshold).mean()) if (t >= threshold).any() else float("nan")}
+    return out
+
+
+def table(res: dict, ks) -> str:
+    lines = [f"{res['views']} recorded views, {res['truly_unambiguous']} truly below {res['threshold']}",
+             "object | views | best hypothesis (deg) | " + " | ".join(f"best of {k}" for k in ks) + " | z axis (deg)"]
+    for n, d in res["objects"].items():
+        lines.append(f"{n} | {d['views']} | {d['median_total_deg']:.1f} | "
+                     + " | ".join(f"{d[f'median_best_of_{k}_deg']:.1f}" for k in ks) + f" | {d['median_axis_deg']:.1f}")
+    lines.append("k | Spearman (estimated vs true ambiguity) | estimated below when truly below | above when above")
+    for k, e in res["estimate"].items():
+        lines.append(f"{k} | {e['spearman']:.3f} | {e['below_when_below']:.2f} | {e['above_when_above']:.2f}")
+    return "\n".join(lines)
+
+
+@hydra.main(config_path="../conf", config_name="config", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    from aoc_core.pipeline import run_pipeline
+
+    ks, every = list(cfg.hypotheses.ks), int(cfg.hypotheses.every)
+    out = {o.stage: o for o in run_pipeline(cfg, ROOT / "pipeline.yaml", target="active", dry_run=True, echo=lambda *a: None)}
+    need = ["cleanup", "render", "train_aae", "codebook", "rank", "classifier", "record"]
+    missing = [s for s in need if out[s].status != "skipped"]
+    if missing:
+        print(f"error: no complete artifact of {missing} with this config; run "
+              f"`make active GROUP={cfg.group.name} PRESET=...` (or those stages) first", file=sys.stderr)
+        sys.exit(1)
+    render.choose_gl_platform(cfg.gl_platform)
+    clf = inference.ActiveClassifier.from_artifacts({s: out[s].path for s in need})
+    res = measure(clf, out["record"].path / "bop", ks, every, float(cfg.active.threshold), progress=cfg.progress)
+    print(table(res, ks))
+
+
+if __name__ == "__main__":
+    main()
