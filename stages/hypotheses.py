@@ -21,12 +21,8 @@ import numpy as np
 from omegaconf import DictConfig
 from tqdm import tqdm
 
-from aoc_core import bop, inference, nbv, render
+from aoc_core import bop, geometry, inference, nbv, render
 from stages.run import ROOT
-
-
-def angle_deg(A: np.ndarray, B: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(A.T @ B) - 1.0) / 2.0, -1.0, 1.0))))
 
 
 def measure(clf: inference.ActiveClassifier, bop_root, ks=(1, 3, 10), every: int = 3, threshold: float = 0.4,
@@ -40,38 +36,35 @@ def measure(clf: inference.ActiveClassifier, bop_root, ks=(1, 3, 10), every: int
     clf.top_k, clf.memory = ks[-1], False
     scenes = json.loads((bop_root / "scenes.json").read_text())["active"]
     per_obj = {n: {"total": [], "axis": [], **{f"best_of_{k}": [] for k in ks}} for n in clf.names}
-    true_amb, est, views = [], {k: [] for k in ks}, []
-    jobs = [(sid, info["object"]) for sid, info in scenes.items()]
-    for sid, obj in tqdm(jobs, desc="hypotheses", unit="scene", disable=not progress):
+    views = []
+    for sid, info in tqdm(list(scenes.items()), desc="hypotheses", unit="scene", disable=not progress):
         sc = bop.BopScene(bop_root / "test_active" / f"{int(sid):06d}")
-        j = clf.names.index(obj)
+        obj = info["object"]
         for i in sc.im_ids[::every]:
             f = sc.frame(i)
             position = f.object_position()
             clf.reset()
             obs = clf.observe(f.rgb, f.K, f.R_w2c, f.t_w2c, position)
             R_true = f.gt[0].R_m2c
-            true_amb.append(float(nbv.view_ambiguity(*clf.labels[j], bop.view_direction(R_true, f.gt[0].t_m2c))))
-            hyps = obs["hypotheses"]  # ks[-1] per object, best first
-            own = [R for n, R, _ in hyps if n == obj]
-            errors = [angle_deg(R, R_true) for R in own]
+            by_obj = {n: [h for h in obs["hypotheses"] if h[0] == n] for n in clf.names}  # ks[-1] each, best first
+            errors = geometry.rotation_angle_deg(np.stack([R for _, R, _ in by_obj[obj]]), R_true)
             d = per_obj[obj]
-            d["total"].append(errors[0])
-            d["axis"].append(float(np.degrees(np.arccos(np.clip(own[0][:, 2] @ R_true[:, 2], -1.0, 1.0)))))
+            d["total"].append(float(errors[0]))
+            d["axis"].append(float(np.degrees(np.arccos(np.clip(by_obj[obj][0][1][:, 2] @ R_true[:, 2], -1.0, 1.0)))))
             for k in ks:
-                d[f"best_of_{k}"].append(min(errors[:k]))
-                first_k = [h for n in clf.names for h in [h for h in hyps if h[0] == n][:k]]
-                est[k].append(clf.view_ambiguity(first_k, obs["R_c2w"], obs["centre"], position))
-            views.append({"scene": int(sid), "im_id": int(i), "object": obj, "true": true_amb[-1],
-                          "estimated": {k: est[k][-1] for k in ks}})
-    if not true_amb:
+                d[f"best_of_{k}"].append(float(errors[:k].min()))
+            true = nbv.view_ambiguity(*clf.labels[clf.names.index(obj)], bop.view_direction(R_true, f.gt[0].t_m2c))
+            views.append({"scene": int(sid), "im_id": int(i), "object": obj, "true": float(true), "estimated": {
+                k: clf.view_ambiguity([h for hs in by_obj.values() for h in hs[:k]], obs["R_c2w"], obs["centre"], position)
+                for k in ks}})
+    if not views:
         raise ValueError(f"no recorded active frame under {bop_root}")
-    t = np.array(true_amb)
+    t = np.array([v["true"] for v in views])
     out = {"views": len(t), "truly_unambiguous": int((t < threshold).sum()), "threshold": threshold,
            "per_view": views, "objects": {n: {"views": len(d["total"]), **{f"median_{m}_deg": float(np.median(v)) for m, v in d.items()}}
                        for n, d in per_obj.items() if d["total"]}, "estimate": {}}
     for k in ks:
-        e = np.array(est[k])
+        e = np.array([v["estimated"][k] for v in views])
         out["estimate"][k] = {"spearman": float(spearmanr(e, t)[0]) if np.ptp(e) > 0 and np.ptp(t) > 0 else float("nan"),
                               "below_when_below": float((e[t < threshold] < threshold).mean()) if (t < threshold).any() else float("nan"),
                               "above_when_above": float((e[t >= threshold] >= threshold).mean()) if (t >= threshold).any() else float("nan")}
