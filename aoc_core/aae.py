@@ -17,6 +17,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from aoc_core import store
+
 
 class Encoder(nn.Module):
     def __init__(self, size: int, filters: tuple[int, ...], latent: int, kernel: int = 5):
@@ -117,6 +119,7 @@ class AAEModule(CountsImages, pl.LightningModule):
     def __init__(self, size: int, filters: list[int], latent: int, lr: float = 2e-4, bootstrap_ratio: int = 4,
                  bootstrap_per_image: bool = True, augment: dict | None = None, backgrounds: np.ndarray | None = None):
         super().__init__()
+        augment = store.plain(augment)  # checkpoints hold plain data: they load with weights_only=True
         self.save_hyperparameters(ignore=["backgrounds"])
         self.encoder = Encoder(size, tuple(filters), latent)
         self.decoder = Decoder(size, tuple(filters), latent)

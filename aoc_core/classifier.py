@@ -16,6 +16,7 @@ import pytorch_lightning as pl
 import torch
 import torch.nn.functional as F
 
+from aoc_core import store
 from aoc_core.aae import Augment, CountsImages, prepare_fit
 
 MEAN = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)  # ImageNet statistics, as torchvision's weights
@@ -66,6 +67,7 @@ class ClassifierModule(CountsImages, pl.LightningModule):
     def __init__(self, n_classes: int, lr: float = 1e-3, weight_decay: float = 1e-4, weights_path: str | None = None,
                  augment: dict | None = None, backgrounds: np.ndarray | None = None, size: int = 64):
         super().__init__()
+        augment = store.plain(augment)  # checkpoints hold plain data: they load with weights_only=True
         self.save_hyperparameters(ignore=["backgrounds"])
         self.model = resnet18(n_classes, weights_path)
         bg = backgrounds if backgrounds is not None else np.full((1, size, size, 3), 127, np.uint8)

@@ -12,6 +12,7 @@ into place with its manifest, so a crash leaves nothing that looks complete.
 
 from __future__ import annotations
 
+import errno
 import importlib
 import inspect
 import platform
@@ -24,7 +25,7 @@ from pathlib import Path
 import yaml
 from omegaconf import DictConfig, OmegaConf
 
-from aoc_core import shards, store
+from aoc_core import schema, shards, store
 
 
 class StageFailed(RuntimeError):
@@ -132,10 +133,11 @@ def _flatten(d, prefix=""):
 
 def why_changed(material: dict, folder: Path) -> str:
     """Say what differs from the most recent complete artifact of this stage (DVC's 'changed')."""
-    earlier = [m for m in folder.glob("*/" + store.MANIFEST)] if folder.is_dir() else []
+    earlier = [m.parent for m in folder.glob("*/" + store.MANIFEST)] if folder.is_dir() else []
+    earlier = [p for p in earlier if store.is_complete(p)]
     if not earlier:
         return "no earlier run"
-    last = store.read_manifest(max(earlier, key=lambda p: p.stat().st_mtime).parent).get("key_material", {})
+    last = store.read_manifest(max(earlier, key=lambda p: (p / store.MANIFEST).stat().st_mtime)).get("key_material", {})
     reasons = []
     if last.get("version") != material["version"]:
         reasons.append(f"stage version {last.get('version')} -> {material['version']}")
@@ -160,6 +162,7 @@ def run_pipeline(cfg: DictConfig, pipeline_file: Path, target: str = "all", dry_
     ``shard=(index, count)``: compute only that shard of ``target`` (:mod:`aoc_core.shards`); its
     upstream artifacts must be complete. The next ordinary run assembles a complete set of shards.
     """
+    schema.check(OmegaConf.to_container(cfg, resolve=True))
     stages = load_pipeline(pipeline_file)
     order = execution_order(stages, target)
     if trainer and "spawn" in str(trainer.get("strategy", "")):
@@ -201,17 +204,20 @@ def run_pipeline(cfg: DictConfig, pipeline_file: Path, target: str = "all", dry_
             else:
                 ctx = Context(name, group, OmegaConf.create(params), {d: paths[d] for d in stages[name].deps},
                               final, workers, progress, gl_platform, trainer)
-                outcome = _run_stage(module, params, material, ctx, reason)
+                outcome = _run_stage(module, params, material, ctx, reason, replace=force == name)
         outcomes.append(outcome)
         wall = f" in {outcome.wall_s:.1f}s" if outcome.status == "ran" else ""
         echo(f"[{name:<{width}}] {outcome.status} ({outcome.reason}){wall}  {outcome.path}")
     return outcomes
 
 
-def _run_stage(module, params: dict, material: dict, ctx: Context, reason: str) -> Outcome:
+def _run_stage(module, params: dict, material: dict, ctx: Context, reason: str, replace: bool = False) -> Outcome:
     """Run one stage into a temporary folder beside its final one (``ctx.out``) and publish it."""
     final = ctx.out
-    tmp = ctx.out = store.temporary_folder(final)
+    try:
+        tmp = ctx.out = store.temporary_folder(final)
+    except store.ArtifactError as e:
+        raise StageFailed(f"stage {ctx.stage!r} failed: {e}") from e
     ctx.work = final.with_name(final.name + ".work")
     t0 = time.perf_counter()
     parts = shards.complete_parts(final) if shards.shardable(module) else None
@@ -223,8 +229,7 @@ def _run_stage(module, params: dict, material: dict, ctx: Context, reason: str) 
         shutil.rmtree(tmp, ignore_errors=True)
         if isinstance(e, (KeyboardInterrupt, SystemExit)):
             raise
-        detail = "" if isinstance(e, (ValueError, FileNotFoundError)) else "\n" + traceback.format_exc()
-        raise StageFailed(f"stage {ctx.stage!r} failed: {e}{detail}") from e
+        raise StageFailed(f"stage {ctx.stage!r} failed: {_describe(e)}") from e
     wall = time.perf_counter() - t0
     manifest = {
         "stage": ctx.stage, "group": ctx.group, "key": final.name, "key_material": material, "params": params,
@@ -232,11 +237,25 @@ def _run_stage(module, params: dict, material: dict, ctx: Context, reason: str) 
         "summary": summary, "wall_s": round(wall, 3), "trainer": ctx.trainer, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "libraries": store.library_versions(), "python": platform.python_version(), "reason": reason,
     }
-    store.publish(tmp, final, manifest)
+    try:
+        store.publish(tmp, final, manifest, replace=replace)
+    except OSError as e:
+        raise StageFailed(f"stage {ctx.stage!r} failed: {_describe(e)}") from e
     shutil.rmtree(ctx.work, ignore_errors=True)
     if parts:
         shutil.rmtree(shards.parts_folder(final), ignore_errors=True)
     return Outcome(ctx.stage, "ran", reason, final.name, final, wall)
+
+
+def _describe(e: BaseException) -> str:
+    """One line for the errors a user can act on (bad input, full disk, permissions); else a traceback."""
+    if isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT):
+        return f"no space left on the device holding the artifacts ({e.filename or ''}); free space and rerun"
+    if isinstance(e, (PermissionError, OSError)) and e.errno in (errno.EACCES, errno.EROFS, errno.EPERM):
+        return f"cannot write {e.filename or 'the artifacts'}: {e.strerror}"
+    if isinstance(e, (ValueError, FileNotFoundError, store.ArtifactError)):
+        return str(e)
+    return f"{e}\n{traceback.format_exc()}"
 
 
 def artifact_paths(group: str, preset: str, target: str, overrides: list[str] | None = None,

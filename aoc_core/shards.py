@@ -8,7 +8,9 @@ A stage that can be sharded defines three functions besides ``run``:
 
 ``run`` is ``assemble(ctx, map_units(compute, units(ctx), workers))`` (:func:`run_all`). Shard ``i`` of ``n``
 computes the units ``[i * N // n, (i + 1) * N // n)`` and saves their results under
-``<key>.parts/<i>-of-<n>/`` (atomically, with a small manifest); once all ``n`` parts exist, the
+``<key>.parts/<i>-of-<n>/`` as data only (``arrays.npz`` read with ``allow_pickle=False`` and
+``fields.json``), atomically, with a small manifest holding their sha256: a part is checked against it
+before assembly, so a file planted or damaged in a shared folder is refused, never executed; once all ``n`` parts exist, the
 next ordinary run of the stage assembles them instead of computing. Since every unit's result
 depends only on the unit, the artifact is bit-identical for any number of shards and workers.
 Shards run as Hydra multirun jobs (``-m shard.count=4 shard.index=0,1,2,3``) on any launcher:
@@ -17,10 +19,12 @@ the basic one, ``hydra/launcher=joblib`` (local processes) or ``submitit_slurm``
 
 from __future__ import annotations
 
+import json
 import os
-import pickle
 import shutil
 from pathlib import Path
+
+import numpy as np
 
 from aoc_core import store
 
@@ -84,19 +88,67 @@ def run_shard(module, ctx, index: int, count: int, workers: int = 1) -> tuple[st
     units = module.units(ctx)
     mine = unit_range(len(units), index, count)
     results = list(map_units(module.compute, [units[i] for i in mine], workers))
-    tmp = dest.with_name(f"{dest.name}.tmp-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    with open(tmp / "results.pkl", "wb") as f:
-        pickle.dump(results, f, protocol=pickle.HIGHEST_PROTOCOL)
-    store.write_json(tmp / store.MANIFEST, {"stage": ctx.stage, "key": final.name, "index": index, "count": count,
-                                            "units": [mine.start, mine.stop], "of_units": len(units)})
-    if (dest / store.MANIFEST).is_file():  # a duplicate job finished first
-        shutil.rmtree(tmp)
-    else:
-        shutil.rmtree(dest, ignore_errors=True)
-        os.replace(tmp, dest)
+    tmp = store.temporary_folder(dest)
+    try:
+        save_results(tmp, results)
+        store.write_json(tmp / store.MANIFEST, {
+            "stage": ctx.stage, "key": final.name, "index": index, "count": count, "units": [mine.start, mine.stop],
+            "of_units": len(units), "files": {n: store.file_digest(tmp / n) for n in PART_FILES}})
+        if (dest / store.MANIFEST).is_file():  # a duplicate job finished first
+            shutil.rmtree(tmp)
+        else:
+            shutil.rmtree(dest, ignore_errors=True)
+            os.replace(tmp, dest)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     return "ran", dest
+
+
+PART_FILES = ("arrays.npz", "fields.json")
+
+
+class ShardError(ValueError):
+    """A shard part that does not match its manifest or holds something other than plain data."""
+
+
+def save_results(folder: Path, results: list[dict]) -> None:
+    """Unit results as data: numpy arrays in ``arrays.npz``, everything else (str, int, float,
+    lists) in ``fields.json``."""
+    arrays, fields = {}, []
+    for i, r in enumerate(results):
+        plain = {}
+        for k, v in r.items():
+            if isinstance(v, np.ndarray):
+                arrays[f"{i}/{k}"] = v
+            else:
+                plain[k] = store.plain(v.item() if isinstance(v, np.generic) else v)
+        fields.append(plain)
+    np.savez(folder / "arrays.npz", **arrays)
+    (folder / "fields.json").write_text(json.dumps(fields))
+
+
+def load_part(folder: Path) -> list[dict]:
+    """The unit results of one part, after checking its files against its manifest."""
+    manifest = store.read_manifest(folder)
+    expected = manifest.get("files") or {}
+    for name in PART_FILES:
+        if name not in expected or not (folder / name).is_file() or store.file_digest(folder / name) != expected[name]:
+            raise ShardError(f"{folder}: {name} does not match the part's manifest (damaged or replaced); "
+                             f"delete {folder} and rerun that shard")
+    fields = json.loads((folder / "fields.json").read_text())
+    try:
+        with np.load(folder / "arrays.npz", allow_pickle=False) as npz:
+            arrays = {k: npz[k] for k in npz.files}
+    except ValueError as e:
+        raise ShardError(f"{folder}: arrays.npz holds objects, not plain arrays ({e})") from e
+    results = []
+    for i, plain in enumerate(fields):
+        prefix = f"{i}/"
+        results.append(plain | {k[len(prefix):]: v for k, v in arrays.items() if k.startswith(prefix)})
+    if len(results) != manifest["units"][1] - manifest["units"][0]:
+        raise ShardError(f"{folder}: {len(results)} unit results for units {manifest['units']}")
+    return results
 
 
 def complete_parts(final: Path) -> list[Path] | None:
@@ -115,6 +167,5 @@ def complete_parts(final: Path) -> list[Path] | None:
 def load_results(parts: list[Path]) -> list:
     results = []
     for p in parts:
-        with open(p / "results.pkl", "rb") as f:
-            results += pickle.load(f)
+        results += load_part(p)
     return results

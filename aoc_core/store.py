@@ -10,8 +10,12 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import shutil
+import socket
+import time
 from importlib import metadata
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +37,15 @@ def _json_default(o):
     if isinstance(o, Path):
         return str(o)
     raise TypeError(f"not JSON-serialisable: {type(o).__name__}")
+
+
+def plain(obj):
+    """``obj`` with every mapping and sequence (an OmegaConf config among them) as dict and list."""
+    if isinstance(obj, Mapping):
+        return {str(k) if not isinstance(k, (int, str)) else k: plain(v) for k, v in obj.items()}
+    if isinstance(obj, Sequence) and not isinstance(obj, (str, bytes)):
+        return [plain(v) for v in obj]
+    return obj
 
 
 def digest(obj) -> str:
@@ -58,8 +71,47 @@ def library_versions() -> dict[str, str]:
     return out
 
 
+class ArtifactError(RuntimeError):
+    """An artifact folder that cannot be written or read; the message says which and why."""
+
+
+def _listing(folder: Path) -> dict[str, int]:
+    """``relative path -> size`` of every file under ``folder`` except the manifest."""
+    return {str(p.relative_to(folder)): p.stat().st_size for p in sorted(folder.rglob("*"))
+            if p.is_file() and p != folder / MANIFEST}
+
+
+def file_table(folder: Path) -> dict[str, dict]:
+    """What the manifest records of every output: ``relative path -> {size, sha256}``."""
+    return {rel: {"size": size, "sha256": file_digest(folder / rel)} for rel, size in _listing(folder).items()}
+
+
 def is_complete(folder: Path) -> bool:
-    return (folder / MANIFEST).is_file()
+    """A readable manifest, and every file it lists there with its recorded size.
+
+    Sizes are checked on every read (cheap); :func:`verify` also checks the hashes.
+    """
+    try:
+        manifest = read_manifest(folder)
+    except (OSError, ValueError):
+        return False
+    files = manifest.get("files")
+    if not isinstance(files, dict):
+        return False
+    for rel, entry in files.items():
+        p = folder / rel
+        try:
+            if p.stat().st_size != entry["size"]:
+                return False
+        except (OSError, KeyError, TypeError):
+            return False
+    return True
+
+
+def verify(folder: Path) -> list[str]:
+    """The files of a complete-looking artifact whose content differs from its manifest."""
+    files = read_manifest(folder).get("files", {})
+    return [rel for rel, e in files.items() if not (folder / rel).is_file() or file_digest(folder / rel) != e["sha256"]]
 
 
 def read_manifest(folder: Path) -> dict:
@@ -70,24 +122,77 @@ def write_json(path: Path, obj) -> None:
     path.write_text(json.dumps(obj, indent=2, sort_keys=True, default=_json_default) + "\n")
 
 
+_TMP = ".tmp-"
+
+
+def _owner_alive(tmp: Path) -> bool:
+    """Whether the process that made temporary folder ``tmp`` (``<name>.tmp-<host>-<pid>``) still runs."""
+    m = re.search(r"\.tmp-(?P<host>.+)-(?P<pid>\d+)(-old)?$", tmp.name)
+    if m is None or m["host"] != socket.gethostname():
+        # another machine's job on a shared folder (or an old name): only its host can tell; wait a day
+        try:
+            return time.time() - tmp.stat().st_mtime < 86400
+        except OSError:
+            return False
+    try:
+        os.kill(int(m["pid"]), 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def remove_stale(parent: Path) -> list[Path]:
+    """Remove temporary folders under ``parent`` left by killed or failed runs; return them."""
+    removed = []
+    if not parent.is_dir():
+        return removed
+    for tmp in parent.glob(f"*{_TMP}*"):
+        if tmp.is_dir() and not _owner_alive(tmp):
+            shutil.rmtree(tmp, ignore_errors=True)
+            removed.append(tmp)
+    return removed
+
+
 def temporary_folder(final: Path) -> Path:
-    """A fresh temporary folder beside ``final``, unique to this process."""
-    tmp = final.with_name(f"{final.name}.tmp-{os.getpid()}")
+    """A fresh temporary folder beside ``final``, unique to this process on this host.
+
+    Leftovers of dead processes beside it are removed first (a kill -9 cannot clean up itself).
+    """
+    remove_stale(final.parent)
+    tmp = final.with_name(f"{final.name}{_TMP}{socket.gethostname()}-{os.getpid()}")
     if tmp.exists():
         shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
+    try:
+        tmp.mkdir(parents=True)
+    except OSError as e:
+        raise ArtifactError(f"cannot write artifacts under {final.parent}: {e.strerror or e}") from e
     return tmp
 
 
-def publish(tmp: Path, final: Path, manifest: dict) -> None:
-    """Write the manifest into ``tmp`` and move it to ``final`` in one rename."""
-    write_json(tmp / MANIFEST, manifest)
-    if final.exists():
-        if is_complete(final):  # a concurrent job finished the same key first: keep theirs
-            shutil.rmtree(tmp)
-            return
-        shutil.rmtree(final)  # an incomplete leftover
-    os.replace(tmp, final)
+def publish(tmp: Path, final: Path, manifest: dict, replace: bool = False) -> None:
+    """List ``tmp``'s files in the manifest, write it last and move ``tmp`` to ``final``.
+
+    ``replace``: a complete ``final`` is replaced (FORCE); otherwise a complete ``final`` written
+    meanwhile by a concurrent job with the same key is kept and ``tmp`` dropped. On any error
+    ``tmp`` is removed and nothing at ``final`` changes.
+    """
+    try:
+        write_json(tmp / MANIFEST, manifest | {"files": file_table(tmp)})
+        if final.exists():
+            if is_complete(final) and not replace:
+                shutil.rmtree(tmp)
+                return
+            old = final.with_name(f"{final.name}{_TMP}{socket.gethostname()}-{os.getpid()}-old")
+            os.replace(final, old)
+            os.replace(tmp, final)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
 
 
 def open_zarr(path: Path, mode: str = "r"):

@@ -114,6 +114,7 @@ classifier:            # torchvision ResNet-18, Lightning
 validate:
   bop_split: null      # a BOP split folder of your own recordings; null: the record stage's test_classification
   obj_ids: null        # with bop_split: {obj_id: object name}; null: obj_id k is the k-th object of the group
+  ignore_obj_ids: []   # obj_ids in the recordings to leave out (any other obj_id not in obj_ids is an error)
   crop: pose           # pose: crop from the object's known pose (paper) | mask: from its visible-mask box
   buckets: [0.25, 0.5, 0.75]   # accuracy on views with ambiguity below each edge, and on all
 

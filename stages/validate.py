@@ -26,12 +26,16 @@ CODE = ["aoc_core.bop", "aoc_core.classifier"]
 
 
 def key_material(params: dict) -> dict:
-    """A user's recordings are keyed by the content of their annotation files."""
+    """A user's recordings are keyed by the content of every file of their scenes (annotations,
+    images, depth, masks), not by where they lie."""
     split = params["validate"].get("bop_split")
     if not split:
         return params
-    files = sorted(Path(split).glob("*/scene_*.json"))
-    return params | {"recordings": [store.file_digest(p) for p in files] or f"missing:{split}"}
+    if not Path(split).is_dir():
+        raise FileNotFoundError(f"validate.bop_split: {split} is not a folder")
+    files = sorted(p for p in Path(split).glob("*/**/*") if p.is_file())
+    digests = {str(p.relative_to(split)): store.file_digest(p) for p in files}
+    return params | {"validate": params["validate"] | {"bop_split": None}, "recordings": digests or f"missing:{split}"}
 
 
 def bucket_names(edges) -> list[str]:
@@ -69,11 +73,16 @@ def run(ctx) -> dict:
     rank = {n: (g["direction"][:], g["ambiguity"][:]) for n, g in rank.items()}
     crops, truth, amb, rows = [], [], [], []
     scenes = bop.scenes(split)
+    ignored = {int(i) for i in (c.get("ignore_obj_ids") or [])}
+    unmapped = sorted({a.obj_id for sc in scenes for anns in sc.gt.values() for a in anns} - set(obj_ids) - ignored)
+    if unmapped:
+        raise ValueError(f"{split}: frames annotate obj_id {unmapped}, which validate.obj_ids ({obj_ids}) does not "
+                         "map to an object; map them, or list them in validate.ignore_obj_ids to leave them out")
     bar = tqdm(total=sum(len(s.im_ids) for s in scenes), desc="validate", unit="frame", disable=not ctx.progress)
     for sc in scenes:
         for frame in sc.frames():
             for j, ann in enumerate(frame.gt):
-                if ann.obj_id not in obj_ids:
+                if ann.obj_id in ignored:
                     continue
                 if c.crop == "pose":
                     box = detect(frame, ann)

@@ -1,0 +1,188 @@
+"""The config's schema: every value a user may set, checked once before any stage runs.
+
+:func:`check` takes the composed config as plain data (nested dicts and lists) and raises
+:class:`ConfigError` with one line naming the key, the allowed values and what was given. Rules
+are data (:data:`RULES`), one per dotted key; a key missing from the config is skipped (a stage
+that needs it says so), a rule never changes a value.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+
+NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+
+
+class ConfigError(ValueError):
+    """A config value outside its allowed range; the message names the key."""
+
+
+@dataclass(frozen=True)
+class Number:
+    kind: type = float  # int or float
+    min: float | None = None
+    max: float | None = None
+    null: bool = False
+
+    def allowed(self) -> str:
+        what = "an integer" if self.kind is int else "a number"
+        lo = "" if self.min is None else f" >= {self.min:g}"
+        hi = "" if self.max is None else f"{' and' if lo else ''} <= {self.max:g}"
+        return what + lo + hi + (" (or null)" if self.null else "")
+
+    def ok(self, v) -> bool:
+        if v is None:
+            return self.null
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            return False
+        if self.kind is int and not float(v).is_integer():
+            return False
+        if not math.isfinite(v):
+            return False
+        return (self.min is None or v >= self.min) and (self.max is None or v <= self.max)
+
+
+@dataclass(frozen=True)
+class OneOf:
+    values: tuple
+
+    def allowed(self) -> str:
+        return "one of " + ", ".join(map(str, self.values))
+
+    def ok(self, v) -> bool:
+        return v in self.values
+
+
+@dataclass(frozen=True)
+class Range:
+    """A pair ``[low, high]`` of numbers within ``[min, max]`` with low <= high."""
+    min: float | None = None
+    max: float | None = None
+
+    def allowed(self) -> str:
+        return f"a pair [low, high] with low <= high, each in [{self.min}, {self.max}]"
+
+    def ok(self, v) -> bool:
+        n = Number(float, self.min, self.max)
+        return isinstance(v, list) and len(v) == 2 and all(map(n.ok, v)) and v[0] <= v[1]
+
+
+@dataclass(frozen=True)
+class Name:
+    """A safe identifier: it becomes a folder name."""
+
+    def allowed(self) -> str:
+        return "a name of letters, digits, '_', '-' and '.', starting with a letter or digit (it becomes a folder name)"
+
+    def ok(self, v) -> bool:
+        return isinstance(v, str) and bool(NAME_RE.match(v)) and ".." not in v
+
+
+POS_INT, NONNEG_INT, POS = Number(int, 1), Number(int, 0), Number(float, 1e-12)
+FRACTION = Number(float, 0.0, 1.0)
+
+RULES: dict[str, object] = {
+    "seed": NONNEG_INT,
+    "workers": POS_INT,
+    "group.name": Name(),
+    "group.source": OneOf(("procedural", "files")),
+    "objects.tex_px": Number(int, 16, 8192),
+    "cleanup.merge_fraction": Number(float, 0.0, 0.1),
+    "cleanup.min_component_fraction": FRACTION,
+    "cleanup.max_faces": Number(int, 4, null=True),
+    "render.n_directions": POS_INT,
+    "render.n_inplane": POS_INT,
+    "render.size": Number(int, 16, 1024),
+    "render.crop_scale": Number(float, 1.0, 4.0),
+    "render.distance_factor": Number(float, 0.5, 100.0),
+    "render.yfov": Number(float, 0.01, 3.0),
+    "render.full_px": Number(int, 16, 8192),
+    "render.light_intensity": Number(float, 0.0),
+    "render.ambient": FRACTION,
+    "render.chunk": POS_INT,
+    "aae.latent": POS_INT,
+    "aae.lr": POS,
+    "aae.batch_size": POS_INT,
+    "aae.max_steps": POS_INT,
+    "aae.checkpoint_every": POS_INT,
+    "aae.bootstrap_ratio": Number(float, 1.0),
+    "aae.light_variants": POS_INT,
+    "aae.light_intensity": Range(0.0, None),
+    "aae.light_max_tilt_deg": Number(float, 0.0, 90.0),
+    "aae.backgrounds": OneOf(("skimage", "procedural", "mixed", "folder")),
+    "codebook.n_directions": POS_INT,
+    "codebook.n_inplane": POS_INT,
+    "codebook.n_heldout": NONNEG_INT,
+    "codebook.chunk": POS_INT,
+    "rank.n_directions": POS_INT,
+    "rank.steps": NONNEG_INT,
+    "rank.points": Number(int, 2),
+    "rank.radius": POS,
+    "rank.shrink": Number(float, 1.0),
+    "rank.starts": POS_INT,
+    "rank.early_stop": Number(float, 0.0),
+    "rank.normalize": OneOf(("linear", "rank")),
+    "rank.smooth_k": NONNEG_INT,
+    "rank.chunk": POS_INT,
+    "split.threshold": Number(float, 0.0, 1.0),
+    "classifier.lr": POS,
+    "classifier.weight_decay": Number(float, 0.0),
+    "classifier.batch_size": POS_INT,
+    "classifier.max_steps": POS_INT,
+    "classifier.checkpoint_every": POS_INT,
+    "classifier.val_fraction": Number(float, 0.0, 0.9),
+    "classifier.light_variants": POS_INT,
+    "validate.crop": OneOf(("pose", "mask")),
+    "active.threshold": FRACTION,
+    "active.top_k": POS_INT,
+    "active.aggregate": OneOf(("mean", "max")),
+    "active.motion_cost": Number(float, 0.0),
+    "active.max_moves": NONNEG_INT,
+    "active.candidates.radius_m": POS,
+    "active.candidates.azimuths": POS_INT,
+    "active.robot.kind": OneOf(("panda", "workspace")),
+    "active.robot.restarts": POS_INT,
+    "active.robot.rolls": POS_INT,
+    "active.online.trials": NONNEG_INT,
+    "active.offline.random_runs": NONNEG_INT,
+    "record.placements": POS_INT,
+    "record.offset_m": Number(float, 0.0),
+    "record.mesh": OneOf(("source", "clean")),
+    "record.table_texture": OneOf(("skimage", "procedural", "mixed")),
+    "record.distractors": NONNEG_INT,
+    "record.camera.width": Number(int, 16, 8192),
+    "record.camera.height": Number(int, 16, 8192),
+    "record.camera.fx": POS,
+    "record.camera.fy": POS,
+    "record.noise_std": Number(float, 0.0, 1.0),
+    "record.blur_sigma": Number(float, 0.0),
+}
+
+_MISSING = object()
+
+
+def _get(cfg: dict, dotted: str):
+    node = cfg
+    for part in dotted.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return _MISSING
+        node = node[part]
+    return node
+
+
+def check(cfg: dict) -> None:
+    """Raise :class:`ConfigError` for the first value that breaks its rule, or for an object name
+    that is not a safe identifier."""
+    for key, rule in RULES.items():
+        v = _get(cfg, key)
+        if v is not _MISSING and not rule.ok(v):
+            raise ConfigError(f"{key}: must be {rule.allowed()}, got {v!r}")
+    group = cfg.get("group") or {}
+    names = group.get("variants") if group.get("source") == "procedural" else [
+        o.get("name") if isinstance(o, dict) else o for o in group.get("objects") or []]
+    for i, name in enumerate(names or []):
+        if not Name().ok(name):
+            where = "group.variants" if group.get("source") == "procedural" else "group.objects"
+            raise ConfigError(f"{where}[{i}]: object name must be {Name().allowed()}, got {name!r}")
