@@ -12,7 +12,10 @@ THRESHOLDS ?= 0.15,0.3,0.5,0.7,0.9,1.0
 GROUPS ?= foodboxes,bottles
 STAGES := objects cleanup render train_aae codebook rank compare record split classifier validate reachability active
 CONF = group=$(GROUP) preset=$(PRESET) artifacts_dir=$(abspath $(ARTIFACTS))
-RUN_ARGS = $(CONF) workers=$(WORKERS) $(if $(FORCE),force=$(FORCE)) $(ARGS)
+RUN_ARGS = $(CONF) workers=$(WORKERS) $(if $(FORCE),force=$(FORCE))
+# ARGS reaches the tools through the environment, untouched by bash (no word splitting, no brace
+# expansion): ARGS='+validate.obj_ids={1: a, 2: b}' works as written
+export AOC_ARGS = $(ARGS)
 RUN = $(PY) -m stages.run $(RUN_ARGS)
 
 .PHONY: help setup demo test all dry-run sweep summary groups report hypotheses bench bench-render bench-rank bench-active clean $(STAGES)
@@ -62,19 +65,19 @@ dry-run: setup
 
 sweep: setup
 	$(PY) -m stages.run -m $(RUN_ARGS) target=validate split.threshold=$(THRESHOLDS)
-	$(PY) -m stages.summary $(CONF) 'sweep.thresholds=[$(THRESHOLDS)]' $(ARGS)
+	$(PY) -m stages.summary $(CONF) 'sweep.thresholds=[$(THRESHOLDS)]'
 
 groups: setup
-	$(PY) -m stages.groups preset=$(PRESET) artifacts_dir=$(abspath $(ARTIFACTS)) 'groups=[$(GROUPS)]' $(ARGS)
+	$(PY) -m stages.groups preset=$(PRESET) artifacts_dir=$(abspath $(ARTIFACTS)) 'groups=[$(GROUPS)]'
 
 report: setup
-	$(PY) -m stages.report $(CONF) $(ARGS)
+	$(PY) -m stages.report $(CONF)
 
 hypotheses: setup
-	$(PY) -m stages.hypotheses $(CONF) $(ARGS)
+	$(PY) -m stages.hypotheses $(CONF)
 
 summary: setup
-	$(PY) -m stages.summary $(CONF) 'sweep.thresholds=[$(THRESHOLDS)]' $(ARGS)
+	$(PY) -m stages.summary $(CONF) 'sweep.thresholds=[$(THRESHOLDS)]'
 
 demo: setup
 	$(RUN) target=all

@@ -59,9 +59,17 @@ def _load_json(path: Path) -> dict:
     if not path.is_file():
         raise BopError(f"{path}: missing (every BOP scene needs scene_camera.json and scene_gt.json)")
     try:
-        return json.loads(path.read_text())
+        data = json.loads(path.read_text())
     except json.JSONDecodeError as e:
         raise BopError(f"{path}: not valid JSON ({e})") from e
+    if not isinstance(data, dict):
+        raise BopError(f"{path}: expected an object keyed by image id, got a JSON {type(data).__name__}")
+    for key, value in data.items():
+        if not key.isdigit():
+            raise BopError(f"{path}: key {key!r} is not an image id")
+        if "camera" in path.name and not isinstance(value, dict):
+            raise BopError(f"{path}[{key}]: expected an object with cam_K, got a JSON {type(value).__name__}")
+    return data
 
 
 def _matrix(value, shape: tuple, where: str) -> np.ndarray:

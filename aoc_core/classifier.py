@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 
 from aoc_core import store
-from aoc_core.aae import Augment, CountsImages, prepare_fit
+from aoc_core.aae import Augment, CountsImages, _FirstStep, prepare_fit
 
 MEAN = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)  # ImageNet statistics, as torchvision's weights
 STD = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
@@ -109,12 +109,13 @@ def train(module: ClassifierModule, data: LabelledViews, work_dir, out_dir, max_
                                                      generator=torch.Generator().manual_seed(seed))
     loader = torch.utils.data.DataLoader(data, batch_size=batch_size, sampler=sampler, drop_last=True)
     last = Path(work_dir) / "checkpoints" / "last.ckpt"
+    first = _FirstStep()
     trainer = pl.Trainer(max_steps=max_steps, max_epochs=-1, logger=CSVLogger(str(out_dir), name="logs", version=0),
                          enable_progress_bar=progress, enable_model_summary=False,
-                         callbacks=[ModelCheckpoint(dirpath=str(last.parent), every_n_train_steps=checkpoint_every, save_last=True)],
+                         callbacks=[ModelCheckpoint(dirpath=str(last.parent), every_n_train_steps=checkpoint_every, save_last=True), first],
                          log_every_n_steps=max(1, min(50, max_steps // 20)), **(trainer_kwargs or {}))
     trainer.fit(module, loader, ckpt_path=str(last) if last.is_file() else None)
-    return {"images_per_s": module.images_per_second(), "steps": trainer.global_step,
+    return {"images_per_s": module.images_per_second(), "resumed_from_step": first.step or 0, "steps": trainer.global_step,
             "final_loss": float(trainer.callback_metrics.get("train/loss", float("nan")))}
 
 

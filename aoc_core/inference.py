@@ -1,6 +1,6 @@
 """The object a robot program calls: classify the current view, or say where to move next.
 
-    clf = ActiveClassifier.from_config("foodboxes", preset="cpu")   # the artifacts of that config
+    clf = stages.app.active_classifier("foodboxes", preset="cpu")   # the artifacts of that config
     decision = clf.step(rgb, K, R_w2c, t_w2c, object_position, candidates)
     if decision.kind == "classify": print(decision.label, decision.confidence)
     else: move the camera to (decision.next_R_w2c, decision.next_t_w2c) and call step again
@@ -75,19 +75,6 @@ class ActiveClassifier:
         self.memory = memory
         self.radius = max(float(np.linalg.norm(h, axis=1).max()) for h in hulls)
         self.reset()
-
-    @classmethod
-    def from_config(cls, group: str, preset: str = "cpu", overrides: tuple[str, ...] = (), **options) -> "ActiveClassifier":
-        """From the artifacts that ``make classifier GROUP=<group> PRESET=<preset> ARGS='<overrides>'``
-        computed (found by their cache keys; nothing is run). ``options``: threshold, top_k, ..."""
-        from aoc_core.pipeline import artifact_paths
-
-        paths = artifact_paths(group, preset, "classifier", list(overrides))
-        missing = [s for s, (p, done) in paths.items() if not done]
-        if missing:
-            raise FileNotFoundError(f"no complete artifact of {missing} for group={group} preset={preset} {list(overrides)}; "
-                                    f"run `make classifier GROUP={group} PRESET={preset}` first")
-        return cls.from_artifacts({s: p for s, (p, _) in paths.items()}, **options)
 
     @classmethod
     def from_artifacts(cls, paths: dict[str, Path], **options) -> "ActiveClassifier":
@@ -237,19 +224,6 @@ class GroupedActiveClassifier:
         self.group_net, self.members, self.groups = group_net, members, list(members)
         self.size = {m.size for m in members.values()}.pop()
         self.reset()
-
-    @classmethod
-    def from_config(cls, groups: list[str], preset: str = "cpu", overrides: tuple[str, ...] = (), **options) -> "GroupedActiveClassifier":
-        """From the artifacts of ``make groups GROUPS=<a,b>`` and of ``make classifier`` of every
-        group (found by their cache keys; nothing is run)."""
-        from stages.groups import locate
-
-        path, done = locate(groups, preset, list(overrides))
-        if not done:
-            raise FileNotFoundError(f"no complete group classifier for {groups} preset={preset} {list(overrides)}; "
-                                    f"run `make groups GROUPS={','.join(groups)} PRESET={preset}` first")
-        members = {g: ActiveClassifier.from_config(g, preset, overrides, **options) for g in groups}
-        return cls.from_artifacts(path, members)
 
     @classmethod
     def from_artifacts(cls, group_classifier: Path, members: dict[str, ActiveClassifier]) -> "GroupedActiveClassifier":

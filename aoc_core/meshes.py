@@ -22,8 +22,24 @@ class MeshError(ValueError):
     """A mesh file that cannot be used; the message names the file and the problem."""
 
 
+def _ply_textures(path: Path) -> list[Path]:
+    """The texture files a PLY header names (``comment TextureFile <name>``)."""
+    refs = []
+    with open(path, "rb") as f:
+        for raw in f:
+            line = raw.decode("latin-1").strip()
+            if line.lower().startswith("comment texturefile"):
+                refs.append(path.parent / line.split(None, 2)[2].strip())
+            if line == "end_header" or len(refs) > 16:
+                break
+    return refs
+
+
 def referenced_files(path: Path) -> list[Path]:
-    """Files an OBJ names: its MTL libraries and the texture maps inside them."""
+    """Files a mesh names: an OBJ's MTL libraries and the texture maps inside them, a PLY's
+    texture files."""
+    if path.suffix.lower() == ".ply":
+        return _ply_textures(path)
     if path.suffix.lower() != ".obj":
         return []
     refs = []
@@ -69,10 +85,17 @@ def check_mesh_file(path: Path, allow_external_textures: bool = False):
     if uv is None or len(uv) != len(mesh.vertices):
         raise MeshError(f"{path}: mesh has no UV coordinates; a textured mesh is needed")
     maps = [r for r in refs if r.suffix.lower() != ".mtl"]
-    if image is None and maps and allow_external_textures:  # trimesh only looks beside the mesh
+    if path.suffix.lower() == ".ply" and not maps:
+        raise MeshError(f"{path}: PLY mesh names no texture file (a 'comment TextureFile <image>' header line "
+                        "is needed for a textured PLY)")
+    if maps and (path.suffix.lower() == ".ply" or image is None and allow_external_textures):
+        # trimesh only looks beside the mesh, and puts a grey placeholder where a PLY's texture is missing
         from PIL import Image
 
-        mesh.visual = trimesh.visual.TextureVisuals(uv=uv, image=Image.open(maps[0]))
+        try:
+            mesh.visual = trimesh.visual.TextureVisuals(uv=uv, image=Image.open(maps[0]))
+        except OSError as e:
+            raise MeshError(f"{path}: its texture {maps[0]} is not a readable image ({e})") from e
         image = mesh.visual.material.image
     if image is None:
         raise MeshError(f"{path}: mesh has UVs but no texture image")

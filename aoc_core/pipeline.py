@@ -1,7 +1,7 @@
 """The DAG runner: content-keyed, cached stages read from ``pipeline.yaml``.
 
-A stage is a module with ``NAME``, ``VERSION``, ``PARAMS`` (the dotted config paths it reads),
-``CODE`` (the ``aoc_core`` modules it uses) and ``run(ctx) -> dict``; optionally
+A stage is a module with ``NAME``, ``VERSION``, ``PARAMS`` (the dotted config paths it reads)
+and ``run(ctx) -> dict``; optionally
 ``key_material(params) -> dict`` replacing its params in the key (e.g. by file digests).
 
 key = sha256(stage name, version, declared params, keys of its inputs, hash of its code). Paths,
@@ -12,9 +12,9 @@ into place with its manifest, so a crash leaves nothing that looks complete.
 
 from __future__ import annotations
 
+import ast
 import errno
 import importlib
-import inspect
 import platform
 import shutil
 import time
@@ -30,6 +30,10 @@ from aoc_core import schema, shards, store
 
 class StageFailed(RuntimeError):
     """A stage raised; the message names the stage and the cause."""
+
+
+# what a command-line tool reports in one line: bad input or config, a failed stage, a file problem
+UserError = (StageFailed, ValueError, OSError, store.ArtifactError)
 
 
 @dataclass
@@ -96,12 +100,49 @@ def execution_order(stages: dict[str, StageSpec], target: str) -> list[str]:
     return order
 
 
+def _module_file(name: str, roots: dict[str, Path]) -> Path | None:
+    """The source file of project module ``name`` (``a.b`` -> ``<root of a>/b.py``), or None."""
+    top, *rest = name.split(".")
+    base = roots[top].joinpath(*rest)
+    for path in (base.with_suffix(".py"), base / "__init__.py"):
+        if path.is_file():
+            return path
+    return None
+
+
+def code_files(module_name: str) -> dict[str, Path]:
+    """Every project module that ``module_name`` imports, directly or through others (imports
+    inside functions included), read from the source without importing it: the stage's own
+    package and ``aoc_core``. Derived, never listed by hand, so a stage's key follows its code."""
+    import importlib.util
+
+    roots = {}
+    for top in {module_name.split(".")[0], "aoc_core"}:
+        spec = importlib.util.find_spec(top)
+        roots[top] = Path(next(iter(spec.submodule_search_locations)))
+    found, todo = {}, [module_name]
+    while todo:
+        name = todo.pop()
+        if name in found:
+            continue
+        path = _module_file(name, roots)
+        if path is None:
+            continue  # a name imported from a module (``from aoc_core.aae import Augment``)
+        found[name] = path
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+            else:
+                continue
+            todo += [n for n in names if n.split(".")[0] in roots]
+    return dict(sorted(found.items()))
+
+
 def code_digest(module) -> str:
-    """Hash of the stage module's source and of every ``aoc_core`` module it declares."""
-    sources = [inspect.getsource(module)]
-    for name in sorted(getattr(module, "CODE", [])):
-        sources.append(inspect.getsource(importlib.import_module(name)))
-    return store.digest(sources)
+    """Hash of the source of the stage module and of every project module it imports."""
+    return store.digest({name: path.read_text() for name, path in code_files(module.__name__).items()})
 
 
 def declared_params(cfg: DictConfig, paths: list[str]) -> dict:
@@ -256,21 +297,3 @@ def _describe(e: BaseException) -> str:
     if isinstance(e, (ValueError, FileNotFoundError, store.ArtifactError)):
         return str(e)
     return f"{e}\n{traceback.format_exc()}"
-
-
-def artifact_paths(group: str, preset: str, target: str, overrides: list[str] | None = None,
-                   conf_dir: Path | None = None) -> dict[str, tuple[Path, bool]]:
-    """For ``target`` and its upstream stages under a Hydra config (``conf/``, group, preset and
-    overrides): the artifact folder each would use and whether it is complete. Runs nothing."""
-    from hydra import compose, initialize_config_dir
-    from hydra.core.global_hydra import GlobalHydra
-
-    import stages.run  # noqa: F401  (registers the ${aoc_root:} resolver)
-
-    root = Path(stages.run.ROOT)
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(conf_dir or root / "conf"), version_base="1.3"):
-        cfg = compose("config", overrides=[f"group={group}", f"preset={preset}", *(overrides or [])])
-    GlobalHydra.instance().clear()
-    outcomes = run_pipeline(cfg, root / "pipeline.yaml", target=target, dry_run=True, echo=lambda *a: None)
-    return {o.stage: (o.path, o.status == "skipped") for o in outcomes}

@@ -106,7 +106,10 @@ def load_textured(mesh_path: Path, diff_mask_path: Path | None = None):
     rgba = np.array(image.convert("RGBA"))
     rgba[..., 3] = 0
     if diff_mask_path is not None:
-        dm = np.array(Image.open(diff_mask_path).convert("L").resize(rgba.shape[1::-1], Image.NEAREST)) > 127
+        dm = np.array(Image.open(diff_mask_path).convert("L")) > 127
+        if dm.shape != rgba.shape[:2]:
+            raise ValueError(f"{diff_mask_path}: difference mask is {dm.shape[1]}x{dm.shape[0]} px, the texture of "
+                             f"{mesh_path} {rgba.shape[1]}x{rgba.shape[0]}")
         rgba[dm, 3] = 255
     return (np.asarray(mesh.vertices, np.float32), np.asarray(mesh.faces, np.uint32),
             np.asarray(mesh.vertex_normals, np.float32), np.asarray(uv, np.float32), rgba)

@@ -138,9 +138,12 @@ def load_part(folder: Path) -> list[dict]:
                              f"delete {folder} and rerun that shard")
     fields = json.loads((folder / "fields.json").read_text())
     try:
-        with np.load(folder / "arrays.npz", allow_pickle=False) as npz:
+        npz = np.load(folder / "arrays.npz", allow_pickle=False)
+        if not isinstance(npz, np.lib.npyio.NpzFile):
+            raise ValueError("not an npz archive")
+        with npz:
             arrays = {k: npz[k] for k in npz.files}
-    except ValueError as e:
+    except (ValueError, OSError) as e:
         raise ShardError(f"{folder}: arrays.npz holds objects, not plain arrays ({e})") from e
     results = []
     for i, plain in enumerate(fields):

@@ -94,7 +94,7 @@ compare:               # the AAE metric against pixel MSE, SIFT and a CNN embedd
   light_intensities: [2.0, 10.0]   # the rank pairs re-rendered under these (render.light_intensity is the default)
 
 split:
-  threshold: 0.5       # train the classifier on views with ambiguity <= this (1.0: every view)
+  threshold: 0.5       # train the classifier on views with ambiguity <= this (1.0: every view; 0: only the views nearest each object's least ambiguous label view)
 
 classifier:            # torchvision ResNet-18, Lightning
   weights: null        # path to a torchvision resnet18 state dict (e.g. ImageNet); null: random init

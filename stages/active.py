@@ -34,8 +34,6 @@ NAME = "active"
 VERSION = 1
 PARAMS = ["active", "record.camera", "record.noise_std", "record.blur_sigma", "record.light_intensity", "record.ambient",
           "record.table_texture", "record.mesh", "record.distractors", "record.offset_m", "seed"]
-CODE = ["aoc_core.inference", "aoc_core.nbv", "aoc_core.scene", "aoc_core.bop", "aoc_core.classifier", "aoc_core.aae",
-        "aoc_core.codebook", "stages.record"]
 
 
 def make_classifier(ctx, fuse: bool = False) -> inference.ActiveClassifier:

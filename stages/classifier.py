@@ -18,7 +18,6 @@ from aoc_core import backgrounds, classifier, render, report, store
 NAME = "classifier"
 VERSION = 1
 PARAMS = ["classifier", "seed"]
-CODE = ["aoc_core.classifier", "aoc_core.aae", "aoc_core.backgrounds", "aoc_core.render"]
 
 
 def training_views(ctx, c, settings, listing):

@@ -8,7 +8,6 @@ from aoc_core import meshes, store
 NAME = "cleanup"
 VERSION = 1
 PARAMS = ["cleanup"]
-CODE = ["aoc_core.meshes"]
 
 
 def run(ctx) -> dict:

@@ -16,7 +16,6 @@ from aoc_core.codebook import Codebook
 NAME = "codebook"
 VERSION = 1
 PARAMS = ["codebook", "seed"]
-CODE = ["aoc_core.codebook", "aoc_core.aae", "aoc_core.render", "aoc_core.geometry"]
 
 
 def _grids(ctx):

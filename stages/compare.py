@@ -17,7 +17,6 @@ from aoc_core import aae, render, similarity, store
 NAME = "compare"
 VERSION = 1
 PARAMS = ["compare"]
-CODE = ["aoc_core.similarity", "aoc_core.aae", "aoc_core.render"]
 
 
 def run(ctx) -> dict:

@@ -14,20 +14,17 @@ import sys
 import time
 from pathlib import Path
 
-import hydra
 import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
 from aoc_core import backgrounds, classifier, render, store
 from stages import classifier as classifier_stage
-from stages.run import ROOT  # (importing it registers the ${aoc_root:} resolver)
+from stages.app import active_classifier, artifact_paths, cli, compose
 
 
 def render_paths(names: list[str], preset: str, overrides: list[str]) -> dict[str, tuple[Path, bool]]:
     """The render artifact of every group under the same preset and overrides, and whether it is complete."""
-    from aoc_core.pipeline import artifact_paths
-
     return {n: artifact_paths(n, preset, "render", overrides)["render"] for n in names}
 
 
@@ -39,13 +36,7 @@ def artifact_key(cfg: DictConfig, render_keys: dict[str, str]) -> str:
 def locate(names: list[str], preset: str, overrides: list[str]) -> tuple[Path, bool]:
     """The group classifier's folder for ``names`` under ``preset`` and Hydra ``overrides``, and
     whether it is complete (runs nothing)."""
-    from hydra import compose, initialize_config_dir
-    from hydra.core.global_hydra import GlobalHydra
-
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(Path(ROOT) / "conf"), version_base="1.3"):
-        cfg = compose("config", overrides=[f"group={names[0]}", f"preset={preset}", *overrides])
-    GlobalHydra.instance().clear()
+    cfg = compose(names[0], preset, overrides)
     keys = {n: p.name for n, (p, _) in render_paths(names, preset, overrides).items()}
     final = Path(cfg.artifacts_dir) / "_groups" / artifact_key(cfg, keys)
     return final, store.is_complete(final)
@@ -66,7 +57,20 @@ def group_views(paths: dict[str, Path]):
     return np.concatenate(rgbs), np.concatenate(masks), np.concatenate(labels), size
 
 
-@hydra.main(config_path="../conf", config_name="config", version_base="1.3")
+def grouped_active_classifier(groups: list[str], preset: str = "cpu", overrides: tuple[str, ...] = (), **options):
+    """The :class:`~aoc_core.inference.GroupedActiveClassifier` of ``make groups GROUPS=<a,b>`` and
+    of ``make classifier`` of every group (found by their cache keys; nothing is run)."""
+    from aoc_core.inference import GroupedActiveClassifier
+
+    path, done = locate(groups, preset, list(overrides))
+    if not done:
+        raise FileNotFoundError(f"no complete group classifier for {groups} preset={preset} {list(overrides)}; "
+                                f"run `make groups GROUPS={','.join(groups)} PRESET={preset}` first")
+    members = {g: active_classifier(g, preset, overrides, **options) for g in groups}
+    return GroupedActiveClassifier.from_artifacts(path, members)
+
+
+@cli
 def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 

@@ -16,13 +16,12 @@ follows its true one (the ambiguity of the true view; Spearman) and how often ea
 import json
 import sys
 
-import hydra
 import numpy as np
 from omegaconf import DictConfig
 from tqdm import tqdm
 
 from aoc_core import bop, geometry, inference, nbv, render
-from stages.run import ROOT
+from stages.app import ROOT, cli
 
 
 def measure(clf: inference.ActiveClassifier, bop_root, ks=(1, 3, 10), every: int = 3, threshold: float = 0.4,
@@ -83,7 +82,7 @@ def table(res: dict, ks) -> str:
     return "\n".join(lines)
 
 
-@hydra.main(config_path="../conf", config_name="config", version_base="1.3")
+@cli
 def main(cfg: DictConfig) -> None:
     from aoc_core.pipeline import run_pipeline
 

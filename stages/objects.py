@@ -13,7 +13,6 @@ from aoc_core import meshes, objects, store
 NAME = "objects"
 VERSION = 1
 PARAMS = ["group", "objects", "seed"]
-CODE = ["aoc_core.objects", "aoc_core.textures", "aoc_core.meshes"]
 
 
 def _files(obj) -> list[Path]:
@@ -34,6 +33,22 @@ def key_material(params: dict) -> dict:
     return params | {"group": group | {"objects": objs}}
 
 
+def difference_mask(path: Path, name: str, texture_size: tuple[int, int]) -> Image.Image:
+    """The user's difference mask of object ``name`` as a grey image the size of its texture."""
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: difference mask of object {name!r} not found")
+    try:
+        image = Image.open(path)
+        image.load()
+    except OSError as e:
+        raise ValueError(f"{path}: difference mask of object {name!r} is not a readable image ({e})") from e
+    if image.size != texture_size:
+        raise ValueError(f"{path}: difference mask of object {name!r} is {image.size[0]}x{image.size[1]} px, its "
+                         f"texture {texture_size[0]}x{texture_size[1]}: the mask is drawn over the texture, so the "
+                         "sizes must match")
+    return image.convert("L")
+
+
 def run(ctx) -> dict:
     group = ctx.cfg.group
     listing = []
@@ -51,10 +66,8 @@ def run(ctx) -> dict:
             mesh = meshes.check_mesh_file(Path(obj.mesh), allow_external_textures=allow)
             meshes.export_textured(mesh, ctx.out / obj.name)
             if obj.get("diff_mask"):
-                dm = Path(obj.diff_mask)
-                if not dm.is_file():
-                    raise FileNotFoundError(f"{dm}: difference mask of object {obj.name!r} not found")
-                Image.open(dm).convert("L").save(ctx.out / obj.name / "diff_mask.png")
+                texture_size = mesh.visual.material.image.size
+                difference_mask(Path(obj.diff_mask), obj.name, texture_size).save(ctx.out / obj.name / "diff_mask.png")
             listing.append({"name": obj.name, "units": obj.get("units", "auto"), "diff_mask": bool(obj.get("diff_mask"))})
     else:
         raise ValueError(f"group {group.name!r}: source must be 'procedural' or 'files', got {group.source!r}")

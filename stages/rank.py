@@ -18,7 +18,6 @@ from aoc_core import aae, ambiguity, geometry, render, report, shards, store
 NAME = "rank"
 VERSION = 1
 PARAMS = ["rank"]
-CODE = ["aoc_core.ambiguity", "aoc_core.aae", "aoc_core.codebook", "aoc_core.render", "aoc_core.geometry", "aoc_core.report"]
 
 
 def schedule_from(c) -> ambiguity.Schedule:

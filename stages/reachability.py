@@ -22,7 +22,6 @@ from aoc_core import bop, nbv, reachability, store
 NAME = "reachability"
 VERSION = 1
 PARAMS = ["active.candidates", "active.robot", "seed"]
-CODE = ["aoc_core.reachability", "aoc_core.nbv", "aoc_core.scene", "aoc_core.bop"]
 
 
 def object_box(cleanup_dir, name: str) -> tuple[np.ndarray, np.ndarray]:

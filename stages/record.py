@@ -21,7 +21,6 @@ from aoc_core import bop, render, report, scene, shards, store
 NAME = "record"
 VERSION = 1
 PARAMS = ["record", "seed"]
-CODE = ["aoc_core.scene", "aoc_core.bop", "aoc_core.render", "aoc_core.backgrounds"]
 
 
 def camera_from(c) -> scene.CameraModel:

@@ -15,7 +15,6 @@ from aoc_core import geometry, render, report, shards, store
 NAME = "render"
 VERSION = 1
 PARAMS = ["render"]
-CODE = ["aoc_core.render", "aoc_core.geometry", "aoc_core.report", "aoc_core.store"]
 
 
 def units(ctx) -> list[dict]:

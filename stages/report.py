@@ -12,11 +12,10 @@ import shutil
 import sys
 from pathlib import Path
 
-import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from aoc_core.pipeline import artifact_paths
+from stages.app import artifact_paths, cli
 
 SECTIONS = [  # (id, title, stage, pictures, what to run)
     ("objects", "Objects and sample views", "render", ["sheet.png"], "render"),
@@ -115,7 +114,7 @@ def build(cfg: DictConfig, preset: str) -> Path:
     return out / "index.html"
 
 
-@hydra.main(config_path="../conf", config_name="config", version_base="1.3")
+@cli
 def main(cfg: DictConfig) -> None:
     try:
         page = build(cfg, HydraConfig.get().runtime.choices["preset"])

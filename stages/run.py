@@ -5,29 +5,19 @@ multirun (``-m split.threshold=0.3,0.5``): every job computes its own cache keys
 upstream artifacts and never write the same folder.
 """
 
-import sys
-from pathlib import Path
-
-import hydra
 from omegaconf import DictConfig, OmegaConf
 
-ROOT = Path(__file__).resolve().parents[1]
-OmegaConf.register_new_resolver("aoc_root", lambda: str(ROOT), replace=True)
+from stages.app import PIPELINE, ROOT, cli  # noqa: F401  (ROOT: importing app registers ${aoc_root:})
 
 
-@hydra.main(config_path="../conf", config_name="config", version_base="1.3")
+@cli
 def main(cfg: DictConfig) -> None:
-    from aoc_core.meshes import MeshError
-    from aoc_core.pipeline import StageFailed, run_pipeline
+    from aoc_core.pipeline import run_pipeline
 
-    try:
-        run_pipeline(cfg, ROOT / "pipeline.yaml", target=cfg.target, dry_run=cfg.dry_run, force=cfg.force,
-                     workers=cfg.workers, progress=cfg.progress, gl_platform=cfg.gl_platform,
-                     trainer=OmegaConf.to_container(cfg.trainer, resolve=True),
-                     shard=None if cfg.shard.index is None else (int(cfg.shard.index), int(cfg.shard.count)))
-    except (StageFailed, MeshError, ValueError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(1)
+    run_pipeline(cfg, PIPELINE, target=cfg.target, dry_run=cfg.dry_run, force=cfg.force,
+                 workers=cfg.workers, progress=cfg.progress, gl_platform=cfg.gl_platform,
+                 trainer=OmegaConf.to_container(cfg.trainer, resolve=True),
+                 shard=None if cfg.shard.index is None else (int(cfg.shard.index), int(cfg.shard.count)))
 
 
 if __name__ == "__main__":

@@ -4,7 +4,10 @@ Every rendered view (``render`` stage) takes the ambiguity of the nearest label 
 ``rank`` stage (same object, nearest viewing direction; ambiguity does not depend on the
 in-plane angle). Writes ``<object>/split.zarr`` (``index`` of the kept views in ``views.zarr``,
 ``ambiguity`` of every view) and the counts in the manifest. A threshold that leaves an object
-with no views is an error: the classifier could not learn it.
+with no views is an error: the classifier could not learn it. The rule is ``ambiguity <= threshold``,
+and ambiguities are normalised per object so that its least ambiguous label view is at exactly 0
+(``rank.normalize=linear``): ``split.threshold=0`` keeps just the views nearest those label views,
+never none, and 1 keeps every view.
 """
 
 import json
@@ -16,7 +19,6 @@ from aoc_core import geometry, store
 NAME = "split"
 VERSION = 1
 PARAMS = ["split"]
-CODE = ["aoc_core.geometry"]
 
 
 def view_ambiguity(render_dir, rank_dir, name: str) -> np.ndarray:

@@ -13,11 +13,10 @@ import sys
 import time
 from pathlib import Path
 
-import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from aoc_core import store
-from stages.run import ROOT
+from stages.app import ROOT, cli
 
 BEST_BUCKET = "lt_0.5"
 
@@ -82,7 +81,7 @@ def figure(rows: list[dict], group: str, best: float, path: Path) -> None:
     plt.close(fig)
 
 
-@hydra.main(config_path="../conf", config_name="config", version_base="1.3")
+@cli
 def main(cfg: DictConfig) -> None:
     OmegaConf.set_struct(cfg, False)
     rows, found, missing = collect(cfg)

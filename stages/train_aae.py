@@ -16,7 +16,6 @@ from aoc_core import aae, backgrounds, render, report, store
 NAME = "train_aae"
 VERSION = 1
 PARAMS = ["aae", "seed"]
-CODE = ["aoc_core.aae", "aoc_core.backgrounds", "aoc_core.render"]
 
 
 def load_views(render_dir):

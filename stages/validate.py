@@ -22,7 +22,6 @@ from aoc_core import bop, classifier, render, report, store
 NAME = "validate"
 VERSION = 1
 PARAMS = ["validate"]
-CODE = ["aoc_core.bop", "aoc_core.classifier"]
 
 
 def key_material(params: dict) -> dict:

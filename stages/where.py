@@ -3,7 +3,7 @@ group's current config are (the artifacts its cache keys point to; nothing is ru
 
 import sys
 
-from aoc_core.pipeline import artifact_paths
+from stages.app import artifact_paths
 
 PICTURES = {"render": ["sheet.png"], "train_aae": ["reconstructions.png"], "rank": ["pairs_*.png", "ambiguity.png", "metrics.json"],
             "record": ["frames.png"], "classifier": ["inputs.png"], "validate": ["crops.png", "confusion.png", "metrics.json"],

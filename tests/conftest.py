@@ -6,21 +6,14 @@ from pathlib import Path
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 import pytest
-from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 
-import stages.run  # noqa: F401  (registers the ${aoc_root:} resolver)
 from aoc_core.pipeline import run_pipeline
-
-ROOT = Path(__file__).resolve().parents[1]
+from stages.app import ROOT, compose
 
 
 def make_cfg(artifacts: Path, *overrides: str, group: str = "foodboxes", preset: str = "tiny"):
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-        cfg = compose("config", overrides=[f"group={group}", f"preset={preset}", f"artifacts_dir={artifacts}", *overrides])
-    GlobalHydra.instance().clear()
-    return cfg
+    return compose(group, preset, [f"artifacts_dir={artifacts}", *overrides])
 
 
 class Runner:

@@ -8,6 +8,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from aoc_core import geometry, inference, nbv, reachability
+from stages import app, groups
 from stages.active import best_unvisited, replay
 from tests.conftest import Runner
 
@@ -188,10 +189,10 @@ def test_active_stage_writes_the_metrics_and_trial_log(tiny_active):
 def test_from_config_finds_the_artifacts_by_their_keys(tiny_active):
     runner, out = tiny_active
     overrides = (f"artifacts_dir={runner.artifacts}",)
-    clf = inference.ActiveClassifier.from_config("foodboxes", preset="tiny", overrides=overrides, threshold=0.3)
+    clf = app.active_classifier("foodboxes", preset="tiny", overrides=overrides, threshold=0.3)
     assert clf.names == ["strawberry", "blueberry"] and clf.threshold == 0.3
     with pytest.raises(FileNotFoundError, match="run `make classifier GROUP=foodboxes PRESET=tiny` first"):
-        inference.ActiveClassifier.from_config("foodboxes", preset="tiny", overrides=(*overrides, "classifier.lr=0.5"))
+        app.active_classifier("foodboxes", preset="tiny", overrides=(*overrides, "classifier.lr=0.5"))
 
 
 def test_where_prints_the_pictures_of_the_current_config(tiny_active):
@@ -264,11 +265,11 @@ def test_grouped_active_classifier_picks_a_group_from_the_evidence_of_every_view
     overrides = (f"artifacts_dir={runner.artifacts}",)
     runner("classifier", group="bottles")
     with pytest.raises(FileNotFoundError, match="run `make groups GROUPS=foodboxes,bottles PRESET=tiny` first"):
-        inference.GroupedActiveClassifier.from_config(["foodboxes", "bottles"], preset="tiny", overrides=overrides)
+        groups.grouped_active_classifier(["foodboxes", "bottles"], preset="tiny", overrides=overrides)
     res = subprocess.run([sys.executable, "-m", "stages.groups", "preset=tiny", *overrides, "progress=false",
                           "groups=[foodboxes,bottles]"], cwd=ROOT, capture_output=True, text=True)
     assert res.returncode == 0, res.stderr[-2000:]
-    clf = inference.GroupedActiveClassifier.from_config(["foodboxes", "bottles"], preset="tiny", overrides=overrides, threshold=0.0)
+    clf = groups.grouped_active_classifier(["foodboxes", "bottles"], preset="tiny", overrides=overrides, threshold=0.0)
     assert clf.groups == ["foodboxes", "bottles"] and clf.members["bottles"].names == ["lemon", "strawberry"]
     sc = bop.scenes(out["record"].path / "bop" / "test_active")[0]
     frames = [sc.frame(i) for i in sc.im_ids[:2]]
@@ -289,7 +290,7 @@ def test_grouped_active_classifier_picks_a_group_from_the_evidence_of_every_view
 
     mask = np.asarray(Image.open(sc.folder / "mask_visib" / f"{frames[0].im_id:06d}_000000.png")) > 0
     mask_box = bop.box_from_mask(mask, 1.0)
-    shared = inference.GroupedActiveClassifier.from_config(["foodboxes", "bottles"], preset="tiny", overrides=overrides,
+    shared = groups.grouped_active_classifier(["foodboxes", "bottles"], preset="tiny", overrides=overrides,
                                                            detector=lambda rgb: calls.append(1) or mask_box)
     d = shared.step(frames[0].rgb, frames[0].K, frames[0].R_w2c, frames[0].t_w2c, frames[0].object_position(), cands)
     assert len(calls) == 1 and d.group in shared.groups  # one detector pass serves every group and the step

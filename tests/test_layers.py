@@ -1,0 +1,102 @@
+"""The layers: the library never imports its stages or Hydra, no import cycle, and cache keys that
+follow the code (derived from each stage's imports, never listed by hand)."""
+
+import ast
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+from aoc_core.pipeline import code_files
+from tests.conftest import ROOT
+
+PACKAGES = ("aoc_core", "stages", "bench", "tests")
+
+
+def project_modules() -> dict[str, Path]:
+    out = {}
+    for pkg in PACKAGES:
+        for f in (ROOT / pkg).glob("*.py"):
+            out[pkg if f.stem == "__init__" else f"{pkg}.{f.stem}"] = f
+    return out
+
+
+def imports(path: Path) -> set[str]:
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            names |= {node.module} | {f"{node.module}.{a.name}" for a in node.names}
+    return names
+
+
+def test_the_library_imports_neither_its_stages_nor_hydra():
+    for name, path in project_modules().items():
+        if name.startswith("aoc_core"):
+            bad = sorted(n for n in imports(path) if n.split(".")[0] in ("stages", "bench", "tests", "hydra"))
+            assert not bad, f"{name} imports {bad}"
+
+
+def test_no_import_cycle_among_project_modules():
+    mods = project_modules()
+    graph = {m: {n for n in imports(p) if n in mods and n != m} for m, p in mods.items()}
+    assert any(graph.values())  # the graph is read at all
+    state: dict[str, int] = {}
+
+    def visit(m, trail):
+        if state.get(m) == 1:
+            raise AssertionError("import cycle: " + " -> ".join([*trail[trail.index(m):], m]))
+        if state.get(m) == 2:
+            return
+        state[m] = 1
+        for n in sorted(graph[m]):
+            visit(n, [*trail, m])
+        state[m] = 2
+
+    for m in graph:
+        visit(m, [])
+
+
+def test_every_module_imports_alone_in_a_fresh_process():
+    names = [n for n in project_modules() if not n.startswith("tests")]
+    code = "import importlib, sys\nfor n in sys.argv[1:]:\n    importlib.import_module(n)\n"
+    r = subprocess.run([sys.executable, "-c", code, *names], cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+
+
+def test_code_dependencies_are_derived_from_imports():
+    validate = code_files("stages.validate")
+    assert {"aoc_core.render", "aoc_core.bop", "aoc_core.classifier"} <= set(validate)
+    assert "aoc_core.detection" in code_files("stages.active") and "stages.record" in code_files("stages.active")
+    assert "aoc_core.similarity" not in code_files("stages.render")
+
+
+def _keys(tree: Path, artifacts: Path) -> dict[str, str]:
+    r = subprocess.run([sys.executable, "-m", "stages.run", "target=all", "dry_run=true", "preset=tiny",
+                        f"artifacts_dir={artifacts}"], cwd=tree, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    found = dict(re.findall(r"^\[(\w+)\s*\].*/([0-9a-f]{16})$", r.stdout, re.M))
+    assert len(found) == 13, r.stdout
+    return found
+
+
+def test_editing_a_module_changes_the_keys_of_the_stages_that_use_it_and_no_other(tmp_path):
+    tree = tmp_path / "tree"
+    for part in ("aoc_core", "stages", "conf", "pipeline.yaml"):
+        src = ROOT / part
+        (shutil.copytree(src, tree / part, ignore=shutil.ignore_patterns("__pycache__")) if src.is_dir()
+         else shutil.copy(src, tree / part))
+    before = _keys(tree, tmp_path / "a")
+    with open(tree / "aoc_core" / "similarity.py", "a") as f:
+        f.write("\n# an edit\n")
+    after = _keys(tree, tmp_path / "a")
+    changed = sorted(s for s in before if before[s] != after[s])
+    assert changed == ["compare"]
+    with open(tree / "aoc_core" / "bop.py", "a") as f:
+        f.write("\n# an edit\n")
+    again = _keys(tree, tmp_path / "a")
+    changed = {s for s in after if after[s] != again[s]}
+    users = {s for s in again if "aoc_core.bop" in code_files(f"stages.{s}")}
+    assert changed >= users and {"validate", "record", "active"} <= changed and "render" not in changed
