@@ -36,6 +36,16 @@ def runner(tmp_path) -> Runner:
     return Runner(tmp_path / "artifacts")
 
 
+@pytest.fixture(scope="session")
+def shared(tmp_path_factory) -> Runner:
+    """One tiny foodboxes pipeline, every stage, built once per test run. Tests read it and may add
+    artifacts of other configs beside it (new keys); a test that damages or forces an artifact uses
+    its own ``runner``."""
+    r = Runner(tmp_path_factory.mktemp("shared") / "artifacts")
+    r("all")
+    return r
+
+
 @pytest.fixture(autouse=True)
 def _clear_hydra():
     GlobalHydra.instance().clear()

@@ -125,9 +125,8 @@ def test_a_camera_turned_about_its_optical_axis_reaches_more_along_the_same_line
 
 
 @pytest.fixture(scope="module")
-def tiny_active(tmp_path_factory):
-    runner = Runner(tmp_path_factory.mktemp("active") / "artifacts")
-    return runner, {o.stage: o for o in runner("active")}
+def tiny_active(shared):
+    return shared, {o.stage: o for o in shared("active")}
 
 
 def test_active_classifier_classifies_or_asks_to_move(tiny_active):
@@ -141,8 +140,11 @@ def test_active_classifier_classifies_or_asks_to_move(tiny_active):
     cands = nbv.Candidates.from_scene(sc)
     never = inference.ActiveClassifier.from_artifacts(paths, threshold=1.01)
     d = never.step(f.rgb, f.K, f.R_w2c, f.t_w2c, position, cands)
-    assert d.kind == "classify" and d.label in ("strawberry", "blueberry") and 0.5 <= d.confidence <= 1.0
-    assert 0.0 <= d.ambiguity <= 1.0 and len(d.hypotheses) == 2 * 3  # top-3 of each object's codebook
+    assert d.kind == "classify" and d.label == never.names[int(np.argmax(d.probs))]
+    assert d.confidence == pytest.approx(float(d.probs.max())) and d.probs.sum() == pytest.approx(1.0)
+    assert len(d.hypotheses) == 2 * 3  # top-3 of each object's codebook
+    ambiguities = np.concatenate([amb for _, amb in never.labels])
+    assert ambiguities.min() <= d.ambiguity <= ambiguities.max()  # an average of label views' ambiguities
     assert all(np.allclose(h[1] @ h[1].T, np.eye(3), atol=1e-6) for h in d.hypotheses)
     always = inference.ActiveClassifier.from_artifacts(paths, threshold=0.0)
     d = always.step(f.rgb, f.K, f.R_w2c, f.t_w2c, position, cands)
@@ -206,7 +208,10 @@ def test_where_prints_the_pictures_of_the_current_config(tiny_active):
                          capture_output=True, text=True)
     assert res.returncode == 0, res.stderr[-2000:]
     assert str(out["active"].path / "offline.png") in res.stdout and str(out["classifier"].path / "inputs.png") in res.stdout
-    assert "validate: not run yet" in res.stdout  # `make active` does not need it
+    assert str(runner("validate")[-1].path / "crops.png") in res.stdout
+    empty = subprocess.run([sys.executable, "-m", "stages.where", str(runner.artifacts / "none"), "foodboxes", "tiny"],
+                           cwd=ROOT, capture_output=True, text=True)
+    assert empty.returncode == 0 and "validate: not run yet" in empty.stdout and "active: not run yet" in empty.stdout
 
 
 def test_faster_rcnn_detector_loads_a_weights_file_and_feeds_the_crop(tiny_active, tmp_path):

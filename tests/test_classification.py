@@ -18,10 +18,8 @@ from tests.conftest import ROOT, Runner
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    runner = Runner(tmp_path_factory.mktemp("cls") / "artifacts")
-    out = {o.stage: o for o in runner("validate")}
-    return runner, out
+def tiny(shared):
+    return shared, {o.stage: o for o in shared("validate")}
 
 
 def test_record_writes_a_bop_dataset_that_reads_back(tiny):
@@ -111,9 +109,12 @@ def test_validate_reports_buckets_and_confusion(tiny):
         assert cm.sum() == b["n"]
         if b["n"]:
             assert b["accuracy"] == pytest.approx(np.trace(cm) / cm.sum())
-    assert 0.5 <= m["one_class_fraction"] <= 1.0
     lines = (out["validate"].path / "predictions.csv").read_text().splitlines()
     assert len(lines) == 17 and lines[0].startswith("scene,im_id,object,predicted")
+    predicted = [line.split(",")[3] for line in lines[1:]]
+    shares = {n: predicted.count(n) / len(predicted) for n in m["classes"]}
+    assert m["one_class_fraction"] == pytest.approx(max(shares.values()))
+    assert m["prediction_share"] == pytest.approx(shares)
     for name in ("confusion.png", "crops.png"):
         assert (out["validate"].path / name).stat().st_size > 0
 
@@ -175,6 +176,6 @@ def test_group_classifier_over_two_groups(tmp_path):
     model = json.loads((folder.parent / "model.json").read_text())
     assert model["classes"] == ["foodboxes", "bottles"]
     summary = json.loads(folder.read_text())["summary"]
-    assert summary["views"] == 2 * 2 * 24 and set(summary["val_per_group"]) <= {"foodboxes", "bottles"}
+    assert summary["views"] == 2 * 2 * 24 and set(summary["val_per_group"]) == {"foodboxes", "bottles"}
     assert torch.load(folder.parent / "classifier.pt", weights_only=True)["fc.weight"].shape == (2, 512)
     assert "skipped (up to date)" in run("groups=[foodboxes,bottles]").stdout

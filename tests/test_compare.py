@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 
 from aoc_core import similarity
 
@@ -30,6 +31,8 @@ def test_compare_stage_scores_every_pair(runner):
         assert m[name]["aae"]["spearman_vs_aae_ambiguity"] == 1.0  # linear normalisation keeps the order
         assert set(m[name]["light_stability_spearman"]) == {"2.0", "10.0"}
         for metric in ("mse", "sift", "cnn"):
-            v = m[name][metric]["spearman_vs_ground_truth"]
-            assert v != v or -1.0 <= v <= 1.0  # nan when a metric is constant
+            assert set(m[name][metric]) >= {"spearman_vs_ground_truth"}
+    a, b = np.arange(6.0), np.array([0.0, 2, 1, 3, 5, 4])
+    assert similarity.spearman(a, a) == 1.0 and similarity.spearman(a, -a) == -1.0
+    assert similarity.spearman(a, b) == pytest.approx(0.8857142857)
     assert (out["compare"].path / "compare.png").stat().st_size > 0

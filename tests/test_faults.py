@@ -150,10 +150,10 @@ def test_force_replaces_the_published_artifact(tmp_path):
 
 # 5. validate follows the content of the user's recordings ---------------------------------------------------
 
-def test_validate_reruns_when_the_recorded_images_change(tmp_path):
+def test_validate_reruns_when_the_recorded_images_change(tmp_path, shared):
     import shutil
 
-    r = Runner(tmp_path / "a")
+    r = shared
     record = r("record")[-1].path
     mine = tmp_path / "mine"
     shutil.copytree(record / "bop" / "test_classification", mine)
@@ -215,8 +215,8 @@ def test_changing_a_ply_texture_reruns_objects(tmp_path):
 
 # 7. obj_ids and difference masks are not dropped or resized silently ----------------------------------------
 
-def test_frames_of_unmapped_obj_ids_are_an_error_not_dropped(tmp_path):
-    r = Runner(tmp_path / "a")
+def test_frames_of_unmapped_obj_ids_are_an_error_not_dropped(tmp_path, shared):
+    r = shared
     record = r("record")[-1].path
     split = record / "bop" / "test_classification"
     with pytest.raises(StageFailed, match=r"frames annotate obj_id \[2\], which validate.obj_ids .* does not map"):
@@ -334,8 +334,8 @@ def test_every_shipped_group_and_preset_passes_the_schema():
             schema.check(OmegaConf.to_container(compose(group, preset), resolve=True))
 
 
-def test_scene_camera_that_is_a_list_is_named(tmp_path):
-    r = Runner(tmp_path / "a")
+def test_scene_camera_that_is_a_list_is_named(tmp_path, shared):
+    r = shared
     record = r("record")[-1].path
     import shutil
 
@@ -371,8 +371,8 @@ def test_read_only_artifacts_folder_is_one_line(tmp_path):
 
 # 12. split.threshold=0 keeps the least ambiguous views, never none -----------------------------------------
 
-def test_split_threshold_zero_keeps_the_least_ambiguous_views(tmp_path):
-    r = Runner(tmp_path / "a")
+def test_split_threshold_zero_keeps_the_least_ambiguous_views(tmp_path, shared):
+    r = shared
     out = {o.stage: o for o in r("split", "split.threshold=0.0")}
     counts = store.read_manifest(out["split"].path)["summary"]["views"]
     rank = out["rank"].path

@@ -43,9 +43,8 @@ def test_schedule_and_normalisation():
 
 
 @pytest.fixture(scope="module")
-def ranked(tmp_path_factory):
-    runner = Runner(tmp_path_factory.mktemp("rank") / "artifacts")
-    return runner("rank", *SEARCH), runner
+def ranked(shared):
+    return shared("rank", *SEARCH), shared
 
 
 def test_rank_stage_outputs(ranked):
@@ -71,12 +70,25 @@ def test_rank_stage_outputs(ranked):
     assert store.read_manifest(train)["summary"]["images_per_s"] > 0
 
 
-def test_search_never_lowers_its_start(ranked):
+def test_the_reported_best_match_is_real(ranked):
+    """Re-render each label view's reported match and re-encode both: the similarity is the one
+    the search reported, and the search ends no lower than its codebook start."""
+    from aoc_core import aae, render
+
     out, _ = ranked
-    for name in ("strawberry", "blueberry"):
-        hist = store.open_zarr(out[-1].path / name / "rank.zarr")["history"][:]
-        assert np.all(np.diff(hist, axis=1) >= 0)
-        np.testing.assert_array_equal(hist[:, -1], store.open_zarr(out[-1].path / name / "rank.zarr")["raw_similarity"][:])
+    o = {x.stage: x.path for x in out}
+    encoder, _ = aae.load_trained(o["train_aae"])
+    settings = render.settings_from(store.read_manifest(o["render"])["params"]["render"])
+    names = ["strawberry", "blueberry"]
+    for name in names:
+        g = store.open_zarr(o["rank"] / name / "rank.zarr")
+        other = [names[k] for k in g["matched_object"][:]]
+        assert set(other) == {n for n in names if n != name}
+        match = np.stack([render.cached_renderer(o["cleanup"] / other[i] / "mesh.obj", None, settings).render(R).rgb
+                          for i, R in enumerate(g["matched_R"][:])])
+        sim = np.sum(aae.encode(encoder, g["rgb"][:]) * aae.encode(encoder, match), axis=1)
+        np.testing.assert_allclose(sim, g["raw_similarity"][:], atol=2e-4)
+        assert np.all(g["raw_similarity"][:] >= g["history"][:, 0] - 1e-6)
 
 
 def test_same_result_for_one_and_two_workers(ranked, tmp_path):
