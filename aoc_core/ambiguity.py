@@ -190,7 +190,6 @@ def search_all(jobs: list[dict], workers: int = 1):
         finally:
             torch.set_num_threads(threads)
         return
-    import multiprocessing as mp
+    from aoc_core import workers as pool
 
-    with mp.get_context("spawn").Pool(workers) as pool:
-        yield from pool.imap(search_range, jobs)
+    yield from pool.imap(search_range, jobs, workers)

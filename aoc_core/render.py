@@ -33,9 +33,13 @@ _GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])  # OpenGL camera axes (y up, -z forw
 
 def _import_pyrender():
     """Import pyrender, after torch and Lightning: importing Lightning in a process that already
-    holds a Mesa (llvmpipe) GL context crashes it, the other order is fine."""
-    import pytorch_lightning  # noqa: F401
-    import torch  # noqa: F401
+    holds a Mesa (llvmpipe) GL context crashes it, the other order is fine. A pool worker
+    (:mod:`aoc_core.workers`) has already imported what its function needs, so it skips this."""
+    from aoc_core import workers
+
+    if not workers.in_worker():
+        import pytorch_lightning  # noqa: F401
+        import torch  # noqa: F401
     import pyrender
 
     return pyrender
@@ -265,12 +269,6 @@ def render_views(mesh_path, diff_mask_path, settings: RenderSettings, R: np.ndar
     ranges = [(s, min(s + chunk, len(R))) for s in range(0, len(R), chunk)]
     jobs = [(mesh_path, diff_mask_path, settings, R[s:e], s, None if lights is None else (lights[0][s:e], lights[1][s:e]))
             for s, e in ranges]
-    if workers <= 1:
-        for job in jobs:
-            yield render_range(*job)
-        return
-    import multiprocessing as mp
+    from aoc_core import workers as pool
 
-    # spawn: a forked child would inherit this process's GL state if it has rendered before
-    with mp.get_context("spawn").Pool(workers) as pool:
-        yield from pool.imap(_render_range_args, jobs)
+    yield from pool.imap(_render_range_args, jobs, workers)

@@ -35,13 +35,9 @@ def shardable(module) -> bool:
 
 def map_units(compute, units: list, workers: int = 1):
     """Yield ``compute(unit)`` for every unit, in order, in ``workers`` spawned processes."""
-    if workers <= 1:
-        yield from map(compute, units)
-        return
-    import multiprocessing as mp
+    from aoc_core import workers as pool
 
-    with mp.get_context("spawn").Pool(workers) as pool:
-        yield from pool.imap(compute, units)
+    yield from pool.imap(compute, units, workers)
 
 
 def run_all(module, ctx, desc: str, size, mapper=None):
