@@ -10,7 +10,7 @@ FORCE ?=
 ARGS ?=
 THRESHOLDS ?= 0.15,0.3,0.5,0.7,0.9,1.0
 GROUPS ?= foodboxes,bottles
-STAGES := objects cleanup render train_aae codebook rank compare record split classifier validate reachability active
+STAGES := objects cleanup render encoder codebook rank compare record split classifier validate reachability active
 CONF = group=$(GROUP) preset=$(PRESET) artifacts_dir=$(abspath $(ARTIFACTS))
 RUN_ARGS = $(CONF) workers=$(WORKERS) $(if $(FORCE),force=$(FORCE))
 # ARGS reaches the tools through the environment, untouched by bash (no word splitting, no brace
@@ -18,7 +18,7 @@ RUN_ARGS = $(CONF) workers=$(WORKERS) $(if $(FORCE),force=$(FORCE))
 export AOC_ARGS = $(ARGS)
 RUN = $(PY) -m stages.run $(RUN_ARGS)
 
-.PHONY: help setup demo test all dry-run sweep summary groups report hypotheses bench bench-render bench-rank bench-active clean $(STAGES)
+.PHONY: help setup demo test all dry-run sweep summary groups report hypotheses train_aae bench bench-render bench-rank bench-encoder bench-active clean $(STAGES)
 
 help:  ## list the targets
 	@echo "make setup                 create .venv and install the project (idempotent)"
@@ -35,6 +35,7 @@ help:  ## list the targets
 	@echo "make dry-run               for every stage: 'skipped (up to date)' or 'would run (reason)'"
 	@echo "make bench-render          render throughput: the stage with 1 and 2 workers vs the raw pyrender loop"
 	@echo "make bench-rank            descent search: reference schedule vs default (renders/view, similarity); AAE and codebook speed"
+	@echo "make bench-encoder         encoders side by side: same-pose gap and margin on mustard_ideal, bottles, foodboxes; encode time"
 	@echo "make bench-active          classifier training images/s, inference step latency, wall time of every stage"
 	@echo "make bench                 every benchmark"
 	@echo "make clean                 remove ARTIFACTS (default: artifacts/)"
@@ -56,6 +57,9 @@ setup: .venv/.installed
 
 $(STAGES): setup
 	$(RUN) target=$@
+
+train_aae: setup  ## the paper's AAE as the encoder stage
+	$(RUN) target=encoder encoder=aae
 
 all: setup
 	$(RUN) target=all
@@ -98,7 +102,10 @@ bench-rank: setup
 bench-active: setup
 	$(PY) -m bench.bench_active --group $(GROUP) --preset $(PRESET) --artifacts $(abspath $(ARTIFACTS))
 
-bench: bench-render bench-rank bench-active
+bench-encoder: setup
+	$(PY) -m bench.bench_encoder --preset $(PRESET) --artifacts $(abspath $(ARTIFACTS))
+
+bench: bench-render bench-rank bench-encoder bench-active
 
 clean:
 	rm -rf $(ARTIFACTS)/*/

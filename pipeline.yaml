@@ -13,17 +13,17 @@ stages:
     module: stages.render
     deps: [cleanup]
     description: clean views on the Fibonacci x in-plane grid, tight square crops
-  train_aae:
-    module: stages.train_aae
+  encoder:
+    module: stages.encoder
     deps: [cleanup, render]
-    description: one joint Augmented Autoencoder per group (Lightning)
+    description: the view encoder (encoder=mobilenet, frozen ImageNet features; encoder=aae, the paper's joint AAE trained with Lightning)
   codebook:
     module: stages.codebook
-    deps: [cleanup, render, train_aae]
-    description: per-object codebooks of AAE embeddings over a dense rotation grid
+    deps: [cleanup, render, encoder]
+    description: per-object codebooks of the encoder's template embeddings over a dense rotation grid
   rank:
     module: stages.rank
-    deps: [cleanup, render, train_aae, codebook]
+    deps: [cleanup, render, encoder, codebook]
     description: ambiguity of every label view (codebook start + descent search), checked against the difference masks
   record:
     module: stages.record
@@ -47,9 +47,9 @@ stages:
     description: which candidate and recorded camera poses the robot (Franka Panda in PyBullet) reaches
   active:
     module: stages.active
-    deps: [objects, cleanup, render, train_aae, codebook, rank, classifier, record, reachability]
+    deps: [objects, cleanup, render, encoder, codebook, rank, classifier, record, reachability]
     description: active classification evaluated offline on the recordings and online in simulation
   compare:
     module: stages.compare
-    deps: [cleanup, render, train_aae, rank]
+    deps: [cleanup, render, encoder, rank]
     description: the AAE metric against pixel MSE, SIFT and a CNN embedding; stability under other lights

@@ -140,24 +140,24 @@ def _cached(key, make):
 def search_range(job: dict) -> dict:
     """Descent search of label-view embeddings ``job['z'] (M, D)`` against one other object.
 
-    ``job``: ``mesh`` (the other object's mesh), ``settings`` (RenderSettings), ``weights`` and
-    ``arch`` (the AAE encoder), ``codebook`` (its codebook.zarr), ``schedule``, ``start``, and with
+    ``job``: ``mesh`` (the other object's mesh), ``settings`` (RenderSettings), ``encoder`` (the
+    encoder stage's folder; the other object's views are its templates), ``codebook`` (its codebook.zarr), ``schedule``, ``start``, and with
     ``schedule.same_pose`` the label views' rotations ``R (M, 3, 3)``. Each view depends only on its
     own inputs, so any split into jobs gives the same arrays.
     """
     import torch
 
-    from aoc_core import aae, render, store
+    from aoc_core import encoders, render, store
     from aoc_core.codebook import Codebook
 
     torch.set_num_threads(1)  # the same arithmetic in every process, so any split gives the same bits
-    arch = job["arch"]
-    encoder = _cached(("enc", str(job["weights"])), lambda: aae.load_encoder(job["weights"], arch["size"], arch["filters"], arch["latent"]))
+    encoder = encoders.cached(job["encoder"])
     book = _cached(("book", str(job["codebook"])), lambda: (lambda g: Codebook(g["embeddings"][:], g["R"][:]))(store.open_zarr(job["codebook"])))
     renderer = render.cached_renderer(job["mesh"], None, job["settings"])
 
     def embed(Rc):
-        return aae.encode(encoder, np.stack([renderer.render(r).rgb for r in Rc]), batch=len(Rc))
+        views = [renderer.render(r) for r in Rc]
+        return encoder.encode(np.stack([v.rgb for v in views]), np.stack([v.mask for v in views]), batch=len(Rc))
 
     schedule: Schedule = job["schedule"]
     z = job["z"]

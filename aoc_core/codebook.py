@@ -1,4 +1,4 @@
-"""Codebooks: L2-normalised AAE embeddings of one object's clean views with their rotations.
+"""Codebooks: an encoder's template embeddings of one object's clean views with their rotations.
 
 The orientation estimate of a view is the codebook entry with the highest cosine similarity
 (Sundermeyer et al.); the top-k entries are the orientation hypotheses of the active loop.
@@ -13,7 +13,7 @@ import numpy as np
 
 @dataclass
 class Codebook:
-    embeddings: np.ndarray  # (N, D) float32, unit rows
+    embeddings: np.ndarray  # (N, D) float32 template rows (:mod:`aoc_core.encoders`)
     R: np.ndarray  # (N, 3, 3) object-to-camera rotations of the entries
 
     def __post_init__(self):
@@ -21,7 +21,7 @@ class Codebook:
             raise ValueError(f"codebook has {len(self.embeddings)} embeddings but {len(self.R)} rotations")
 
     def topk(self, z: np.ndarray, k: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """For embeddings ``z (B, D)`` (unit rows): rotations ``(B, k, 3, 3)``, similarities ``(B, k)``
+        """For query embeddings ``z (B, D)``: rotations ``(B, k, 3, 3)``, similarities ``(B, k)``
         and entry indices ``(B, k)``, best first."""
         sims = np.asarray(z, np.float32) @ self.embeddings.T  # (B, N)
         k = min(k, sims.shape[1])
@@ -37,7 +37,6 @@ class Codebook:
         return np.argmax(np.einsum("nij,mij->mn", self.R, np.asarray(R, self.R.dtype)), axis=1)
 
     def estimate(self, crops: np.ndarray, encoder, k: int = 1):
-        """Orientation hypotheses for image crops ``(B, S, S, 3) uint8`` through ``encoder``."""
-        from aoc_core.aae import encode
-
-        return self.topk(encode(encoder, crops), k)
+        """Orientation hypotheses for image crops ``(B, S, S, 3) uint8`` through ``encoder``
+        (:mod:`aoc_core.encoders`)."""
+        return self.topk(encoder.encode(crops), k)

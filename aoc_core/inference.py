@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from aoc_core import aae, bop, classifier, nbv, render, store
+from aoc_core import bop, classifier, encoders, nbv, render, store
 from aoc_core.codebook import Codebook
 from aoc_core.detection import Detector, NoObjectFound
 
@@ -78,12 +78,12 @@ class ActiveClassifier:
 
     @classmethod
     def from_artifacts(cls, paths: dict[str, Path], **options) -> "ActiveClassifier":
-        """From the artifact folders of one group: ``cleanup``, ``render``, ``train_aae``,
+        """From the artifact folders of one group: ``cleanup``, ``render``, ``encoder``,
         ``codebook``, ``rank`` and ``classifier``."""
         import trimesh
 
         names = json.loads((Path(paths["classifier"]) / "model.json").read_text())["classes"]
-        encoder, arch = aae.load_trained(paths["train_aae"])
+        encoder = encoders.load(paths["encoder"])
         settings = render.settings_from(store.read_manifest(paths["render"])["params"]["render"])
         books, labels, hulls = [], [], []
         for n in names:
@@ -94,7 +94,7 @@ class ActiveClassifier:
             mesh = trimesh.load(Path(paths["cleanup"]) / n / "mesh.obj", force="mesh")
             hulls.append(np.asarray(mesh.convex_hull.vertices))
         net = classifier.load(Path(paths["classifier"]) / "classifier.pt", len(names))
-        return cls(names, encoder, books, labels, net, hulls, arch["size"], settings.crop_scale, **options)
+        return cls(names, encoder, books, labels, net, hulls, settings.size, settings.crop_scale, **options)
 
     def reset(self) -> None:
         """Forget the views of the previous object (for ``fuse`` and ``memory``)."""
@@ -134,7 +134,7 @@ class ActiveClassifier:
     def hypotheses(self, crop: np.ndarray, t_obj_cam: np.ndarray, z: np.ndarray | None = None) -> list:
         """Top-k (object, R_m2c, similarity) of every object's codebook for one crop (or its
         embedding ``z (1, D)``)."""
-        z = aae.encode(self.encoder, crop[None]) if z is None else z
+        z = self.encoder.encode(crop[None]) if z is None else z
         fix = axis_correction(t_obj_cam)
         out = []
         for n, book in zip(self.names, self.codebooks):
@@ -177,7 +177,7 @@ class ActiveClassifier:
         R_c2w, centre = R_w2c.T, -R_w2c.T @ t_w2c
         t_obj = R_w2c @ object_position + t_w2c
         crop = self.crop(rgb, K, t_obj, box)
-        z = aae.encode(self.encoder, crop[None])
+        z = self.encoder.encode(crop[None])
         hyps = self.hypotheses(crop, t_obj, z)
         if self.memory:
             self._views.append((z[0], R_w2c, axis_correction(t_obj)))

@@ -34,12 +34,14 @@ _GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])  # OpenGL camera axes (y up, -z forw
 def _import_pyrender():
     """Import pyrender, after torch and Lightning: importing Lightning in a process that already
     holds a Mesa (llvmpipe) GL context crashes it, the other order is fine. A pool worker
-    (:mod:`aoc_core.workers`) has already imported what its function needs, so it skips this."""
+    (:mod:`aoc_core.workers`) skips Lightning: its function loads its encoder before rendering."""
     from aoc_core import workers
+
+    import torch  # noqa: F401
+    import torchvision  # noqa: F401
 
     if not workers.in_worker():
         import pytorch_lightning  # noqa: F401
-        import torch  # noqa: F401
     import pyrender
 
     return pyrender

@@ -1,9 +1,9 @@
 """The one process pool: ``imap(fn, items, workers)`` in spawned processes, light to start.
 
 Spawned (not forked): a forked child would inherit this process's GL state if it has rendered.
-Each worker marks itself (``AOC_POOL_WORKER``) so that :mod:`aoc_core.render` skips preloading
-torch and Lightning there: a worker runs one function, whose module's imports happen when the
-first item arrives, before any GL context exists, so the import order that Mesa needs holds.
+Each worker marks itself (``AOC_POOL_WORKER``) so that :mod:`aoc_core.render` preloads only torch
+and torchvision there, not Lightning: a worker runs one function, which loads its encoder (and
+with it Lightning, for the AAE) before it renders, so the import order that Mesa needs holds.
 """
 
 from __future__ import annotations
@@ -21,12 +21,24 @@ def _mark_worker() -> None:
     os.environ[WORKER_ENV] = "1"
 
 
+class WorkerDied(RuntimeError):
+    """A worker process ended without a result (killed, out of memory, a crash in native code)."""
+
+
 def imap(fn, items, workers: int = 1):
-    """Yield ``fn(item)`` for every item, in order; ``workers > 1``: in that many processes."""
+    """Yield ``fn(item)`` for every item, in order; ``workers > 1``: in that many processes.
+
+    A worker that dies raises :class:`WorkerDied` here instead of leaving the caller waiting."""
     if workers <= 1:
         yield from map(fn, items)
         return
     import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
 
-    with mp.get_context("spawn").Pool(workers, initializer=_mark_worker) as pool:
-        yield from pool.imap(fn, items)
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_mark_worker) as pool:
+        try:
+            yield from pool.map(fn, items)
+        except BrokenProcessPool as e:
+            raise WorkerDied(f"a worker process of {getattr(fn, '__qualname__', fn)} died without a result "
+                             "(killed, out of memory, or a crash in native code); rerun with workers=1 to see it") from e

@@ -45,7 +45,7 @@ def main():
                                  c.batch_size, cfg.seed, 10**9, dict(cfg.trainer), progress=False)
 
     # inference step latency on recorded active frames
-    clf = inference.ActiveClassifier.from_artifacts({k: out[k].path for k in ("cleanup", "render", "train_aae", "codebook", "rank", "classifier")},
+    clf = inference.ActiveClassifier.from_artifacts({k: out[k].path for k in ("cleanup", "render", "encoder", "codebook", "rank", "classifier")},
                                                     threshold=cfg.active.threshold, top_k=cfg.active.top_k)
     sc = bop.scenes(out["record"].path / "bop" / "test_active")[0]
     cands = nbv.Candidates.from_scene(sc)

@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from aoc_core import aae, ambiguity, geometry, render, store
+from aoc_core import ambiguity, encoders, geometry, render, store
 from aoc_core.pipeline import run_pipeline
 from bench.common import ROOT, config, record
 from stages.rank import schedule_from
@@ -34,13 +34,13 @@ def main():
     listing = json.loads((out["render"].path / "objects.json").read_text())
     a, b = listing[0]["name"], listing[1]["name"]
     settings = render.settings_from(store.read_manifest(out["render"].path)["params"]["render"])
-    encoder, arch = aae.load_trained(out["train_aae"].path)
+    encoder = encoders.load(out["encoder"].path)
     dirs = geometry.fibonacci_directions(cfg.rank.n_directions)
     pick = np.linspace(0, len(dirs) - 1, args.views).round().astype(int)
     R = geometry.look_at_rotation(dirs[pick])
-    z = aae.encode(encoder, render.render_range(out["cleanup"].path / a / "mesh.obj", None, settings, R)["rgb"])
-    job = {"mesh": out["cleanup"].path / b / "mesh.obj", "settings": settings, "weights": out["train_aae"].path / "aae.pt",
-           "arch": arch, "codebook": out["codebook"].path / b / "codebook.zarr", "z": z, "R": R, "start": 0}
+    z = encoder.encode(render.render_range(out["cleanup"].path / a / "mesh.obj", None, settings, R)["rgb"])
+    job = {"mesh": out["cleanup"].path / b / "mesh.obj", "settings": settings, "encoder": out["encoder"].path,
+           "codebook": out["codebook"].path / b / "codebook.zarr", "z": z, "R": R, "start": 0}
     rows = {}
     default = schedule_from(cfg.rank)
     schedules = {"reference": ambiguity.REFERENCE_SCHEDULE, "default": default}
@@ -51,7 +51,7 @@ def main():
         res = ambiguity.search_range(job | {"schedule": sched})
         rows[label] = {"renders_per_view": float(res["renders"].mean()), "mean_final_similarity": float(res["sim"].mean()),
                        "mean_start_similarity": float(res["history"][:, 0].mean()), "seconds": time.perf_counter() - t0}
-    train = store.read_manifest(out["train_aae"].path)["summary"]
+    train = store.read_manifest(out["encoder"].path)
     cb = store.read_manifest(out["codebook"].path)
     cb_views = sum(v["entries"] + v["heldout_views"] for v in cb["summary"].values())
     print(f"rank benchmark: group {args.group}, preset {args.preset}, {args.views} label views of {a} against {b}")
@@ -64,14 +64,17 @@ def main():
     print(f"default / reference renders: {ratio:.3f}; similarity gap (reference - default): {gap:+.4f}")
     if "no same-pose" in rows:
         print(f"without the same-pose start: gap {rows['reference']['mean_final_similarity'] - rows['no same-pose']['mean_final_similarity']:+.4f}")
-    print(f"AAE training: {train['images_per_s']:.1f} images/s; codebook: {cb_views / cb['wall_s']:.1f} views/s (render + encode)")
+    trained = f"{train['summary']['images_per_s']:.1f} images/s" if "images_per_s" in train["summary"] else "none (pretrained)"
+    print(f"encoder {cfg.encoder.kind}: training {trained}, stage {train['wall_s']:.1f} s; "
+          f"codebook: {cb_views / cb['wall_s']:.1f} views/s (render + encode)")
     record({"rank_renders_per_view": rows["default"]["renders_per_view"],
             "rank_reference_renders_per_view": rows["reference"]["renders_per_view"],
             "rank_mean_final_similarity": rows["default"]["mean_final_similarity"],
             "rank_reference_mean_final_similarity": rows["reference"]["mean_final_similarity"],
             "rank_label_views_per_s": round(args.views / rows["default"]["seconds"], 3),
             "rank_reference_label_views_per_s": round(args.views / rows["reference"]["seconds"], 3),
-            "aae_train_img_per_s": round(train["images_per_s"], 1), "codebook_views_per_s": round(cb_views / cb["wall_s"], 1)})
+            "encoder": cfg.encoder.kind, "encoder_stage_s": train["wall_s"],
+            "codebook_views_per_s": round(cb_views / cb["wall_s"], 1)})
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 defaults:
   - _self_
   - group: foodboxes
+  - encoder: mobilenet   # the view encoder: mobilenet (frozen ImageNet features) | aae (the paper's AAE)
   - preset: cpu
   - override hydra/job_logging: disabled
   - override hydra/hydra_logging: disabled

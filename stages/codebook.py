@@ -1,4 +1,4 @@
-"""Stage ``codebook``: per object, AAE embeddings of clean views over a dense Fibonacci x in-plane
+"""Stage ``codebook``: per object, the encoder's template embeddings of clean views over a dense Fibonacci x in-plane
 grid, with their rotations (``<object>/codebook.zarr``), and the orientation error of the codebook
 on held-out random rotations (``heldout`` in the manifest summary). Shardable
 (:mod:`aoc_core.shards`): one unit is one chunk of ``codebook.chunk`` views of one object.
@@ -10,7 +10,7 @@ import sys
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from aoc_core import aae, geometry, render, shards, store
+from aoc_core import encoders, geometry, render, shards, store
 from aoc_core.codebook import Codebook
 
 NAME = "codebook"
@@ -30,29 +30,27 @@ def units(ctx) -> list[dict]:
     listing = json.loads((ctx.inputs["render"] / "objects.json").read_text())
     settings = render.settings_from(store.read_manifest(ctx.inputs["render"])["params"]["render"])
     R, _, _, held = _grids(ctx)
-    arch = json.loads((ctx.inputs["train_aae"] / "model.json").read_text())
     out = []
     for obj in listing:
         for kind, rots in (("grid", R), ("heldout", held)):
             for start in range(0, len(rots), c.chunk):
                 out.append({"object": obj["name"], "kind": kind, "start": start, "R": rots[start:start + c.chunk],
                             "mesh": ctx.inputs["cleanup"] / obj["name"] / "mesh.obj", "settings": settings,
-                            "weights": ctx.inputs["train_aae"] / "aae.pt", "arch": arch, "gl_platform": ctx.gl_platform})
+                            "encoder": ctx.inputs["encoder"], "gl_platform": ctx.gl_platform})
     return out
 
 
-_ENCODERS: dict = {}
-
-
 def compute(unit: dict) -> dict:
-    """Render one chunk of views and encode them."""
+    """Render one chunk of views and encode them: grid views as templates (with their masks), the
+    held-out views as queries, as a camera's crops are."""
+    import torch
+
     render.choose_gl_platform(unit["gl_platform"])
-    key = str(unit["weights"])
-    if key not in _ENCODERS:
-        a = unit["arch"]
-        _ENCODERS[key] = aae.load_encoder(unit["weights"], a["size"], a["filters"], a["latent"])
-    rgb = render.render_range(unit["mesh"], None, unit["settings"], unit["R"], unit["start"])["rgb"]
-    return {k: unit[k] for k in ("object", "kind", "start")} | {"z": aae.encode(_ENCODERS[key], rgb)}
+    torch.set_num_threads(1)  # the same arithmetic in every process, so any split gives the same bits
+    enc = encoders.cached(unit["encoder"])  # before the first render (import order, see aoc_core.render)
+    views = render.render_range(unit["mesh"], None, unit["settings"], unit["R"], unit["start"])
+    z = enc.encode(views["rgb"], views["mask"]) if unit["kind"] == "grid" else enc.encode(views["rgb"])
+    return {k: unit[k] for k in ("object", "kind", "start")} | {"z": z}
 
 
 def run(ctx) -> dict:
@@ -63,7 +61,7 @@ def assemble(ctx, results) -> dict:
     c = ctx.cfg.codebook
     listing = json.loads((ctx.inputs["render"] / "objects.json").read_text())
     R, di, ki, held = _grids(ctx)
-    latent = json.loads((ctx.inputs["train_aae"] / "model.json").read_text())["latent"]
+    latent = encoders.cached(ctx.inputs["encoder"]).dim
     groups, heldout_z = {}, {o["name"]: np.zeros((len(held), latent), np.float32) for o in listing}
     for obj in listing:
         g = store.open_zarr(ctx.out / obj["name"] / "codebook.zarr", mode="w")

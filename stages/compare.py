@@ -1,18 +1,18 @@
-"""Stage ``compare``: the AAE's similarity against pixel MSE, SIFT and a CNN embedding on the rank
-stage's view pairs (each label view and its best imitation by another object), and the AAE
-ranking's stability under other light intensities.
+"""Stage ``compare``: the encoder's similarity (the configured one: ``encoder``) against pixel MSE,
+SIFT and a pooled CNN embedding on the rank stage's view pairs (each label view and its best
+imitation by another object), and the ranking's stability under other light intensities.
 
-Writes ``metrics.json`` (per object and metric: Spearman correlation with the AAE ambiguity and
-with -diff_fraction, the ground truth; per light intensity: Spearman correlation of the AAE
+Writes ``metrics.json`` (per object and metric: Spearman correlation with the ambiguity and
+with -diff_fraction, the ground truth; per light intensity: Spearman correlation of the encoder's
 similarities with those at the default light) and ``compare.png`` (each scaled metric over the
-pairs sorted by AAE ambiguity, the paper's 2 x 2 figure).
+pairs sorted by ambiguity, the paper's 2 x 2 figure).
 """
 
 import json
 
 import numpy as np
 
-from aoc_core import aae, render, similarity, store
+from aoc_core import encoders, render, similarity, store
 
 NAME = "compare"
 VERSION = 1
@@ -25,7 +25,7 @@ def run(ctx) -> dict:
     listing = json.loads((ctx.inputs["render"] / "objects.json").read_text())
     names = [o["name"] for o in listing]
     base = render.settings_from(store.read_manifest(ctx.inputs["render"])["params"]["render"])
-    encoder, _ = aae.load_trained(ctx.inputs["train_aae"])
+    encoder = encoders.cached(ctx.inputs["encoder"])
     weights = c.cnn_weights or similarity.packaged_mobilenet_weights()
     cnn = similarity.CnnEmbedder(weights) if weights else None
     mesh = {n: ctx.inputs["cleanup"] / n / "mesh.obj" for n in names}
@@ -33,20 +33,20 @@ def run(ctx) -> dict:
     for a in names:
         g = store.open_zarr(ctx.inputs["rank"] / a / "rank.zarr")
         rgb, R, Rm, om = g["rgb"][:], g["R"][:], g["matched_R"][:], g["matched_object"][:]
-        amb, diff, aae_sim = g["ambiguity"][:], g["diff_fraction"][:], g["raw_similarity"][:]
+        amb, diff, enc_sim = g["ambiguity"][:], g["diff_fraction"][:], g["raw_similarity"][:]
         match = np.stack([render.cached_renderer(mesh[names[o]], None, base).render(r).rgb for o, r in zip(om, Rm)])
-        scores = {"aae": aae_sim, "mse": np.array([similarity.mse_similarity(x, y) for x, y in zip(rgb, match)]),
+        scores = {"encoder": enc_sim, "mse": np.array([similarity.mse_similarity(x, y) for x, y in zip(rgb, match)]),
                   "sift": np.array([similarity.sift_similarity(x, y) for x, y in zip(rgb, match)])}
         if cnn is not None:
             scores["cnn"] = np.einsum("nd,nd->n", cnn.embed(rgb), cnn.embed(match))
-        metrics[a] = {m: {"spearman_vs_aae_ambiguity": similarity.spearman(s, amb),
+        metrics[a] = {m: {"spearman_vs_ambiguity": similarity.spearman(s, amb),
                           "spearman_vs_ground_truth": similarity.spearman(s, -diff)} for m, s in scores.items()}
         light = {}
         for power in c.light_intensities:  # the same pairs re-rendered under another light
-            za = aae.encode(encoder, np.stack([render.cached_renderer(mesh[a], None, base).render(r, light_intensity=power).rgb for r in R]))
-            zb = aae.encode(encoder, np.stack([render.cached_renderer(mesh[names[o]], None, base).render(r, light_intensity=power).rgb
-                                               for o, r in zip(om, Rm)]))
-            light[str(power)] = similarity.spearman(np.einsum("nd,nd->n", za, zb), aae_sim)
+            za = encoder.encode(np.stack([render.cached_renderer(mesh[a], None, base).render(r, light_intensity=power).rgb for r in R]))
+            vb = [render.cached_renderer(mesh[names[o]], None, base).render(r, light_intensity=power) for o, r in zip(om, Rm)]
+            zb = encoder.encode(np.stack([v.rgb for v in vb]), np.stack([v.mask for v in vb]))
+            light[str(power)] = similarity.spearman(np.einsum("nd,nd->n", za, zb), enc_sim)
         metrics[a]["light_stability_spearman"] = light
         curves[a] = (amb, scores)
     figure(curves, cnn is not None, ctx.out / "compare.png")
@@ -61,9 +61,9 @@ def figure(curves, have_cnn: bool, path) -> None:
     import matplotlib.pyplot as plt
 
     titles = {"mse": "pixel MSE (1 - mse)", "sift": "SIFT good-match share", "cnn": "CNN embedding (MobileNetV2, ImageNet)",
-              "aae": "AAE cosine similarity"}
+              "encoder": "the encoder's similarity"}
     fig, axes = plt.subplots(2, 2, figsize=(9, 6))
-    for ax, m in zip(axes.ravel(), ("mse", "sift", "cnn", "aae")):
+    for ax, m in zip(axes.ravel(), ("mse", "sift", "cnn", "encoder")):
         for name, (amb, scores) in curves.items():
             if m not in scores:
                 continue

@@ -88,7 +88,7 @@ def main(cfg: DictConfig) -> None:
 
     ks, every = list(cfg.hypotheses.ks), int(cfg.hypotheses.every)
     out = {o.stage: o for o in run_pipeline(cfg, ROOT / "pipeline.yaml", target="active", dry_run=True, echo=lambda *a: None)}
-    need = ["cleanup", "render", "train_aae", "codebook", "rank", "classifier", "record"]
+    need = ["cleanup", "render", "encoder", "codebook", "rank", "classifier", "record"]
     missing = [s for s in need if out[s].status != "skipped"]
     if missing:
         print(f"error: no complete artifact of {missing} with this config; run "

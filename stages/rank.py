@@ -13,7 +13,7 @@ import sys
 
 import numpy as np
 
-from aoc_core import aae, ambiguity, geometry, render, report, shards, store
+from aoc_core import ambiguity, encoders, geometry, render, report, shards, store
 
 NAME = "rank"
 VERSION = 1
@@ -33,7 +33,7 @@ def _setup(ctx):
     listing = json.loads((ctx.inputs["render"] / "objects.json").read_text())
     names = [o["name"] for o in listing]
     settings = render.settings_from(store.read_manifest(ctx.inputs["render"])["params"]["render"])
-    encoder, arch = aae.load_trained(ctx.inputs["train_aae"])
+    encoder = encoders.cached(ctx.inputs["encoder"])
     directions = geometry.fibonacci_directions(c.n_directions)
     R = geometry.look_at_rotation(directions)
     mesh = {n: ctx.inputs["cleanup"] / n / "mesh.obj" for n in names}
@@ -41,15 +41,15 @@ def _setup(ctx):
     for o in listing:
         dm = ctx.inputs["cleanup"] / o["name"] / "diff_mask.png" if o["diff_mask"] else None
         part = render.render_range(mesh[o["name"]], dm, settings, R)
-        label[o["name"]] = {"rgb": part["rgb"], "diff_fraction": part["diff_fraction"], "z": aae.encode(encoder, part["rgb"])}
-    return names, settings, arch, directions, R, mesh, label
+        label[o["name"]] = {"rgb": part["rgb"], "diff_fraction": part["diff_fraction"], "z": encoder.encode(part["rgb"])}  # queries
+    return names, settings, directions, R, mesh, label
 
 
 def units(ctx) -> list[dict]:
     """One unit: ``rank.chunk`` label views of object A searched in object B."""
     c = ctx.cfg.rank
-    names, settings, arch, _, R, mesh, label = _setup(ctx)
-    return [{"mesh": mesh[b], "settings": settings, "weights": ctx.inputs["train_aae"] / "aae.pt", "arch": arch,
+    names, settings, _, R, mesh, label = _setup(ctx)
+    return [{"mesh": mesh[b], "settings": settings, "encoder": ctx.inputs["encoder"],
              "codebook": ctx.inputs["codebook"] / b / "codebook.zarr", "schedule": schedule_from(c),
              "z": label[a]["z"][s:s + c.chunk], "R": R[s:s + c.chunk], "start": s, "pair": (a, b), "gl_platform": ctx.gl_platform}
             for a in names for b in names if b != a for s in range(0, len(R), c.chunk)]
@@ -69,7 +69,7 @@ def run(ctx) -> dict:
 
 def assemble(ctx, results) -> dict:
     c = ctx.cfg.rank
-    names, settings, _, directions, R, mesh, label = _setup(ctx)
+    names, settings, directions, R, mesh, label = _setup(ctx)
     found = {(a, b): [] for a in names for b in names if b != a}
     for part in results:
         found[tuple(part["pair"])].append(part)

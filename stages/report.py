@@ -22,7 +22,7 @@ SECTIONS = [  # (id, title, stage, pictures, what to run)
     ("ranking", "Ambiguity ranking", "rank", ["ambiguity.png", "pairs_*.png"], "rank"),
     ("ground-truth", "Ground-truth check", "rank", [], "rank"),
     ("comparison", "Other similarity metrics", "compare", ["compare.png"], "compare"),
-    ("reconstructions", "AAE reconstructions", "train_aae", ["reconstructions.png"], "train_aae"),
+    ("reconstructions", "AAE reconstructions (encoder=aae)", "encoder", ["reconstructions.png"], "encoder"),
     ("recordings", "Recorded frames", "record", ["frames.png"], "record"),
     ("validation", "Classifier on the recordings", "validate", ["crops.png", "confusion.png"], "validate"),
     ("sweep", "Accuracy vs training threshold", None, [], "sweep"),
@@ -46,9 +46,9 @@ def section_body(sid, folder, out: Path, cfg) -> str:
         parts.append(_table([[o] + [m[o].get(k) for k in keys] for o in m], ["object"] + keys))
     if sid == "comparison":
         m = json.loads((folder / "metrics.json").read_text())
-        rows = [[o, k, v["spearman_vs_aae_ambiguity"], v["spearman_vs_ground_truth"]]
+        rows = [[o, k, v["spearman_vs_ambiguity"], v["spearman_vs_ground_truth"]]
                 for o in m if o != "cnn_weights" for k, v in m[o].items() if k != "light_stability_spearman"]
-        parts.append(_table(rows, ["object", "metric", "Spearman vs AAE ambiguity", "Spearman vs ground truth"]))
+        parts.append(_table(rows, ["object", "metric", "Spearman vs ambiguity", "Spearman vs ground truth"]))
     if sid == "validation":
         m = json.loads((folder / "metrics.json").read_text())
         parts.append(_table([[b["bucket"], b["accuracy"], b["n"]] for b in m["buckets"]], ["test views", "accuracy", "n"]))

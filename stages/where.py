@@ -5,7 +5,7 @@ import sys
 
 from stages.app import artifact_paths
 
-PICTURES = {"render": ["sheet.png"], "train_aae": ["reconstructions.png"], "rank": ["pairs_*.png", "ambiguity.png", "metrics.json"],
+PICTURES = {"render": ["sheet.png"], "encoder": ["reconstructions.png"], "rank": ["pairs_*.png", "ambiguity.png", "metrics.json"],
             "record": ["frames.png"], "classifier": ["inputs.png"], "validate": ["crops.png", "confusion.png", "metrics.json"],
             "reachability": ["reach.png"], "active": ["offline.png", "trial.png", "metrics.json"]}
 

@@ -85,7 +85,7 @@ def test_real_training_writes_weights_and_resumes(tmp_path):
 def test_ddp_training_on_two_cpu_processes(runner):
     """Lightning's trainer settings come from config: DDP over 2 CPU processes (gloo) trains the
     same stage and writes the same kind of artifact."""
-    out = runner("train_aae", "trainer.accelerator=cpu", "trainer.devices=2", "trainer.strategy=ddp_spawn")[-1]
+    out = runner("encoder", "encoder=aae", "trainer.accelerator=cpu", "trainer.devices=2", "trainer.strategy=ddp_spawn")[-1]
     manifest = store.read_manifest(out.path)
     assert out.status == "ran"
     logged = [l.split(",") for l in (out.path / "logs" / "version_0" / "metrics.csv").read_text().splitlines()[1:]]
@@ -95,4 +95,4 @@ def test_ddp_training_on_two_cpu_processes(runner):
     torch.manual_seed(0)  # the stage's initial weights (seed 0, tiny sizes)
     init = aae.AAEModule(32, [8, 16, 16, 32], 16).state_dict()
     assert not torch.equal(trained["encoder.fc.weight"], init["encoder.fc.weight"])  # the workers' training came back
-    assert runner("train_aae", dry_run=True)[-1].key == out.key  # where and how it trains is not part of the key
+    assert runner("encoder", "encoder=aae", dry_run=True)[-1].key == out.key  # where and how it trains is not part of the key

@@ -133,7 +133,7 @@ def test_active_classifier_classifies_or_asks_to_move(tiny_active):
     from aoc_core import bop
 
     runner, out = tiny_active
-    paths = {k: out[k].path for k in ("cleanup", "render", "train_aae", "codebook", "rank", "classifier")}
+    paths = {k: out[k].path for k in ("cleanup", "render", "encoder", "codebook", "rank", "classifier")}
     sc = bop.scenes(out["record"].path / "bop" / "test_active")[0]
     f = sc.frame(sc.im_ids[0])
     position = f.object_position()
@@ -245,7 +245,7 @@ def test_faster_rcnn_detector_loads_a_weights_file_and_feeds_the_crop(tiny_activ
     assert 0 <= box[0] < box[2] <= w and 0 <= box[1] < box[3] <= h
     assert detection.faster_rcnn(tmp_path / "det.pt", "mobilenet_v3_large_fpn", score_threshold=1.01)(f.rgb) is None
 
-    paths = {k: out[k].path for k in ("cleanup", "render", "train_aae", "codebook", "rank", "classifier")}
+    paths = {k: out[k].path for k in ("cleanup", "render", "encoder", "codebook", "rank", "classifier")}
     from PIL import Image
 
     mask = np.asarray(Image.open(sc.folder / "mask_visib" / f"{f.im_id:06d}_000000.png")) > 0
@@ -328,7 +328,7 @@ def test_memory_of_one_view_is_the_view_alone(tiny_active):
     from aoc_core import bop
 
     runner, out = tiny_active
-    paths = {k: out[k].path for k in ("cleanup", "render", "train_aae", "codebook", "rank", "classifier")}
+    paths = {k: out[k].path for k in ("cleanup", "render", "encoder", "codebook", "rank", "classifier")}
     sc = bop.scenes(out["record"].path / "bop" / "test_active")[0]
     f = sc.frame(sc.im_ids[1])
     plain = inference.ActiveClassifier.from_artifacts(paths).observe(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position())
@@ -353,7 +353,7 @@ def test_hypotheses_command_measures_the_codebooks_on_the_recorded_frames(tiny_a
     from tests.conftest import ROOT
 
     runner, out = tiny_active
-    paths = {k: out[k].path for k in ("cleanup", "render", "train_aae", "codebook", "rank", "classifier")}
+    paths = {k: out[k].path for k in ("cleanup", "render", "encoder", "codebook", "rank", "classifier")}
     root = out["record"].path / "bop"
     res = measure(inference.ActiveClassifier.from_artifacts(paths), root, ks=(1, 2), every=2)
     assert res["views"] == len(res["per_view"]) == sum(len(sc.im_ids[::2]) for sc in bop.scenes(root / "test_active"))

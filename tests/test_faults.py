@@ -33,12 +33,12 @@ def _leftovers(root: Path) -> list[Path]:
 
 # 1. kill -9 during training, then a rerun resumes from the last checkpoint --------------------------------------
 
-@pytest.mark.parametrize("stage,steps,total", [("train_aae", "aae", 600), ("classifier", "classifier", 60)])
+@pytest.mark.parametrize("stage,steps,total", [("encoder", "aae", 600), ("classifier", "classifier", 60)])
 def test_training_killed_with_sigkill_resumes_from_its_checkpoint(tmp_path, stage, steps, total):
     art = tmp_path / "a"
-    upstream = {"train_aae": "render", "classifier": "split"}[stage]
+    upstream = {"encoder": "render", "classifier": "split"}[stage]
     Runner(art)(upstream)
-    args = [f"target={stage}", "preset=tiny", f"artifacts_dir={art}", "progress=false",
+    args = [f"target={stage}", "preset=tiny", f"artifacts_dir={art}", "progress=false", "encoder=aae",
             f"{steps}.max_steps={total}", f"{steps}.checkpoint_every=10"]
     proc = subprocess.Popen([sys.executable, "-m", "stages.run", *args], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, start_new_session=True)

@@ -49,7 +49,7 @@ def ranked(shared):
 
 def test_rank_stage_outputs(ranked):
     out, _ = ranked
-    assert [o.stage for o in out] == ["objects", "cleanup", "render", "train_aae", "codebook", "rank"]
+    assert [o.stage for o in out] == ["objects", "cleanup", "render", "encoder", "codebook", "rank"]
     folder = out[-1].path
     metrics = json.loads((folder / "metrics.json").read_text())
     for name in ("strawberry", "blueberry", "group_mean"):
@@ -65,28 +65,29 @@ def test_rank_stage_outputs(ranked):
     assert np.all(g["renders"][:] == 4 * 26 + 1)  # 3**3 offsets less the current pose; B at the view's own rotation
     for picture in ("pairs_strawberry.png", "pairs_blueberry.png", "ambiguity.png"):
         assert (folder / picture).stat().st_size > 1000
-    train = out[3].path
-    assert (train / "aae.pt").is_file() and (train / "reconstructions.png").is_file()
-    assert store.read_manifest(train)["summary"]["images_per_s"] > 0
+    enc = out[3].path
+    assert json.loads((enc / "encoder.json").read_text())["kind"] == "mobilenet"  # the default encoder
+    assert (enc / "mobilenet_v2_features.pt").stat().st_size > 1_000_000
 
 
 def test_the_reported_best_match_is_real(ranked):
     """Re-render each label view's reported match and re-encode both: the similarity is the one
     the search reported, and the search ends no lower than its codebook start."""
-    from aoc_core import aae, render
+    from aoc_core import encoders, render
 
     out, _ = ranked
     o = {x.stage: x.path for x in out}
-    encoder, _ = aae.load_trained(o["train_aae"])
+    encoder = encoders.load(o["encoder"])
     settings = render.settings_from(store.read_manifest(o["render"])["params"]["render"])
     names = ["strawberry", "blueberry"]
     for name in names:
         g = store.open_zarr(o["rank"] / name / "rank.zarr")
         other = [names[k] for k in g["matched_object"][:]]
         assert set(other) == {n for n in names if n != name}
-        match = np.stack([render.cached_renderer(o["cleanup"] / other[i] / "mesh.obj", None, settings).render(R).rgb
-                          for i, R in enumerate(g["matched_R"][:])])
-        sim = np.sum(aae.encode(encoder, g["rgb"][:]) * aae.encode(encoder, match), axis=1)
+        match = [render.cached_renderer(o["cleanup"] / other[i] / "mesh.obj", None, settings).render(R)
+                 for i, R in enumerate(g["matched_R"][:])]
+        templates = encoder.encode(np.stack([v.rgb for v in match]), np.stack([v.mask for v in match]))
+        sim = np.sum(encoder.encode(g["rgb"][:]) * templates, axis=1)
         np.testing.assert_allclose(sim, g["raw_similarity"][:], atol=2e-4)
         assert np.all(g["raw_similarity"][:] >= g["history"][:, 0] - 1e-6)
 
@@ -108,7 +109,9 @@ def test_identical_objects_are_fully_ambiguous(tmp_path):
              "objects": [{"name": "left", "mesh": mesh, "units": "mm"}, {"name": "right", "mesh": mesh, "units": "mm"}]}
     runner = Runner(tmp_path / "artifacts")
     args = ("rank.steps=6", "rank.points=3", "rank.n_directions=6", "codebook.n_directions=60", "codebook.n_inplane=8")
-    searched = runner("rank", *args, "rank.same_pose_start=false", group_cfg=twins)[-1].path  # the search alone
+    # the search alone, on the AAE's smooth similarity (the feature encoder's is peaked: a search
+    # ends within a few degrees of the pose, not at similarity 1)
+    searched = runner("rank", *args, "rank.same_pose_start=false", "encoder=aae", group_cfg=twins)[-1].path
     same = runner("rank", *args, group_cfg=twins)[-1].path  # the same pose competes for the start
     for name in ("left", "right"):
         sim = store.open_zarr(searched / name / "rank.zarr")["raw_similarity"][:]
@@ -116,4 +119,4 @@ def test_identical_objects_are_fully_ambiguous(tmp_path):
         g = store.open_zarr(same / name / "rank.zarr")
         # the twin at the view's own rotation renders the same image: the start is already the maximum
         np.testing.assert_allclose(g["raw_similarity"][:], 1.0, atol=1e-5)
-        assert np.all(g["history"][:, 0] >= sim - 1e-6) and np.all(g["renders"][:] == 6 * 26 + 1)
+        assert np.all(g["renders"][:] == 6 * 26 + 1)

@@ -27,7 +27,7 @@ def test_shards_in_process_assemble_to_the_single_run(tmp_path):
     sharded("cleanup")
     for stage, store_name in (("render", "views.zarr"), ("codebook", "codebook.zarr")):
         if stage == "codebook":
-            sharded("train_aae")
+            sharded("encoder")
         for i in (2, 0, 1):  # any order; each a job of its own
             out = sharded(stage, shard=(i, 3))[-1]
             assert out.status == "ran" and out.reason == f"shard {i} of 3"

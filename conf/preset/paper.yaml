@@ -1,4 +1,7 @@
 # @package _global_
+defaults:
+  - override /encoder: aae   # the paper's encoder
+
 # The paper's sizes (128 px crops, AAE 128/256/256/512); meant for a GPU workstation.
 # GPU run time: not measured yet (no GPU where this preset was written). On 2 CPU cores the
 # paper-size AAE trains at ~4 images/s, i.e. 30000 steps x 64 would take about 5.5 days there.

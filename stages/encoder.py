@@ -1,21 +1,35 @@
-"""Stage ``train_aae``: one joint Augmented Autoencoder for all objects of the group.
+"""Stage ``encoder``: the view encoder every later stage uses (:mod:`aoc_core.encoders`).
 
+``encoder=mobilenet`` (default): a frozen ImageNet MobileNetV2, no training; the weights file is
+copied in (``mobilenet_v2_features.pt``) and keyed by its content.
+``encoder=aae`` (the paper): one joint Augmented Autoencoder for all objects of the group.
 Inputs are re-rendered here under ``aae.light_variants`` random lights per view (intensity and
 direction vary at render time); the rest of the augmentation is re-drawn for every sample.
 Writes ``aae.pt`` (weights, ``torch.load(..., weights_only=True)``), ``aae.ckpt`` (Lightning),
 ``logs/`` (CSV), ``reconstructions.png`` (input / output / target) and images/s in the manifest.
+Both write ``encoder.json``, what :func:`aoc_core.encoders.load` reads.
 """
 
 import json
+import shutil
 
 import numpy as np
 import torch
 
-from aoc_core import aae, backgrounds, render, report, store
+from aoc_core import aae, backgrounds, encoders, render, report, store
 
-NAME = "train_aae"
+NAME = "encoder"
 VERSION = 1
-PARAMS = ["aae", "seed"]
+PARAMS = ["encoder", "aae", "seed"]
+
+
+def key_material(params: dict) -> dict:
+    """A pretrained encoder is keyed by its weights' content and its settings, never by the AAE's."""
+    e = params["encoder"]
+    if e["kind"] == "aae":
+        return params
+    weights = encoders.resolve_mobilenet_weights(e.get("weights"))
+    return {"encoder": e | {"weights": store.file_digest(weights)}}
 
 
 def load_views(render_dir):
@@ -26,6 +40,22 @@ def load_views(render_dir):
 
 
 def run(ctx) -> dict:
+    e = ctx.cfg.encoder
+    if e.kind == "aae":
+        return train_aae(ctx)
+    if e.kind != "mobilenet":
+        raise ValueError(f"encoder.kind must be aae or mobilenet, got {e.kind!r}")
+    weights = encoders.resolve_mobilenet_weights(e.get("weights"))
+    shutil.copyfile(weights, ctx.out / encoders.MOBILENET_FILE)
+    spec = {"kind": "mobilenet", "input_px": int(e.input_px), "blocks": int(e.blocks), "pool": int(e.pool)}
+    store.write_json(ctx.out / encoders.SPEC, spec)
+    enc = encoders.load(ctx.out)  # fails here, with the file named, if the weights do not fit
+    listing = json.loads((ctx.inputs["render"] / "objects.json").read_text())
+    store.write_json(ctx.out / "objects.json", listing)
+    return spec | {"dim": enc.dim, "weights": str(weights)}
+
+
+def train_aae(ctx) -> dict:
     render.choose_gl_platform(ctx.gl_platform)
     c = ctx.cfg.aae
     listing, settings, stores = load_views(ctx.inputs["render"])
@@ -54,7 +84,9 @@ def run(ctx) -> dict:
     aae.save_weights(module, ctx.out / "aae.pt")
     reconstruction_sheet(module, data, ctx.out / "reconstructions.png", ctx.cfg.seed)
     store.write_json(ctx.out / "objects.json", listing)
-    store.write_json(ctx.out / "model.json", {"size": settings.size, "filters": list(c.filters), "latent": c.latent})
+    arch = {"size": settings.size, "filters": list(c.filters), "latent": c.latent}
+    store.write_json(ctx.out / "model.json", arch)
+    store.write_json(ctx.out / encoders.SPEC, {"kind": "aae"} | arch)
     return {k: (round(v, 5) if isinstance(v, float) else v) for k, v in stats.items()} | {"train_views": len(data)}
 
 
