@@ -84,7 +84,7 @@ class ActiveClassifier:
 
         names = json.loads((Path(paths["classifier"]) / "model.json").read_text())["classes"]
         encoder = encoders.load(paths["encoder"])
-        settings = render.settings_from(store.read_manifest(paths["render"])["params"]["render"])
+        settings = render.settings_of(paths["render"])
         books, labels, hulls = [], [], []
         for n in names:
             g = store.open_zarr(Path(paths["codebook"]) / n / "codebook.zarr")

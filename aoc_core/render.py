@@ -88,6 +88,13 @@ def settings_from(params: dict) -> RenderSettings:
     return RenderSettings(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in params.items() if k in names})
 
 
+def settings_of(render_dir: Path) -> RenderSettings:
+    """The RenderSettings a ``render`` stage artifact was made with (its manifest's params)."""
+    from aoc_core import store
+
+    return settings_from(store.read_manifest(Path(render_dir))["params"]["render"])
+
+
 @dataclass
 class View:
     rgb: np.ndarray  # (S, S, 3) uint8

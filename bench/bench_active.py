@@ -35,7 +35,7 @@ def main():
     # classifier training images/s: a short real training on the split's views
     c = cfg.classifier
     listing = json.loads((out["split"].path / "objects.json").read_text())
-    settings = render.settings_from(store.read_manifest(out["render"].path)["params"]["render"])
+    settings = render.settings_of(out["render"].path)
     with tempfile.TemporaryDirectory() as tmp:
         ctx = Context("classifier", args.group, cfg, {k: out[k].path for k in ("cleanup", "render", "split")}, Path(tmp), progress=False)
         rgb, mask, labels, _ = classifier_stage.training_views(ctx, c, settings, listing)

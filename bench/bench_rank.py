@@ -33,7 +33,7 @@ def main():
                                             trainer=dict(cfg.trainer))}
     listing = json.loads((out["render"].path / "objects.json").read_text())
     a, b = listing[0]["name"], listing[1]["name"]
-    settings = render.settings_from(store.read_manifest(out["render"].path)["params"]["render"])
+    settings = render.settings_of(out["render"].path)
     encoder = encoders.load(out["encoder"].path)
     dirs = geometry.fibonacci_directions(cfg.rank.n_directions)
     pick = np.linspace(0, len(dirs) - 1, args.views).round().astype(int)

@@ -50,7 +50,7 @@ def run(ctx) -> dict:
     c = ctx.cfg.classifier
     listing = json.loads((ctx.inputs["split"] / "objects.json").read_text())
     names = [o["name"] for o in listing]
-    settings = render.settings_from(store.read_manifest(ctx.inputs["render"])["params"]["render"])
+    settings = render.settings_of(ctx.inputs["render"])
     rgb, mask, labels, held = training_views(ctx, c, settings, listing)
     bank = backgrounds.background_bank(c.backgrounds, settings.size, ctx.cfg.seed, c.get("background_folder"))
     torch.manual_seed(ctx.cfg.seed)

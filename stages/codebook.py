@@ -28,7 +28,7 @@ def units(ctx) -> list[dict]:
     """Chunks of the codebook grid, then chunks of the held-out rotations, object by object."""
     c = ctx.cfg.codebook
     listing = json.loads((ctx.inputs["render"] / "objects.json").read_text())
-    settings = render.settings_from(store.read_manifest(ctx.inputs["render"])["params"]["render"])
+    settings = render.settings_of(ctx.inputs["render"])
     R, _, _, held = _grids(ctx)
     out = []
     for obj in listing:

@@ -24,7 +24,7 @@ def run(ctx) -> dict:
     c = ctx.cfg.compare
     listing = json.loads((ctx.inputs["render"] / "objects.json").read_text())
     names = [o["name"] for o in listing]
-    base = render.settings_from(store.read_manifest(ctx.inputs["render"])["params"]["render"])
+    base = render.settings_of(ctx.inputs["render"])
     encoder = encoders.cached(ctx.inputs["encoder"])
     weights = c.cnn_weights or similarity.packaged_mobilenet_weights()
     cnn = similarity.CnnEmbedder(weights) if weights else None

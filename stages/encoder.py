@@ -34,7 +34,7 @@ def key_material(params: dict) -> dict:
 
 def load_views(render_dir):
     listing = json.loads((render_dir / "objects.json").read_text())
-    settings = render.settings_from(store.read_manifest(render_dir)["params"]["render"])
+    settings = render.settings_of(render_dir)
     stores = [store.open_zarr(render_dir / o["name"] / "views.zarr") for o in listing]
     return listing, settings, stores
 

@@ -32,7 +32,7 @@ def _setup(ctx):
     c = ctx.cfg.rank
     listing = json.loads((ctx.inputs["render"] / "objects.json").read_text())
     names = [o["name"] for o in listing]
-    settings = render.settings_from(store.read_manifest(ctx.inputs["render"])["params"]["render"])
+    settings = render.settings_of(ctx.inputs["render"])
     encoder = encoders.cached(ctx.inputs["encoder"])
     directions = geometry.fibonacci_directions(c.n_directions)
     R = geometry.look_at_rotation(directions)

@@ -59,7 +59,7 @@ def run(ctx) -> dict:
     names = [o["name"] for o in listing]
     model_info = json.loads((ctx.inputs["classifier"] / "model.json").read_text())
     net = classifier.load(ctx.inputs["classifier"] / "classifier.pt", len(names))
-    settings = render.settings_from(store.read_manifest(ctx.inputs["render"])["params"]["render"])
+    settings = render.settings_of(ctx.inputs["render"])
     split = Path(c.bop_split) if c.bop_split else ctx.inputs["record"] / "bop" / "test_classification"
     obj_ids = {int(k): v for k, v in c.obj_ids.items()} if c.obj_ids else {k + 1: n for k, n in enumerate(names)}
     unknown = sorted(set(obj_ids.values()) - set(names))

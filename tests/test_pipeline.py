@@ -1,6 +1,5 @@
 """The DAG runner on the real tiny preset: real meshes, real renders, real zarr stores."""
 
-import json
 import subprocess
 import sys
 from pathlib import Path

@@ -78,7 +78,7 @@ def test_the_reported_best_match_is_real(ranked):
     out, _ = ranked
     o = {x.stage: x.path for x in out}
     encoder = encoders.load(o["encoder"])
-    settings = render.settings_from(store.read_manifest(o["render"])["params"]["render"])
+    settings = render.settings_of(o["render"])
     names = ["strawberry", "blueberry"]
     for name in names:
         g = store.open_zarr(o["rank"] / name / "rank.zarr")
