@@ -7,6 +7,7 @@ renamed into place from a temporary name, so a folder without a manifest is neve
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
@@ -167,6 +168,9 @@ def temporary_folder(final: Path) -> Path:
     try:
         tmp.mkdir(parents=True)
     except OSError as e:
+        if e.errno == errno.ENOSPC:
+            raise ArtifactError(f"no space left on the device holding the artifacts ({final.parent}); "
+                                "free space and rerun") from e
         raise ArtifactError(f"cannot write artifacts under {final.parent}: {e.strerror or e}") from e
     return tmp
 

@@ -2,7 +2,6 @@
 read-only folders, bad configs and bad user files. Each ends in a clear message and a state the
 next run recovers from."""
 
-import errno
 import json
 import os
 import signal
@@ -66,23 +65,24 @@ def test_training_killed_with_sigkill_resumes_from_its_checkpoint(tmp_path, stag
 
 # 2. a failing stage, a full disk: nothing half-written stays --------------------------------------------------
 
-def test_full_disk_ends_in_one_line_and_leaves_no_temporary_folder(tmp_path, monkeypatch):
-    r = Runner(tmp_path / "a")
-    r("cleanup")
-    real = store.write_json
-
-    def full(path, obj):
-        if Path(path).name == store.MANIFEST:
-            raise OSError(errno.ENOSPC, "No space left on device", str(path))
-        return real(path, obj)
-
-    monkeypatch.setattr(store, "write_json", full)
-    with pytest.raises(StageFailed, match=r"stage 'render' failed: no space left on the device") as e:
-        r("render")
-    assert "Traceback" not in str(e.value)
-    assert not _leftovers(tmp_path / "a")
-    monkeypatch.setattr(store, "write_json", real)
-    assert r("render")[-1].status == "ran"
+def test_full_disk_ends_in_one_line_and_leaves_no_temporary_folder(tmp_path):
+    """A real full disk: ARTIFACTS on a tmpfs too small for the render stage, then made larger."""
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=400k", "tmpfs", str(disk)], capture_output=True).returncode:
+        pytest.skip("cannot mount a small tmpfs here (not root, or mount refused)")
+    try:
+        r = _cli("target=render", "preset=tiny", f"artifacts_dir={disk}", "progress=false")
+        assert r.returncode == 1, r.stdout + r.stderr
+        last = r.stderr.strip().splitlines()
+        assert len(last) == 1 and "no space left on the device" in last[0] and "Traceback" not in r.stderr
+        assert not _leftovers(disk), "the failed stage's temporary folder is removed"
+        subprocess.run(["mount", "-o", "remount,size=64m", str(disk)], check=True)
+        again = _cli("target=render", "preset=tiny", f"artifacts_dir={disk}", "progress=false")
+        assert again.returncode == 0, again.stderr[-2000:]
+        assert "[render ] ran" in again.stdout and not _leftovers(disk)
+    finally:
+        subprocess.run(["umount", str(disk)])
 
 
 def test_a_dead_processes_temporary_folder_is_removed_by_the_next_run(tmp_path):
