@@ -19,6 +19,7 @@ similarity of a query and a template is ``query @ template``; it is 1 for identi
 from __future__ import annotations
 
 import json
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -150,6 +151,20 @@ def load(folder: Path):
     if spec["kind"] == "mobilenet":
         return FeatureMapEncoder(folder / MOBILENET_FILE, spec["input_px"], spec["blocks"], spec["pool"])
     raise EncoderError(f"{spec_path}: unknown encoder kind {spec['kind']!r}; use aae or mobilenet")
+
+
+@contextmanager
+def one_thread():
+    """torch on one thread inside, as it was after: the same arithmetic in every process, so a
+    stage's arrays are bit-identical for any number of workers or shards."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 _CACHE: dict = {}

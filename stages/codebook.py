@@ -43,13 +43,11 @@ def units(ctx) -> list[dict]:
 def compute(unit: dict) -> dict:
     """Render one chunk of views and encode them: grid views as templates (with their masks), the
     held-out views as queries, as a camera's crops are."""
-    import torch
-
     render.choose_gl_platform(unit["gl_platform"])
-    torch.set_num_threads(1)  # the same arithmetic in every process, so any split gives the same bits
     enc = encoders.cached(unit["encoder"])  # before the first render (import order, see aoc_core.render)
     views = render.render_range(unit["mesh"], None, unit["settings"], unit["R"], unit["start"])
-    z = enc.encode(views["rgb"], views["mask"]) if unit["kind"] == "grid" else enc.encode(views["rgb"])
+    with encoders.one_thread():  # the same bits for any number of workers or shards
+        z = enc.encode(views["rgb"], views["mask"]) if unit["kind"] == "grid" else enc.encode(views["rgb"])
     return {k: unit[k] for k in ("object", "kind", "start")} | {"z": z}
 
 

@@ -25,6 +25,11 @@ def schedule_from(c) -> ambiguity.Schedule:
                               early_stop=c.early_stop, same_pose=bool(c.same_pose_start))
 
 
+def _queries(encoder, rgb):
+    with encoders.one_thread():  # the same bits in every process (shards run _setup on their own)
+        return encoder.encode(rgb)
+
+
 def _setup(ctx):
     """Names, settings, label rotations and directions, meshes, and the label views of every
     object (rgb, diff_fraction for the ground truth, AAE embedding)."""
@@ -41,7 +46,7 @@ def _setup(ctx):
     for o in listing:
         dm = ctx.inputs["cleanup"] / o["name"] / "diff_mask.png" if o["diff_mask"] else None
         part = render.render_range(mesh[o["name"]], dm, settings, R)
-        label[o["name"]] = {"rgb": part["rgb"], "diff_fraction": part["diff_fraction"], "z": encoder.encode(part["rgb"])}  # queries
+        label[o["name"]] = {"rgb": part["rgb"], "diff_fraction": part["diff_fraction"], "z": _queries(encoder, part["rgb"])}
     return names, settings, directions, R, mesh, label
 
 

@@ -64,7 +64,7 @@ def test_report_opens_in_headless_chromium_with_every_image_loaded(runner):
         return re.search(r'data-images-loaded="(\d+)/(\d+)"', dom).groups(), re.findall(r'<section id="([^"]+)"', dom)
 
     (ok, total), sections = loaded()
-    assert ok == total and int(total) >= 6 and sections == [s[0] for s in SECTIONS]
+    assert ok == total and int(total) >= 5 and sections == [s[0] for s in SECTIONS]  # no AAE reconstructions by default
     next(page.parent.glob("rank_pairs_*.png")).unlink()  # a broken image is seen as one
     (ok2, total2), _ = loaded()
     assert int(ok2) == int(total2) - 1
