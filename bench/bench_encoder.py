@@ -51,6 +51,7 @@ def measure(enc, a: dict, b: dict, size: int) -> dict:
     with torch.no_grad():
         shown = (aug(x, torch.from_numpy(a["mask"])) * 255).round().byte().permute(0, 2, 3, 1).numpy()
     shows = np.maximum(a["diff_fraction"], b["diff_fraction"]) > 0.2
+    enc.encode(shown[:1])  # warm-up: the first call pays one-off set-up
     t0 = time.perf_counter()
     ta = enc.encode(a["rgb"], a["mask"])
     per_view = (time.perf_counter() - t0) / len(ta)
