@@ -156,17 +156,8 @@ def encode(encoder: Encoder, images: np.ndarray, batch: int = 256) -> np.ndarray
     return np.concatenate(out) if out else np.zeros((0, encoder.fc.out_features), np.float32)
 
 
-def load_trained(train_dir) -> tuple[Encoder, dict]:
-    """The encoder of a ``train_aae`` artifact folder and its architecture (``model.json``)."""
-    import json
-    from pathlib import Path
-
-    arch = json.loads((Path(train_dir) / "model.json").read_text())
-    return load_encoder(Path(train_dir) / "aae.pt", arch["size"], arch["filters"], arch["latent"]), arch
-
-
 def load_encoder(weights_path, size: int, filters, latent: int) -> Encoder:
-    """The encoder from a weights file written by the train_aae stage (``weights_only`` safe)."""
+    """The encoder from a weights file written by the encoder stage (``encoder=aae``) (``weights_only`` safe)."""
     state = torch.load(weights_path, map_location="cpu", weights_only=True)
     enc = Encoder(size, tuple(filters), latent)
     enc.load_state_dict({k[len("encoder."):]: v for k, v in state.items() if k.startswith("encoder.")})
