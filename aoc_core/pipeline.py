@@ -292,7 +292,7 @@ def _describe(e: BaseException) -> str:
     """One line for the errors a user can act on (bad input, full disk, permissions); else a traceback."""
     if isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT):
         return f"no space left on the device holding the artifacts ({e.filename or ''}); free space and rerun"
-    if isinstance(e, (PermissionError, OSError)) and e.errno in (errno.EACCES, errno.EROFS, errno.EPERM):
+    if isinstance(e, OSError) and e.errno in (errno.EACCES, errno.EROFS, errno.EPERM):
         return f"cannot write {e.filename or 'the artifacts'}: {e.strerror}"
     if isinstance(e, (ValueError, FileNotFoundError, store.ArtifactError)):
         return str(e)

@@ -141,10 +141,13 @@ def load_part(folder: Path) -> list[dict]:
             arrays = {k: npz[k] for k in npz.files}
     except (ValueError, OSError) as e:
         raise ShardError(f"{folder}: arrays.npz holds objects, not plain arrays ({e})") from e
-    results = []
-    for i, plain in enumerate(fields):
-        prefix = f"{i}/"
-        results.append(plain | {k[len(prefix):]: v for k, v in arrays.items() if k.startswith(prefix)})
+    per_unit: list[dict] = [{} for _ in fields]
+    for key, value in arrays.items():
+        i, _, name = key.partition("/")
+        if not (i.isdigit() and int(i) < len(per_unit) and name):
+            raise ShardError(f"{folder}: arrays.npz holds {key!r}, which names no unit of the part")
+        per_unit[int(i)][name] = value
+    results = [plain | own for plain, own in zip(fields, per_unit)]
     if len(results) != manifest["units"][1] - manifest["units"][0]:
         raise ShardError(f"{folder}: {len(results)} unit results for units {manifest['units']}")
     return results
