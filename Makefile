@@ -16,9 +16,9 @@ RUN_ARGS = $(CONF) workers=$(WORKERS) $(if $(FORCE),force=$(FORCE))
 # ARGS reaches the tools through the environment, untouched by bash (no word splitting, no brace
 # expansion): ARGS='+validate.obj_ids={1: a, 2: b}' works as written
 export AOC_ARGS = $(ARGS)
-RUN = $(PY) -m stages.run $(RUN_ARGS)
+RUN = $(PY) -m aoc.run $(RUN_ARGS)
 
-.PHONY: help setup demo test all dry-run sweep summary groups report hypotheses train_aae bench bench-render bench-rank bench-encoder bench-active clean $(STAGES)
+.PHONY: help setup demo test all dry-run sweep summary groups report results hypotheses train_aae bench bench-render bench-rank bench-encoder bench-active clean $(STAGES)
 
 help:  ## list the targets
 	@echo "make setup                 create .venv and install the project (idempotent)"
@@ -31,6 +31,7 @@ help:  ## list the targets
 	@echo "make groups                the group classifier over GROUPS=$(GROUPS) (their render stages must exist)"
 	@echo "make active                active classification: offline on the recordings and online in simulation (metrics.json, figures)"
 	@echo "make report                one HTML page of the group's pictures, tables and timings (artifacts/<group>/report/index.html)"
+	@echo "make results               docs/results.md: the measured tables of every group's current config, from its metrics files"
 	@echo "make hypotheses            how good the orientation hypotheses are on the recorded active frames (a table)"
 	@echo "make dry-run               for every stage: 'skipped (up to date)' or 'would run (reason)'"
 	@echo "make bench-render          render throughput: the stage with 1 and 2 workers vs the raw pyrender loop"
@@ -68,25 +69,29 @@ dry-run: setup
 	$(RUN) target=all dry_run=true
 
 sweep: setup
-	$(PY) -m stages.run -m $(RUN_ARGS) target=validate split.threshold=$(THRESHOLDS)
-	$(PY) -m stages.summary $(CONF) 'sweep.thresholds=[$(THRESHOLDS)]'
+	$(PY) -m aoc.run -m $(RUN_ARGS) target=validate split.threshold=$(THRESHOLDS)
+	$(PY) -m aoc.summary $(CONF) 'sweep.thresholds=[$(THRESHOLDS)]'
 
 groups: setup
-	$(PY) -m stages.groups preset=$(PRESET) artifacts_dir=$(abspath $(ARTIFACTS)) 'groups=[$(GROUPS)]'
+	$(PY) -m aoc.groups preset=$(PRESET) artifacts_dir=$(abspath $(ARTIFACTS)) 'groups=[$(GROUPS)]'
 
 report: setup
-	$(PY) -m stages.report $(CONF)
+	$(PY) -m aoc.report $(CONF)
+
+# every group, or GROUPS=a,b when given
+results: setup
+	$(PY) -m aoc.results preset=$(PRESET) artifacts_dir=$(abspath $(ARTIFACTS)) $(if $(filter command line environment,$(origin GROUPS)),'groups=[$(GROUPS)]')
 
 hypotheses: setup
-	$(PY) -m stages.hypotheses $(CONF)
+	$(PY) -m aoc.hypotheses $(CONF)
 
 summary: setup
-	$(PY) -m stages.summary $(CONF) 'sweep.thresholds=[$(THRESHOLDS)]'
+	$(PY) -m aoc.summary $(CONF) 'sweep.thresholds=[$(THRESHOLDS)]'
 
 demo: setup
 	$(RUN) target=all
-	@$(PY) -m stages.where $(abspath $(ARTIFACTS)) $(GROUP) $(PRESET)
-	@$(PY) -m stages.report $(CONF)
+	@$(PY) -m aoc.where $(abspath $(ARTIFACTS)) $(GROUP) $(PRESET)
+	@$(PY) -m aoc.report $(CONF)
 
 test: setup
 	@command -v chromium >/dev/null || timeout 120 apt-get install -y --no-install-recommends chromium >/dev/null 2>&1 \

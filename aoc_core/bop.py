@@ -55,6 +55,38 @@ class Frame:
         return R_c2w @ self.gt[j].t_m2c + centre
 
 
+IMAGES = ("rgb", "depth", "mask", "mask_visib")  # the image folders of a scene
+
+
+def scene_folder(root: Path, split: str, scene_id: int) -> Path:
+    """``<root>/<split>/<scene_id:06d>``: one scene of a BOP dataset."""
+    return Path(root) / split / f"{int(scene_id):06d}"
+
+
+def image_name(im_id: int, gt: int | None = None, ext: str = ".png") -> str:
+    """``<im_id:06d>.png``, or ``<im_id:06d>_<gt:06d>.png`` for a mask of annotation ``gt``."""
+    return f"{int(im_id):06d}{'' if gt is None else f'_{int(gt):06d}'}{ext}"
+
+
+def model_name(obj_id: int) -> str:
+    """``obj_<obj_id:06d>.ply``, a model under ``models/``."""
+    return f"obj_{int(obj_id):06d}.ply"
+
+
+def write_frame(folder: Path, im_id: int, rgb: np.ndarray, depth: np.ndarray, masks: dict[str, list[np.ndarray]]) -> None:
+    """One frame into a scene folder: ``rgb (H, W, 3) uint8``, ``depth (H, W) uint16`` (mm, or the
+    camera's depth_scale) and per mask kind (``mask``, ``mask_visib``) one bool image per annotation."""
+    import cv2
+
+    for sub in IMAGES:
+        (Path(folder) / sub).mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(Path(folder) / "rgb" / image_name(im_id)), rgb[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    cv2.imwrite(str(Path(folder) / "depth" / image_name(im_id)), depth, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    for kind, per_gt in masks.items():
+        for g, m in enumerate(per_gt):
+            cv2.imwrite(str(Path(folder) / kind / image_name(im_id, g)), m.astype(np.uint8) * 255)
+
+
 def _load_json(path: Path) -> dict:
     if not path.is_file():
         raise BopError(f"{path}: missing (every BOP scene needs scene_camera.json and scene_gt.json)")
@@ -117,10 +149,13 @@ class BopScene:
 
     def image_path(self, im_id: int, kind: str = "rgb") -> Path:
         for ext in (".png", ".jpg", ".tif"):
-            p = self.folder / kind / f"{im_id:06d}{ext}"
+            p = self.folder / kind / image_name(im_id, ext=ext)
             if p.is_file():
                 return p
         raise BopError(f"{self.folder / kind}: no image {im_id:06d}.png/.jpg")
+
+    def mask_path(self, im_id: int, gt: int, kind: str = "mask_visib") -> Path:
+        return self.folder / kind / image_name(im_id, gt)
 
     def frame(self, im_id: int, depth: bool = False) -> Frame:
         from PIL import Image

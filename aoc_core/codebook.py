@@ -40,3 +40,22 @@ class Codebook:
         """Orientation hypotheses for image crops ``(B, S, S, 3) uint8`` through ``encoder``
         (:mod:`aoc_core.encoders`)."""
         return self.topk(encoder.encode(crops), k)
+
+
+def fit_temperature(sims: np.ndarray, truth: np.ndarray, grid=np.geomspace(1e-3, 1.0, 121)) -> dict:
+    """The temperature ``T`` that makes ``softmax(sims / T)`` over objects the most likely
+    explanation of the truth: ``sims (B, J)`` a query's best similarity in each object's codebook,
+    ``truth (B,)`` its object. Returns ``temperature``, the ``nll`` at it and the top-1 ``accuracy``."""
+    sims, truth = np.asarray(sims, np.float64), np.asarray(truth)
+    if not len(sims):
+        raise ValueError("no queries to calibrate the temperature on (codebook.n_heldout is 0)")
+
+    def nll(T):
+        x = sims / T
+        x = x - x.max(1, keepdims=True)
+        return float(np.mean(np.log(np.exp(x).sum(1)) - x[np.arange(len(x)), truth]))
+
+    losses = [nll(T) for T in grid]
+    best = int(np.argmin(losses))
+    return {"temperature": float(grid[best]), "nll": losses[best], "accuracy": float(np.mean(sims.argmax(1) == truth)),
+            "queries": int(len(sims))}

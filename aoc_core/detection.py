@@ -6,7 +6,7 @@ A detector is any callable ``rgb (H, W, 3) uint8 -> box (x0, y0, x1, y1) in pixe
 own objects (read from a file path; nothing is downloaded).
 
     detect = faster_rcnn("my_detector.pt", score_threshold=0.6)
-    clf = stages.app.active_classifier("foodboxes", detector=detect)
+    clf = aoc.app.active_classifier("foodboxes", detector=detect)
 """
 
 from __future__ import annotations

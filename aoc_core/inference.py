@@ -1,18 +1,21 @@
 """The object a robot program calls: classify the current view, or say where to move next.
 
-    clf = stages.app.active_classifier("foodboxes", preset="cpu")   # the artifacts of that config
+    clf = aoc.app.active_classifier("foodboxes", preset="cpu", policy="belief")   # the artifacts of that config
+    clf.reset()                                          # a new object
     decision = clf.step(rgb, K, R_w2c, t_w2c, object_position, candidates)
     if decision.kind == "classify": print(decision.label, decision.confidence)
     else: move the camera to (decision.next_R_w2c, decision.next_t_w2c) and call step again
 
 One step: crop the object (from its known position by default; pass ``detector``, e.g.
-:func:`aoc_core.detection.faster_rcnn`, to find it in the image instead),
-encode the crop with the group's AAE, take the top-k orientation hypotheses of every object's
-codebook, and compute the view's ambiguity (the mean over the hypotheses of the ambiguity of
-their label views, as in the paper). Below ``threshold`` the classifier decides; otherwise the
-next best view among ``candidates`` (:mod:`aoc_core.nbv`). With ``fuse=True`` the decision uses
-the classifier's posteriors over every view visited since :meth:`reset`, each weighted by
-``1 - its ambiguity``, instead of the last view alone. With ``memory=True`` the orientation
+:func:`aoc_core.detection.faster_rcnn`, to find it in the image instead), encode the crop with
+the group's encoder, take the top-k orientation hypotheses of every object's codebook, compute the
+view's ambiguity (the mean over the hypotheses of the ambiguity of their label views, as in the
+paper) and the classifier's posteriors (:meth:`ActiveClassifier.observe`); then the policy
+(:mod:`aoc_core.policy`: ``paper``, the paper's rule, or ``belief``, a posterior over object and
+orientation fused over every view since :meth:`reset`) decides from all the views so far: classify,
+or move to one of ``candidates``. With ``fuse=True`` the paper policy decides from the classifier's
+posteriors over every view visited since :meth:`reset`, each weighted by ``1 - its ambiguity``,
+instead of the last view alone. With ``memory=True`` the orientation
 hypotheses are checked against every view since :meth:`reset` (the object does not move): the
 hypotheses of all those views are pooled in the world frame, each is scored by the mean cosine
 similarity between each view's embedding and its codebook's entry for the rotation that hypothesis
@@ -30,7 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from aoc_core import bop, classifier, encoders, nbv, render, store
+from aoc_core import artifacts, bop, classifier, encoders, nbv, render, store
+from aoc_core import policy as policy_module
 from aoc_core.codebook import Codebook
 from aoc_core.detection import Detector, NoObjectFound
 
@@ -46,7 +50,8 @@ class Decision:
     next_index: int | None = None  # into the candidates
     next_R_w2c: np.ndarray | None = None
     next_t_w2c: np.ndarray | None = None
-    expected_ambiguity: np.ndarray | None = None  # per candidate
+    expected_ambiguity: np.ndarray | None = None  # per candidate (paper policy)
+    expected_gain: np.ndarray | None = None  # per candidate (belief policy)
     group: str | None = None  # with GroupedActiveClassifier: the group the object was taken for
     group_confidence: float | None = None
 
@@ -65,14 +70,21 @@ def axis_correction(t: np.ndarray) -> np.ndarray:
     return Rotation.from_rotvec(axis / s * np.arctan2(s, z @ ray)).as_matrix()
 
 
+DEFAULT_TEMPERATURE = 0.02  # codebook similarity -> log likelihood, when a codebook has no calibration
+
+
 class ActiveClassifier:
-    def __init__(self, names, encoder, codebooks, labels, net, hulls, size: int, crop_scale: float, threshold: float = 0.4,
-                 top_k: int = 3, aggregate: str = "mean", motion_cost: float = 0.0, fuse: bool = False,
-                 detector: Detector | None = None, memory: bool = False):
+    """``policy``: ``"paper"`` (default), ``"belief"``, or a policy object of :mod:`aoc_core.policy`;
+    ``threshold``, ``aggregate``, ``fuse``, ``confidence``, ``min_gain``, ``max_moves``,
+    ``motion_cost`` ... are handed to the policy made by name (each takes its own)."""
+
+    def __init__(self, names, encoder, codebooks, labels, net, hulls, size: int, crop_scale: float, top_k: int = 3,
+                 detector: Detector | None = None, memory: bool = False, policy="paper", temperature: float = DEFAULT_TEMPERATURE,
+                 **policy_options):
         self.names, self.encoder, self.codebooks, self.labels, self.net = names, encoder, codebooks, labels, net
         self.hulls, self.size, self.crop_scale, self.detector = hulls, size, crop_scale, detector
-        self.threshold, self.top_k, self.aggregate, self.motion_cost, self.fuse = threshold, top_k, aggregate, motion_cost, fuse
-        self.memory = memory
+        self.top_k, self.memory, self.temperature = top_k, memory, temperature
+        self.policy = policy_module.make(policy, **policy_options) if isinstance(policy, str) else policy
         self.radius = max(float(np.linalg.norm(h, axis=1).max()) for h in hulls)
         self.reset()
 
@@ -94,11 +106,13 @@ class ActiveClassifier:
             mesh = trimesh.load(Path(paths["cleanup"]) / n / "mesh.obj", force="mesh")
             hulls.append(np.asarray(mesh.convex_hull.vertices))
         net = classifier.load(Path(paths["classifier"]) / "classifier.pt", len(names))
+        if artifacts.temperature(paths["codebook"]) is not None and "temperature" not in options:
+            options["temperature"] = artifacts.temperature(paths["codebook"])
         return cls(names, encoder, books, labels, net, hulls, settings.size, settings.crop_scale, **options)
 
     def reset(self) -> None:
-        """Forget the views of the previous object (for ``fuse`` and ``memory``)."""
-        self._log_evidence = np.zeros(len(self.names))
+        """Forget the views of the previous object."""
+        self.policy.reset()
         self._views, self._pool = [], []  # (z, R_w2c, axis correction) per view; (object, R_wo) hypotheses
 
     # ------------------------------------------------------------------ pieces of a step
@@ -163,17 +177,19 @@ class ActiveClassifier:
 
     def view_ambiguity(self, hyps: list, R_c2w: np.ndarray, cam_centre: np.ndarray, target: np.ndarray) -> float:
         """Mean ambiguity of the current view under the hypotheses (the paper's Eq. for inference)."""
-        objs, R_wo = self._world_hypotheses(hyps, R_c2w)
+        objs, R_wo = self.world_hypotheses(hyps, R_c2w)
         return float(nbv.expected_ambiguity(objs, R_wo, cam_centre[None], target, self.labels, "mean")[0])
 
-    def _world_hypotheses(self, hyps, R_c2w):
+    def world_hypotheses(self, hyps, R_c2w):
+        """Object indices ``(H,)`` and object-to-world rotations ``(H, 3, 3)`` of hypotheses in a view."""
         return np.array([self.names.index(h[0]) for h in hyps]), np.stack([R_c2w @ h[1] for h in hyps])
 
     # ------------------------------------------------------------------ the step
     def observe(self, rgb: np.ndarray, K: np.ndarray, R_w2c: np.ndarray, t_w2c: np.ndarray, object_position: np.ndarray,
                 box: np.ndarray | None = None) -> dict:
-        """What one view says, before any decision: the crop, the hypotheses (object, R_m2c,
-        similarity), the view's ambiguity and the classifier's posteriors."""
+        """What one view says, before any decision: the crop, its embedding, the hypotheses (object,
+        R_m2c, similarity), the view's ambiguity and the classifier's posteriors, with the pose.
+        Without ``memory`` it depends on the picture and the pose alone."""
         R_c2w, centre = R_w2c.T, -R_w2c.T @ t_w2c
         t_obj = R_w2c @ object_position + t_w2c
         crop = self.crop(rgb, K, t_obj, box)
@@ -183,35 +199,30 @@ class ActiveClassifier:
             self._views.append((z[0], R_w2c, axis_correction(t_obj)))
             self._pool += [(n, R_c2w @ R) for n, R, _ in hyps]
             hyps = self.verified_hypotheses(R_w2c)
-        return {"crop": crop, "hypotheses": hyps, "ambiguity": self.view_ambiguity(hyps, R_c2w, centre, object_position),
-                "probs": classifier.predict(self.net, crop[None])[0], "R_c2w": R_c2w, "centre": centre}
-
-    def expected(self, obs: dict, candidates: nbv.Candidates, object_position: np.ndarray) -> np.ndarray:
-        """Expected ambiguity of every candidate under the view's hypotheses."""
-        objs, R_wo = self._world_hypotheses(obs["hypotheses"], obs["R_c2w"])
-        return nbv.expected_ambiguity(objs, R_wo, candidates.centres, object_position, self.labels, self.aggregate)
+        return {"crop": crop, "z": z[0], "hypotheses": hyps, "ambiguity": self.view_ambiguity(hyps, R_c2w, centre, object_position),
+                "probs": classifier.predict(self.net, crop[None])[0], "R_c2w": R_c2w, "R_w2c": R_w2c, "centre": centre,
+                "target": np.asarray(object_position, float), "fix": axis_correction(t_obj)}
 
     def step(self, rgb: np.ndarray, K: np.ndarray, R_w2c: np.ndarray, t_w2c: np.ndarray, object_position: np.ndarray,
              candidates: nbv.Candidates | None = None, box: np.ndarray | None = None) -> Decision:
         """One observation: ``rgb (H, W, 3)``, intrinsics, world-to-camera pose (m), the object's
         centre in the world (m), and the reachable candidate poses for the next view; ``box``: the
         detector's box in this image if it already ran (it is not run again)."""
-        obs = self.observe(rgb, K, R_w2c, t_w2c, object_position, box)
-        amb, probs = obs["ambiguity"], obs["probs"]
-        self._log_evidence += (1.0 - amb) * np.log(np.clip(probs, 1e-6, 1.0))
-        if self.fuse:
-            p = np.exp(self._log_evidence - self._log_evidence.max())
-            probs = p / p.sum()
-        decision = Decision("classify", amb, probs, hypotheses=obs["hypotheses"])
-        if candidates is not None and len(candidates) and amb >= self.threshold:
-            exp = self.expected(obs, candidates, object_position)
-            best = nbv.choose(exp, candidates.centres, obs["centre"], self.motion_cost)
-            if np.linalg.norm(candidates.centres[best] - obs["centre"]) > 1e-3:  # not the current pose: move
-                decision = Decision("move", amb, probs, hypotheses=obs["hypotheses"], next_index=best,
-                                    next_R_w2c=candidates.R_w2c[best], next_t_w2c=candidates.t_w2c[best], expected_ambiguity=exp)
-        k = int(np.argmax(decision.probs))
-        decision.label, decision.confidence = self.names[k], float(decision.probs[k])
-        return decision
+        return self.decide(self.observe(rgb, K, R_w2c, t_w2c, object_position, box), candidates, object_position)
+
+    def decide(self, obs: dict, candidates: nbv.Candidates | None, object_position: np.ndarray) -> Decision:
+        """The second half of :meth:`step`: the policy takes in what :meth:`observe` said about the
+        new view and decides from every view since :meth:`reset`."""
+        self.policy.update(self, obs)
+        choice = self.policy.decide(self, candidates, np.asarray(object_position, float))
+        paper = isinstance(getattr(self.policy, "base", self.policy), policy_module.PaperPolicy)
+        d = Decision(choice.kind, obs["ambiguity"], choice.probs, hypotheses=obs["hypotheses"],
+                     expected_ambiguity=choice.score if paper else None, expected_gain=None if paper else choice.score)
+        if choice.kind == "move":
+            d.next_index, d.next_R_w2c, d.next_t_w2c = choice.next_index, candidates.R_w2c[choice.next_index], candidates.t_w2c[choice.next_index]
+        k = int(np.argmax(d.probs))
+        d.label, d.confidence = self.names[k], float(d.probs[k])
+        return d
 
 
 class GroupedActiveClassifier:

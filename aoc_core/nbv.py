@@ -5,7 +5,7 @@ world position ``c`` looking at the object centre ``p`` sees the label view of o
 direction is nearest to ``R_wo^T (c - p) / |c - p|``; the rank stage gave each label view its
 ambiguity. A candidate's expected ambiguity aggregates that over the hypotheses (``mean`` as in
 the paper, or ``max`` as in the reference code); the next view is the candidate that minimises it
-(plus an optional motion cost).
+(plus an optional motion cost; :mod:`aoc_core.policy` decides).
 """
 
 from __future__ import annotations
@@ -82,8 +82,3 @@ def expected_ambiguity(hyp_objects: np.ndarray, hyp_R_wo: np.ndarray, centres: n
     if aggregate == "max":
         return per.max(0)
     raise ValueError(f"nbv aggregate must be 'mean' or 'max', got {aggregate!r}")
-
-
-def choose(expected: np.ndarray, centres: np.ndarray, current: np.ndarray, motion_cost: float = 0.0) -> int:
-    """Index of the candidate minimising expected ambiguity + ``motion_cost`` x distance (m)."""
-    return int(np.argmin(expected + motion_cost * np.linalg.norm(centres - current, axis=1)))

@@ -25,7 +25,7 @@ from pathlib import Path
 import yaml
 from omegaconf import DictConfig, OmegaConf
 
-from aoc_core import schema, shards, store
+from aoc_core import artifacts, schema, shards, store
 
 
 class StageFailed(RuntimeError):
@@ -113,11 +113,11 @@ def _module_file(name: str, roots: dict[str, Path]) -> Path | None:
 def code_files(module_name: str) -> dict[str, Path]:
     """Every project module that ``module_name`` imports, directly or through others (imports
     inside functions included), read from the source without importing it: the stage's own
-    package and ``aoc_core``. Derived, never listed by hand, so a stage's key follows its code."""
+    package, ``stages`` and ``aoc_core``. Derived, never listed by hand, so a stage's key follows its code."""
     import importlib.util
 
     roots = {}
-    for top in {module_name.split(".")[0], "aoc_core"}:
+    for top in {module_name.split(".")[0], "stages", "aoc_core"}:
         spec = importlib.util.find_spec(top)
         roots[top] = Path(next(iter(spec.submodule_search_locations)))
     found, todo = {}, [module_name]
@@ -141,8 +141,9 @@ def code_files(module_name: str) -> dict[str, Path]:
 
 
 def code_digest(module) -> str:
-    """Hash of the source of the stage module and of every project module it imports."""
-    return store.digest({name: path.read_text() for name, path in code_files(module.__name__).items()})
+    """Hash of the source of a module (or its dotted name) and of every project module it imports."""
+    name = module if isinstance(module, str) else module.__name__
+    return store.digest({n: path.read_text() for n, path in code_files(name).items()})
 
 
 def declared_params(cfg: DictConfig, paths: list[str]) -> dict:
@@ -272,11 +273,15 @@ def _run_stage(module, params: dict, material: dict, ctx: Context, reason: str, 
             raise
         raise StageFailed(f"stage {ctx.stage!r} failed: {_describe(e)}") from e
     wall = time.perf_counter() - t0
+    missing = artifacts.missing_outputs(module, tmp)
+    if missing:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise StageFailed(f"stage {ctx.stage!r} failed: it did not write its declared outputs {missing}")
     manifest = {
         "stage": ctx.stage, "group": ctx.group, "key": final.name, "key_material": material, "params": params,
         "inputs": {d: {"key": p.name, "path": str(p)} for d, p in ctx.inputs.items()},
         "summary": summary, "wall_s": round(wall, 3), "trainer": ctx.trainer, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "libraries": store.library_versions(), "python": platform.python_version(), "reason": reason,
+        "source": source_revision(), "libraries": store.library_versions(), "python": platform.python_version(), "reason": reason,
     }
     try:
         store.publish(tmp, final, manifest, replace=replace)
@@ -286,6 +291,19 @@ def _run_stage(module, params: dict, material: dict, ctx: Context, reason: str, 
     if parts:
         shutil.rmtree(shards.parts_folder(final), ignore_errors=True)
     return Outcome(ctx.stage, "ran", reason, final.name, final, wall)
+
+
+def source_revision() -> str | None:
+    """The git revision of the project's source (``-dirty`` when tracked files differ from it), or
+    None outside a git checkout: which code an artifact was computed with, for the results tables."""
+    import subprocess
+
+    try:
+        r = subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=12"], cwd=Path(__file__).resolve().parents[1],
+                           capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return r.stdout.strip() or None if r.returncode == 0 else None
 
 
 def _describe(e: BaseException) -> str:

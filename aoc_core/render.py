@@ -90,9 +90,9 @@ def settings_from(params: dict) -> RenderSettings:
 
 def settings_of(render_dir: Path) -> RenderSettings:
     """The RenderSettings a ``render`` stage artifact was made with (its manifest's params)."""
-    from aoc_core import store
+    from aoc_core import artifacts
 
-    return settings_from(store.read_manifest(Path(render_dir))["params"]["render"])
+    return settings_from(artifacts.params(render_dir)["render"])
 
 
 @dataclass

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from aoc_core import backgrounds, render
+from aoc_core import backgrounds, geometry, render
 
 
 @dataclass(frozen=True)
@@ -33,16 +33,11 @@ class CameraModel:
 
 
 def look_at_w2c(eye: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
-    """World-to-camera ``R (3, 3), t (3,)`` of a camera at ``eye`` looking at ``target``, no roll."""
-    z = np.asarray(target, float) - np.asarray(eye, float)
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    if np.linalg.norm(x) < 1e-9:  # looking straight down: pick world +X as image right
-        x = np.array([1.0, 0.0, 0.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    return R, -R @ np.asarray(eye, float)
+    """World-to-camera ``R (3, 3), t (3,)`` of a camera at ``eye`` looking at ``target``, no roll
+    (:func:`aoc_core.geometry.look_at_rotation`, the world being the object's frame)."""
+    eye = np.asarray(eye, float)
+    R = geometry.look_at_rotation(eye - np.asarray(target, float), up)
+    return R, -R @ eye
 
 
 def circle_poses(center: np.ndarray, radius: float, elevations_deg, n_azimuths: int, azimuth0_deg: float = 0.0):

@@ -44,29 +44,60 @@ def main():
         stats = classifier.train(module, classifier.LabelledViews(rgb, mask, labels), Path(tmp) / "work", Path(tmp), args.steps,
                                  c.batch_size, cfg.seed, 10**9, dict(cfg.trainer), progress=False)
 
-    # inference step latency on recorded active frames
-    clf = inference.ActiveClassifier.from_artifacts({k: out[k].path for k in ("cleanup", "render", "encoder", "codebook", "rank", "classifier")},
-                                                    threshold=cfg.active.threshold, top_k=cfg.active.top_k)
+    # inference step latency on recorded active frames, per policy: the whole step, and its parts
+    paths = {k: out[k].path for k in ("cleanup", "render", "encoder", "codebook", "rank", "classifier")}
     sc = bop.scenes(out["record"].path / "bop" / "test_active")[0]
     cands = nbv.Candidates.from_scene(sc)
-    times = []
-    for i in sc.im_ids[:args.frames]:
-        f = sc.frame(i)
-        position = f.object_position()
-        t0 = time.perf_counter()
-        clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, position, cands)
-        times.append(time.perf_counter() - t0)
-    step_ms = 1000 * float(np.median(times[1:] if len(times) > 1 else times))
+    frames = [sc.frame(i) for i in sc.im_ids[:args.frames]]
+    a = cfg.active
+    latency = {}
+    for name in ("paper", "belief"):
+        clf = inference.ActiveClassifier.from_artifacts(paths, top_k=a.top_k, policy=name, threshold=a.threshold,
+                                                        confidence=a.confidence, min_gain=a.min_gain, max_moves=a.max_moves)
+        times, observe, decide = [], [], []
+        for n, f in enumerate(frames):
+            if n % (a.max_moves + 1) == 0:
+                clf.reset()  # a new object every max_moves + 1 views: the belief holds up to that many
+            position = f.object_position()
+            t0 = time.perf_counter()
+            obs = clf.observe(f.rgb, f.K, f.R_w2c, f.t_w2c, position)
+            t1 = time.perf_counter()
+            clf.decide(obs, cands, position)
+            t2 = time.perf_counter()
+            times.append(t2 - t0)
+            observe.append(t1 - t0)
+            decide.append(t2 - t1)
+        median = lambda x: 1000 * float(np.median(x[1:] if len(x) > 1 else x))  # noqa: E731
+        latency[name] = {"step_ms": median(times), "observe_ms": median(observe), "decide_ms": median(decide)}
+    # where observe spends it: the crops' encodes and the classifier
+    f = frames[0]
+    t_obj = f.R_w2c @ f.object_position() + f.t_w2c
+    crop = clf.crop(f.rgb, f.K, t_obj)
+    parts = {}
+    for label, fn in (("crop (incl. one encode + codebooks)", lambda: clf.crop(f.rgb, f.K, t_obj)),
+                      ("encode one crop", lambda: clf.encoder.encode(crop[None])),
+                      ("classifier forward", lambda: classifier.predict(clf.net, crop[None]))):
+        ts = []
+        for _ in range(10):
+            t0 = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t0)
+        parts[label] = 1000 * float(np.median(ts))
 
     walls = {name: store.read_manifest(o.path)["wall_s"] for name, o in out.items()}
     print(f"active benchmark: group {args.group}, preset {args.preset}")
     print(f"classifier training: {stats['images_per_s']:.1f} images/s ({args.steps} steps of {c.batch_size}, ResNet-18 at {settings.size} px)")
-    print(f"inference step: {step_ms:.1f} ms median over {len(times)} recorded frames ({len(cands)} candidates, top-{cfg.active.top_k})")
+    for name, lat in latency.items():
+        print(f"step ({name} policy): {lat['step_ms']:.1f} ms median over {len(frames)} recorded frames ({len(cands)} candidates, "
+              f"top-{a.top_k}): observe {lat['observe_ms']:.1f} ms, decide {lat['decide_ms']:.1f} ms")
+    for label, ms in parts.items():
+        print(f"  {label}: {ms:.1f} ms")
     print(f"{'stage':<14}{'wall s':>9}")
     for name, w in walls.items():
         print(f"{name:<14}{w:>9.1f}")
     print(f"{'total':<14}{sum(walls.values()):>9.1f}")
-    record({"classifier_train_img_per_s": round(stats["images_per_s"], 1), "inference_step_ms": round(step_ms, 1),
+    record({"classifier_train_img_per_s": round(stats["images_per_s"], 1), "inference_step_ms": {n: {k: round(v, 1) for k, v in lat.items()} for n, lat in latency.items()},
+            "observe_parts_ms": {k: round(v, 1) for k, v in parts.items()},
             "stage_wall_s": {k: round(v, 1) for k, v in walls.items()}})
 
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
-from stages.app import ROOT, compose
+from aoc.app import ROOT, compose
 
 
 def config(*overrides: str):

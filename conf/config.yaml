@@ -19,7 +19,7 @@ progress: true         # progress bars
 gl_platform: auto      # auto (EGL, else OSMesa), egl or osmesa
 root: ${aoc_root:}     # the project folder; relative paths in configs are resolved against the cwd
 artifacts_dir: ${root}/artifacts
-groups: []             # stages.groups: the groups the group classifier tells apart
+groups: []             # aoc.groups: the groups the group classifier tells apart
 
 # --- what the stages compute (their declared subtrees enter the cache keys) ------------------
 seed: 0
@@ -123,7 +123,11 @@ sweep:
   thresholds: [0.15, 0.3, 0.5, 0.7, 0.9, 1.0]   # split.threshold values of `make sweep`
 
 active:                # active classification (inference loop, next best view, evaluation)
-  threshold: 0.4       # classify when the view's ambiguity is below this (paper: 0.4), else move
+  policy: paper        # what decides (aoc_core.policy): paper (the current view's ambiguity) | belief (a posterior over object and orientation, every view)
+  threshold: 0.4       # paper: classify when the view's ambiguity is below this (paper: 0.4), else move
+  confidence: 0.95     # belief: classify once the top class probability reaches this
+  min_gain: 0.02       # belief: move only where the expected gain in P(correct), less the motion cost, is at least this
+  classifier_weight: 1.0   # belief: weight of the classifier's log posteriors (each view's also times 1 - its ambiguity)
   top_k: 3             # orientation hypotheses per object's codebook
   aggregate: mean      # expected ambiguity over hypotheses: mean (paper) | max (reference code)
   motion_cost: 0.0     # added to a candidate's expected ambiguity per metre of camera motion

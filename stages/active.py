@@ -1,24 +1,34 @@
 """Stage ``active``: active classification, evaluated offline on the recordings and online in
-simulation, against a random next view and against not moving.
+simulation, every policy against a random next view and against not moving.
+
+Every decision comes from :meth:`aoc_core.inference.ActiveClassifier.decide`, the second half of
+the ``step`` a robot calls (:func:`run_loop`: observe the current pose, let the policy decide,
+move where it says, until it classifies). The policies (:mod:`aoc_core.policy`): ``paper`` and
+``belief``; ``active.policy`` names the one reported under the old keys (``online_accuracy`` ...),
+and both are reported under ``policies.<name>``.
 
 *Offline* (the paper's recorded test): in every ``test_active`` scene, from every reachable start
-pose, moves go only to reachable recorded poses. Each recorded view is observed once (crop,
-hypotheses, ambiguity, posteriors, next best view); runs are then replayed for every stop
-threshold and every budget of 0..3 extra moves, with the next best view or a seeded random next
-view (``active.offline.random_runs`` per start).
+pose, moves go only to reachable recorded poses; each recorded view is observed once (its
+picture alone decides what ``observe`` says) and the loop is run from every start for every stop
+threshold of the paper policy, for the belief policy, and for a seeded random next view with
+either's stop rule (``active.offline.random_runs`` per start). A run of ``max_moves`` also gives
+every smaller budget: the answer after ``b`` moves is the one the loop held there.
 
 *Online*: ``active.online.trials`` trials with a random object, placement and reachable start
-pose; at every step the scene is rendered from the current camera pose as in the recordings and
-the full loop runs (:class:`aoc_core.inference.ActiveClassifier`), up to ``active.max_moves``
-moves. The same trials are run with a random next view; "no move" is the first view's answer;
-"fused" weighs the posteriors of all views visited by (1 - ambiguity). Each trial also logs the
-true ambiguity of every view visited (its true object and placement, no estimate) and of the best
-reachable candidate: ``online_reachable_unambiguous`` is the share of trials where some reachable
-pose shows a view below the threshold at all, a ceiling on what any next-view policy can reach,
-and ``online_accuracy_reachable`` the accuracy over those trials alone.
+pose; at every step the scene is rendered from the current camera pose as in the recordings (the
+same pose gives the same picture under every policy: a static scene, seeded noise), up to
+``active.max_moves`` moves. Policies: paper, belief, and a random next view with
+``active.policy``'s stop rule; "no move" is the first view's classifier answer, "fused" the
+paper path's posteriors weighted by (1 - ambiguity). Each trial also logs the true ambiguity of
+every view visited (its true object and placement, no estimate) and of the best reachable
+candidate: ``online_reachable_unambiguous`` is the share of trials where some reachable pose shows
+a view below the threshold at all, a ceiling on what any next-view policy can reach.
+Calibration of the final class probability per policy: expected calibration error (10 bins)
+and negative log-likelihood.
 
-Writes ``metrics.json``, ``trials.csv`` (one row per online trial and policy), ``offline.png``
-(success vs stop threshold for 0..3 extra moves) and ``trial.png`` (the views of a few trials).
+Writes ``metrics.json``, ``trials.csv`` (one row per online trial and policy), ``offline.csv``
+(one row per recorded start and policy: path and answer), ``offline.png`` (success vs stop
+threshold), ``moves.png`` (online accuracy vs number of moves per policy) and ``trial.png``.
 """
 
 import csv
@@ -27,125 +37,169 @@ import json
 import numpy as np
 from tqdm import tqdm
 
-from aoc_core import bop, inference, nbv, render, report, scene, store
+from aoc_core import bop, inference, nbv, policy, render, report, scene, store
 from stages.record import camera_from, source_model
 
 NAME = "active"
-VERSION = 1
+VERSION = 2
 PARAMS = ["active", "record.camera", "record.noise_std", "record.blur_sigma", "record.light_intensity", "record.ambient",
           "record.table_texture", "record.mesh", "record.distractors", "record.offset_m", "seed"]
+OUTPUTS = ["metrics.json", "trials.csv", "offline.csv", "offline.png", "moves.png"]  # what the runner checks before it publishes
 
 
-def make_classifier(ctx, fuse: bool = False) -> inference.ActiveClassifier:
+def policy_options(a) -> dict:
+    """The options of every policy, from the ``active`` config."""
+    return {"threshold": a.threshold, "aggregate": a.aggregate, "confidence": a.confidence, "min_gain": a.min_gain,
+            "classifier_weight": a.classifier_weight, "max_moves": a.max_moves, "motion_cost": a.motion_cost}
+
+
+def make_classifier(ctx, name: str | None = None) -> inference.ActiveClassifier:
+    """The ActiveClassifier a robot program gets for this config (``name``: another policy)."""
     a = ctx.cfg.active
-    return inference.ActiveClassifier.from_artifacts(ctx.inputs, threshold=a.threshold, top_k=a.top_k, aggregate=a.aggregate,
-                                                     motion_cost=a.motion_cost, fuse=fuse, memory=a.memory)
+    return inference.ActiveClassifier.from_artifacts(ctx.inputs, top_k=a.top_k, memory=a.memory, policy=name or a.policy,
+                                                     **policy_options(a))
+
+
+def run_loop(clf: inference.ActiveClassifier, pol, start: int, see, candidates: nbv.Candidates, target: np.ndarray):
+    """The decision loop from pose ``start``: ``see(i)`` is what :meth:`observe` says at candidate
+    ``i``; the policy ``pol`` decides after every view. Returns the poses visited and the
+    decision at each."""
+    clf.policy = pol
+    clf.reset()
+    path, decisions = [start], []
+    while True:
+        d = clf.decide(see(path[-1]), candidates, target)
+        decisions.append(d)
+        if d.kind == "classify":
+            return path, decisions
+        path.append(d.next_index)
+
+
+def answers_by_budget(decisions, budgets) -> list[int]:
+    """The class the loop held after ``b`` moves, for every budget ``b`` (its last answer past its end)."""
+    return [int(np.argmax(decisions[min(b, len(decisions) - 1)].probs)) for b in budgets]
 
 
 def run(ctx) -> dict:
     render.choose_gl_platform(ctx.gl_platform)
     a = ctx.cfg.active
     clf = make_classifier(ctx)
-    off = offline(ctx, clf)
-    on, rows, shown = online(ctx, clf)
+    opts = policy_options(a)
+    pols = {n: policy.make(n, **opts) for n in policy.POLICIES}
+    off, off_rows = offline(ctx, clf, pols)
+    on, rows, shown = online(ctx, clf, pols)
     k = list(a.offline.thresholds).index(a.threshold) if a.threshold in a.offline.thresholds else None
+    chosen = off["policies"][a.policy]
     metrics = {
-        "threshold": a.threshold, "n_trials": len(rows) // 2,
-        "offline_nbv_success": off["nbv"][k] if k is not None else None,
-        "offline_random_success": off["random"][k] if k is not None else None,
-        "offline_fused_success": off["nbv_fused"][k] if k is not None else None,
+        "policy": a.policy, "threshold": a.threshold, "n_trials": on["n_trials"],
+        "offline_nbv_success": chosen["nbv"], "offline_random_success": chosen["random"],
+        "offline_fused_success": off["paper_fused"][k] if k is not None else None,
         "offline": off, **on,
     }
     store.write_json(ctx.out / "metrics.json", metrics)
-    with open(ctx.out / "trials.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    for name, table in (("trials.csv", rows), ("offline.csv", off_rows)):
+        with open(ctx.out / name, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(table[0]))
+            w.writeheader()
+            w.writerows(table)
     offline_figure(off, a.threshold, ctx.out / "offline.png")
+    moves_figure(on["policies"], ctx.out / "moves.png")
     if shown:
         report.contact_sheet([s[1] for s in shown], [s[0] for s in shown], [s[2] for s in shown], scale_to=96).save(ctx.out / "trial.png")
-    return {k: metrics[k] for k in metrics if k != "offline"}
+    return {k: metrics[k] for k in metrics if k not in ("offline", "policies")}
 
 
 # ---------------------------------------------------------------------------- offline
-def offline(ctx, clf) -> dict:
+def offline(ctx, clf, pols) -> tuple[dict, list[dict]]:
     a = ctx.cfg.active
     root = ctx.inputs["record"] / "bop"
     scenes = json.loads((root / "scenes.json").read_text())["active"]
     reach = store.open_zarr(ctx.inputs["reachability"] / "recorded.zarr")
     reach = {(int(s), int(i)): bool(r) for s, i, r in zip(reach["scene"][:], reach["im_id"][:], reach["reachable"][:])}
-    thresholds, budgets = list(a.offline.thresholds), range(a.max_moves + 1)
-    wins = {p: np.zeros((len(thresholds), len(budgets))) for p in ("nbv", "random", "nbv_fused")}
-    n_runs = {"nbv": 0, "random": 0}
-    rng = np.random.default_rng(ctx.cfg.seed)
+    thresholds, budgets = list(a.offline.thresholds), list(range(a.max_moves + 1))
+    paper_t = {t: policy.with_limits(pols["paper"], threshold=t) for t in thresholds}
+    wins = {"paper": np.zeros((len(thresholds), len(budgets))), "paper_random": np.zeros((len(thresholds), len(budgets))),
+            "paper_fused": np.zeros(len(thresholds))}
+    per = {n: {"nbv": np.zeros(len(budgets)), "random": np.zeros(len(budgets))} for n in pols}
+    n_starts, n_random, rows = 0, 0, []
     total = sum(len(s["images"]) for s in scenes.values())
     bar = tqdm(total=total, desc="active (offline)", unit="view", disable=not ctx.progress)
     for sid, info in scenes.items():
-        sc = bop.BopScene(root / "test_active" / f"{int(sid):06d}")
+        sc = bop.BopScene(bop.scene_folder(root, "test_active", sid))
         ids = [i for i in sc.im_ids if reach[(int(sid), i)]]
         bar.update(len(sc.im_ids) - len(ids))
         if len(ids) < 2:
             continue
         truth = clf.names.index(info["object"])
         cands = nbv.Candidates.from_scene(sc, ids)
-        amb, probs, cost = np.zeros(len(ids)), np.zeros((len(ids), len(clf.names))), np.zeros((len(ids), len(ids)))
-        for n, i in enumerate(ids):
+        position = sc.frame(ids[0]).object_position()  # the object's known position (it does not move)
+        views = []
+        for i in ids:
             f = sc.frame(i)
-            position = f.object_position()  # the object's known position
-            clf.reset()  # offline paths are replayed from a table of single views: no memory across views
-            obs = clf.observe(f.rgb, f.K, f.R_w2c, f.t_w2c, position)
-            amb[n], probs[n] = obs["ambiguity"], obs["probs"]
-            cost[n] = clf.expected(obs, cands, position) + a.motion_cost * np.linalg.norm(cands.centres - obs["centre"], axis=1)
+            clf.reset()
+            views.append(clf.observe(f.rgb, f.K, f.R_w2c, f.t_w2c, position))
             bar.update(1)
-        logp = np.log(np.clip(probs, 1e-6, 1.0)) * (1.0 - amb)[:, None]
+        see = views.__getitem__
         for start in range(len(ids)):
+            n_starts += 1
             for ti, t in enumerate(thresholds):
-                for b in budgets:
-                    path = replay(start, amb, t, b, lambda p: best_unvisited(cost[p[-1]], p))
-                    wins["nbv"][ti, b] += probs[path[-1]].argmax() == truth
-                    wins["nbv_fused"][ti, b] += logp[path].sum(0).argmax() == truth
-            n_runs["nbv"] += 1
-            for _ in range(a.offline.random_runs):
-                order = rng.permutation(len(ids))  # one random path per run, shared by all budgets
+                path, dec = run_loop(clf, paper_t[t], start, see, cands, position)
+                wins["paper"][ti] += np.array(answers_by_budget(dec, budgets)) == truth
+                fused = sum((1.0 - views[v]["ambiguity"]) * np.log(np.clip(views[v]["probs"], 1e-6, 1.0)) for v in path)
+                wins["paper_fused"][ti] += int(np.argmax(fused)) == truth
+                if t == a.threshold:
+                    per["paper"]["nbv"] += np.array(answers_by_budget(dec, budgets)) == truth
+                    rows.append(_offline_row(sid, ids, start, "paper", path, dec, clf.names, truth))
+            for name in pols:
+                if name != "paper":
+                    path, dec = run_loop(clf, pols[name], start, see, cands, position)
+                    per[name]["nbv"] += np.array(answers_by_budget(dec, budgets)) == truth
+                    rows.append(_offline_row(sid, ids, start, name, path, dec, clf.names, truth))
+            for r in range(a.offline.random_runs):
+                seed = [ctx.cfg.seed, int(sid), start, r]
+                n_random += 1
                 for ti, t in enumerate(thresholds):
-                    for b in budgets:
-                        path = replay(start, amb, t, b, lambda p: next((int(i) for i in order if i not in p), None))
-                        wins["random"][ti, b] += probs[path[-1]].argmax() == truth
-                n_runs["random"] += 1
+                    _, dec = run_loop(clf, policy.RandomPolicy(paper_t[t], seed), start, see, cands, position)
+                    wins["paper_random"][ti] += np.array(answers_by_budget(dec, budgets)) == truth
+                    if t == a.threshold:
+                        per["paper"]["random"] += np.array(answers_by_budget(dec, budgets)) == truth
+                for name in pols:
+                    if name != "paper":
+                        _, dec = run_loop(clf, policy.RandomPolicy(pols[name], seed), start, see, cands, position)
+                        per[name]["random"] += np.array(answers_by_budget(dec, budgets)) == truth
     bar.close()
-    if not n_runs["nbv"]:
+    if not n_starts:
         raise ValueError("no recorded active scene has two or more reachable poses: check active.robot")
-    return {"thresholds": thresholds, "extra_moves": list(budgets), "starts": n_runs["nbv"], "random_runs": n_runs["random"],
-            "nbv": (wins["nbv"] / n_runs["nbv"]).tolist(), "nbv_fused": (wins["nbv_fused"] / n_runs["nbv"]).tolist(),
-            "random": (wins["random"] / n_runs["random"]).tolist()}
+    clf.policy = pols[a.policy]
+    return ({"thresholds": thresholds, "extra_moves": budgets, "starts": n_starts, "random_runs": n_random,
+             "nbv": (wins["paper"] / n_starts).tolist(), "random": (wins["paper_random"] / max(n_random, 1)).tolist(),
+             "paper_fused": (wins["paper_fused"] / n_starts).tolist(),
+             "policies": {n: {"nbv": (v["nbv"] / n_starts).tolist(), "random": (v["random"] / max(n_random, 1)).tolist()}
+                          for n, v in per.items()}}, rows)
 
 
-def replay(start: int, amb: np.ndarray, threshold: float, budget: int, next_of) -> list[int]:
-    """The views visited from ``start``: move while the view is ambiguous and moves are left;
-    ``next_of(path)`` gives the next view, or None to stop."""
-    path = [start]
-    for _ in range(budget):
-        if amb[path[-1]] < threshold:
-            break
-        n = next_of(path)
-        if n is None:
-            break
-        path.append(n)
-    return path
-
-
-def best_unvisited(cost: np.ndarray, path: list[int]) -> int | None:
-    """The next best view: None when the current pose is itself the best candidate, else the
-    best candidate not visited yet (so the camera never oscillates between two views)."""
-    if int(np.argmin(cost)) == path[-1]:
-        return None
-    masked = cost.copy()
-    masked[path] = np.inf
-    return int(np.argmin(masked)) if np.isfinite(masked).any() else None
+def _offline_row(sid, ids, start, name, path, decisions, names, truth) -> dict:
+    return {"scene": int(sid), "start_im_id": ids[start], "policy": name, "path_im_ids": " ".join(str(ids[i]) for i in path),
+            "moves": len(path) - 1, "predicted": names[int(np.argmax(decisions[-1].probs))], "truth": names[truth],
+            "confidence": round(float(decisions[-1].confidence), 6)}
 
 
 # ---------------------------------------------------------------------------- online
-def online(ctx, clf):
+def calibration(conf: list[float], correct: list[bool], bins: int = 10) -> dict:
+    """Expected calibration error over ``bins`` equal-width confidence bins, and the mean negative
+    log-likelihood of the truth (``conf`` is the probability given to the answer)."""
+    conf, correct = np.asarray(conf, float), np.asarray(correct, bool)
+    if not len(conf):
+        return {"ece": float("nan"), "nll": float("nan")}
+    edges = np.linspace(0.0, 1.0, bins + 1)
+    which = np.clip(np.digitize(conf, edges[1:-1]), 0, bins - 1)
+    ece = sum(abs(correct[which == b].mean() - conf[which == b].mean()) * (which == b).mean() for b in range(bins) if (which == b).any())
+    # with two or more classes the truth's probability is conf when right; when wrong at most 1 - conf
+    p_truth = np.where(correct, conf, np.clip(1.0 - conf, 1e-6, 1.0))
+    return {"ece": float(ece), "nll": float(-np.log(np.clip(p_truth, 1e-6, 1.0)).mean())}
+
+
+def online(ctx, clf, pols):
     a, rec = ctx.cfg.active, ctx.cfg.record
     names = clf.names
     cam = camera_from(rec.camera)
@@ -153,9 +207,10 @@ def online(ctx, clf):
     reach = {n: nbv.Candidates(g["R_w2c"][:], g["t_w2c"][:], g["elevation_deg"][:], g["azimuth_deg"][:]).subset(g["reachable"][:])
              for n, g in reach.items()}
     rng = np.random.default_rng([ctx.cfg.seed, 7])
-    rows, shown = [], []
-    acc = {p: [] for p in ("nbv", "random", "nomove", "fused")}
-    moves, lengths, rmoves, reachable_ok = [], [], [], []
+    budgets = list(range(a.max_moves + 1))
+    runs = {**pols, "random": None}
+    stats = {n: {"correct": [], "conf": [], "moves": [], "length": [], "by_budget": []} for n in (*runs, "nomove")}
+    fused_ok, reachable_ok, rows, shown = [], [], [], []
     bar = tqdm(total=a.online.trials, desc="active (online)", unit="trial", disable=not ctx.progress)
     for trial in range(a.online.trials):
         j = int(rng.integers(len(names)))
@@ -169,59 +224,61 @@ def online(ctx, clf):
         start = int(rng.integers(len(cands)))
         true_amb = nbv.expected_ambiguity(np.array([j]), tab.R_w2o[None], cands.centres, tab.center, clf.labels)
         reachable_ok.append(bool(true_amb.min() < a.threshold))
-        for policy in ("nbv", "random"):
-            prng = np.random.default_rng([seed, 1 if policy == "random" else 0])
-            path, decisions = [start], []
-            fuse = np.zeros(len(names))
-            clf.reset()
-            while True:
-                cur = path[-1]
-                # the same pose gives the same picture under either policy (a static scene, seeded noise)
-                shot = tab.capture(cands.R_w2c[cur], cands.t_w2c[cur], np.random.default_rng([seed, cur]), rec.noise_std,
+        seen: dict[int, dict] = {}
+
+        def see(i, tab=tab, cands=cands, seed=seed, seen=seen):
+            if i not in seen or clf.memory:  # with memory, observe depends on the views before
+                shot = tab.capture(cands.R_w2c[i], cands.t_w2c[i], np.random.default_rng([seed, i]), rec.noise_std,
                                    rec.blur_sigma, masks=False)
-                obs = clf.observe(shot["rgb"], cam.K, cands.R_w2c[cur], cands.t_w2c[cur], tab.center)
-                decisions.append(obs)
-                fuse += (1.0 - obs["ambiguity"]) * np.log(np.clip(obs["probs"], 1e-6, 1.0))
-                if obs["ambiguity"] < a.threshold or len(path) > a.max_moves:
-                    break
-                if policy == "nbv":
-                    cost = clf.expected(obs, cands, tab.center) + a.motion_cost * np.linalg.norm(cands.centres - obs["centre"], axis=1)
-                    n = best_unvisited(cost, path)
-                else:
-                    rest = [i for i in range(len(cands)) if i not in path]
-                    n = int(prng.choice(rest)) if rest else None
-                if n is None:
-                    break
-                path.append(n)
-            pred = int(np.argmax(decisions[-1]["probs"]))
+                seen[i] = clf.observe(shot["rgb"], cam.K, cands.R_w2c[i], cands.t_w2c[i], tab.center)
+            return seen[i]
+
+        for name, pol in runs.items():
+            pol = policy.RandomPolicy(pols[a.policy], [seed, 1]) if name == "random" else pol
+            path, dec = run_loop(clf, pol, start, see, cands, tab.center)
+            pred = int(np.argmax(dec[-1].probs))
             length = float(np.sum(np.linalg.norm(np.diff(cands.centres[path], axis=0), axis=1))) if len(path) > 1 else 0.0
-            acc[policy].append(pred == j)
-            if policy == "nbv":
-                acc["nomove"].append(int(np.argmax(decisions[0]["probs"])) == j)
-                acc["fused"].append(int(np.argmax(fuse)) == j)
-                moves.append(len(path) - 1)
-                lengths.append(length)
-                if len(shown) < 4 and len(path) > 1:
-                    shown.append((f"trial {trial} ({names[j]})", [d["crop"] for d in decisions],
-                                  [f"amb {d['ambiguity']:.2f} {names[int(np.argmax(d['probs']))][:6]}" for d in decisions]))
-            else:
-                rmoves.append(len(path) - 1)
-            rows.append({"trial": trial, "policy": policy, "object": names[j], "yaw_deg": round(float(np.degrees(yaw)), 2),
+            st = stats[name]
+            st["correct"].append(pred == j)
+            st["conf"].append(float(dec[-1].probs[pred]))
+            st["moves"].append(len(path) - 1)
+            st["length"].append(length)
+            st["by_budget"].append([b == j for b in answers_by_budget(dec, budgets)])
+            if name == "paper":
+                first = seen[start]["probs"]
+                stats["nomove"]["correct"].append(int(np.argmax(first)) == j)
+                stats["nomove"]["conf"].append(float(first.max()))
+                fuse = sum((1.0 - seen[i]["ambiguity"]) * np.log(np.clip(seen[i]["probs"], 1e-6, 1.0)) for i in path)
+                fused_ok.append(int(np.argmax(fuse)) == j)
+            if name == a.policy and len(shown) < 4 and len(path) > 1:
+                shown.append((f"trial {trial} ({names[j]}, {name})", [seen[i]["crop"] for i in path],
+                              [f"amb {seen[i]['ambiguity']:.2f} p {d.confidence:.2f} {d.label[:6]}" for i, d in zip(path, dec)]))
+            rows.append({"trial": trial, "policy": name, "object": names[j], "yaw_deg": round(float(np.degrees(yaw)), 2),
                          "start": start, "path": " ".join(map(str, path)), "moves": len(path) - 1,
                          "path_length_m": round(length, 4), "predicted": names[pred], "correct": pred == j,
-                         "ambiguities": " ".join(f"{d['ambiguity']:.3f}" for d in decisions),
-                         "fused_predicted": names[int(np.argmax(fuse))],
+                         "confidence": round(float(dec[-1].probs[pred]), 6),
+                         "ambiguities": " ".join(f"{seen[i]['ambiguity']:.3f}" for i in path),
                          "true_ambiguities": " ".join(f"{true_amb[i]:.3f}" for i in path),
                          "best_reachable_true_ambiguity": round(float(true_amb.min()), 6)})
         tab.close()
         bar.update(1)
     bar.close()
-    mean = lambda x: float(np.mean(x)) if len(x) else float("nan")
-    return ({"online_accuracy": mean(acc["nbv"]), "online_mean_moves": mean(moves), "online_mean_path_length_m": mean(lengths),
-             "online_random_accuracy": mean(acc["random"]), "online_random_mean_moves": mean(rmoves),
-             "online_nomove_accuracy": mean(acc["nomove"]), "online_fused_accuracy": mean(acc["fused"]),
+    clf.policy = pols[a.policy]
+    mean = lambda x: float(np.mean(x)) if len(x) else float("nan")  # noqa: E731
+    per = {}
+    for name, st in stats.items():
+        curve = np.mean(st["by_budget"], 0).tolist() if st["by_budget"] else [mean(st["correct"])] * len(budgets)
+        per[name] = {"online_accuracy": mean(st["correct"]), "mean_moves": mean(st["moves"]) if st["moves"] else 0.0,
+                     "mean_path_length_m": mean(st["length"]) if st["length"] else 0.0, **calibration(st["conf"], st["correct"]),
+                     "accuracy_vs_moves": curve}
+    chosen = per[a.policy]
+    ok = stats[a.policy]["correct"]
+    return ({"n_trials": a.online.trials, "online_accuracy": chosen["online_accuracy"], "online_mean_moves": chosen["mean_moves"],
+             "online_mean_path_length_m": chosen["mean_path_length_m"],
+             "online_random_accuracy": per["random"]["online_accuracy"], "online_random_mean_moves": per["random"]["mean_moves"],
+             "online_nomove_accuracy": per["nomove"]["online_accuracy"], "online_fused_accuracy": mean(fused_ok),
              "online_reachable_unambiguous": mean(reachable_ok),
-             "online_accuracy_reachable": mean([ok for ok, r in zip(acc["nbv"], reachable_ok) if r])}, rows, shown)
+             "online_accuracy_reachable": mean([o for o, r in zip(ok, reachable_ok) if r]), "policies": per}, rows, shown)
 
 
 _MODELS: dict = {}
@@ -251,6 +308,28 @@ def offline_figure(off, threshold, path) -> None:
     ax.set_title("offline active vision")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=6, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def moves_figure(per: dict, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.6))
+    for name, m in per.items():
+        curve = m["accuracy_vs_moves"]
+        ax.plot(range(len(curve)), curve, "o-" if name != "nomove" else "k:", label=f"{name} ({m['online_accuracy']:.3f}, "
+                f"{m['mean_moves']:.2f} moves)")
+    ax.set_xlabel("moves allowed")
+    ax.set_ylabel("online accuracy")
+    ax.set_xticks(range(len(curve)))
+    ax.set_title("online active classification, the same trials")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

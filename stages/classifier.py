@@ -8,16 +8,16 @@ accuracy. Writes ``classifier.pt`` (ResNet state dict, ``weights_only`` safe), `
 training inputs with their labels).
 """
 
-import json
 
 import numpy as np
 import torch
 
-from aoc_core import backgrounds, classifier, render, report, store
+from aoc_core import artifacts, backgrounds, classifier, render, report, store
 
 NAME = "classifier"
 VERSION = 1
 PARAMS = ["classifier", "seed"]
+OUTPUTS = ["objects.json", "classifier.pt", "model.json", "inputs.png"]  # what the runner checks before it publishes
 
 
 def training_views(ctx, c, settings, listing):
@@ -48,7 +48,7 @@ def training_views(ctx, c, settings, listing):
 def run(ctx) -> dict:
     render.choose_gl_platform(ctx.gl_platform)
     c = ctx.cfg.classifier
-    listing = json.loads((ctx.inputs["split"] / "objects.json").read_text())
+    listing = artifacts.objects(ctx.inputs["split"])
     names = [o["name"] for o in listing]
     settings = render.settings_of(ctx.inputs["render"])
     rgb, mask, labels, held = training_views(ctx, c, settings, listing)

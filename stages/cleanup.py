@@ -1,18 +1,18 @@
 """Stage ``cleanup``: every source mesh through pymeshlab, in metres, centred on its bbox."""
 
-import json
 import shutil
 
-from aoc_core import meshes, store
+from aoc_core import artifacts, meshes, store
 
 NAME = "cleanup"
 VERSION = 1
 PARAMS = ["cleanup"]
+OUTPUTS = ["objects.json", artifacts.MESHES, "*/mesh.obj"]  # what the runner checks before it publishes
 
 
 def run(ctx) -> dict:
     src = ctx.inputs["objects"]
-    listing = json.loads((src / "objects.json").read_text())
+    listing = artifacts.objects(src)
     counts = {}
     for obj in listing:
         name = obj["name"]
@@ -23,4 +23,5 @@ def run(ctx) -> dict:
         if obj["diff_mask"]:
             shutil.copyfile(src / name / "diff_mask.png", ctx.out / name / "diff_mask.png")
     store.write_json(ctx.out / "objects.json", listing)
+    artifacts.write(ctx.out, artifacts.MESHES, counts)
     return {"meshes": counts}

@@ -8,21 +8,21 @@ similarities with those at the default light) and ``compare.png`` (each scaled m
 pairs sorted by ambiguity, the paper's 2 x 2 figure).
 """
 
-import json
 
 import numpy as np
 
-from aoc_core import encoders, render, similarity, store
+from aoc_core import artifacts, encoders, render, similarity, store
 
 NAME = "compare"
 VERSION = 1
 PARAMS = ["compare"]
+OUTPUTS = ["metrics.json", "compare.png"]  # what the runner checks before it publishes
 
 
 def run(ctx) -> dict:
     render.choose_gl_platform(ctx.gl_platform)
     c = ctx.cfg.compare
-    listing = json.loads((ctx.inputs["render"] / "objects.json").read_text())
+    listing = artifacts.objects(ctx.inputs["render"])
     names = [o["name"] for o in listing]
     base = render.settings_of(ctx.inputs["render"])
     encoder = encoders.cached(ctx.inputs["encoder"])

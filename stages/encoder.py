@@ -10,17 +10,17 @@ Writes ``aae.pt`` (weights, ``torch.load(..., weights_only=True)``), ``aae.ckpt`
 Both write ``encoder.json``, what :func:`aoc_core.encoders.load` reads.
 """
 
-import json
 import shutil
 
 import numpy as np
 import torch
 
-from aoc_core import aae, backgrounds, encoders, render, report, store
+from aoc_core import aae, artifacts, backgrounds, encoders, render, report, store
 
 NAME = "encoder"
 VERSION = 1
 PARAMS = ["encoder", "aae", "seed"]
+OUTPUTS = ["objects.json", encoders.SPEC]  # what the runner checks before it publishes
 
 
 def key_material(params: dict) -> dict:
@@ -33,7 +33,7 @@ def key_material(params: dict) -> dict:
 
 
 def load_views(render_dir):
-    listing = json.loads((render_dir / "objects.json").read_text())
+    listing = artifacts.objects(render_dir)
     settings = render.settings_of(render_dir)
     stores = [store.open_zarr(render_dir / o["name"] / "views.zarr") for o in listing]
     return listing, settings, stores
@@ -50,7 +50,7 @@ def run(ctx) -> dict:
     spec = {"kind": "mobilenet", "input_px": int(e.input_px), "blocks": int(e.blocks), "pool": int(e.pool)}
     store.write_json(ctx.out / encoders.SPEC, spec)
     enc = encoders.load(ctx.out)  # fails here, with the file named, if the weights do not fit
-    listing = json.loads((ctx.inputs["render"] / "objects.json").read_text())
+    listing = artifacts.objects(ctx.inputs["render"])
     store.write_json(ctx.out / "objects.json", listing)
     return spec | {"dim": enc.dim, "weights": str(weights)}
 

@@ -13,6 +13,7 @@ from aoc_core import meshes, objects, store
 NAME = "objects"
 VERSION = 1
 PARAMS = ["group", "objects", "seed"]
+OUTPUTS = ["objects.json", "*/mesh.obj"]  # what the runner checks before it publishes
 
 
 def _files(obj) -> list[Path]:

@@ -8,16 +8,16 @@ masks, codebook orientation error), ``pairs_<object>.png`` and ``ambiguity.png``
 (:mod:`aoc_core.shards`): one unit is ``rank.chunk`` label views of one object searched in another.
 """
 
-import json
 import sys
 
 import numpy as np
 
-from aoc_core import ambiguity, encoders, geometry, render, report, shards, store
+from aoc_core import ambiguity, artifacts, encoders, geometry, render, report, shards, store
 
 NAME = "rank"
 VERSION = 1
 PARAMS = ["rank"]
+OUTPUTS = ["metrics.json", "*/rank.zarr", "pairs_*.png", "ambiguity.png"]  # what the runner checks before it publishes
 
 
 def schedule_from(c) -> ambiguity.Schedule:
@@ -35,7 +35,7 @@ def _setup(ctx):
     object (rgb, diff_fraction for the ground truth, AAE embedding)."""
     render.choose_gl_platform(ctx.gl_platform)
     c = ctx.cfg.rank
-    listing = json.loads((ctx.inputs["render"] / "objects.json").read_text())
+    listing = artifacts.objects(ctx.inputs["render"])
     names = [o["name"] for o in listing]
     settings = render.settings_of(ctx.inputs["render"])
     encoder = encoders.cached(ctx.inputs["encoder"])
@@ -94,7 +94,7 @@ def assemble(ctx, results) -> dict:
 
 
 def write_outputs(ctx, names, R, directions, label, results, mesh, settings, c) -> dict:
-    heldout = store.read_manifest(ctx.inputs["codebook"])["summary"]
+    heldout = artifacts.heldout(ctx.inputs["codebook"])
     metrics = {}
     for a in names:
         res = results[a]

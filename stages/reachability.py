@@ -17,16 +17,17 @@ import json
 import numpy as np
 from tqdm import tqdm
 
-from aoc_core import bop, nbv, reachability, store
+from aoc_core import artifacts, bop, nbv, reachability, store
 
 NAME = "reachability"
 VERSION = 1
 PARAMS = ["active.candidates", "active.robot", "seed"]
+OUTPUTS = ["*/reach.zarr", "recorded.zarr", "reach.png"]  # what the runner checks before it publishes
 
 
 def object_box(cleanup_dir, name: str) -> tuple[np.ndarray, np.ndarray]:
     """Centre and half extents of the object standing upright at the world origin."""
-    extent = np.array(store.read_manifest(cleanup_dir)["summary"]["meshes"][name]["extent_m"])
+    extent = np.array(artifacts.meshes(cleanup_dir)[name]["extent_m"])
     return np.array([0.0, 0.0, extent[2] / 2]), extent / 2
 
 
@@ -54,7 +55,7 @@ def checker(robot, box, seed: int, rolls: int = 1):
 
 def run(ctx) -> dict:
     c, robot = ctx.cfg.active.candidates, ctx.cfg.active.robot
-    listing = json.loads((ctx.inputs["cleanup"] / "objects.json").read_text())
+    listing = artifacts.objects(ctx.inputs["cleanup"])
     summary = {}
     for obj in listing:
         centre, half = object_box(ctx.inputs["cleanup"], obj["name"])
@@ -83,7 +84,7 @@ def recorded(ctx, listing, robot) -> dict:
     rows = {"scene": [], "im_id": [], "reachable": [], "q": []}
     bar = tqdm(total=sum(len(s["images"]) for s in scenes.values()), desc="reach (recorded)", disable=not ctx.progress)
     for sid, info in scenes.items():
-        sc = bop.BopScene(root / "test_active" / f"{int(sid):06d}")
+        sc = bop.BopScene(bop.scene_folder(root, "test_active", sid))
         _, half = object_box(ctx.inputs["cleanup"], info["object"])
         centre = sc.frame(sc.im_ids[0]).object_position()  # from the first frame's poses
         check, close = checker(robot, (centre, half), ctx.cfg.seed)

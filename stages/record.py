@@ -16,11 +16,12 @@ import json
 import numpy as np
 from tqdm import tqdm
 
-from aoc_core import bop, render, report, scene, shards, store
+from aoc_core import artifacts, bop, render, report, scene, shards, store
 
 NAME = "record"
 VERSION = 1
 PARAMS = ["record", "seed"]
+OUTPUTS = ["bop/camera.json", "bop/scenes.json", "bop/models/models_info.json", "frames.png"]  # what the runner checks before it publishes
 
 
 def camera_from(c) -> scene.CameraModel:
@@ -34,7 +35,7 @@ def source_model(objects_dir, cleanup_dir, name: str, use: str):
         return render.load_textured(cleanup_dir / name / "mesh.obj")
     if use != "source":
         raise ValueError(f"record.mesh must be 'source' or 'clean', got {use!r}")
-    scale = store.read_manifest(cleanup_dir)["summary"]["meshes"][name]["scale_to_m"]
+    scale = artifacts.meshes(cleanup_dir)[name]["scale_to_m"]
     v, f, n, uv, rgba = render.load_textured(objects_dir / name / "mesh.obj")
     v = v * np.float32(scale)
     v -= (v.min(0) + v.max(0)) / 2
@@ -43,7 +44,6 @@ def source_model(objects_dir, cleanup_dir, name: str, use: str):
 
 def record_scene(job: dict) -> dict:
     """Render one scene folder (one object, one placement, one trajectory); return its index rows."""
-    import cv2
 
     render.choose_gl_platform(job["gl_platform"])
     c = job["cfg"]
@@ -57,15 +57,10 @@ def record_scene(job: dict) -> dict:
     R_w2c, t_w2c, els, azs = scene.circle_poses(tab.center, traj["radius_m"], traj["elevations_deg"], traj["azimuths"],
                                                 azimuth0_deg=float(rng.uniform(0, 360.0 / traj["azimuths"])))
     folder = job["folder"]
-    for sub in ("rgb", "depth", "mask", "mask_visib"):
-        (folder / sub).mkdir(parents=True, exist_ok=True)
     cams, gts, infos, rows = {}, {}, {}, []
     for i in range(len(R_w2c)):
         shot = tab.capture(R_w2c[i], t_w2c[i], np.random.default_rng([job["seed"], i]), c["noise_std"], c["blur_sigma"], c["depth_noise"])
-        cv2.imwrite(str(folder / "rgb" / f"{i:06d}.png"), shot["rgb"][..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 1])
-        cv2.imwrite(str(folder / "depth" / f"{i:06d}.png"), shot["depth"], [cv2.IMWRITE_PNG_COMPRESSION, 1])
-        for kind in ("mask", "mask_visib"):
-            cv2.imwrite(str(folder / kind / f"{i:06d}_000000.png"), shot[kind].astype(np.uint8) * 255)
+        bop.write_frame(folder, i, shot["rgb"], shot["depth"], {k: [shot[k]] for k in ("mask", "mask_visib")})
         R_m2c, t_m2c = tab.object_pose_in_camera(R_w2c[i], t_w2c[i])
         cams[i] = bop.camera_entry(cam.K, R_w2c[i], t_w2c[i])
         gts[i] = [bop.gt_entry(job["obj_id"], R_m2c, t_m2c)]
@@ -97,7 +92,7 @@ def write_models(cleanup_dir, names, folder) -> None:
     for k, name in enumerate(names, start=1):
         m = trimesh.load(cleanup_dir / name / "mesh.obj", force="mesh", process=False)
         m = trimesh.Trimesh(np.asarray(m.vertices) * 1000.0, m.faces, process=False)
-        m.export(folder / f"obj_{k:06d}.ply")
+        m.export(folder / bop.model_name(k))
         hull = m.convex_hull.vertices
         lo, hi = m.vertices.min(0), m.vertices.max(0)
         d = np.sqrt(((hull[:, None] - hull[None]) ** 2).sum(-1)).max()
@@ -111,7 +106,7 @@ def run(ctx) -> dict:
     from omegaconf import OmegaConf
 
     c = OmegaConf.to_container(ctx.cfg.record, resolve=True)
-    listing = json.loads((ctx.inputs["cleanup"] / "objects.json").read_text())
+    listing = artifacts.objects(ctx.inputs["cleanup"])
     names = [o["name"] for o in listing]
     cam = camera_from(ctx.cfg.record.camera)
     root = ctx.out / "bop"
@@ -127,7 +122,7 @@ def run(ctx) -> dict:
                 yaw = 360.0 * p / c["placements"] + float(np.random.default_rng([ctx.cfg.seed, k, p]).uniform(-10, 10))
                 jobs.append({"name": name, "obj_id": k + 1, "yaw_deg": yaw, "placement": p, "trajectory": trajectory,
                              "scene_id": scene_id, "seed": [int(ctx.cfg.seed), k, p, len(jobs)], "cfg": c, "camera": cam,
-                             "folder": root / f"test_{trajectory}" / f"{scene_id:06d}", "gl_platform": ctx.gl_platform,
+                             "folder": bop.scene_folder(root, f"test_{trajectory}", scene_id), "gl_platform": ctx.gl_platform,
                              "objects_dir": ctx.inputs["objects"], "cleanup_dir": ctx.inputs["cleanup"]})
     n_frames = sum(len(t["elevations_deg"]) * t["azimuths"] for t in c["trajectories"].values()) * c["placements"] * len(names)
     bar = tqdm(total=n_frames, desc="record", unit="frame", disable=not ctx.progress)
@@ -152,7 +147,7 @@ def _sheet(root, c, names, path) -> None:
     first = next(iter(c["trajectories"]))
     rows, labels = [], []
     for k, name in enumerate(names):
-        sc = bop.BopScene(root / f"test_{first}" / f"{k * c['placements'] + 1:06d}")
+        sc = bop.BopScene(bop.scene_folder(root, f"test_{first}", k * c['placements'] + 1))
         picks = np.linspace(0, len(sc.im_ids) - 1, 6).astype(int)
         frames = [np.asarray(Image.open(sc.image_path(sc.im_ids[i])).convert("RGB").resize((160, 120))) for i in picks]
         rows.append([np.pad(f, ((20, 20), (0, 0), (0, 0))) for f in frames])  # letterboxed to square tiles

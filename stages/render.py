@@ -5,16 +5,16 @@ Writes ``<object>/views.zarr`` (rgb, mask, R, direction/in-plane indices, diff_f
 (:mod:`aoc_core.shards`): one unit is one chunk of ``render.chunk`` views of one object.
 """
 
-import json
 import sys
 
 import numpy as np
 
-from aoc_core import geometry, render, report, shards, store
+from aoc_core import artifacts, geometry, render, report, shards, store
 
 NAME = "render"
 VERSION = 1
 PARAMS = ["render"]
+OUTPUTS = ["objects.json", "*/views.zarr", "sheet.png"]  # what the runner checks before it publishes
 
 
 def units(ctx) -> list[dict]:
@@ -22,7 +22,7 @@ def units(ctx) -> list[dict]:
     s = render.settings_from(ctx.cfg.render)
     R, _, _ = geometry.view_grid(ctx.cfg.render.n_directions, ctx.cfg.render.n_inplane)
     out = []
-    for obj in json.loads((src / "objects.json").read_text()):
+    for obj in artifacts.objects(src):
         diff_mask = src / obj["name"] / "diff_mask.png" if obj["diff_mask"] else None
         for start in range(0, len(R), ctx.cfg.render.chunk):
             out.append({"object": obj["name"], "mesh": src / obj["name"] / "mesh.obj", "diff_mask": diff_mask, "settings": s,
@@ -41,7 +41,7 @@ def run(ctx) -> dict:
 
 def assemble(ctx, results) -> dict:
     """Write every object's views.zarr from the unit results (in order), the sheet and summary."""
-    listing = json.loads((ctx.inputs["cleanup"] / "objects.json").read_text())
+    listing = artifacts.objects(ctx.inputs["cleanup"])
     s = render.settings_from(ctx.cfg.render)
     R, di, ki = geometry.view_grid(ctx.cfg.render.n_directions, ctx.cfg.render.n_inplane)
     n, S, chunk = len(R), s.size, ctx.cfg.render.chunk

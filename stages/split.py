@@ -10,32 +10,31 @@ and ambiguities are normalised per object so that its least ambiguous label view
 never none, and 1 keeps every view.
 """
 
-import json
 
 import numpy as np
 
-from aoc_core import geometry, store
+from aoc_core import artifacts, geometry, nbv, store
 
 NAME = "split"
 VERSION = 1
 PARAMS = ["split"]
+OUTPUTS = ["objects.json", "*/split.zarr"]  # what the runner checks before it publishes
 
 
 def view_ambiguity(render_dir, rank_dir, name: str) -> np.ndarray:
     """The ambiguity of every rendered view of object ``name``, ``(N,)``."""
-    n_dir = store.read_manifest(render_dir)["params"]["render"]["n_directions"]
+    n_dir = artifacts.params(render_dir)["render"]["n_directions"]
     views = store.open_zarr(render_dir / name / "views.zarr")
     rank = store.open_zarr(rank_dir / name / "rank.zarr")
     dirs = geometry.fibonacci_directions(n_dir)[views["direction_index"][:]]
-    nearest = np.argmax(dirs @ rank["direction"][:].T, axis=1)
-    return rank["ambiguity"][:][nearest]
+    return nbv.view_ambiguity(rank["direction"][:], rank["ambiguity"][:], dirs)
 
 
 def run(ctx) -> dict:
     t = float(ctx.cfg.split.threshold)
     if not 0.0 <= t <= 1.0:
         raise ValueError(f"split.threshold must be in [0, 1] (1 keeps every view), got {t}")
-    listing = json.loads((ctx.inputs["render"] / "objects.json").read_text())
+    listing = artifacts.objects(ctx.inputs["render"])
     counts, empty = {}, []
     for obj in listing:
         amb = view_ambiguity(ctx.inputs["render"], ctx.inputs["rank"], obj["name"])

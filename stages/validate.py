@@ -17,11 +17,12 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from aoc_core import bop, classifier, render, report, store
+from aoc_core import artifacts, bop, classifier, render, report, store
 
 NAME = "validate"
 VERSION = 1
 PARAMS = ["validate"]
+OUTPUTS = ["metrics.json", "predictions.csv", "confusion.png", "crops.png"]  # what the runner checks before it publishes
 
 
 def key_material(params: dict) -> dict:
@@ -55,7 +56,7 @@ def run(ctx) -> dict:
     import trimesh
 
     c = ctx.cfg.validate
-    listing = json.loads((ctx.inputs["classifier"] / "objects.json").read_text())
+    listing = artifacts.objects(ctx.inputs["classifier"])
     names = [o["name"] for o in listing]
     model_info = json.loads((ctx.inputs["classifier"] / "model.json").read_text())
     net = classifier.load(ctx.inputs["classifier"] / "classifier.pt", len(names))
@@ -122,7 +123,7 @@ def run(ctx) -> dict:
 def _mask(sc, im_id, j):
     from PIL import Image
 
-    return Image.open(sc.folder / "mask_visib" / f"{im_id:06d}_{j:06d}.png").convert("L")
+    return Image.open(sc.mask_path(im_id, j)).convert("L")
 
 
 def confusion_figure(buckets, names, path) -> None:

@@ -9,7 +9,7 @@ import pytest
 from hydra.core.global_hydra import GlobalHydra
 
 from aoc_core.pipeline import run_pipeline
-from stages.app import ROOT, compose
+from aoc.app import ROOT, compose
 
 
 def make_cfg(artifacts: Path, *overrides: str, group: str = "foodboxes", preset: str = "tiny"):

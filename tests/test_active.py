@@ -8,8 +8,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from aoc_core import geometry, inference, nbv, reachability
-from stages import app, groups
-from stages.active import best_unvisited, replay
+from aoc import app, groups
+from aoc_core import policy
 from tests.conftest import Runner
 
 
@@ -20,7 +20,7 @@ def test_next_best_view_goes_where_the_hypothesis_says_the_label_is():
     R_wo = Rotation.from_euler("z", 90, degrees=True).as_matrix()  # object +Y points along world -X
     cands = nbv.sphere_candidates([0, 0, 0], 0.5, [0.0], 8)  # azimuth 0 = +X ... 180 = -X
     exp = nbv.expected_ambiguity(np.array([0]), R_wo[None], cands.centres, np.zeros(3), [(dirs, amb)])
-    best = nbv.choose(exp, cands.centres, cands.centres[0])
+    best = int(np.argmin(exp))
     assert cands.azimuth_deg[best] == pytest.approx(180.0) and exp[best] == 0.0
     # two hypotheses disagreeing: mean averages them, max takes the worse
     R2 = Rotation.from_euler("z", -90, degrees=True).as_matrix()
@@ -28,8 +28,6 @@ def test_next_best_view_goes_where_the_hypothesis_says_the_label_is():
     mean = nbv.expected_ambiguity(*both, cands.centres, np.zeros(3), [(dirs, amb)], "mean")
     worst = nbv.expected_ambiguity(*both, cands.centres, np.zeros(3), [(dirs, amb)], "max")
     assert mean[4] == pytest.approx(0.5) and mean[0] == pytest.approx(0.5) and worst[4] == 1.0
-    # a motion cost makes the nearer of two equal candidates win
-    assert nbv.choose(mean, cands.centres, cands.centres[1], motion_cost=0.1) == 0
     with pytest.raises(ValueError, match="mean' or 'max"):
         nbv.expected_ambiguity(*both, cands.centres, np.zeros(3), [(dirs, amb)], "median")
 
@@ -51,7 +49,7 @@ def test_next_best_view_picks_the_front_of_the_mustard_from_its_back(tmp_path):
     R_wo = np.eye(3)  # the object stands unrotated at the origin
     back = np.argmax(cands.centres[:, 1])  # the camera behind the bottle (+Y side)
     exp = nbv.expected_ambiguity(np.array([0]), R_wo[None], cands.centres, np.array([0, 0, 0.1]), [(dirs, amb)])
-    best = nbv.choose(exp, cands.centres, cands.centres[back])
+    best = int(np.argmin(exp))
     d = cands.centres[best] - [0, 0, 0.1]
     assert exp[back] > 0.9 and exp[best] < 0.2 and d[1] / np.linalg.norm(d) < -0.6  # it looks at the front
 
@@ -65,15 +63,87 @@ def test_geometric_workspace_limits():
     assert set(c.azimuth_deg[wrap]) == {0.0, 45.0, 315.0}
 
 
-def test_replay_stops_when_unambiguous_or_out_of_moves_and_never_revisits():
-    amb = np.array([0.9, 0.8, 0.1, 0.7])
-    cost = np.array([[0.5, 0.4, 0.45, 0.9], [0.3, 0.6, 0.9, 0.2], [0, 0, 0, 0], [0.1, 0.2, 0.05, 0.3]])
-    nxt = lambda p: best_unvisited(cost[p[-1]], p)
-    assert replay(0, amb, 0.5, 0, nxt) == [0]
-    assert replay(0, amb, 0.5, 3, nxt) == [0, 1, 3, 2]  # 1's best (0) is visited: its next best, 3
-    assert replay(2, amb, 0.5, 3, nxt) == [2]  # unambiguous at once
-    assert replay(0, amb, 0.95, 3, nxt) == [0]  # the threshold is above every view
-    assert best_unvisited(np.array([0.3, 0.1, 0.5]), [1]) is None  # the current pose is the best: stop
+class Toy:
+    """The tables a policy reads (names, label-view ambiguities, codebooks), for two objects whose
+    only unambiguous side is their +Y face."""
+
+    def __init__(self):
+        from aoc_core.codebook import Codebook
+
+        dirs = geometry.fibonacci_directions(200)
+        self.names = ["a", "b"]
+        self.labels = [(dirs, np.where(dirs[:, 1] > 0.9, 0.0, 1.0))] * 2
+        R = geometry.look_at_rotation(dirs)
+        self.codebooks = [Codebook(np.eye(len(R), 8, dtype=np.float32), R), Codebook(np.eye(len(R), 8, dtype=np.float32), R)]
+        self.temperature = 0.05
+
+    def world_hypotheses(self, hyps, R_c2w):
+        return np.array([self.names.index(h[0]) for h in hyps]), np.stack([R_c2w @ h[1] for h in hyps])
+
+    def view(self, cands, i, probs, amb):
+        R_w2c = cands.R_w2c[i]
+        R_m2c = R_w2c  # the hypothesis: the object unrotated in the world
+        return {"hypotheses": [("a", R_m2c, 0.9), ("b", R_m2c, 0.9)], "ambiguity": amb, "probs": np.asarray(probs, float),
+                "R_c2w": R_w2c.T, "R_w2c": R_w2c, "centre": cands.centres[i], "target": np.zeros(3), "fix": np.eye(3),
+                "z": np.zeros(8, np.float32)}
+
+
+def test_paper_policy_stops_when_unambiguous_or_out_of_moves_and_never_revisits():
+    toy, cands = Toy(), nbv.sphere_candidates([0, 0, 0], 0.5, [0.0], 8)  # azimuth 90 looks at +Y: the label
+    pol = policy.PaperPolicy(threshold=0.5, max_moves=2)
+    pol.reset()
+    pol.update(toy, toy.view(cands, 0, [0.6, 0.4], 0.9))
+    c = pol.decide(toy, cands, np.zeros(3))
+    assert c.kind == "move" and cands.azimuth_deg[c.next_index] == pytest.approx(90.0) and c.score[c.next_index] == 0.0
+    pol.update(toy, toy.view(cands, c.next_index, [0.1, 0.9], 0.1))
+    c = pol.decide(toy, cands, np.zeros(3))
+    assert c.kind == "classify" and np.allclose(c.probs, [0.1, 0.9])  # unambiguous: the last view's answer
+    pol = policy.PaperPolicy(threshold=0.05, max_moves=1)  # the threshold is below every view: only the budget stops it
+    pol.reset()
+    pol.update(toy, toy.view(cands, 0, [0.6, 0.4], 0.9))
+    assert pol.decide(toy, cands, np.zeros(3)).kind == "move"
+    pol.update(toy, toy.view(cands, 3, [0.6, 0.4], 0.9))
+    assert pol.decide(toy, cands, np.zeros(3)).kind == "classify"
+    pol = policy.PaperPolicy(threshold=0.05, max_moves=5)
+    pol.reset()
+    pol.update(toy, toy.view(cands, 2, [0.6, 0.4], 0.9))  # the camera already looks at the label: nowhere better
+    assert pol.decide(toy, cands, np.zeros(3)).kind == "classify"
+    pol = policy.PaperPolicy(threshold=0.05, max_moves=5)
+    pol.reset()
+    pol.update(toy, toy.view(cands, 0, [0.6, 0.4], 0.9))
+    pol.update(toy, toy.view(cands, 2, [0.6, 0.4], 0.9))  # the label pose is visited: never again
+    c = pol.decide(toy, cands, np.zeros(3))
+    assert c.kind == "classify"  # the current pose (the label) is the best candidate there is
+
+
+def test_belief_policy_fuses_views_and_moves_to_where_the_label_shows():
+    toy, cands = Toy(), nbv.sphere_candidates([0, 0, 0], 0.5, [0.0], 8)
+    pol = policy.BeliefPolicy(confidence=0.9, max_moves=3)
+    pol.reset()
+    pol.update(toy, toy.view(cands, 0, [0.6, 0.4], 0.9))
+    c = pol.decide(toy, cands, np.zeros(3))
+    assert c.probs.sum() == pytest.approx(1.0) and c.probs.max() < 0.9
+    assert c.kind == "move" and cands.azimuth_deg[c.next_index] == pytest.approx(90.0)  # the view that tells them apart
+    pol.update(toy, toy.view(cands, c.next_index, [0.02, 0.98], 0.0))  # there the classifier is sure
+    c = pol.decide(toy, cands, np.zeros(3))
+    assert c.kind == "classify" and c.probs[1] > 0.95  # both views' evidence: past the confidence
+    # the same evidence in the other order gives the same belief
+    again = policy.BeliefPolicy(confidence=0.9)
+    again.reset()
+    again.update(toy, toy.view(cands, 2, [0.02, 0.98], 0.0))
+    again.update(toy, toy.view(cands, 0, [0.6, 0.4], 0.9))
+    assert np.allclose(again.probs_of(toy), c.probs)
+    # a random next view never revisits and keeps the stop rule
+    rnd = policy.RandomPolicy(policy.BeliefPolicy(confidence=0.999, max_moves=7, min_gain=0.0), seed=3)
+    rnd.reset()
+    visited = [0]
+    for _ in range(7):
+        rnd.update(toy, toy.view(cands, visited[-1], [0.5, 0.5], 0.9))
+        c = rnd.decide(toy, cands, np.zeros(3))
+        if c.kind == "classify":
+            break
+        visited.append(c.next_index)
+    assert len(set(visited)) == len(visited)
 
 
 def test_panda_reaches_in_front_of_it_not_behind_its_base_or_under_the_table():
@@ -138,7 +208,7 @@ def test_active_classifier_classifies_or_asks_to_move(tiny_active):
     f = sc.frame(sc.im_ids[0])
     position = f.object_position()
     cands = nbv.Candidates.from_scene(sc)
-    never = inference.ActiveClassifier.from_artifacts(paths, threshold=1.01)
+    never = inference.ActiveClassifier.from_artifacts(paths, threshold=1.0)
     d = never.step(f.rgb, f.K, f.R_w2c, f.t_w2c, position, cands)
     assert d.kind == "classify" and d.label == never.names[int(np.argmax(d.probs))]
     assert d.confidence == pytest.approx(float(d.probs.max())) and d.probs.sum() == pytest.approx(1.0)
@@ -152,7 +222,8 @@ def test_active_classifier_classifies_or_asks_to_move(tiny_active):
         assert d.next_index != 0 and np.allclose(d.next_R_w2c, cands.R_w2c[d.next_index])
         assert d.expected_ambiguity.shape == (len(cands),) and d.expected_ambiguity.argmin() == d.next_index
     else:  # the current pose is the best candidate
-        assert d.expected_ambiguity is None
+        centre = -f.R_w2c.T @ f.t_w2c
+        assert np.linalg.norm(cands.centres[d.expected_ambiguity.argmin()] - centre) < 1e-3
 
 
 def test_active_stage_writes_the_metrics_and_trial_log(tiny_active):
@@ -165,34 +236,76 @@ def test_active_stage_writes_the_metrics_and_trial_log(tiny_active):
         assert len(m[key]) == 4 and all(0.0 <= v <= 1.0 for v in m[key])
     assert m["n_trials"] == 4
     rows = list(csv.DictReader(open(out["active"].path / "trials.csv")))
-    assert len(rows) == 8 and {r["policy"] for r in rows} == {"nbv", "random"}
+    assert len(rows) == 12 and {r["policy"] for r in rows} == {"paper", "belief", "random"}
     for r in rows:
         path = [int(x) for x in r["path"].split()]
         assert len(path) == int(r["moves"]) + 1 <= 4 and len(set(path)) == len(path)  # no pose visited twice
         assert len(r["ambiguities"].split()) == len(path)
         amb = [float(x) for x in r["ambiguities"].split()]
-        assert all(a >= 0.4 for a in amb[:-1])  # it moved only away from ambiguous views
+        if r["policy"] in ("paper", "random"):  # the paper's stop rule (the default's, which random keeps)
+            assert all(a >= 0.4 for a in amb[:-1])  # it moved only away from ambiguous views
         true = [float(x) for x in r["true_ambiguities"].split()]
         best = float(r["best_reachable_true_ambiguity"])
         assert len(true) == len(path) and 0.0 <= best <= min(true) + 1e-3 <= 1.001  # the best reachable one is a ceiling
-    trials = [r for r in rows if r["policy"] == "nbv"]
+    trials = [r for r in rows if r["policy"] == m["policy"]]
     reached = [float(r["best_reachable_true_ambiguity"]) < 0.4 for r in trials]
     assert m["online_reachable_unambiguous"] == np.mean(reached)
     right = [r["correct"] == "True" for r, ok in zip(trials, reached) if ok]
     assert (m["online_accuracy_reachable"] == np.mean(right)) if right else np.isnan(m["online_accuracy_reachable"])
-    for t in range(4):  # both policies start from the same pose and see the same first picture
-        nbv_row, rnd_row = [r for r in rows if int(r["trial"]) == t]
-        assert nbv_row["start"] == rnd_row["start"] and nbv_row["ambiguities"].split()[0] == rnd_row["ambiguities"].split()[0]
+    for t in range(4):  # every policy starts from the same pose and sees the same first picture
+        same = [r for r in rows if int(r["trial"]) == t]
+        assert len({r["start"] for r in same}) == 1 and len({r["ambiguities"].split()[0] for r in same}) == 1
+    for name, per in m["policies"].items():  # accuracy after b moves; its last value is the final one
+        assert len(per["accuracy_vs_moves"]) == 4 and per["accuracy_vs_moves"][-1] == pytest.approx(per["online_accuracy"])
+        assert 0.0 <= per["ece"] <= 1.0 and per["nll"] >= 0.0
+        if name != "nomove":
+            mine = [r for r in rows if r["policy"] == name]
+            assert per["online_accuracy"] == pytest.approx(np.mean([r["correct"] == "True" for r in mine]))
+            assert per["mean_moves"] == pytest.approx(np.mean([int(r["moves"]) for r in mine]))
+    assert m["online_accuracy"] == m["policies"][m["policy"]]["online_accuracy"]
     reach = json.loads((out["reachability"].path / "manifest.json").read_text())["summary"]
     assert 0 < reach["strawberry"]["reachable"] < reach["strawberry"]["candidates"] == 12
     assert (out["active"].path / "offline.png").stat().st_size > 0 and (out["reachability"].path / "reach.png").is_file()
+
+
+@pytest.mark.parametrize("name", ["paper", "belief"])
+def test_the_stage_decides_as_a_loop_of_step_calls_does(tiny_active, name):
+    """The offline replay's paths and answers are those of a robot program calling step() on the
+    recorded pictures, moving where each decision says, until it classifies."""
+    from aoc_core import bop, store
+
+    runner, out = tiny_active
+    folder = out["active"].path
+    rows = [r for r in csv.DictReader(open(folder / "offline.csv")) if r["policy"] == name]
+    assert rows
+    a = json.loads((folder / "manifest.json").read_text())["params"]["active"]
+    clf = app.active_classifier("foodboxes", preset="tiny", overrides=(f"artifacts_dir={runner.artifacts}",), policy=name,
+                                top_k=a["top_k"], threshold=a["threshold"], confidence=a["confidence"], min_gain=a["min_gain"],
+                                classifier_weight=a["classifier_weight"], max_moves=a["max_moves"], motion_cost=a["motion_cost"])
+    reach = store.open_zarr(out["reachability"].path / "recorded.zarr")
+    ok = {(int(s), int(i)) for s, i, r in zip(reach["scene"][:], reach["im_id"][:], reach["reachable"][:]) if r}
+    for r in rows:
+        sc = bop.BopScene(bop.scene_folder(out["record"].path / "bop", "test_active", r["scene"]))
+        ids = [i for i in sc.im_ids if (int(r["scene"]), i) in ok]
+        cands = nbv.Candidates.from_scene(sc, ids)
+        position = sc.frame(ids[0]).object_position()
+        clf.reset()
+        path = [int(r["start_im_id"])]
+        while True:
+            f = sc.frame(path[-1])
+            d = clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, position, cands)
+            if d.kind == "classify":
+                break
+            path.append(ids[d.next_index])
+        assert " ".join(map(str, path)) == r["path_im_ids"] and d.label == r["predicted"]
+        assert d.confidence == pytest.approx(float(r["confidence"]), abs=1e-5)
 
 
 def test_from_config_finds_the_artifacts_by_their_keys(tiny_active):
     runner, out = tiny_active
     overrides = (f"artifacts_dir={runner.artifacts}",)
     clf = app.active_classifier("foodboxes", preset="tiny", overrides=overrides, threshold=0.3)
-    assert clf.names == ["strawberry", "blueberry"] and clf.threshold == 0.3
+    assert clf.names == ["strawberry", "blueberry"] and clf.policy.threshold == 0.3
     with pytest.raises(FileNotFoundError, match="run `make classifier GROUP=foodboxes PRESET=tiny` first"):
         app.active_classifier("foodboxes", preset="tiny", overrides=(*overrides, "classifier.lr=0.5"))
 
@@ -204,12 +317,12 @@ def test_where_prints_the_pictures_of_the_current_config(tiny_active):
     from tests.conftest import ROOT
 
     runner, out = tiny_active
-    res = subprocess.run([sys.executable, "-m", "stages.where", str(runner.artifacts), "foodboxes", "tiny"], cwd=ROOT,
+    res = subprocess.run([sys.executable, "-m", "aoc.where", str(runner.artifacts), "foodboxes", "tiny"], cwd=ROOT,
                          capture_output=True, text=True)
     assert res.returncode == 0, res.stderr[-2000:]
     assert str(out["active"].path / "offline.png") in res.stdout and str(out["classifier"].path / "inputs.png") in res.stdout
     assert str(runner("validate")[-1].path / "crops.png") in res.stdout
-    empty = subprocess.run([sys.executable, "-m", "stages.where", str(runner.artifacts / "none"), "foodboxes", "tiny"],
+    empty = subprocess.run([sys.executable, "-m", "aoc.where", str(runner.artifacts / "none"), "foodboxes", "tiny"],
                            cwd=ROOT, capture_output=True, text=True)
     assert empty.returncode == 0 and "validate: not run yet" in empty.stdout and "active: not run yet" in empty.stdout
 
@@ -248,7 +361,7 @@ def test_faster_rcnn_detector_loads_a_weights_file_and_feeds_the_crop(tiny_activ
     paths = {k: out[k].path for k in ("cleanup", "render", "encoder", "codebook", "rank", "classifier")}
     from PIL import Image
 
-    mask = np.asarray(Image.open(sc.folder / "mask_visib" / f"{f.im_id:06d}_000000.png")) > 0
+    mask = np.asarray(Image.open(sc.mask_path(f.im_id, 0))) > 0
     mask_box = bop.box_from_mask(mask, 1.0)  # a detector that is exactly right
     clf = inference.ActiveClassifier.from_artifacts(paths, detector=lambda rgb: mask_box)
     t_obj = f.R_w2c @ f.object_position() + f.t_w2c
@@ -271,7 +384,7 @@ def test_grouped_active_classifier_picks_a_group_from_the_evidence_of_every_view
     runner("classifier", group="bottles")
     with pytest.raises(FileNotFoundError, match="run `make groups GROUPS=foodboxes,bottles PRESET=tiny` first"):
         groups.grouped_active_classifier(["foodboxes", "bottles"], preset="tiny", overrides=overrides)
-    res = subprocess.run([sys.executable, "-m", "stages.groups", "preset=tiny", *overrides, "progress=false",
+    res = subprocess.run([sys.executable, "-m", "aoc.groups", "preset=tiny", *overrides, "progress=false",
                           "groups=[foodboxes,bottles]"], cwd=ROOT, capture_output=True, text=True)
     assert res.returncode == 0, res.stderr[-2000:]
     clf = groups.grouped_active_classifier(["foodboxes", "bottles"], preset="tiny", overrides=overrides, threshold=0.0)
@@ -293,7 +406,7 @@ def test_grouped_active_classifier_picks_a_group_from_the_evidence_of_every_view
     calls = []
     from PIL import Image
 
-    mask = np.asarray(Image.open(sc.folder / "mask_visib" / f"{frames[0].im_id:06d}_000000.png")) > 0
+    mask = np.asarray(Image.open(sc.mask_path(frames[0].im_id, 0))) > 0
     mask_box = bop.box_from_mask(mask, 1.0)
     shared = groups.grouped_active_classifier(["foodboxes", "bottles"], preset="tiny", overrides=overrides,
                                                            detector=lambda rgb: calls.append(1) or mask_box)
@@ -349,7 +462,7 @@ def test_hypotheses_command_measures_the_codebooks_on_the_recorded_frames(tiny_a
     import sys
 
     from aoc_core import bop
-    from stages.hypotheses import measure
+    from aoc.hypotheses import measure
     from tests.conftest import ROOT
 
     runner, out = tiny_active
@@ -361,13 +474,13 @@ def test_hypotheses_command_measures_the_codebooks_on_the_recorded_frames(tiny_a
         assert d["median_best_of_1_deg"] == d["median_total_deg"] and d["median_best_of_2_deg"] <= d["median_best_of_1_deg"]
         assert 0.0 <= d["median_axis_deg"] <= d["median_total_deg"] + 1e-6
     v = res["per_view"][-1]
-    f = bop.BopScene(root / "test_active" / f"{v['scene']:06d}").frame(v["im_id"])
+    f = bop.BopScene(bop.scene_folder(root, "test_active", v["scene"])).frame(v["im_id"])
     for k in (1, 2):  # the estimate from k per object is what an ActiveClassifier with top_k=k says of that frame
         obs = inference.ActiveClassifier.from_artifacts(paths, top_k=k).observe(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position())
         assert v["estimated"][k] == pytest.approx(obs["ambiguity"])
     labels = inference.ActiveClassifier.from_artifacts(paths).labels[["strawberry", "blueberry"].index(v["object"])]
     assert v["true"] == pytest.approx(nbv.view_ambiguity(*labels, bop.view_direction(f.gt[0].R_m2c, f.gt[0].t_m2c)))
-    cmd = [sys.executable, "-m", "stages.hypotheses", "group=foodboxes", "preset=tiny", f"artifacts_dir={runner.artifacts}",
+    cmd = [sys.executable, "-m", "aoc.hypotheses", "group=foodboxes", "preset=tiny", f"artifacts_dir={runner.artifacts}",
            "progress=false", "hypotheses.ks=[1,2]"]
     res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     assert res.returncode == 0, res.stderr[-2000:]

@@ -39,8 +39,8 @@ def test_record_writes_a_bop_dataset_that_reads_back(tiny):
             assert frame.rgb.shape == (120, 160, 3)
             [ann] = frame.gt
             assert ann.obj_id == obj["obj_id"]
-            mask = np.asarray(Image.open(sc.folder / "mask" / f"{frame.im_id:06d}_000000.png")) > 0
-            visib = np.asarray(Image.open(sc.folder / "mask_visib" / f"{frame.im_id:06d}_000000.png")) > 0
+            mask = np.asarray(Image.open(sc.mask_path(frame.im_id, 0, "mask"))) > 0
+            visib = np.asarray(Image.open(sc.mask_path(frame.im_id, 0))) > 0
             assert visib.sum() > 200 and not (visib & ~mask).any()
             # the ground-truth pose is right: the object centre projects into its mask, and the
             # depth there is nearer than the centre by at most half the box's diagonal (0.165 m)
@@ -142,13 +142,13 @@ def test_sweep_runs_every_threshold_shares_upstream_and_summarises(tmp_path):
     art = tmp_path / "artifacts"
     common = ["preset=tiny", f"artifacts_dir={art}", "progress=false"]
     run = lambda *a: subprocess.run([sys.executable, "-m", *a], cwd=ROOT, capture_output=True, text=True)
-    sweep = run("stages.run", "-m", "target=validate", "split.threshold=0.5,1.0", *common)
+    sweep = run("aoc.run", "-m", "target=validate", "split.threshold=0.5,1.0", *common)
     assert sweep.returncode == 0, sweep.stderr[-2000:]
     for stage in ("render", "rank", "record"):  # computed once, shared by both jobs
         assert len([p for p in (art / "foodboxes" / stage).iterdir() if not p.name.endswith(".work")]) == 1
     for stage in ("split", "classifier", "validate"):  # one each per threshold
         assert len(list((art / "foodboxes" / stage).glob("*/manifest.json"))) == 2
-    res = run("stages.summary", "sweep.thresholds=[0.5,1.0]", *common)
+    res = run("aoc.summary", "sweep.thresholds=[0.5,1.0]", *common)
     assert res.returncode == 0, res.stderr[-2000:]
     [folder] = list((art / "foodboxes" / "summary").glob("*/summary.json"))
     summary = json.loads(folder.read_text())
@@ -157,7 +157,7 @@ def test_sweep_runs_every_threshold_shares_upstream_and_summarises(tmp_path):
         (t, b) for t in (0.5, 1.0) for b in ("lt_0.25", "lt_0.5", "lt_0.75", "all")}
     assert all(set(r) == {"threshold", "bucket", "accuracy", "n"} for r in summary["rows"])
     assert (folder.parent / "accuracy.png").stat().st_size > 0 and "| 0.5 |" in (folder.parent / "table.md").read_text()
-    missing = run("stages.summary", "sweep.thresholds=[0.5,0.7]", *common)
+    missing = run("aoc.summary", "sweep.thresholds=[0.5,0.7]", *common)
     assert missing.returncode == 1 and "no validate result for split.threshold=[0.7]" in missing.stderr
 
 
@@ -165,7 +165,7 @@ def test_group_classifier_over_two_groups(tmp_path):
     art = tmp_path / "artifacts"
     runner = Runner(art)
     runner("render", group="foodboxes")
-    run = lambda *a: subprocess.run([sys.executable, "-m", "stages.groups", "preset=tiny", f"artifacts_dir={art}",
+    run = lambda *a: subprocess.run([sys.executable, "-m", "aoc.groups", "preset=tiny", f"artifacts_dir={art}",
                                      "progress=false", *a], cwd=ROOT, capture_output=True, text=True)
     missing = run("groups=[foodboxes,bottles]")
     assert missing.returncode == 1 and "group 'bottles' has no render artifact" in missing.stderr

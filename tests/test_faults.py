@@ -16,13 +16,13 @@ from PIL import Image
 
 from aoc_core import meshes, schema, shards, store
 from aoc_core.pipeline import StageFailed
-from stages.app import split_overrides
+from aoc.app import split_overrides
 from tests.conftest import ROOT, Runner
 from tests.helpers import colour_box
 
 
 def _cli(*args, env=None):
-    return subprocess.run([sys.executable, "-m", "stages.run", *args], cwd=ROOT, capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "aoc.run", *args], cwd=ROOT, capture_output=True, text=True,
                           env={**os.environ, **(env or {})})
 
 
@@ -39,7 +39,7 @@ def test_training_killed_with_sigkill_resumes_from_its_checkpoint(tmp_path, stag
     Runner(art)(upstream)
     args = [f"target={stage}", "preset=tiny", f"artifacts_dir={art}", "progress=false", "encoder=aae",
             f"{steps}.max_steps={total}", f"{steps}.checkpoint_every=10"]
-    proc = subprocess.Popen([sys.executable, "-m", "stages.run", *args], cwd=ROOT, stdout=subprocess.PIPE,
+    proc = subprocess.Popen([sys.executable, "-m", "aoc.run", *args], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, start_new_session=True)
     folder = art / "foodboxes" / stage
     deadline = time.time() + 240
@@ -327,7 +327,7 @@ def test_bad_config_values_are_one_line_naming_the_key(tmp_path, override, messa
 def test_every_shipped_group_and_preset_passes_the_schema():
     from omegaconf import OmegaConf
 
-    from stages.app import compose
+    from aoc.app import compose
 
     for group in sorted(p.stem for p in (ROOT / "conf" / "group").glob("*.yaml")):
         for preset in ("tiny", "cpu", "paper"):

@@ -11,7 +11,7 @@ from pathlib import Path
 from aoc_core.pipeline import code_files
 from tests.conftest import ROOT
 
-PACKAGES = ("aoc_core", "stages", "bench", "tests")
+PACKAGES = ("aoc_core", "stages", "aoc", "bench", "tests")
 
 
 def project_modules() -> dict[str, Path]:
@@ -35,8 +35,20 @@ def imports(path: Path) -> set[str]:
 def test_the_library_imports_neither_its_stages_nor_hydra():
     for name, path in project_modules().items():
         if name.startswith("aoc_core"):
-            bad = sorted(n for n in imports(path) if n.split(".")[0] in ("stages", "bench", "tests", "hydra"))
+            bad = sorted(n for n in imports(path) if n.split(".")[0] in ("stages", "aoc", "bench", "tests", "hydra"))
             assert not bad, f"{name} imports {bad}"
+
+
+def test_the_dag_stages_are_apart_from_the_command_line_tools():
+    """``stages/`` holds exactly the stages of ``pipeline.yaml``, and none imports a tool of ``aoc/``."""
+    import yaml
+
+    dag = {spec["module"] for spec in yaml.safe_load((ROOT / "pipeline.yaml").read_text())["stages"].values()}
+    mods = project_modules()
+    assert {m for m in mods if m.startswith("stages.")} == dag
+    for name in dag:
+        bad = sorted(n for n in imports(mods[name]) if n.split(".")[0] == "aoc")
+        assert not bad, f"{name} imports {bad}"
 
 
 def test_no_import_cycle_among_project_modules():
@@ -74,7 +86,7 @@ def test_code_dependencies_are_derived_from_imports():
 
 
 def _keys(tree: Path, artifacts: Path) -> dict[str, str]:
-    r = subprocess.run([sys.executable, "-m", "stages.run", "target=all", "dry_run=true", "preset=tiny",
+    r = subprocess.run([sys.executable, "-m", "aoc.run", "target=all", "dry_run=true", "preset=tiny",
                         f"artifacts_dir={artifacts}"], cwd=tree, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-2000:]
     found = dict(re.findall(r"^\[(\w+)\s*\].*/([0-9a-f]{16})$", r.stdout, re.M))
@@ -84,7 +96,7 @@ def _keys(tree: Path, artifacts: Path) -> dict[str, str]:
 
 def test_editing_a_module_changes_the_keys_of_the_stages_that_use_it_and_no_other(tmp_path):
     tree = tmp_path / "tree"
-    for part in ("aoc_core", "stages", "conf", "pipeline.yaml"):
+    for part in ("aoc_core", "stages", "aoc", "conf", "pipeline.yaml"):
         src = ROOT / part
         (shutil.copytree(src, tree / part, ignore=shutil.ignore_patterns("__pycache__")) if src.is_dir()
          else shutil.copy(src, tree / part))

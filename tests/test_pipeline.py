@@ -125,7 +125,7 @@ def test_example_files_group_runs(runner):
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "stages.run", *args], cwd=ROOT, capture_output=True, text=True)
+    return subprocess.run([sys.executable, "-m", "aoc.run", *args], cwd=ROOT, capture_output=True, text=True)
 
 
 def test_cli_unknown_group_or_preset_fails_clearly(tmp_path):
@@ -144,3 +144,23 @@ def test_cli_prints_one_status_line_per_stage(tmp_path):
     assert first.returncode == 0 and second.returncode == 0
     assert [l.split("]")[1].split()[0] for l in first.stdout.splitlines()] == ["ran", "ran"]
     assert [l.split("]")[1].split()[0] for l in second.stdout.splitlines()] == ["skipped", "skipped"]
+
+
+def test_a_stage_that_does_not_write_a_declared_output_publishes_nothing(runner, monkeypatch):
+    from stages import render as render_stage
+
+    runner("cleanup")
+    monkeypatch.setattr(render_stage, "OUTPUTS", [*render_stage.OUTPUTS, "*/never.zarr"])
+    with pytest.raises(StageFailed, match=r"stage 'render' failed: it did not write its declared outputs \['\*/never.zarr'\]"):
+        runner("render")
+    folder = runner.artifacts / "foodboxes" / "render"
+    assert not folder.exists() or not any(folder.iterdir())  # no artifact, no temporary folder
+    monkeypatch.undo()
+    out = runner("render")[-1]
+    manifest = store.read_manifest(out.path)
+    from aoc_core.pipeline import source_revision
+
+    assert manifest["source"] == source_revision()  # the git revision the code came from
+    assert (source_revision() is not None) == (ROOT / ".git").exists()
+    for name in ("objects.json", "sheet.png"):
+        assert (out.path / name).is_file()

@@ -6,7 +6,7 @@ from html.parser import HTMLParser
 
 from PIL import Image
 
-from stages.report import SECTIONS
+from aoc.report import SECTIONS
 from tests.conftest import ROOT
 
 
@@ -26,7 +26,7 @@ class Page(HTMLParser):
 def test_report_page_has_every_section_and_its_images(runner):
     runner("validate")
     runner("compare")
-    res = subprocess.run([sys.executable, "-m", "stages.report", "preset=tiny", f"artifacts_dir={runner.artifacts}"],
+    res = subprocess.run([sys.executable, "-m", "aoc.report", "preset=tiny", f"artifacts_dir={runner.artifacts}"],
                          cwd=ROOT, capture_output=True, text=True)
     assert res.returncode == 0, res.stderr[-2000:]
     page_path = runner.artifacts / "foodboxes" / "report" / "index.html"
@@ -54,7 +54,7 @@ def test_report_opens_in_headless_chromium_with_every_image_loaded(runner):
     if browser is None:
         pytest.skip("chromium is not installed (make test installs Debian's chromium when apt-get can)")
     runner("compare")
-    subprocess.run([sys.executable, "-m", "stages.report", "preset=tiny", f"artifacts_dir={runner.artifacts}"], cwd=ROOT, check=True,
+    subprocess.run([sys.executable, "-m", "aoc.report", "preset=tiny", f"artifacts_dir={runner.artifacts}"], cwd=ROOT, check=True,
                    capture_output=True)
     page = runner.artifacts / "foodboxes" / "report" / "index.html"
 
@@ -68,3 +68,27 @@ def test_report_opens_in_headless_chromium_with_every_image_loaded(runner):
     next(page.parent.glob("rank_pairs_*.png")).unlink()  # a broken image is seen as one
     (ok2, total2), _ = loaded()
     assert int(ok2) == int(total2) - 1
+
+
+def test_results_tables_are_the_metrics_files_of_the_current_config(shared, tmp_path):
+    import json
+    import os
+
+    docs = tmp_path / "docs"
+    env = dict(os.environ, AOC_RESULTS_DIR=str(docs))
+    cmd = [sys.executable, "-m", "aoc.results", "preset=tiny", f"artifacts_dir={shared.artifacts}", "groups=[foodboxes,three_boxes]"]
+    res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, env=env)
+    assert res.returncode == 0, res.stderr[-2000:]
+    rows = json.loads((docs / "results.json").read_text())
+    assert {r["stage"] for r in rows} == {"rank", "validate", "active", "compare"}  # three_boxes has no artifacts: no row
+    assert {r["group"] for r in rows} == {"foodboxes"}
+    rank = next(r for r in rows if r["stage"] == "rank")
+    folder = next((shared.artifacts / "foodboxes" / "rank").glob(f"{rank['key']}/metrics.json"))
+    gt = json.loads(folder.read_text())["group_mean"]["spearman_gt"]
+    assert rank["values"]["spearman_gt"] == gt and rank["encoder"] == "mobilenet" and rank["overrides"] == []
+    text = (docs / "results.md").read_text()
+    assert f"| `foodboxes` | tiny | (default) | mobilenet | {gt:.3f} |" in text
+    # a second config adds its own rows and keeps the first's
+    res = subprocess.run([*cmd, "rank.normalize=rank"], cwd=ROOT, capture_output=True, text=True, env=env)
+    assert res.returncode == 0 and "0 rows measured" in res.stdout  # not computed: nothing is run
+    assert json.loads((docs / "results.json").read_text()) == rows

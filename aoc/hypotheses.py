@@ -1,4 +1,4 @@
-"""How good the orientation hypotheses are on the recordings: ``python -m stages.hypotheses
+"""How good the orientation hypotheses are on the recordings: ``python -m aoc.hypotheses
 group=<name> [preset=...] [hypotheses.every=3]`` (``make hypotheses GROUP=...``).
 
 On the recorded ``test_active`` frames (every ``hypotheses.every``-th), the artifacts the
@@ -21,7 +21,7 @@ from omegaconf import DictConfig
 from tqdm import tqdm
 
 from aoc_core import bop, geometry, inference, nbv, render
-from stages.app import ROOT, cli
+from aoc.app import ROOT, cli
 
 
 def measure(clf: inference.ActiveClassifier, bop_root, ks=(1, 3, 10), every: int = 3, threshold: float = 0.4,
@@ -37,7 +37,7 @@ def measure(clf: inference.ActiveClassifier, bop_root, ks=(1, 3, 10), every: int
     per_obj = {n: {"total": [], "axis": [], **{f"best_of_{k}": [] for k in ks}} for n in clf.names}
     views = []
     for sid, info in tqdm(list(scenes.items()), desc="hypotheses", unit="scene", disable=not progress):
-        sc = bop.BopScene(bop_root / "test_active" / f"{int(sid):06d}")
+        sc = bop.BopScene(bop.scene_folder(bop_root, "test_active", sid))
         obj = info["object"]
         for i in sc.im_ids[::every]:
             f = sc.frame(i)

@@ -1,4 +1,4 @@
-"""The threshold sweep's summary: ``python -m stages.summary group=<name> [sweep.thresholds=[...]]``.
+"""The threshold sweep's summary: ``python -m aoc.summary group=<name> [sweep.thresholds=[...]]``.
 
 For every ``split.threshold`` in ``sweep.thresholds`` it finds the ``validate`` artifact of the
 current config (by computing its cache key, as a dry run would), and collects the accuracies into
@@ -16,7 +16,7 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from aoc_core import store
-from stages.app import ROOT, cli
+from aoc.app import ROOT, cli
 
 BEST_BUCKET = "lt_0.5"
 

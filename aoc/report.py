@@ -1,4 +1,4 @@
-"""One HTML page per group: ``python -m stages.report group=<name> preset=<name>`` (``make report``).
+"""One HTML page per group: ``python -m aoc.report group=<name> preset=<name>`` (``make report``).
 
 Collects the pictures and figures of the group's current config (the artifacts its cache keys
 point to; nothing is run) into ``<artifacts>/<group>/report/``: ``index.html`` plus the images
@@ -15,7 +15,7 @@ from pathlib import Path
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from stages.app import artifact_paths, cli
+from aoc.app import artifact_paths, cli
 
 SECTIONS = [  # (id, title, stage, pictures, what to run)
     ("objects", "Objects and sample views", "render", ["sheet.png"], "render"),
@@ -26,7 +26,7 @@ SECTIONS = [  # (id, title, stage, pictures, what to run)
     ("recordings", "Recorded frames", "record", ["frames.png"], "record"),
     ("validation", "Classifier on the recordings", "validate", ["crops.png", "confusion.png"], "validate"),
     ("sweep", "Accuracy vs training threshold", None, [], "sweep"),
-    ("active", "Active classification", "active", ["offline.png", "trial.png"], "active"),
+    ("active", "Active classification", "active", ["moves.png", "offline.png", "trial.png"], "active"),
     ("timings", "Stage timings", None, [], "all"),
 ]
 
@@ -54,8 +54,12 @@ def section_body(sid, folder, out: Path, cfg) -> str:
         parts.append(_table([[b["bucket"], b["accuracy"], b["n"]] for b in m["buckets"]], ["test views", "accuracy", "n"]))
     if sid == "active":
         m = json.loads((folder / "metrics.json").read_text())
-        keys = [k for k in m if k.startswith("online") or k == "n_trials"]
+        keys = [k for k in m if k.startswith("online") or k in ("n_trials", "policy")]
         parts.append(_table([[k, m[k]] for k in keys], ["online", "value"]))
+        per = m.get("policies", {})
+        parts.append(_table([[n, p["online_accuracy"], p["mean_moves"], p["ece"], p["nll"],
+                              " / ".join(f"{v:.3f}" for v in p["accuracy_vs_moves"])] for n, p in per.items()],
+                            ["policy (same trials)", "online accuracy", "mean moves", "ECE", "NLL", "accuracy after 0/1/2/3 moves"]))
         parts.append(_table([["NBV"] + m["offline_nbv_success"], ["random"] + m["offline_random_success"]],
                             ["offline success", "0 moves", "1", "2", "3"]))
     return "\n".join(parts)

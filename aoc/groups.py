@@ -1,4 +1,4 @@
-"""The group classifier: ``python -m stages.groups 'groups=[foodboxes,bottles]' preset=cpu``.
+"""The group classifier: ``python -m aoc.groups 'groups=[foodboxes,bottles]' preset=cpu``.
 
 When several object groups are in use, a standard classifier first tells which group a view
 belongs to (the objects of different groups are not ambiguous with each other, so every view is
@@ -9,7 +9,6 @@ augmentation. Written to ``<artifacts>/_groups/<key>/``: ``classifier.pt``, ``mo
 The key covers the groups' render keys and the ``classifier`` config.
 """
 
-import json
 import sys
 import time
 from pathlib import Path
@@ -18,9 +17,10 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from aoc_core import backgrounds, classifier, render, store
+from aoc_core import artifacts, backgrounds, classifier, render, store
+from aoc_core.pipeline import code_digest
 from stages import classifier as classifier_stage
-from stages.app import active_classifier, artifact_paths, cli, compose
+from aoc.app import active_classifier, artifact_paths, cli, compose
 
 
 def render_paths(names: list[str], preset: str, overrides: list[str]) -> dict[str, tuple[Path, bool]]:
@@ -30,7 +30,7 @@ def render_paths(names: list[str], preset: str, overrides: list[str]) -> dict[st
 
 def artifact_key(cfg: DictConfig, render_keys: dict[str, str]) -> str:
     params = OmegaConf.to_container(cfg.classifier, resolve=True)
-    return store.digest({"groups": render_keys, "classifier": params, "seed": cfg.seed, "code": Path(__file__).read_text()})[:16]
+    return store.digest({"groups": render_keys, "classifier": params, "seed": cfg.seed, "code": code_digest("aoc.groups")})[:16]  # by name: also right when run as __main__
 
 
 def locate(names: list[str], preset: str, overrides: list[str]) -> tuple[Path, bool]:
@@ -46,7 +46,7 @@ def group_views(paths: dict[str, Path]):
     """rgb ``(N, 1, S, S, 3)``, masks and group labels of every rendered view of every group."""
     rgbs, masks, labels, size = [], [], [], None
     for k, (name, path) in enumerate(paths.items()):
-        for obj in json.loads((path / "objects.json").read_text()):
+        for obj in artifacts.objects(path):
             g = store.open_zarr(path / obj["name"] / "views.zarr")
             rgbs.append(g["rgb"][:][:, None])
             masks.append(g["mask"][:][:, None])

@@ -1,13 +1,13 @@
-"""``python -m stages.where ARTIFACTS GROUP [PRESET]``: print where the pictures and metrics of a
+"""``python -m aoc.where ARTIFACTS GROUP [PRESET]``: print where the pictures and metrics of a
 group's current config are (the artifacts its cache keys point to; nothing is run)."""
 
 import sys
 
-from stages.app import artifact_paths
+from aoc.app import artifact_paths
 
 PICTURES = {"render": ["sheet.png"], "encoder": ["reconstructions.png"], "rank": ["pairs_*.png", "ambiguity.png", "metrics.json"],
             "record": ["frames.png"], "classifier": ["inputs.png"], "validate": ["crops.png", "confusion.png", "metrics.json"],
-            "reachability": ["reach.png"], "active": ["offline.png", "trial.png", "metrics.json"]}
+            "reachability": ["reach.png"], "active": ["moves.png", "offline.png", "trial.png", "metrics.json"]}
 
 
 def main(artifacts: str, group: str, preset: str = "cpu") -> None:

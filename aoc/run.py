@@ -1,4 +1,4 @@
-"""Command line: ``python -m stages.run target=<stage> group=<name> preset=<name> [key=value ...]``.
+"""Command line: ``python -m aoc.run target=<stage> group=<name> preset=<name> [key=value ...]``.
 
 Composes the Hydra config from ``conf/`` and hands it to the DAG runner. Works with Hydra
 multirun (``-m split.threshold=0.3,0.5``): every job computes its own cache keys, so jobs share
@@ -7,7 +7,7 @@ upstream artifacts and never write the same folder.
 
 from omegaconf import DictConfig, OmegaConf
 
-from stages.app import PIPELINE, ROOT, cli  # noqa: F401  (ROOT: importing app registers ${aoc_root:})
+from aoc.app import PIPELINE, ROOT, cli  # noqa: F401  (ROOT: importing app registers ${aoc_root:})
 
 
 @cli

@@ -1,0 +1,154 @@
+"""The measured tables, from the artifacts: ``make results [GROUPS=a,b] [PRESET=cpu] [ARGS='...']``.
+
+For every group it finds the artifacts of the current config (by their cache keys, as a dry run
+would; nothing is run) and reads the metrics files of the complete ones: the ranking
+(``rank/metrics.json``), the classifier on the recordings (``validate/metrics.json``), active
+classification (``active/metrics.json``) and the metric comparison (``compare/metrics.json``).
+Each row names the config (preset and overrides), the encoder, the source revision the artifact
+was computed from and when. Rows are kept in ``docs/results.json`` (one per group, stage and
+config, replaced when measured again) and written out as ``docs/results.md``, so every figure
+in it can be traced to an artifact and remade by the command in its row.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from omegaconf import DictConfig
+
+from aoc.app import ROOT, cli, locate
+from aoc_core import store
+
+DOCS = ROOT / "docs"
+DOCS_ENV = "AOC_RESULTS_DIR"  # where results.json/.md go instead of docs/ (tests)
+# overrides that say what to run or where, not what is computed: never part of a row's config
+NOT_CONFIG = {"group", "groups", "preset", "artifacts_dir", "workers", "progress", "gl_platform", "target", "dry_run", "force"}
+
+# stage -> (title, [(column, path of keys in metrics.json, or a function of it)])
+def _object_mean(metric: str):
+    """The mean over objects of one metric's Spearman with the ambiguity (compare's metrics.json)."""
+    def get(m):
+        vals = [v[metric]["spearman_vs_ambiguity"] for k, v in m.items() if isinstance(v, dict) and metric in v]
+        return float(sum(vals) / len(vals)) if vals else None
+    return get
+
+
+TABLES = {
+    "rank": ("Ranking: ambiguity of the label views against the difference masks", [
+        ("spearman_gt", ("group_mean", "spearman_gt")),
+        ("ambiguity, non-discriminative views", ("group_mean", "mean_ambiguity_nondiscriminative")),
+        ("ambiguity, discriminative views", ("group_mean", "mean_ambiguity_discriminative")),
+        ("codebook median error (deg)", ("group_mean", "orientation_median_error_deg"))]),
+    "validate": ("Classifier on the recorded frames, by the ambiguity of the true view", [
+        ("< 0.25", ("accuracy", "lt_0.25")), ("n", ("n", "lt_0.25")), ("< 0.5", ("accuracy", "lt_0.5")), ("n ", ("n", "lt_0.5")),
+        ("< 0.75", ("accuracy", "lt_0.75")), ("all", ("accuracy", "all")), ("one class", ("one_class_fraction",))]),
+    "active": ("Active classification (online: simulated trials; offline: the recorded circles)", [
+        ("policy", ("policy",)), ("online", ("online_accuracy",)), ("mean moves", ("online_mean_moves",)),
+        ("paper", ("policies", "paper", "online_accuracy")), ("belief", ("policies", "belief", "online_accuracy")),
+        ("belief moves", ("policies", "belief", "mean_moves")), ("random next view", ("online_random_accuracy",)),
+        ("no move", ("online_nomove_accuracy",)), ("fused", ("online_fused_accuracy",)),
+        ("ECE paper / belief", lambda m: [_get(m, ("policies", n, "ece")) for n in ("paper", "belief")]),
+        ("trials", ("n_trials",)),
+        ("offline 0/1/2/3 moves", ("offline_nbv_success",)), ("offline random", ("offline_random_success",))]),
+    "compare": ("The encoder's similarity against other metrics (Spearman with the ambiguity, mean over objects)", [
+        ("encoder", _object_mean("encoder")), ("pixel MSE", _object_mean("mse")), ("SIFT", _object_mean("sift")),
+        ("CNN", _object_mean("cnn"))]),
+}
+
+
+def _get(d, path):
+    if callable(path):
+        return path(d)
+    for part in path:
+        if not isinstance(d, dict) or part not in d:
+            return None
+        d = d[part]
+    return d
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, list):
+        return " / ".join(_fmt(x) for x in v)
+    if isinstance(v, float):
+        return f"{v:.3f}"
+    return str(v)
+
+
+def collect(cfg: DictConfig, groups: list[str], preset: str, overrides: list[str]) -> list[dict]:
+    """One row per group and stage of :data:`TABLES` whose artifact under this config is complete."""
+    from aoc.app import compose
+
+    rows = []
+    for group in groups:
+        c = compose(group, preset, [*overrides, f"artifacts_dir={cfg.artifacts_dir}"])
+        for stage, (folder, done) in locate(c, "all").items():
+            if stage not in TABLES or not done or not (folder / "metrics.json").is_file():
+                continue
+            manifest = store.read_manifest(folder)
+            metrics = json.loads((folder / "metrics.json").read_text())
+            rows.append({"group": group, "stage": stage, "preset": preset, "overrides": list(overrides),
+                         "encoder": c.encoder.kind, "key": folder.name, "source": manifest.get("source"),
+                         "created": manifest.get("created"), "wall_s": manifest.get("wall_s"),
+                         "values": {col: _get(metrics, path) for col, path in TABLES[stage][1]}})
+    return rows
+
+
+def merge(old: list[dict], new: list[dict]) -> list[dict]:
+    """``old`` with the rows of ``new`` replacing those of the same group, stage and config."""
+    ident = lambda r: (r["group"], r["stage"], r["preset"], tuple(r["overrides"]))  # noqa: E731
+    out = {ident(r): r for r in old}
+    out.update({ident(r): r for r in new})
+    return sorted(out.values(), key=lambda r: (list(TABLES).index(r["stage"]), r["group"], r["preset"], r["overrides"]))
+
+
+def markdown(rows: list[dict]) -> str:
+    lines = ["# Measured results", "",
+             "Written by `make results` from the artifacts' metrics files (never by hand). Each row: the",
+             "config it was measured with (remake it with `make all GROUP=<group> PRESET=<preset> ARGS='<overrides>'`",
+             "then `make results GROUPS=<group> PRESET=<preset> ARGS='<overrides>'`), the encoder, the source",
+             "revision the artifact was computed from and when.", ""]
+    for stage, (title, cols) in TABLES.items():
+        mine = [r for r in rows if r["stage"] == stage]
+        if not mine:
+            continue
+        lines += [f"## {stage}: {title}", "",
+                  "| group | preset | overrides | encoder | " + " | ".join(c for c, _ in cols) + " | source | created |",
+                  "|" + "---|" * (len(cols) + 6)]
+        for r in mine:
+            over = " ".join(f"`{o}`" for o in r["overrides"]) or "(default)"
+            vals = " | ".join(_fmt(r["values"].get(c)) for c, _ in cols)
+            lines.append(f"| `{r['group']}` | {r['preset']} | {over} | {r['encoder']} | {vals} | "
+                         f"{(r['source'] or '-')[:12]} | {(r['created'] or '-')[:10]} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def write(rows: list[dict], docs: Path = DOCS) -> Path:
+    docs.mkdir(parents=True, exist_ok=True)
+    table = docs / "results.json"
+    old = json.loads(table.read_text()) if table.is_file() else []
+    merged = merge(old, rows)
+    store.write_json(table, merged)
+    out = docs / "results.md"
+    out.write_text(markdown(merged) + "\n")
+    return out
+
+
+@cli
+def main(cfg: DictConfig) -> None:
+    from hydra.core.hydra_config import HydraConfig
+
+    hc = HydraConfig.get()
+    groups = list(cfg.groups) or sorted(p.stem for p in (ROOT / "conf" / "group").glob("*.yaml"))
+    overrides = [a for a in hc.overrides.task if a.split("=", 1)[0].lstrip("+~") not in NOT_CONFIG]
+    rows = collect(cfg, groups, hc.runtime.choices["preset"], overrides)
+    out = write(rows, Path(os.environ.get(DOCS_ENV) or DOCS))
+    print(f"{len(rows)} rows measured ({', '.join(sorted({r['group'] + ':' + r['stage'] for r in rows})) or 'none'}); wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,229 @@
+"""Decision policies of the active loop: from the views seen since ``reset``, classify or move where.
+
+A policy is fed every view of the object (:meth:`update`, with what
+:meth:`aoc_core.inference.ActiveClassifier.observe` says about it) and then asked what to do
+(:meth:`decide`): classify, with class probabilities, or move to one of the candidate poses. The
+loop's limits (moves, revisits, motion cost, when to stop) are the policy's own parameters.
+
+- :class:`PaperPolicy` (``paper``): the paper's rule. The current view's ambiguity is the mean over
+  its top-k orientation hypotheses of their label views' ambiguity; below ``threshold`` the
+  classifier's answer on that view is final, otherwise the camera moves to the candidate of least
+  expected ambiguity (plus ``motion_cost`` per metre) that it has not visited.
+- :class:`BeliefPolicy` (``belief``): a posterior over (object, orientation) in the world frame.
+  Every view adds its top-k hypotheses of every object (``top_k`` of the classifier), pooled in
+  the world frame by the known camera pose,, and scores every pooled hypothesis with the codebook similarity it predicts in
+  that view, turned into a likelihood by a temperature calibrated on rendered views (the
+  ``codebook`` stage's ``calibration.json``); the classifier's posteriors of every view are
+  multiplied in, each weighted by how discriminative the view is under the belief (1 - its
+  expected ambiguity). It classifies when the top class reaches ``confidence``; otherwise it moves
+  to the candidate with the largest expected gain in the probability of a correct decision (the
+  chance that the view is discriminative under the belief, times what is still uncertain), less
+  ``motion_cost`` per metre, and stops when no candidate's gain reaches ``min_gain``.
+- :class:`RandomPolicy`: another policy's evidence and stop rule, a seeded random next view (the
+  baseline every next-view choice is measured against).
+
+Everything here works on cached per-view tables (embeddings, codebooks, label-view ambiguities):
+nothing is rendered in the loop.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from aoc_core import nbv
+
+
+@dataclass
+class Choice:
+    kind: str  # "classify" or "move"
+    probs: np.ndarray  # class probabilities the decision stands on
+    next_index: int | None = None  # into the candidates
+    score: np.ndarray | None = None  # per candidate: expected ambiguity (paper) or expected gain (belief)
+
+
+def _log(p: np.ndarray) -> np.ndarray:
+    return np.log(np.clip(p, 1e-6, 1.0))
+
+
+def _softmax(x: np.ndarray) -> np.ndarray:
+    e = np.exp(x - x.max())
+    return e / e.sum()
+
+
+def _unvisited(candidates: nbv.Candidates, visited: list[np.ndarray], tol: float = 1e-3) -> np.ndarray:
+    """Candidates whose camera centre is no visited view's (within ``tol`` m)."""
+    c = candidates.centres
+    seen = np.zeros(len(c), bool)
+    for v in visited:
+        seen |= np.linalg.norm(c - v, axis=1) < tol
+    return ~seen
+
+
+@dataclass
+class PaperPolicy:
+    threshold: float = 0.4
+    aggregate: str = "mean"  # expected ambiguity over hypotheses: mean (paper) | max (reference code)
+    fuse: bool = False  # decide from every view's posteriors weighted by 1 - ambiguity, not the last view's
+    max_moves: int = 3
+    motion_cost: float = 0.0
+    name = "paper"
+
+    def reset(self) -> None:
+        self.views: list[dict] = []
+        self.evidence = None
+
+    def update(self, model, view: dict) -> None:
+        self.views.append(view)
+        w = (1.0 - view["ambiguity"]) * _log(view["probs"])
+        self.evidence = w if self.evidence is None else self.evidence + w
+
+    def probs(self) -> np.ndarray:
+        return _softmax(self.evidence) if self.fuse else self.views[-1]["probs"]
+
+    def expected(self, model, view: dict, candidates: nbv.Candidates, target: np.ndarray) -> np.ndarray:
+        objs, R_wo = model.world_hypotheses(view["hypotheses"], view["R_c2w"])
+        return nbv.expected_ambiguity(objs, R_wo, candidates.centres, target, model.labels, self.aggregate)
+
+    def decide(self, model, candidates: nbv.Candidates | None, target: np.ndarray) -> Choice:
+        view, probs = self.views[-1], self.probs()
+        if candidates is None or not len(candidates) or view["ambiguity"] < self.threshold or len(self.views) > self.max_moves:
+            return Choice("classify", probs)
+        cost = self.expected(model, view, candidates, target)
+        total = cost + self.motion_cost * np.linalg.norm(candidates.centres - view["centre"], axis=1)
+        if np.linalg.norm(candidates.centres[int(np.argmin(total))] - view["centre"]) < 1e-3:
+            return Choice("classify", probs, score=cost)  # the current pose is the best there is
+        total[~_unvisited(candidates, [v["centre"] for v in self.views])] = np.inf
+        if not np.isfinite(total).any():
+            return Choice("classify", probs, score=cost)
+        return Choice("move", probs, int(np.argmin(total)), cost)
+
+
+@dataclass
+class BeliefPolicy:
+    confidence: float = 0.95  # classify once the top class probability reaches this
+    min_gain: float = 0.02  # move only where the expected gain in P(correct) pays at least this (after motion cost)
+    classifier_weight: float = 1.0  # the classifier's log posteriors, times (1 - ambiguity) of their view
+    temperature: float | None = None  # codebook similarity -> log likelihood; None: the codebook's calibration
+    max_moves: int = 3
+    motion_cost: float = 0.0
+    name = "belief"
+
+    def reset(self) -> None:
+        self.views: list[dict] = []
+        self.objs = np.zeros(0, int)  # (H,) object of each pooled hypothesis
+        self.R_wo = np.zeros((0, 3, 3))  # (H, 3, 3) object-to-world rotations
+        self.loglik = np.zeros((0, 0))  # (views, H) codebook log likelihood of each hypothesis in each view
+        self.cls = None  # (views, J) the classifier's log posteriors
+        self.amb = np.zeros(0)  # (views,) expected ambiguity of each view under the belief
+
+    def _scores(self, model, view: dict, objs: np.ndarray, R_wo: np.ndarray) -> np.ndarray:
+        """Log likelihood of hypotheses ``(objs, R_wo)`` in one view: the similarity of the view's
+        embedding to its codebook's entry at the rotation each hypothesis predicts there, / T."""
+        T = self.temperature if self.temperature is not None else model.temperature
+        out = np.zeros(len(objs))
+        R_m2c = view["fix"].T @ view["R_w2c"] @ R_wo
+        for j, book in enumerate(model.codebooks):
+            sel = objs == j
+            if sel.any():
+                out[sel] = book.embeddings[book.nearest(R_m2c[sel])] @ view["z"]
+        return out / T
+
+    def update(self, model, view: dict) -> None:
+        new_objs, new_R = model.world_hypotheses(view["hypotheses"], view["R_c2w"])
+        old = [self._scores(model, v, new_objs, new_R) for v in self.views]  # the new hypotheses in earlier views
+        self.objs, self.R_wo = np.concatenate([self.objs, new_objs]), np.concatenate([self.R_wo, new_R])
+        self.loglik = np.hstack([self.loglik, np.array(old).reshape(len(self.views), len(new_objs))])
+        self.loglik = np.vstack([self.loglik, self._scores(model, view, self.objs, self.R_wo)[None]])
+        self.views.append(view)
+        post = self.hypothesis_posterior(model, with_classifier=False)
+        a = float(post @ self._label_ambiguity(model, view["centre"][None], view["target"])[:, 0])
+        self.amb = np.append(self.amb, a)
+        row = _log(view["probs"])[None]
+        self.cls = row if self.cls is None else np.vstack([self.cls, row])
+
+    def _label_ambiguity(self, model, centres: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """``(H, N)``: the ambiguity of each candidate's view under each pooled hypothesis."""
+        v = centres - target
+        v = v / np.linalg.norm(v, axis=1, keepdims=True)
+        out = np.empty((len(self.objs), len(centres)))
+        for h, (j, R) in enumerate(zip(self.objs, self.R_wo)):
+            out[h] = nbv.view_ambiguity(*model.labels[j], v @ R)
+        return out
+
+    def _class_log_evidence(self, n_classes: int) -> np.ndarray:
+        if self.cls is None:
+            return np.zeros(n_classes)
+        return self.classifier_weight * ((1.0 - self.amb)[:, None] * self.cls).sum(0)
+
+    def hypothesis_posterior(self, model, with_classifier: bool = True) -> np.ndarray:
+        """``(H,)`` posterior of the pooled hypotheses: each object's hypotheses share its prior."""
+        J = len(model.names)
+        counts = np.bincount(self.objs, minlength=J).astype(float)
+        logp = self.loglik.sum(0) - np.log(counts[self.objs])
+        if with_classifier:
+            logp = logp + self._class_log_evidence(J)[self.objs]
+        return _softmax(logp)
+
+    def probs_of(self, model) -> np.ndarray:
+        return np.bincount(self.objs, weights=self.hypothesis_posterior(model), minlength=len(model.names))
+
+    def decide(self, model, candidates: nbv.Candidates | None, target: np.ndarray) -> Choice:
+        probs = self.probs_of(model)
+        if candidates is None or not len(candidates) or probs.max() >= self.confidence or len(self.views) > self.max_moves:
+            return Choice("classify", probs)
+        post = self.hypothesis_posterior(model)
+        discriminative = post @ (1.0 - self._label_ambiguity(model, candidates.centres, target))
+        gain = discriminative * (1.0 - probs.max())
+        value = gain - self.motion_cost * np.linalg.norm(candidates.centres - self.views[-1]["centre"], axis=1)
+        value[~_unvisited(candidates, [v["centre"] for v in self.views])] = -np.inf
+        best = int(np.argmax(value))
+        if not np.isfinite(value[best]) or value[best] < self.min_gain:
+            return Choice("classify", probs, score=gain)
+        return Choice("move", probs, best, gain)
+
+
+@dataclass
+class RandomPolicy:
+    """``base``'s evidence and stop rule, a random unvisited candidate as the next view."""
+
+    base: PaperPolicy | BeliefPolicy
+    seed: int | tuple = 0
+    name = "random"
+
+    def reset(self) -> None:
+        self.base.reset()
+        self.rng = np.random.default_rng(self.seed)
+
+    def update(self, model, view: dict) -> None:
+        self.base.update(model, view)
+
+    def decide(self, model, candidates: nbv.Candidates | None, target: np.ndarray) -> Choice:
+        choice = self.base.decide(model, candidates, target)
+        if choice.kind != "move":
+            return choice
+        free = np.flatnonzero(_unvisited(candidates, [v["centre"] for v in self.base.views]))
+        return Choice("move", choice.probs, int(self.rng.choice(free)))
+
+    @property
+    def views(self):
+        return self.base.views
+
+
+POLICIES = {"paper": PaperPolicy, "belief": BeliefPolicy}
+
+
+def make(name: str, **options) -> PaperPolicy | BeliefPolicy:
+    """The policy called ``name`` with the options it takes (others are ignored)."""
+    if name not in POLICIES:
+        raise ValueError(f"active.policy must be one of {sorted(POLICIES)}, got {name!r}")
+    cls = POLICIES[name]
+    return cls(**{k: v for k, v in options.items() if k in cls.__dataclass_fields__ and not k.startswith("_")})
+
+
+def with_limits(policy, **changes):
+    """A copy of ``policy`` (fresh state) with some parameters changed, e.g. ``max_moves``."""
+    if isinstance(policy, RandomPolicy):
+        return RandomPolicy(with_limits(policy.base, **changes), policy.seed)
+    return replace(policy, **changes)
