@@ -6,7 +6,8 @@
     if decision.kind == "classify": print(decision.label, decision.confidence)
     else: move the camera to (decision.next_R_w2c, decision.next_t_w2c) and call step again
 
-One step: crop the object (from its known position by default; pass ``detector``, e.g.
+One step: crop the object (from its known position; without one, found in the depth image by
+:mod:`aoc_core.tabletop`, the table plane and what stands on it; or pass ``detector``, e.g.
 :func:`aoc_core.detection.faster_rcnn`, to find it in the image instead), encode the crop with
 the group's encoder, take the top-k orientation hypotheses of every object's codebook, compute the
 view's ambiguity (the mean over the hypotheses of the ambiguity of their label views, as in the
@@ -33,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from aoc_core import artifacts, bop, classifier, encoders, nbv, render, store
+from aoc_core import artifacts, bop, classifier, encoders, nbv, render, store, tabletop
 from aoc_core import policy as policy_module
 from aoc_core.codebook import Codebook
 from aoc_core.detection import Detector, NoObjectFound
@@ -124,10 +125,9 @@ class ActiveClassifier:
         return np.asarray(box, float)
 
     def first_box(self, rgb: np.ndarray, K: np.ndarray, t_obj_cam: np.ndarray, box: np.ndarray | None = None) -> np.ndarray:
-        """The detector's box (``box`` when it already ran on this image) squared as the training
-        crops are, or without a detector a square around the projection of the object's bounding
-        sphere."""
-        if self.detector is not None:
+        """The detector's box (``box`` when one already ran on this image) squared as the training
+        crops are, or without one a square around the projection of the object's bounding sphere."""
+        if self.detector is not None or box is not None:
             return bop.square_box(self.detect(rgb) if box is None else np.asarray(box, float), self.crop_scale)
         z = t_obj_cam[2]
         c = (K[:2, :2] @ t_obj_cam[:2]) / z + K[:2, 2] + 0.5
@@ -139,7 +139,7 @@ class ActiveClassifier:
         a first box from the bounding sphere, then the box of the hull under the best orientation
         hypothesis of that first crop (what the training crops are)."""
         first = bop.crop_square(rgb, self.first_box(rgb, K, t_obj_cam, box), self.size)
-        if self.detector is not None:
+        if self.detector is not None or box is not None:
             return first
         j, R, _ = max(self.hypotheses(first, t_obj_cam), key=lambda h: h[2])
         box = bop.box_from_pose(K, R, t_obj_cam, self.hulls[self.names.index(j)], self.crop_scale)
@@ -185,11 +185,26 @@ class ActiveClassifier:
         return np.array([self.names.index(h[0]) for h in hyps]), np.stack([R_c2w @ h[1] for h in hyps])
 
     # ------------------------------------------------------------------ the step
-    def observe(self, rgb: np.ndarray, K: np.ndarray, R_w2c: np.ndarray, t_w2c: np.ndarray, object_position: np.ndarray,
-                box: np.ndarray | None = None) -> dict:
+    def locate(self, depth: np.ndarray, K: np.ndarray, R_w2c: np.ndarray, t_w2c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The object's position in the world and its box in the image, found in the depth image
+        (:func:`aoc_core.tabletop.detect`: the table plane, what stands on it, the region nearest
+        the image centre); :class:`NoObjectFound` when nothing stands on the table."""
+        found = tabletop.detect(depth, K, up=R_w2c @ np.array([0.0, 0.0, 1.0]))
+        if found is None:
+            raise NoObjectFound("nothing stands on the table in the depth image; move the camera")
+        return R_w2c.T @ (found.position_cam - t_w2c), found.box
+
+    def observe(self, rgb: np.ndarray, K: np.ndarray, R_w2c: np.ndarray, t_w2c: np.ndarray, object_position: np.ndarray | None,
+                box: np.ndarray | None = None, depth: np.ndarray | None = None) -> dict:
         """What one view says, before any decision: the crop, its embedding, the hypotheses (object,
         R_m2c, similarity), the view's ambiguity and the classifier's posteriors, with the pose.
-        Without ``memory`` it depends on the picture and the pose alone."""
+        Without ``memory`` it depends on the picture and the pose alone. ``object_position`` None:
+        found in ``depth (H, W)`` metres (:meth:`locate`), unless a detector gives the box."""
+        if object_position is None:
+            if depth is None:
+                raise ValueError("give the object's position (world, metres) or a depth image to find it in")
+            object_position, found_box = self.locate(np.asarray(depth, np.float32), K, R_w2c, t_w2c)
+            box = found_box if box is None and self.detector is None else box
         R_c2w, centre = R_w2c.T, -R_w2c.T @ t_w2c
         t_obj = R_w2c @ object_position + t_w2c
         crop = self.crop(rgb, K, t_obj, box)
@@ -203,12 +218,14 @@ class ActiveClassifier:
                 "probs": classifier.predict(self.net, crop[None])[0], "R_c2w": R_c2w, "R_w2c": R_w2c, "centre": centre,
                 "target": np.asarray(object_position, float), "fix": axis_correction(t_obj)}
 
-    def step(self, rgb: np.ndarray, K: np.ndarray, R_w2c: np.ndarray, t_w2c: np.ndarray, object_position: np.ndarray,
-             candidates: nbv.Candidates | None = None, box: np.ndarray | None = None) -> Decision:
+    def step(self, rgb: np.ndarray, K: np.ndarray, R_w2c: np.ndarray, t_w2c: np.ndarray, object_position: np.ndarray | None = None,
+             candidates: nbv.Candidates | None = None, box: np.ndarray | None = None, depth: np.ndarray | None = None) -> Decision:
         """One observation: ``rgb (H, W, 3)``, intrinsics, world-to-camera pose (m), the object's
-        centre in the world (m), and the reachable candidate poses for the next view; ``box``: the
-        detector's box in this image if it already ran (it is not run again)."""
-        return self.decide(self.observe(rgb, K, R_w2c, t_w2c, object_position, box), candidates, object_position)
+        centre in the world (m; None: found in ``depth``, the depth image in metres), and the
+        reachable candidate poses for the next view; ``box``: the detector's box in this image if
+        it already ran (it is not run again)."""
+        obs = self.observe(rgb, K, R_w2c, t_w2c, object_position, box, depth)
+        return self.decide(obs, candidates, obs["target"])
 
     def decide(self, obs: dict, candidates: nbv.Candidates | None, object_position: np.ndarray) -> Decision:
         """The second half of :meth:`step`: the policy takes in what :meth:`observe` said about the

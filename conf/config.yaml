@@ -154,6 +154,7 @@ active:                # active classification (inference loop, next best view, 
     random_runs: 20    # random next-view runs per start pose
   online:
     trials: 230
+    detected: true     # also run active.policy with the object's position unknown, found in the depth image (RGB-D tabletop detector)
 
 hypotheses:            # `make hypotheses`: the orientation hypotheses on the recordings (prints a table, writes nothing)
   ks: [1, 3, 10]       # the best hypothesis of the k best, and the estimated ambiguity from k per object

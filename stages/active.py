@@ -17,8 +17,9 @@ every smaller budget: the answer after ``b`` moves is the one the loop held ther
 *Online*: ``active.online.trials`` trials with a random object, placement and reachable start
 pose; at every step the scene is rendered from the current camera pose as in the recordings (the
 same pose gives the same picture under every policy: a static scene, seeded noise), up to
-``active.max_moves`` moves. Policies: paper, belief, and a random next view with
-``active.policy``'s stop rule; "no move" is the first view's classifier answer, "fused" the
+``active.max_moves`` moves. Policies: paper, belief, a random next view with
+``active.policy``'s stop rule, and (``active.online.detected``) ``active.policy`` with the object's
+position unknown, found in each view's depth image (:mod:`aoc_core.tabletop`); "no move" is the first view's classifier answer, "fused" the
 paper path's posteriors weighted by (1 - ambiguity). Each trial also logs the true ambiguity of
 every view visited (its true object and placement, no estimate) and of the best reachable
 candidate: ``online_reachable_unambiguous`` is the share of trials where some reachable pose shows
@@ -38,6 +39,7 @@ import numpy as np
 from tqdm import tqdm
 
 from aoc_core import bop, inference, nbv, policy, render, report, scene, store
+from aoc_core.detection import NoObjectFound
 from stages.record import camera_from, source_model
 
 NAME = "active"
@@ -62,13 +64,15 @@ def make_classifier(ctx, name: str | None = None) -> inference.ActiveClassifier:
 
 def run_loop(clf: inference.ActiveClassifier, pol, start: int, see, candidates: nbv.Candidates, target: np.ndarray):
     """The decision loop from pose ``start``: ``see(i)`` is what :meth:`observe` says at candidate
-    ``i``; the policy ``pol`` decides after every view. Returns the poses visited and the
+    ``i``; the policy ``pol`` decides after every view. ``target``: the object's known position
+    (None: each view's own estimate, found in its depth image). Returns the poses visited and the
     decision at each."""
     clf.policy = pol
     clf.reset()
     path, decisions = [start], []
     while True:
-        d = clf.decide(see(path[-1]), candidates, target)
+        obs = see(path[-1])
+        d = clf.decide(obs, candidates, obs["target"] if target is None else target)
         decisions.append(d)
         if d.kind == "classify":
             return path, decisions
@@ -208,7 +212,7 @@ def online(ctx, clf, pols):
              for n, g in reach.items()}
     rng = np.random.default_rng([ctx.cfg.seed, 7])
     budgets = list(range(a.max_moves + 1))
-    runs = {**pols, "random": None}
+    runs = {**pols, "random": None, **({"detected": None} if a.online.detected else {})}
     stats = {n: {"correct": [], "conf": [], "moves": [], "length": [], "by_budget": []} for n in (*runs, "nomove")}
     fused_ok, reachable_ok, rows, shown = [], [], [], []
     bar = tqdm(total=a.online.trials, desc="active (online)", unit="trial", disable=not ctx.progress)
@@ -233,9 +237,18 @@ def online(ctx, clf, pols):
                 seen[i] = clf.observe(shot["rgb"], cam.K, cands.R_w2c[i], cands.t_w2c[i], tab.center)
             return seen[i]
 
+        def see_depth(i, tab=tab, cands=cands, seed=seed):  # the same picture, the object found in its depth image
+            shot = tab.capture(cands.R_w2c[i], cands.t_w2c[i], np.random.default_rng([seed, i]), rec.noise_std, rec.blur_sigma)
+            return clf.observe(shot["rgb"], cam.K, cands.R_w2c[i], cands.t_w2c[i], None, depth=shot["depth"] / 1000.0)
+
         for name, pol in runs.items():
-            pol = policy.RandomPolicy(pols[a.policy], [seed, 1]) if name == "random" else pol
-            path, dec = run_loop(clf, pol, start, see, cands, tab.center)
+            pol = policy.RandomPolicy(pols[a.policy], [seed, 1]) if name == "random" else pols[a.policy] if name == "detected" else pol
+            try:
+                path, dec = run_loop(clf, pol, start, see_depth if name == "detected" else see, cands,
+                                     None if name == "detected" else tab.center)
+            except NoObjectFound:  # nothing found on the table: the trial fails
+                path, dec = [start], [inference.Decision("classify", 1.0, np.full(len(names), 1.0 / len(names)), label="", confidence=0.0)]
+                dec[0].probs[j] = 0.0
             pred = int(np.argmax(dec[-1].probs))
             length = float(np.sum(np.linalg.norm(np.diff(cands.centres[path], axis=0), axis=1))) if len(path) > 1 else 0.0
             st = stats[name]
@@ -257,7 +270,7 @@ def online(ctx, clf, pols):
                          "start": start, "path": " ".join(map(str, path)), "moves": len(path) - 1,
                          "path_length_m": round(length, 4), "predicted": names[pred], "correct": pred == j,
                          "confidence": round(float(dec[-1].probs[pred]), 6),
-                         "ambiguities": " ".join(f"{seen[i]['ambiguity']:.3f}" for i in path),
+                         "ambiguities": " ".join(f"{d.ambiguity:.3f}" for d in dec),
                          "true_ambiguities": " ".join(f"{true_amb[i]:.3f}" for i in path),
                          "best_reachable_true_ambiguity": round(float(true_amb.min()), 6)})
         tab.close()
@@ -278,7 +291,8 @@ def online(ctx, clf, pols):
              "online_random_accuracy": per["random"]["online_accuracy"], "online_random_mean_moves": per["random"]["mean_moves"],
              "online_nomove_accuracy": per["nomove"]["online_accuracy"], "online_fused_accuracy": mean(fused_ok),
              "online_reachable_unambiguous": mean(reachable_ok),
-             "online_accuracy_reachable": mean([o for o, r in zip(ok, reachable_ok) if r]), "policies": per}, rows, shown)
+             "online_accuracy_reachable": mean([o for o, r in zip(ok, reachable_ok) if r]),
+             "online_detected_accuracy": per["detected"]["online_accuracy"] if "detected" in per else None, "policies": per}, rows, shown)
 
 
 _MODELS: dict = {}

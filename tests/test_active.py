@@ -236,7 +236,7 @@ def test_active_stage_writes_the_metrics_and_trial_log(tiny_active):
         assert len(m[key]) == 4 and all(0.0 <= v <= 1.0 for v in m[key])
     assert m["n_trials"] == 4
     rows = list(csv.DictReader(open(out["active"].path / "trials.csv")))
-    assert len(rows) == 12 and {r["policy"] for r in rows} == {"paper", "belief", "random"}
+    assert len(rows) == 16 and {r["policy"] for r in rows} == {"paper", "belief", "random", "detected"}
     for r in rows:
         path = [int(x) for x in r["path"].split()]
         assert len(path) == int(r["moves"]) + 1 <= 4 and len(set(path)) == len(path)  # no pose visited twice
@@ -254,7 +254,8 @@ def test_active_stage_writes_the_metrics_and_trial_log(tiny_active):
     assert (m["online_accuracy_reachable"] == np.mean(right)) if right else np.isnan(m["online_accuracy_reachable"])
     for t in range(4):  # every policy starts from the same pose and sees the same first picture
         same = [r for r in rows if int(r["trial"]) == t]
-        assert len({r["start"] for r in same}) == 1 and len({r["ambiguities"].split()[0] for r in same}) == 1
+        assert len({r["start"] for r in same}) == 1
+        assert len({r["ambiguities"].split()[0] for r in same if r["policy"] != "detected"}) == 1  # detected: its own crop
     for name, per in m["policies"].items():  # accuracy after b moves; its last value is the final one
         assert len(per["accuracy_vs_moves"]) == 4 and per["accuracy_vs_moves"][-1] == pytest.approx(per["online_accuracy"])
         assert 0.0 <= per["ece"] <= 1.0 and per["nll"] >= 0.0
@@ -266,6 +267,38 @@ def test_active_stage_writes_the_metrics_and_trial_log(tiny_active):
     reach = json.loads((out["reachability"].path / "manifest.json").read_text())["summary"]
     assert 0 < reach["strawberry"]["reachable"] < reach["strawberry"]["candidates"] == 12
     assert (out["active"].path / "offline.png").stat().st_size > 0 and (out["reachability"].path / "reach.png").is_file()
+
+
+def test_the_tabletop_detector_finds_the_object_in_the_depth_image(tiny_active):
+    """On the recorded frames (a distractor box on the table in the tiny preset): the region found
+    is the object's visible mask, and step() without the object's position uses it."""
+    from PIL import Image
+
+    from aoc_core import bop, tabletop
+
+    runner, out = tiny_active
+    ious, errors = [], []
+    for split in ("test_active", "test_classification"):
+        for sc in bop.scenes(out["record"].path / "bop" / split):
+            for i in sc.im_ids:
+                f = sc.frame(i, depth=True)
+                found = tabletop.detect(f.depth, f.K, up=f.R_w2c @ np.array([0.0, 0.0, 1.0]))
+                visible = np.asarray(Image.open(sc.mask_path(i, 0))) > 0
+                ious.append((found.mask & visible).sum() / (found.mask | visible).sum())
+                errors.append(np.linalg.norm(found.position_cam - f.gt[0].t_m2c))
+    assert np.median(ious) > 0.9 and np.min(ious) > 0.5 and np.median(errors) < 0.05
+    sc = bop.scenes(out["record"].path / "bop" / "test_active")[0]
+    f = sc.frame(sc.im_ids[0], depth=True)
+    paths = {k: out[k].path for k in ("cleanup", "render", "encoder", "codebook", "rank", "classifier")}
+    clf = inference.ActiveClassifier.from_artifacts(paths)
+    d = clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, None, nbv.Candidates.from_scene(sc), depth=f.depth)
+    assert d.kind in ("classify", "move") and d.probs.sum() == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="or a depth image"):
+        clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, None)
+    with pytest.raises(inference.NoObjectFound):
+        clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, None, depth=np.zeros_like(f.depth))  # no measurement at all
+    m = json.loads((out["active"].path / "metrics.json").read_text())
+    assert m["online_detected_accuracy"] == m["policies"]["detected"]["online_accuracy"]
 
 
 @pytest.mark.parametrize("name", ["paper", "belief"])
