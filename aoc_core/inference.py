@@ -72,6 +72,7 @@ def axis_correction(t: np.ndarray) -> np.ndarray:
 
 
 DEFAULT_TEMPERATURE = 0.02  # codebook similarity -> log likelihood, when a codebook has no calibration
+COARSE_STEP = 4  # the first, rough crop is matched against every 4th direction of the codebooks
 
 
 class ActiveClassifier:
@@ -81,10 +82,16 @@ class ActiveClassifier:
 
     def __init__(self, names, encoder, codebooks, labels, net, hulls, size: int, crop_scale: float, top_k: int = 3,
                  detector: Detector | None = None, memory: bool = False, policy="paper", temperature: float = DEFAULT_TEMPERATURE,
-                 **policy_options):
+                 threads: int | None = 1, coarse: list[np.ndarray] | None = None, **policy_options):
+        import torch
+
         self.names, self.encoder, self.codebooks, self.labels, self.net = names, encoder, codebooks, labels, net
         self.hulls, self.size, self.crop_scale, self.detector = hulls, size, crop_scale, detector
-        self.top_k, self.memory, self.temperature = top_k, memory, temperature
+        self.top_k, self.memory, self.temperature, self.threads = top_k, memory, temperature, threads
+        # the codebooks' rows for torch's matrix product (one thread pool with the networks'), and
+        # the entries the first, rough crop is matched against (every codebook entry when None)
+        self._rows = [torch.from_numpy(np.ascontiguousarray(b.embeddings, np.float32)) for b in codebooks]
+        self.coarse = coarse
         self.policy = policy_module.make(policy, **policy_options) if isinstance(policy, str) else policy
         self.radius = max(float(np.linalg.norm(h, axis=1).max()) for h in hulls)
         self.reset()
@@ -99,9 +106,11 @@ class ActiveClassifier:
         encoder = encoders.load(paths["encoder"])
         settings = render.settings_of(paths["render"])
         books, labels, hulls = [], [], []
+        coarse = []
         for n in names:
             g = store.open_zarr(Path(paths["codebook"]) / n / "codebook.zarr")
             books.append(Codebook(g["embeddings"][:], g["R"][:]))
+            coarse.append(np.flatnonzero(g["direction_index"][:] % COARSE_STEP == 0))
             r = store.open_zarr(Path(paths["rank"]) / n / "rank.zarr")
             labels.append((r["direction"][:], r["ambiguity"][:]))
             mesh = trimesh.load(Path(paths["cleanup"]) / n / "mesh.obj", force="mesh")
@@ -109,7 +118,7 @@ class ActiveClassifier:
         net = classifier.load(Path(paths["classifier"]) / "classifier.pt", len(names))
         if artifacts.temperature(paths["codebook"]) is not None and "temperature" not in options:
             options["temperature"] = artifacts.temperature(paths["codebook"])
-        return cls(names, encoder, books, labels, net, hulls, settings.size, settings.crop_scale, **options)
+        return cls(names, encoder, books, labels, net, hulls, settings.size, settings.crop_scale, **({"coarse": coarse} | options))
 
     def reset(self) -> None:
         """Forget the views of the previous object."""
@@ -141,20 +150,32 @@ class ActiveClassifier:
         first = bop.crop_square(rgb, self.first_box(rgb, K, t_obj_cam, box), self.size)
         if self.detector is not None or box is not None:
             return first
-        j, R, _ = max(self.hypotheses(first, t_obj_cam), key=lambda h: h[2])
+        j, R, _ = max(self.hypotheses(first, t_obj_cam, coarse=True), key=lambda h: h[2])
         box = bop.box_from_pose(K, R, t_obj_cam, self.hulls[self.names.index(j)], self.crop_scale)
         return bop.crop_square(rgb, box, self.size)
 
-    def hypotheses(self, crop: np.ndarray, t_obj_cam: np.ndarray, z: np.ndarray | None = None) -> list:
+    def hypotheses(self, crop: np.ndarray, t_obj_cam: np.ndarray, z: np.ndarray | None = None, coarse: bool = False) -> list:
         """Top-k (object, R_m2c, similarity) of every object's codebook for one crop (or its
-        embedding ``z (1, D)``)."""
+        embedding ``z (1, D)``); ``coarse``: among the coarse subset of the entries only."""
+        import torch
+
         z = self.encoder.encode(crop[None]) if z is None else z
         fix = axis_correction(t_obj_cam)
         out = []
-        for n, book in zip(self.names, self.codebooks):
-            Rk, sims, _ = book.topk(z, self.top_k)
-            out += [(n, fix @ Rk[0, i], float(sims[0, i])) for i in range(len(sims[0]))]
+        for j, (n, book) in enumerate(zip(self.names, self.codebooks)):
+            rows, R = self._rows[j], book.R
+            if coarse and self.coarse is not None:
+                rows, R = rows[self.coarse[j]], R[self.coarse[j]]
+            sims = (torch.from_numpy(np.asarray(z, np.float32)) @ rows.T)[0]
+            best = torch.topk(sims, min(self.top_k, len(sims))).indices.numpy()  # best first
+            out += [(n, fix @ R[i], float(sims[i])) for i in best]
         return out
+
+    def _threads(self):
+        """torch on ``threads`` threads inside (one by default: one picture is too little work to share)."""
+        import contextlib
+
+        return encoders.one_thread() if self.threads == 1 else contextlib.nullcontext()
 
     def verified_hypotheses(self, R_w2c: np.ndarray) -> list:
         """The top-k (object, R_m2c in the current view, score) per object among the pooled
@@ -200,6 +221,10 @@ class ActiveClassifier:
         R_m2c, similarity), the view's ambiguity and the classifier's posteriors, with the pose.
         Without ``memory`` it depends on the picture and the pose alone. ``object_position`` None:
         found in ``depth (H, W)`` metres (:meth:`locate`), unless a detector gives the box."""
+        with self._threads():
+            return self._observe(rgb, K, R_w2c, t_w2c, object_position, box, depth)
+
+    def _observe(self, rgb, K, R_w2c, t_w2c, object_position, box, depth) -> dict:
         if object_position is None:
             if depth is None:
                 raise ValueError("give the object's position (world, metres) or a depth image to find it in")
