@@ -5,7 +5,8 @@ PY := .venv/bin/python
 GROUP ?= foodboxes
 PRESET ?= cpu
 ARTIFACTS ?= artifacts
-WORKERS ?= 1
+# render processes: the machine's cores by default (the arrays are identical for any number)
+WORKERS ?= $(shell nproc 2>/dev/null || echo 1)
 FORCE ?=
 ARGS ?=
 THRESHOLDS ?= 0.15,0.3,0.5,0.7,0.9,1.0

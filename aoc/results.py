@@ -49,11 +49,12 @@ TABLES = {
         ("paper", ("policies", "paper", "online_accuracy")), ("belief", ("policies", "belief", "online_accuracy")),
         ("belief moves", ("policies", "belief", "mean_moves")), ("random next view", ("online_random_accuracy",)),
         ("no move", ("online_nomove_accuracy",)), ("fused", ("online_fused_accuracy",)),
+        ("position from depth", ("online_detected_accuracy",)),
         ("ECE paper / belief", lambda m: [_get(m, ("policies", n, "ece")) for n in ("paper", "belief")]),
         ("trials", ("n_trials",)),
         ("offline 0/1/2/3 moves", ("offline_nbv_success",)), ("offline random", ("offline_random_success",))]),
     "compare": ("The encoder's similarity against other metrics (Spearman with the ambiguity, mean over objects)", [
-        ("encoder", _object_mean("encoder")), ("pixel MSE", _object_mean("mse")), ("SIFT", _object_mean("sift")),
+        ("encoder similarity", _object_mean("encoder")), ("pixel MSE", _object_mean("mse")), ("SIFT", _object_mean("sift")),
         ("CNN", _object_mean("cnn"))]),
 }
 
@@ -122,7 +123,7 @@ def markdown(rows: list[dict]) -> str:
             over = " ".join(f"`{o}`" for o in r["overrides"]) or "(default)"
             vals = " | ".join(_fmt(r["values"].get(c)) for c, _ in cols)
             lines.append(f"| `{r['group']}` | {r['preset']} | {over} | {r['encoder']} | {vals} | "
-                         f"{(r['source'] or '-')[:12]} | {(r['created'] or '-')[:10]} |")
+                         f"{r['source'] or '-'} | {(r['created'] or '-')[:10]} |")
         lines.append("")
     return "\n".join(lines)
 

@@ -123,7 +123,7 @@ sweep:
   thresholds: [0.15, 0.3, 0.5, 0.7, 0.9, 1.0]   # split.threshold values of `make sweep`
 
 active:                # active classification (inference loop, next best view, evaluation)
-  policy: paper        # what decides (aoc_core.policy): paper (the current view's ambiguity) | belief (a posterior over object and orientation, every view)
+  policy: belief       # what decides (aoc_core.policy): belief (a posterior over object and orientation from every view) | paper (the current view's ambiguity)
   threshold: 0.4       # paper: classify when the view's ambiguity is below this (paper: 0.4), else move
   confidence: 0.95     # belief: classify once the top class probability reaches this
   min_gain: 0.02       # belief: move only where the expected gain in P(correct), less the motion cost, is at least this

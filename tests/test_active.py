@@ -242,7 +242,7 @@ def test_active_stage_writes_the_metrics_and_trial_log(tiny_active):
         assert len(path) == int(r["moves"]) + 1 <= 4 and len(set(path)) == len(path)  # no pose visited twice
         assert len(r["ambiguities"].split()) == len(path)
         amb = [float(x) for x in r["ambiguities"].split()]
-        if r["policy"] in ("paper", "random"):  # the paper's stop rule (the default's, which random keeps)
+        if r["policy"] == "paper":  # the paper's stop rule
             assert all(a >= 0.4 for a in amb[:-1])  # it moved only away from ambiguous views
         true = [float(x) for x in r["true_ambiguities"].split()]
         best = float(r["best_reachable_true_ambiguity"])

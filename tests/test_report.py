@@ -23,9 +23,8 @@ class Page(HTMLParser):
             self.sections.append(a["id"])
 
 
-def test_report_page_has_every_section_and_its_images(runner):
-    runner("validate")
-    runner("compare")
+def test_report_page_has_every_section_and_its_images(shared):
+    runner = shared
     res = subprocess.run([sys.executable, "-m", "aoc.report", "preset=tiny", f"artifacts_dir={runner.artifacts}"],
                          cwd=ROOT, capture_output=True, text=True)
     assert res.returncode == 0, res.stderr[-2000:]
@@ -40,11 +39,11 @@ def test_report_page_has_every_section_and_its_images(runner):
         with Image.open(page_path.parent / src) as im:
             im.load()
             assert im.width > 0 and im.height > 0
-    assert "not run yet: <code>make active GROUP=foodboxes</code>" in text and "not run yet: <code>make sweep" in text
+    assert "not run yet: <code>make sweep" in text and 'src="active_moves.png"' in text  # the sweep alone was not run
     assert 'href="foodboxes/report/index.html"' in (runner.artifacts / "index.html").read_text()
 
 
-def test_report_opens_in_headless_chromium_with_every_image_loaded(runner):
+def test_report_opens_in_headless_chromium_with_every_image_loaded(shared):
     import re
     import shutil
 
@@ -53,7 +52,7 @@ def test_report_opens_in_headless_chromium_with_every_image_loaded(runner):
     browser = shutil.which("chromium") or shutil.which("chromium-browser")
     if browser is None:
         pytest.skip("chromium is not installed (make test installs Debian's chromium when apt-get can)")
-    runner("compare")
+    runner = shared
     subprocess.run([sys.executable, "-m", "aoc.report", "preset=tiny", f"artifacts_dir={runner.artifacts}"], cwd=ROOT, check=True,
                    capture_output=True)
     page = runner.artifacts / "foodboxes" / "report" / "index.html"

@@ -37,3 +37,6 @@ classifier:
   batch_size: 64
   max_steps: 5000
   checkpoint_every: 500
+
+active:
+  policy: paper        # the paper's decision rule (the belief policy is beyond the paper)
