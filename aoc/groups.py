@@ -18,7 +18,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from aoc_core import artifacts, backgrounds, classifier, render, store
-from aoc_core.pipeline import code_digest
+from aoc_core.cachekey import code_digest
 from stages import classifier as classifier_stage
 from aoc.app import active_classifier, artifact_paths, cli, compose
 
@@ -58,9 +58,9 @@ def group_views(paths: dict[str, Path]):
 
 
 def grouped_active_classifier(groups: list[str], preset: str = "cpu", overrides: tuple[str, ...] = (), **options):
-    """The :class:`~aoc_core.inference.GroupedActiveClassifier` of ``make groups GROUPS=<a,b>`` and
+    """The :class:`~aoc_core.grouped.GroupedActiveClassifier` of ``make groups GROUPS=<a,b>`` and
     of ``make classifier`` of every group (found by their cache keys; nothing is run)."""
-    from aoc_core.inference import GroupedActiveClassifier
+    from aoc_core.grouped import GroupedActiveClassifier
 
     path, done = locate(groups, preset, list(overrides))
     if not done:

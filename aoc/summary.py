@@ -15,7 +15,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
-from aoc_core import store
+from aoc_core import report, store
 from aoc.app import ROOT, cli
 
 BEST_BUCKET = "lt_0.5"
@@ -60,27 +60,6 @@ def table(rows: list[dict], found: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def figure(rows: list[dict], group: str, best: float, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5.5, 3.8))
-    for b in dict.fromkeys(r["bucket"] for r in rows):
-        pts = sorted((r["threshold"], r["accuracy"]) for r in rows if r["bucket"] == b and r["accuracy"] is not None)
-        ax.plot(*zip(*pts), "o-", label="all test views" if b == "all" else f"test views with ambiguity < {b[3:]}")
-    ax.axvline(best, color="grey", ls=":", label=f"best threshold {best:g}")
-    ax.set_xlabel("training threshold (views with ambiguity <= t)")
-    ax.set_ylabel("accuracy on recorded frames")
-    ax.set_title(f"{group}: classifier accuracy vs training threshold")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
 @cli
 def main(cfg: DictConfig) -> None:
     OmegaConf.set_struct(cfg, False)
@@ -97,7 +76,7 @@ def main(cfg: DictConfig) -> None:
                "thresholds": {str(t): v for t, v in found.items()}}
     store.write_json(tmp / "summary.json", summary)
     (tmp / "table.md").write_text(table(rows, found))
-    figure(rows, cfg.group.name, best, tmp / "accuracy.png")
+    report.threshold_figure(rows, cfg.group.name, best, tmp / "accuracy.png")
     store.publish(tmp, final, {"stage": "summary", "group": cfg.group.name, "key": key, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                                "inputs": {str(t): v["validate"] for t, v in found.items()}})
     print(table(rows, found) + f"\nbest threshold: {best:g} (most accurate on {BEST_BUCKET})\n{final}")

@@ -181,6 +181,11 @@ record:                # simulated robot-camera recordings in the BOP format
   noise_std: 0.02      # colour noise, of the full range
   blur_sigma: 0.6      # pixels
   depth_noise: 0.003   # depth noise std = depth_noise * z^2 (metres)
+  renderer: pyrender   # pyrender: rasterised like the training views | mitsuba: path-traced (aoc_core/pathtrace.py)
+  mitsuba:             # the path tracer's settings (record.renderer=mitsuba)
+    spp: 16            # samples per pixel
+    max_depth: 4       # light bounces
+    variant: auto      # auto: llvm_ad_rgb with LLVM >= 19 installed, else scalar_rgb (~5x slower)
 
 # Lightning Trainer settings for the training stages: where and how, never what (not in cache keys)
 trainer:

@@ -106,8 +106,8 @@ def run(ctx) -> dict:
             w = csv.DictWriter(f, fieldnames=list(table[0]))
             w.writeheader()
             w.writerows(table)
-    offline_figure(off, a.threshold, ctx.out / "offline.png")
-    moves_figure(on["policies"], ctx.out / "moves.png")
+    report.offline_figure(off, a.threshold, ctx.out / "offline.png")
+    report.moves_figure(on["policies"], ctx.out / "moves.png")
     if shown:
         report.contact_sheet([s[1] for s in shown], [s[0] for s in shown], [s[2] for s in shown], scale_to=96).save(ctx.out / "trial.png")
     return {k: metrics[k] for k in metrics if k not in ("offline", "policies")}
@@ -302,48 +302,3 @@ def _model(ctx, name):
     if name not in _MODELS:
         _MODELS[name] = source_model(ctx.inputs["objects"], ctx.inputs["cleanup"], name, ctx.cfg.record.mesh)
     return _MODELS[name]
-
-
-def offline_figure(off, threshold, path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 4))
-    t = off["thresholds"]
-    nbv_s, rnd = np.array(off["nbv"]), np.array(off["random"])
-    for b in off["extra_moves"]:
-        line, = ax.plot(t, nbv_s[:, b], "o-", label=f"NBV, {b} extra moves")
-        ax.plot(t, rnd[:, b], "x--", color=line.get_color(), alpha=0.7, label=f"random, {b} extra moves")
-    ax.axvline(threshold, color="grey", ls=":")
-    ax.set_xlabel("stop threshold (ambiguity)")
-    ax.set_ylabel("success rate on recorded scenes")
-    ax.set_title("offline active vision")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=6, ncol=2)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def moves_figure(per: dict, path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5, 3.6))
-    for name, m in per.items():
-        curve = m["accuracy_vs_moves"]
-        ax.plot(range(len(curve)), curve, "o-" if name != "nomove" else "k:", label=f"{name} ({m['online_accuracy']:.3f}, "
-                f"{m['mean_moves']:.2f} moves)")
-    ax.set_xlabel("moves allowed")
-    ax.set_ylabel("online accuracy")
-    ax.set_xticks(range(len(curve)))
-    ax.set_title("online active classification, the same trials")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)

@@ -17,7 +17,7 @@ import json
 import numpy as np
 from tqdm import tqdm
 
-from aoc_core import artifacts, bop, nbv, reachability, store
+from aoc_core import artifacts, bop, nbv, reachability, report, store
 
 NAME = "reachability"
 VERSION = 1
@@ -73,7 +73,11 @@ def run(ctx) -> dict:
         summary[obj["name"]] = {"candidates": len(cand), "reachable": int(sum(r.ok for r in res)),
                                 "reachable_unturned": int(sum(r.ok for r, t in zip(res, roll) if t == 0)), "reasons": reasons}
     summary["recorded"] = recorded(ctx, listing, robot)
-    reach_figure(ctx.out, [o["name"] for o in listing], ctx.out / "reach.png")
+    reach = {}
+    for o in listing:
+        g = store.open_zarr(ctx.out / o["name"] / "reach.zarr")
+        reach[o["name"]] = (g["reachable"][:], g["elevation_deg"][:], g["azimuth_deg"][:])
+    report.reach_figure(reach, ctx.out / "reach.png")
     return summary
 
 
@@ -105,24 +109,3 @@ def recorded(ctx, listing, robot) -> dict:
     for key, value in rows.items():
         g.create_array(key, data=np.asarray(value))
     return {"poses": len(rows["scene"]), "reachable": int(np.sum(rows["reachable"]))}
-
-
-def reach_figure(folder, names, path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 2.6), squeeze=False)
-    for ax, n in zip(axes[0], names):
-        g = store.open_zarr(folder / n / "reach.zarr")
-        ok, el, az = g["reachable"][:], g["elevation_deg"][:], g["azimuth_deg"][:]
-        ax.scatter(az[ok], el[ok], s=12, c="tab:green", label="reachable")
-        ax.scatter(az[~ok], el[~ok], s=12, c="tab:red", marker="x", label="not reachable")
-        ax.set_title(f"{n}: {ok.sum()}/{len(ok)} reachable", fontsize=9)
-        ax.set_xlabel("azimuth (deg; robot at 180)")
-        ax.set_ylabel("elevation (deg)")
-    axes[0][0].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)

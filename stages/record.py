@@ -3,7 +3,10 @@
 For each object and each of ``record.placements`` yaw placements on a textured table, a scene is
 recorded along each trajectory of ``record.trajectories`` (parallel circles of constant elevation
 looking at the object): full frames with RealSense-like intrinsics, varied room light, sensor
-noise, optional distractors, and the *uncleaned* source mesh (a small sim-to-real gap). Writes a
+noise, optional distractors, and the *uncleaned* source mesh (a small sim-to-real gap), rasterised
+by pyrender (``record.renderer=pyrender``, the engine of the training views) or path-traced by
+Mitsuba (``mitsuba``: :mod:`aoc_core.pathtrace`, soft shadows, highlights, a room light: a domain
+gap the training never sees). Writes a
 BOP dataset under ``bop/``: ``camera.json``, ``models/`` (PLY in mm, ``models_info.json``), one
 split per trajectory (``test_<trajectory>/<scene_id>/`` with ``scene_camera.json``,
 ``scene_gt.json``, ``scene_gt_info.json``, ``rgb/``, ``depth/``, ``mask/``, ``mask_visib/``), and
@@ -16,7 +19,7 @@ import json
 import numpy as np
 from tqdm import tqdm
 
-from aoc_core import artifacts, bop, render, report, scene, shards, store
+from aoc_core import artifacts, bop, pathtrace, render, report, scene, shards, store
 
 NAME = "record"
 VERSION = 1
@@ -53,20 +56,25 @@ def record_scene(job: dict) -> dict:
     offset = rng.uniform(-c["offset_m"], c["offset_m"], 2)
     tab = scene.TableScene(model, cam, np.radians(job["yaw_deg"]), offset, job["seed"], light_intensity=c["light_intensity"],
                            ambient=c["ambient"], distractors=c["distractors"], table_texture=c["table_texture"])
+    camera = tab  # what takes the pictures: the rasteriser, or the path tracer of the same scene
+    if c["renderer"] == "mitsuba":
+        m = c["mitsuba"]
+        camera = pathtrace.PathTracedScene(tab, np.random.default_rng([*job["seed"], 1]), spp=m["spp"], max_depth=m["max_depth"],
+                                            variant=m["variant"], threads=job["threads"])
     traj = c["trajectories"][job["trajectory"]]
     R_w2c, t_w2c, els, azs = scene.circle_poses(tab.center, traj["radius_m"], traj["elevations_deg"], traj["azimuths"],
                                                 azimuth0_deg=float(rng.uniform(0, 360.0 / traj["azimuths"])))
     folder = job["folder"]
     cams, gts, infos, rows = {}, {}, {}, []
     for i in range(len(R_w2c)):
-        shot = tab.capture(R_w2c[i], t_w2c[i], np.random.default_rng([job["seed"], i]), c["noise_std"], c["blur_sigma"], c["depth_noise"])
+        shot = camera.capture(R_w2c[i], t_w2c[i], np.random.default_rng([job["seed"], i]), c["noise_std"], c["blur_sigma"], c["depth_noise"])
         bop.write_frame(folder, i, shot["rgb"], shot["depth"], {k: [shot[k]] for k in ("mask", "mask_visib")})
         R_m2c, t_m2c = tab.object_pose_in_camera(R_w2c[i], t_w2c[i])
         cams[i] = bop.camera_entry(cam.K, R_w2c[i], t_w2c[i])
         gts[i] = [bop.gt_entry(job["obj_id"], R_m2c, t_m2c)]
         infos[i] = [_gt_info(shot["mask"], shot["mask_visib"])]
         rows.append({"scene_id": job["scene_id"], "im_id": i, "elevation_deg": float(els[i]), "azimuth_deg": float(azs[i])})
-    tab.close()
+    camera.close()
     bop.write_json(folder / "scene_camera.json", cams)
     bop.write_json(folder / "scene_gt.json", gts)
     bop.write_json(folder / "scene_gt_info.json", infos)
@@ -106,6 +114,10 @@ def run(ctx) -> dict:
     from omegaconf import OmegaConf
 
     c = OmegaConf.to_container(ctx.cfg.record, resolve=True)
+    if c["renderer"] not in ("pyrender", "mitsuba"):
+        raise ValueError(f"record.renderer must be 'pyrender' or 'mitsuba', got {c['renderer']!r}")
+    if c["renderer"] == "mitsuba":
+        pathtrace.import_mitsuba(c["mitsuba"]["variant"])  # a missing package is an error before any frame
     listing = artifacts.objects(ctx.inputs["cleanup"])
     names = [o["name"] for o in listing]
     cam = camera_from(ctx.cfg.record.camera)
@@ -123,7 +135,7 @@ def run(ctx) -> dict:
                 jobs.append({"name": name, "obj_id": k + 1, "yaw_deg": yaw, "placement": p, "trajectory": trajectory,
                              "scene_id": scene_id, "seed": [int(ctx.cfg.seed), k, p, len(jobs)], "cfg": c, "camera": cam,
                              "folder": bop.scene_folder(root, f"test_{trajectory}", scene_id), "gl_platform": ctx.gl_platform,
-                             "objects_dir": ctx.inputs["objects"], "cleanup_dir": ctx.inputs["cleanup"]})
+                             "threads": 1 if ctx.workers > 1 else None, "objects_dir": ctx.inputs["objects"], "cleanup_dir": ctx.inputs["cleanup"]})
     n_frames = sum(len(t["elevations_deg"]) * t["azimuths"] for t in c["trajectories"].values()) * c["placements"] * len(names)
     bar = tqdm(total=n_frames, desc="record", unit="frame", disable=not ctx.progress)
     index, visib = {t: {} for t in c["trajectories"]}, []
@@ -136,7 +148,7 @@ def run(ctx) -> dict:
     store.write_json(root / "scenes.json", index)
     store.write_json(root / "objects.json", [{"obj_id": k + 1, "name": n} for k, n in enumerate(names)])
     _sheet(root, c, names, ctx.out / "frames.png")
-    return {"frames": n_frames, "scenes": len(jobs), "splits": [f"test_{t}" for t in c["trajectories"]],
+    return {"frames": n_frames, "scenes": len(jobs), "renderer": c["renderer"], "splits": [f"test_{t}" for t in c["trajectories"]],
             "mean_visib_fract": float(np.mean(visib)), "min_visib_fract": float(np.min(visib))}
 
 

@@ -115,7 +115,7 @@ def run(ctx) -> dict:
         w.writerow(["scene", "im_id", "object", "predicted", "confidence", "ambiguity"])
         for r, p, pr, a in zip(rows, pred, probs, amb):
             w.writerow([r["scene"], r["im_id"], r["object"], names[p], f"{pr[p]:.4f}", f"{a:.4f}"])
-    confusion_figure(buckets, names, ctx.out / "confusion.png")
+    report.confusion_figure(buckets, names, ctx.out / "confusion.png")
     crops_sheet(crops, truth, pred, probs, amb, names, ctx.out / "crops.png")
     return {k: metrics[k] for k in ("accuracy", "n", "one_class_fraction")}
 
@@ -124,29 +124,6 @@ def _mask(sc, im_id, j):
     from PIL import Image
 
     return Image.open(sc.mask_path(im_id, j)).convert("L")
-
-
-def confusion_figure(buckets, names, path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(buckets), figsize=(3.2 * len(buckets), 3.2), squeeze=False)
-    for ax, b in zip(axes[0], buckets):
-        cm = np.array(b["confusion"])
-        ax.imshow(cm, cmap="Blues")
-        for (i, j), v in np.ndenumerate(cm):
-            ax.text(j, i, str(v), ha="center", va="center", fontsize=8)
-        acc = "n/a" if b["accuracy"] is None else f"{b['accuracy']:.3f}"
-        ax.set_title(f"{b['bucket']}: acc {acc} (n={b['n']})", fontsize=9)
-        ax.set_xticks(range(len(names)), names, rotation=45, fontsize=7)
-        ax.set_yticks(range(len(names)), names, fontsize=7)
-        ax.set_xlabel("predicted", fontsize=8)
-    axes[0][0].set_ylabel("true", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def crops_sheet(crops, truth, pred, probs, amb, names, path, n: int = 10) -> None:

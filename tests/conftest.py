@@ -4,6 +4,10 @@ import os
 from pathlib import Path
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+if os.environ.get("PYTEST_XDIST_WORKER"):  # several test processes share the cores: one thread each
+    import torch
+
+    torch.set_num_threads(1)
 
 import pytest
 from hydra.core.global_hydra import GlobalHydra
@@ -38,11 +42,18 @@ def runner(tmp_path) -> Runner:
 
 @pytest.fixture(scope="session")
 def shared(tmp_path_factory) -> Runner:
-    """One tiny foodboxes pipeline, every stage, built once per test run. Tests read it and may add
+    """One tiny foodboxes pipeline, every stage, built once per test run (with ``pytest -n``, by the
+    first worker that needs it; the others find it in the cache). Tests read it and may add
     artifacts of other configs beside it (new keys); a test that damages or forces an artifact uses
     its own ``runner``."""
-    r = Runner(tmp_path_factory.mktemp("shared") / "artifacts")
-    r("all")
+    from filelock import FileLock
+
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent  # the run's folder, which every worker's own folder is in
+    r = Runner(root / "shared" / "artifacts")
+    with FileLock(str(root / "shared.lock")):
+        r("all")
     return r
 
 

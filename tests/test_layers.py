@@ -8,7 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from aoc_core.pipeline import code_files
+from aoc_core.cachekey import code_files
 from tests.conftest import ROOT
 
 PACKAGES = ("aoc_core", "stages", "aoc", "bench", "tests")

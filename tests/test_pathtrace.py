@@ -1,0 +1,79 @@
+"""The path-traced recordings: the same scene and camera as the rasteriser, a different picture."""
+
+import numpy as np
+import pytest
+
+from aoc_core import pathtrace, scene
+from tests.helpers import colour_box
+
+pytest.importorskip("mitsuba")
+
+
+def _table(cx: float, cy: float) -> scene.TableScene:
+    box = colour_box()
+    rgba = np.concatenate([box.texture, np.full(box.texture.shape[:2] + (1,), 255, np.uint8)], 2)
+    model = (box.vertices.astype(np.float32), box.faces.astype(np.uint32), None, box.uv.astype(np.float32), rgba)
+    return scene.TableScene(model, scene.CameraModel(200, 150, 190.0, 190.0, cx, cy), 0.4, (0.01, -0.02), 3, distractors=1)
+
+
+@pytest.mark.parametrize("cx, cy", [(99.5, 74.5), (84.0, 80.0)])  # centred, and a principal point off the centre
+def test_path_traced_and_rasterised_masks_agree(cx, cy):
+    tab = _table(cx, cy)
+    pt = pathtrace.PathTracedScene(tab, np.random.default_rng(0), spp=2)
+    R, t, _, _ = scene.circle_poses(tab.center, 0.5, [25, 60], 2, azimuth0_deg=20.0)
+    for i in range(len(R)):
+        traced = pt.object_mask(R[i], t[i])
+        raster = tab.capture(R[i], t[i], np.random.default_rng(i))["mask"]
+        assert raster.sum() > 500
+        assert (traced & raster).sum() / (traced | raster).sum() >= 0.95
+    pt.close()
+
+
+def test_capture_is_a_complete_frame_unlike_the_rasteriser():
+    tab = _table(99.5, 74.5)
+    pt = pathtrace.PathTracedScene(tab, np.random.default_rng(0), spp=4)
+    R, t, _, _ = scene.circle_poses(tab.center, 0.5, [30], 1)
+    shot = pt.capture(R[0], t[0], np.random.default_rng(1))
+    again = pt.capture(R[0], t[0], np.random.default_rng(1))
+    raster = tab.capture(R[0], t[0], np.random.default_rng(1))
+    assert shot["rgb"].shape == (150, 200, 3) and shot["rgb"].dtype == np.uint8
+    assert np.array_equal(shot["rgb"], again["rgb"])  # seeded: the same frame twice
+    assert np.array_equal(shot["depth"], raster["depth"]) and np.array_equal(shot["mask"], raster["mask"])
+    inside = raster["mask"]
+    diff = np.abs(shot["rgb"].astype(float) - raster["rgb"].astype(float))
+    assert diff[inside].mean() > 5  # another engine's picture of the same object, not a copy
+    assert 40 < shot["rgb"][inside].mean() < 230  # auto-exposed: neither black nor white
+    pt.close()
+
+
+def test_an_unknown_renderer_is_refused_and_nothing_is_published(runner):
+    with pytest.raises(Exception, match="record.renderer must be"):
+        runner("record", "record.renderer=blender")
+    group = runner.artifacts / "foodboxes"
+    assert list((group / "cleanup").glob("*/manifest.json"))  # the upstream stages ran
+    assert not (group / "record").exists() or not any((group / "record").iterdir())  # record left nothing
+
+
+def test_record_with_the_path_tracer_writes_the_same_scenes_as_bop(shared):
+    import json
+
+    from PIL import Image
+
+    raster = next(o for o in shared("record") if o.stage == "record").path
+    traced = next(o for o in shared("record", "record.renderer=mitsuba", "record.mitsuba.spp=2") if o.stage == "record").path
+    assert traced != raster
+    splits = sorted(p.name for p in (raster / "bop").glob("test_*"))
+    assert splits == sorted(p.name for p in (traced / "bop").glob("test_*")) and splits
+    for split in splits:
+        for folder in sorted((raster / "bop" / split).iterdir()):
+            other = traced / "bop" / split / folder.name
+            for name in ("scene_camera.json", "scene_gt.json"):  # the same poses, intrinsics and placements
+                assert json.loads((folder / name).read_text()) == json.loads((other / name).read_text())
+            images = sorted(p.name for p in (folder / "rgb").iterdir())
+            assert images == sorted(p.name for p in (other / "rgb").iterdir())
+            for sub in ("depth", "mask_visib"):
+                assert len(list((other / sub).iterdir())) == len(list((folder / sub).iterdir()))
+            a = np.asarray(Image.open(folder / "rgb" / images[0]), float)
+            b = np.asarray(Image.open(other / "rgb" / images[0]), float)
+            assert a.shape == b.shape and np.abs(a - b).mean() > 3  # another renderer's picture
+    assert (traced / "frames.png").is_file()
