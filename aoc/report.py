@@ -23,7 +23,7 @@ SECTIONS = [  # (id, title, stage, pictures, what to run)
     ("ground-truth", "Ground-truth check", "rank", [], "rank"),
     ("comparison", "Other similarity metrics", "compare", ["compare.png"], "compare"),
     ("reconstructions", "AAE reconstructions (encoder=aae)", "encoder", ["reconstructions.png"], "encoder"),
-    ("recordings", "Recorded frames", "record", ["frames.png"], "record"),
+    ("recordings", "Recorded frames", "record", ["frames.png", "renderers.png"], "record"),
     ("validation", "Classifier on the recordings", "validate", ["crops.png", "confusion.png"], "validate"),
     ("sweep", "Accuracy vs training threshold", None, [], "sweep"),
     ("active", "Active classification", "active", ["moves.png", "offline.png", "trial.png"], "active"),

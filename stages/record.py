@@ -10,7 +10,8 @@ gap the training never sees). Writes a
 BOP dataset under ``bop/``: ``camera.json``, ``models/`` (PLY in mm, ``models_info.json``), one
 split per trajectory (``test_<trajectory>/<scene_id>/`` with ``scene_camera.json``,
 ``scene_gt.json``, ``scene_gt_info.json``, ``rgb/``, ``depth/``, ``mask/``, ``mask_visib/``), and
-``scenes.json`` (object, placement and camera circle of every image); ``frames.png`` shows a few.
+``scenes.json`` (object, placement and camera circle of every image); ``frames.png`` shows a few,
+and with the path tracer ``renderers.png`` shows the same poses rasterised and path-traced.
 A user's own recordings in the same format can replace it (``validate.bop_split``).
 """
 
@@ -65,10 +66,12 @@ def record_scene(job: dict) -> dict:
     R_w2c, t_w2c, els, azs = scene.circle_poses(tab.center, traj["radius_m"], traj["elevations_deg"], traj["azimuths"],
                                                 azimuth0_deg=float(rng.uniform(0, 360.0 / traj["azimuths"])))
     folder = job["folder"]
-    cams, gts, infos, rows = {}, {}, {}, []
+    cams, gts, infos, rows, pairs = {}, {}, {}, [], []
     for i in range(len(R_w2c)):
         shot = camera.capture(R_w2c[i], t_w2c[i], np.random.default_rng([job["seed"], i]), c["noise_std"], c["blur_sigma"], c["depth_noise"])
         bop.write_frame(folder, i, shot["rgb"], shot["depth"], {k: [shot[k]] for k in ("mask", "mask_visib")})
+        if i in job["pairs"] and "rgb_raster" in shot:  # both renderers' pictures of this pose, for renderers.png
+            pairs.append([_thumb(shot["rgb_raster"]), _thumb(shot["rgb"])])
         R_m2c, t_m2c = tab.object_pose_in_camera(R_w2c[i], t_w2c[i])
         cams[i] = bop.camera_entry(cam.K, R_w2c[i], t_w2c[i])
         gts[i] = [bop.gt_entry(job["obj_id"], R_m2c, t_m2c)]
@@ -78,7 +81,24 @@ def record_scene(job: dict) -> dict:
     bop.write_json(folder / "scene_camera.json", cams)
     bop.write_json(folder / "scene_gt.json", gts)
     bop.write_json(folder / "scene_gt_info.json", infos)
-    return {"scene_id": job["scene_id"], "rows": rows, "visib_fract": [x[0]["visib_fract"] for x in infos.values()]}
+    return {"scene_id": job["scene_id"], "rows": rows, "visib_fract": [x[0]["visib_fract"] for x in infos.values()], "pairs": pairs}
+
+
+def _thumb(rgb: np.ndarray) -> np.ndarray:
+    """A 160 px square tile of a frame (letterboxed)."""
+    from PIL import Image
+
+    w = 160
+    h = round(rgb.shape[0] * w / rgb.shape[1])
+    small = np.asarray(Image.fromarray(rgb).resize((w, h), Image.BILINEAR))
+    top = (w - h) // 2
+    return np.pad(small, ((top, w - h - top), (0, 0), (0, 0)))
+
+
+def _pair_frames(trajectory: dict) -> list[int]:
+    """Which frames of a scene renderers.png shows: three azimuths of the middle circle."""
+    n, k = trajectory["azimuths"], len(trajectory["elevations_deg"]) // 2
+    return [k * n + i * n // 3 for i in range(3)]
 
 
 def _gt_info(mask, visib) -> dict:
@@ -126,6 +146,7 @@ def run(ctx) -> dict:
     (root / "camera.json").write_text(json.dumps({"cx": cam.cx, "cy": cam.cy, "fx": cam.fx, "fy": cam.fy,
                                                   "width": cam.width, "height": cam.height, "depth_scale": 1.0}, indent=1))
     jobs = []
+    first = next(iter(c["trajectories"]))
     for trajectory in c["trajectories"]:
         scene_id = 0
         for k, name in enumerate(names):
@@ -135,11 +156,14 @@ def run(ctx) -> dict:
                 jobs.append({"name": name, "obj_id": k + 1, "yaw_deg": yaw, "placement": p, "trajectory": trajectory,
                              "scene_id": scene_id, "seed": [int(ctx.cfg.seed), k, p, len(jobs)], "cfg": c, "camera": cam,
                              "folder": bop.scene_folder(root, f"test_{trajectory}", scene_id), "gl_platform": ctx.gl_platform,
-                             "threads": 1 if ctx.workers > 1 else None, "objects_dir": ctx.inputs["objects"], "cleanup_dir": ctx.inputs["cleanup"]})
+                             "threads": 1 if ctx.workers > 1 else None,
+                             "pairs": _pair_frames(c["trajectories"][trajectory]) if trajectory == first and p == 0 else [], "objects_dir": ctx.inputs["objects"], "cleanup_dir": ctx.inputs["cleanup"]})
     n_frames = sum(len(t["elevations_deg"]) * t["azimuths"] for t in c["trajectories"].values()) * c["placements"] * len(names)
     bar = tqdm(total=n_frames, desc="record", unit="frame", disable=not ctx.progress)
-    index, visib = {t: {} for t in c["trajectories"]}, []
+    index, visib, pairs = {t: {} for t in c["trajectories"]}, [], {}
     for job, res in zip(jobs, shards.map_units(record_scene, jobs, ctx.workers)):
+        if res["pairs"]:
+            pairs[job["name"]] = [tile for pair in res["pairs"] for tile in pair]
         index[job["trajectory"]][job["scene_id"]] = {"object": job["name"], "obj_id": job["obj_id"], "placement": job["placement"],
                                                      "yaw_deg": job["yaw_deg"], "images": res["rows"]}
         visib += res["visib_fract"]
@@ -148,6 +172,9 @@ def run(ctx) -> dict:
     store.write_json(root / "scenes.json", index)
     store.write_json(root / "objects.json", [{"obj_id": k + 1, "name": n} for k, n in enumerate(names)])
     _sheet(root, c, names, ctx.out / "frames.png")
+    if pairs:  # the same poses rasterised and path-traced, side by side
+        report.contact_sheet(list(pairs.values()), list(pairs), [["raster", "path-traced"] * (len(t) // 2) for t in pairs.values()],
+                             scale_to=160).save(ctx.out / "renderers.png")
     return {"frames": n_frames, "scenes": len(jobs), "renderer": c["renderer"], "splits": [f"test_{t}" for t in c["trajectories"]],
             "mean_visib_fract": float(np.mean(visib)), "min_visib_fract": float(np.min(visib))}
 

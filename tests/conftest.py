@@ -1,5 +1,6 @@
 """Shared fixtures: the real Hydra config made tiny, and a runner that records status lines."""
 
+import contextlib
 import os
 from pathlib import Path
 
@@ -21,8 +22,10 @@ def make_cfg(artifacts: Path, *overrides: str, group: str = "foodboxes", preset:
 
 
 class Runner:
-    def __init__(self, artifacts: Path):
-        self.artifacts = artifacts
+    def __init__(self, artifacts: Path, lock: Path | None = None):
+        """``lock``: a file that serialises this folder's runs across test processes, so what one
+        process builds the others find in the cache instead of building it again."""
+        self.artifacts, self.lock = artifacts, lock
         self.lines: list[str] = []
 
     def __call__(self, target: str, *overrides: str, group: str = "foodboxes", dry_run=False, force=None, workers=1,
@@ -31,8 +34,11 @@ class Runner:
         if group_cfg is not None:  # a group written by the test, as a user's conf/group/<name>.yaml
             cfg.group = group_cfg
         self.lines = []
-        return run_pipeline(cfg, ROOT / "pipeline.yaml", target=target, dry_run=dry_run, force=force,
-                            workers=workers, progress=False, trainer=dict(cfg.trainer), shard=shard, echo=self.lines.append)
+        from filelock import FileLock
+
+        with FileLock(str(self.lock)) if self.lock else contextlib.nullcontext():
+            return run_pipeline(cfg, ROOT / "pipeline.yaml", target=target, dry_run=dry_run, force=force,
+                                workers=workers, progress=False, trainer=dict(cfg.trainer), shard=shard, echo=self.lines.append)
 
 
 @pytest.fixture
@@ -46,14 +52,11 @@ def shared(tmp_path_factory) -> Runner:
     first worker that needs it; the others find it in the cache). Tests read it and may add
     artifacts of other configs beside it (new keys); a test that damages or forces an artifact uses
     its own ``runner``."""
-    from filelock import FileLock
-
     root = tmp_path_factory.getbasetemp()
     if os.environ.get("PYTEST_XDIST_WORKER"):
         root = root.parent  # the run's folder, which every worker's own folder is in
-    r = Runner(root / "shared" / "artifacts")
-    with FileLock(str(root / "shared.lock")):
-        r("all")
+    r = Runner(root / "shared" / "artifacts", lock=root / "shared.lock")
+    r("all")
     return r
 
 

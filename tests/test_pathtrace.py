@@ -76,4 +76,5 @@ def test_record_with_the_path_tracer_writes_the_same_scenes_as_bop(shared):
             a = np.asarray(Image.open(folder / "rgb" / images[0]), float)
             b = np.asarray(Image.open(other / "rgb" / images[0]), float)
             assert a.shape == b.shape and np.abs(a - b).mean() > 3  # another renderer's picture
-    assert (traced / "frames.png").is_file()
+    assert (traced / "frames.png").is_file() and (traced / "renderers.png").is_file()
+    assert not (raster / "renderers.png").exists()
