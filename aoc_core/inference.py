@@ -233,16 +233,17 @@ class ActiveClassifier:
             box = found_box if box is None and self.detector is None else box
         R_c2w, centre = R_w2c.T, -R_w2c.T @ t_w2c
         t_obj = R_w2c @ object_position + t_w2c
+        fix = axis_correction(t_obj)
         crop = self.crop(rgb, K, t_obj, box)
         z = self.encoder.encode(crop[None])
         hyps = self.hypotheses(crop, t_obj, z)
         if self.memory:
-            self._views.append((z[0], R_w2c, axis_correction(t_obj)))
+            self._views.append((z[0], R_w2c, fix))
             self._pool += [(n, R_c2w @ R) for n, R, _ in hyps]
             hyps = self.verified_hypotheses(R_w2c)
         return {"crop": crop, "z": z[0], "hypotheses": hyps, "ambiguity": self.view_ambiguity(hyps, R_c2w, centre, object_position),
                 "probs": classifier.predict(self.net, crop[None])[0], "R_c2w": R_c2w, "R_w2c": R_w2c, "centre": centre,
-                "target": np.asarray(object_position, float), "fix": axis_correction(t_obj)}
+                "target": np.asarray(object_position, float), "fix": fix}
 
     def step(self, rgb: np.ndarray, K: np.ndarray, R_w2c: np.ndarray, t_w2c: np.ndarray, object_position: np.ndarray | None = None,
              candidates: nbv.Candidates | None = None, box: np.ndarray | None = None, depth: np.ndarray | None = None) -> Decision:

@@ -47,6 +47,11 @@ def _log(p: np.ndarray) -> np.ndarray:
     return np.log(np.clip(p, 1e-6, 1.0))
 
 
+def fused_evidence(views: list[dict]) -> np.ndarray:
+    """Log class evidence of several views: each view's log posteriors weighted by 1 - its ambiguity."""
+    return sum((1.0 - v["ambiguity"]) * _log(v["probs"]) for v in views)
+
+
 def _softmax(x: np.ndarray) -> np.ndarray:
     e = np.exp(x - x.max())
     return e / e.sum()
@@ -76,7 +81,7 @@ class PaperPolicy:
 
     def update(self, model, view: dict) -> None:
         self.views.append(view)
-        w = (1.0 - view["ambiguity"]) * _log(view["probs"])
+        w = fused_evidence([view])
         self.evidence = w if self.evidence is None else self.evidence + w
 
     def probs(self) -> np.ndarray:

@@ -118,6 +118,7 @@ validate:
   ignore_obj_ids: []   # obj_ids in the recordings to leave out (any other obj_id not in obj_ids is an error)
   crop: pose           # pose: crop from the object's known pose (paper) | mask: from its visible-mask box
   buckets: [0.25, 0.5, 0.75]   # accuracy on views with ambiguity below each edge, and on all
+  detector: true       # also measure the RGB-D tabletop detector on every frame with depth and a visible mask
 
 sweep:
   thresholds: [0.15, 0.3, 0.5, 0.7, 0.9, 1.0]   # split.threshold values of `make sweep`

@@ -148,11 +148,11 @@ def offline(ctx, clf, pols) -> tuple[dict, list[dict]]:
             n_starts += 1
             for ti, t in enumerate(thresholds):
                 path, dec = run_loop(clf, paper_t[t], start, see, cands, position)
-                wins["paper"][ti] += np.array(answers_by_budget(dec, budgets)) == truth
-                fused = sum((1.0 - views[v]["ambiguity"]) * np.log(np.clip(views[v]["probs"], 1e-6, 1.0)) for v in path)
-                wins["paper_fused"][ti] += int(np.argmax(fused)) == truth
+                right = np.array(answers_by_budget(dec, budgets)) == truth
+                wins["paper"][ti] += right
+                wins["paper_fused"][ti] += int(np.argmax(policy.fused_evidence([views[v] for v in path]))) == truth
                 if t == a.threshold:
-                    per["paper"]["nbv"] += np.array(answers_by_budget(dec, budgets)) == truth
+                    per["paper"]["nbv"] += right
                     rows.append(_offline_row(sid, ids, start, "paper", path, dec, clf.names, truth))
             for name in pols:
                 if name != "paper":
@@ -261,8 +261,7 @@ def online(ctx, clf, pols):
                 first = seen[start]["probs"]
                 stats["nomove"]["correct"].append(int(np.argmax(first)) == j)
                 stats["nomove"]["conf"].append(float(first.max()))
-                fuse = sum((1.0 - seen[i]["ambiguity"]) * np.log(np.clip(seen[i]["probs"], 1e-6, 1.0)) for i in path)
-                fused_ok.append(int(np.argmax(fuse)) == j)
+                fused_ok.append(int(np.argmax(policy.fused_evidence([seen[i] for i in path]))) == j)
             if name == a.policy and len(shown) < 4 and len(path) > 1:
                 shown.append((f"trial {trial} ({names[j]}, {name})", [seen[i]["crop"] for i in path],
                               [f"amb {seen[i]['ambiguity']:.2f} p {d.confidence:.2f} {d.label[:6]}" for i, d in zip(path, dec)]))

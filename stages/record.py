@@ -134,8 +134,6 @@ def run(ctx) -> dict:
     from omegaconf import OmegaConf
 
     c = OmegaConf.to_container(ctx.cfg.record, resolve=True)
-    if c["renderer"] not in ("pyrender", "mitsuba"):
-        raise ValueError(f"record.renderer must be 'pyrender' or 'mitsuba', got {c['renderer']!r}")
     if c["renderer"] == "mitsuba":
         pathtrace.import_mitsuba(c["mitsuba"]["variant"])  # a missing package is an error before any frame
     listing = artifacts.objects(ctx.inputs["cleanup"])

@@ -6,8 +6,10 @@ its known pose (``validate.crop=pose``, the paper's setting) or from its visible
 (``crop=mask``, a perfect detector), classifies the crop, and looks up the ambiguity of the
 ground-truth view: the rank stage's label view of the true object nearest to the camera's
 direction. Writes ``metrics.json`` (accuracy and confusion matrix per bucket ``lt_0.25``,
-``lt_0.5``, ``lt_0.75``, ``all``; the largest fraction of predictions given to one class),
-``predictions.csv``, ``confusion.png`` and ``crops.png``.
+``lt_0.5``, ``lt_0.75``, ``all``; the largest fraction of predictions given to one class; with
+``validate.detector``, how well the RGB-D tabletop detector finds the object in every frame with a
+depth image: the share of boxes with IoU >= 0.7 against the visible mask's box, the median IoU, the
+position error), ``predictions.csv``, ``confusion.png`` and ``crops.png``.
 """
 
 import csv
@@ -17,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from aoc_core import artifacts, bop, classifier, render, report, store
+from aoc_core import artifacts, bop, classifier, render, report, store, tabletop
 
 NAME = "validate"
 VERSION = 1
@@ -71,7 +73,7 @@ def run(ctx) -> dict:
     detect = bop.known_pose_detector(hulls, settings.crop_scale)
     rank = {n: store.open_zarr(ctx.inputs["rank"] / n / "rank.zarr") for n in names}
     rank = {n: (g["direction"][:], g["ambiguity"][:]) for n, g in rank.items()}
-    crops, truth, amb, rows = [], [], [], []
+    crops, truth, amb, rows, found = [], [], [], [], []
     scenes = bop.scenes(split)
     ignored = {int(i) for i in (c.get("ignore_obj_ids") or [])}
     unmapped = sorted({a.obj_id for sc in scenes for anns in sc.gt.values() for a in anns} - set(obj_ids) - ignored)
@@ -80,7 +82,10 @@ def run(ctx) -> dict:
                          "map to an object; map them, or list them in validate.ignore_obj_ids to leave them out")
     bar = tqdm(total=sum(len(s.im_ids) for s in scenes), desc="validate", unit="frame", disable=not ctx.progress)
     for sc in scenes:
-        for frame in sc.frames():
+        check = bool(c.detector) and (sc.folder / "depth").is_dir() and (sc.folder / "mask_visib").is_dir()
+        for frame in sc.frames(depth=check):
+            if check and len(frame.gt) == 1:
+                found.append(detector_check(sc, frame))
             for j, ann in enumerate(frame.gt):
                 if ann.obj_id in ignored:
                     continue
@@ -108,7 +113,8 @@ def run(ctx) -> dict:
     metrics = {"classes": names, "buckets": buckets, "accuracy": {b["bucket"]: b["accuracy"] for b in buckets},
                "n": {b["bucket"]: b["n"] for b in buckets}, "one_class_fraction": float(share.max()),
                "prediction_share": dict(zip(names, share.tolist())), "split": str(split), "crop": c.crop,
-               "per_class_accuracy": {n: float((pred[truth == k] == k).mean()) if (truth == k).any() else None for k, n in enumerate(names)}}
+               "per_class_accuracy": {n: float((pred[truth == k] == k).mean()) if (truth == k).any() else None for k, n in enumerate(names)},
+               "detector": detector_metrics(found)}
     store.write_json(ctx.out / "metrics.json", metrics)
     with open(ctx.out / "predictions.csv", "w", newline="") as f:
         w = csv.writer(f)
@@ -117,7 +123,35 @@ def run(ctx) -> dict:
             w.writerow([r["scene"], r["im_id"], r["object"], names[p], f"{pr[p]:.4f}", f"{a:.4f}"])
     report.confusion_figure(buckets, names, ctx.out / "confusion.png")
     crops_sheet(crops, truth, pred, probs, amb, names, ctx.out / "crops.png")
-    return {k: metrics[k] for k in ("accuracy", "n", "one_class_fraction")}
+    return {k: metrics[k] for k in ("accuracy", "n", "one_class_fraction", "detector")}
+
+
+def detector_check(sc: bop.BopScene, frame) -> tuple[float, float]:
+    """The RGB-D tabletop detector (:mod:`aoc_core.tabletop`, what ``ActiveClassifier.step`` uses
+    when no position is given) on one recorded frame: the IoU of its box with the visible mask's
+    box, and the distance of its position from the object's centre (m); (0, inf) when it finds nothing."""
+    from PIL import Image
+
+    ann = frame.gt[0]
+    f = tabletop.detect(frame.depth, frame.K, up=frame.R_w2c @ np.array([0.0, 0.0, 1.0]) if frame.R_w2c is not None else None)
+    visible = np.asarray(Image.open(sc.mask_path(frame.im_id, 0))) > 0
+    if f is None or not visible.any():
+        return 0.0, float("inf")
+    rows, cols = np.nonzero(visible)
+    truth = np.array([cols.min(), rows.min(), cols.max() + 1, rows.max() + 1], float)
+    lo, hi = np.maximum(f.box[:2], truth[:2]), np.minimum(f.box[2:], truth[2:])
+    inter = np.prod(np.clip(hi - lo, 0, None))
+    area = lambda b: np.prod(b[2:] - b[:2])
+    return float(inter / (area(f.box) + area(truth) - inter)), float(np.linalg.norm(f.position_cam - ann.t_m2c))
+
+
+def detector_metrics(found: list[tuple[float, float]]) -> dict | None:
+    if not found:
+        return None
+    iou, err = np.array(found).T
+    return {"n": len(found), "iou_ge_0.7": float(np.mean(iou >= 0.7)), "median_iou": float(np.median(iou)),
+            "min_iou": float(iou.min()), "missed": int(np.sum(np.isinf(err))),
+            "median_position_error_m": float(np.median(err)), "p90_position_error_m": float(np.percentile(err, 90))}
 
 
 def _mask(sc, im_id, j):

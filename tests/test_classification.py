@@ -117,6 +117,8 @@ def test_validate_reports_buckets_and_confusion(tiny):
     assert m["prediction_share"] == pytest.approx(shares)
     for name in ("confusion.png", "crops.png"):
         assert (out["validate"].path / name).stat().st_size > 0
+    det = m["detector"]  # the RGB-D tabletop detector on every frame (one object, a distractor box)
+    assert det["n"] == 16 and det["missed"] == 0 and det["median_iou"] > 0.7 and det["median_position_error_m"] < 0.05
 
 
 def test_validate_reads_the_users_own_recordings(tiny, tmp_path):

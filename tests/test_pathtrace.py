@@ -46,12 +46,10 @@ def test_capture_is_a_complete_frame_unlike_the_rasteriser():
     pt.close()
 
 
-def test_an_unknown_renderer_is_refused_and_nothing_is_published(runner):
-    with pytest.raises(Exception, match="record.renderer must be"):
+def test_an_unknown_renderer_is_refused_before_anything_runs(runner):
+    with pytest.raises(Exception, match="record.renderer: must be one of pyrender, mitsuba"):
         runner("record", "record.renderer=blender")
-    group = runner.artifacts / "foodboxes"
-    assert list((group / "cleanup").glob("*/manifest.json"))  # the upstream stages ran
-    assert not (group / "record").exists() or not any((group / "record").iterdir())  # record left nothing
+    assert not list(runner.artifacts.rglob("manifest.json"))  # no stage ran
 
 
 def test_record_with_the_path_tracer_writes_the_same_scenes_as_bop(shared):
