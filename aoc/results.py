@@ -43,7 +43,9 @@ TABLES = {
         ("codebook median error (deg)", ("group_mean", "orientation_median_error_deg"))]),
     "validate": ("Classifier on the recorded frames, by the ambiguity of the true view", [
         ("< 0.25", ("accuracy", "lt_0.25")), ("n", ("n", "lt_0.25")), ("< 0.5", ("accuracy", "lt_0.5")), ("n ", ("n", "lt_0.5")),
-        ("< 0.75", ("accuracy", "lt_0.75")), ("all", ("accuracy", "all")), ("one class", ("one_class_fraction",))]),
+        ("< 0.75", ("accuracy", "lt_0.75")), ("all", ("accuracy", "all")), ("one class", ("one_class_fraction",)),
+        ("RGB-D detector: IoU >= 0.7", ("detector", "iou_ge_0.7")), ("median IoU", ("detector", "median_iou")),
+        ("position error (m)", ("detector", "median_position_error_m"))]),
     "active": ("Active classification (online: simulated trials; offline: the recorded circles)", [
         ("policy", ("policy",)), ("online", ("online_accuracy",)), ("mean moves", ("online_mean_moves",)),
         ("paper", ("policies", "paper", "online_accuracy")), ("belief", ("policies", "belief", "online_accuracy")),
