@@ -145,6 +145,8 @@ class PathTracedScene:
 
     def _sensor(self, R_w2c, t_w2c) -> dict:
         c = self.table.camera_model
+        if abs(c.fx - c.fy) > 1e-6 * c.fx:  # Mitsuba's pinhole has square pixels: one focal length
+            raise ValueError(f"record.renderer=mitsuba needs square pixels (record.camera.fx == fy), got fx={c.fx}, fy={c.fy}")
         return {"type": "perspective", "fov_axis": "x", "fov": float(np.degrees(2 * np.arctan(c.width / (2 * c.fx)))),
                 "principal_point_offset_x": -(c.cx + 0.5 - c.width / 2) / c.width,
                 "principal_point_offset_y": -(c.cy + 0.5 - c.height / 2) / c.height,

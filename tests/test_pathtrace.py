@@ -76,3 +76,12 @@ def test_record_with_the_path_tracer_writes_the_same_scenes_as_bop(shared):
             assert a.shape == b.shape and np.abs(a - b).mean() > 3  # another renderer's picture
     assert (traced / "frames.png").is_file() and (traced / "renderers.png").is_file()
     assert not (raster / "renderers.png").exists()
+
+
+def test_a_camera_with_non_square_pixels_is_refused():
+    box = colour_box()
+    rgba = np.concatenate([box.texture, np.full(box.texture.shape[:2] + (1,), 255, np.uint8)], 2)
+    model = (box.vertices.astype(np.float32), box.faces.astype(np.uint32), None, box.uv.astype(np.float32), rgba)
+    tab = scene.TableScene(model, scene.CameraModel(200, 150, 190.0, 200.0, 99.5, 74.5), 0.4)
+    with pytest.raises(ValueError, match="square pixels"):
+        pathtrace.PathTracedScene(tab, np.random.default_rng(0), spp=1)
