@@ -55,7 +55,7 @@ def import_mitsuba(variant: str = "auto", threads: int | None = None):
                            "(.venv/bin/pip install 'mitsuba==3.9.0')") from e
     if mi.variant() != variant:
         mi.set_variant(variant)
-    if threads is not None and variant.startswith("llvm"):
+    if threads is not None:
         dr.set_thread_count(threads)
     return mi
 
@@ -151,15 +151,29 @@ class PathTracedScene:
                 "principal_point_offset_x": -(c.cx + 0.5 - c.width / 2) / c.width,
                 "principal_point_offset_y": -(c.cy + 0.5 - c.height / 2) / c.height,
                 "near_clip": 0.02, "far_clip": 10.0, "to_world": self._to_world(R_w2c, t_w2c),
-                "film": {"type": "hdrfilm", "width": c.width, "height": c.height, "rfilter": {"type": "gaussian"}},
+                # a box filter: each sample lands in its own pixel only (see radiance() on why)
+                "film": {"type": "hdrfilm", "width": c.width, "height": c.height, "rfilter": {"type": "box"}},
                 "sampler": {"type": "independent", "sample_count": self.spp}}
 
     def radiance(self, R_w2c: np.ndarray, t_w2c: np.ndarray, seed: int, spp: int | None = None, integrator=None) -> np.ndarray:
-        """The path-traced linear RGB ``(H, W, 3) float32`` of a world-to-camera pose."""
+        """The path-traced linear RGB ``(H, W, 3) float32`` of a world-to-camera pose, the same for
+        any number of render threads.
+
+        Threads add their samples into the film in whatever order they finish, and float sums
+        depend on order. With a box filter each sample lands in one pixel, and with a power-of-two
+        count per pixel a pixel's samples never straddle two threads' work blocks, so each pixel
+        is summed by one thread in a fixed order. Any other count is rendered as power-of-two passes
+        (12 = 8 + 4) averaged here in a fixed order."""
         self.params["sensor.to_world"] = self._to_world(R_w2c, t_w2c)
         self.params.update()
-        img = self.mi.render(self.scene, self.params, seed=seed, spp=spp or self.spp, integrator=integrator)
-        return np.asarray(img, np.float32)[..., :3]
+        spp = spp or self.spp
+        passes = [1 << b for b in reversed(range(spp.bit_length())) if spp >> b & 1]
+        total = None
+        for k, n in enumerate(passes):
+            img = np.asarray(self.mi.render(self.scene, self.params, seed=(seed + k) & 0xFFFFFFFF, spp=n,
+                                            integrator=integrator), np.float64)[..., :3] * n
+            total = img if total is None else total + img
+        return (total / spp).astype(np.float32)
 
     def object_mask(self, R_w2c: np.ndarray, t_w2c: np.ndarray) -> np.ndarray:
         """``(H, W) bool``: where the path tracer's camera sees the object (the object alone, one

@@ -46,6 +46,21 @@ def test_capture_is_a_complete_frame_unlike_the_rasteriser():
     pt.close()
 
 
+def test_the_frame_is_the_same_for_any_number_of_render_threads():
+    """Threads add samples into the film in the order they finish; the picture must not depend on
+    it (a sharded record stage gives the same frames for any number of workers). 12 samples a pixel
+    is not a power of two, the case that needs more than one pass."""
+    tab = _table(99.5, 74.5)
+    R, t, _, _ = scene.circle_poses(tab.center, 0.5, [30], 1)
+    frames = []
+    for threads in (1, 3, 8):
+        pt = pathtrace.PathTracedScene(tab, np.random.default_rng(0), spp=12, threads=threads)
+        frames.append(pt.radiance(R[0], t[0], seed=3))
+    assert all(np.array_equal(frames[0], f) for f in frames[1:])
+    assert frames[0][tab.capture(R[0], t[0], np.random.default_rng(0))["mask"]].mean() > 0.01  # a lit picture
+    tab.close()
+
+
 def test_an_unknown_renderer_is_refused_before_anything_runs(runner):
     with pytest.raises(Exception, match="record.renderer: must be one of pyrender, mitsuba"):
         runner("record", "record.renderer=blender")
