@@ -9,7 +9,6 @@ paper took them over the whole batch, available as ``bootstrap_per_image=False``
 
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pytorch_lightning as pl
@@ -17,7 +16,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from aoc_core import store
+from aoc_core import store, training
+from aoc_core.training import CountsImages, prepare_fit
 
 
 class Encoder(nn.Module):
@@ -87,30 +87,6 @@ class Augment(nn.Module):
         for erase in self.erasing:  # occlusions: random grey-level blocks
             x = erase(x)
         return x
-
-
-class CountsImages:
-    """Mixin for a LightningModule: training images/s since fitting started (``_images`` is
-    incremented by ``training_step``)."""
-
-    _images, _t0 = 0, None
-
-    def on_train_start(self):
-        self._t0, self._images = time.perf_counter(), 0
-
-    def images_per_second(self) -> float:
-        return self._images / max(time.perf_counter() - self._t0, 1e-9) if self._t0 else 0.0
-
-
-def prepare_fit(seed: int) -> None:
-    """Quiet Lightning's banners and known warnings, and seed everything, before a fit."""
-    import logging
-    import warnings
-
-    for name in ("pytorch_lightning", "lightning.pytorch", "lightning_fabric"):
-        logging.getLogger(name).setLevel(logging.WARNING)  # no "GPU available" banners
-    warnings.filterwarnings("ignore", message=".*(LeafSpec|log_every_n_steps|litlogger|weights_only|num_workers).*")
-    pl.seed_everything(seed, workers=True, verbose=False)
 
 
 class AAEModule(CountsImages, pl.LightningModule):
@@ -183,40 +159,19 @@ class ViewPairs(torch.utils.data.Dataset):
         }
 
 
-class _FirstStep(pl.Callback):
-    """Remembers the global step at which fitting started (non-zero after a resume)."""
-
-    def __init__(self):
-        self.step = None
-
-    def on_train_batch_start(self, trainer, *args):
-        if self.step is None:
-            self.step = trainer.global_step
-
-
 def train(module: AAEModule, data: ViewPairs, work_dir, out_dir, max_steps: int, batch_size: int, seed: int,
           checkpoint_every: int, trainer_kwargs: dict | None = None, progress: bool = True) -> dict:
-    """Fit ``module`` for ``max_steps``; checkpoints go to ``work_dir`` and a run that finds
-    ``work_dir/checkpoints/last.ckpt`` resumes from it. CSV logs go to ``out_dir/logs``."""
+    """Fit ``module`` for ``max_steps`` (:func:`aoc_core.training.fit`: resumes from ``work_dir``);
+    the final checkpoint goes to ``out_dir/aae.ckpt``."""
     from pathlib import Path
 
-    from pytorch_lightning.callbacks import ModelCheckpoint
-    from pytorch_lightning.loggers import CSVLogger
-
     prepare_fit(seed)
-    ckpt_dir = Path(work_dir) / "checkpoints"
-    last = ckpt_dir / "last.ckpt"
-    first = _FirstStep()
-    trainer = pl.Trainer(
-        max_steps=max_steps, logger=CSVLogger(str(out_dir), name="logs", version=0), enable_progress_bar=progress,
-        callbacks=[ModelCheckpoint(dirpath=str(ckpt_dir), every_n_train_steps=checkpoint_every, save_last=True), first],
-        enable_model_summary=False, log_every_n_steps=max(1, min(50, max_steps // 20)), deterministic=False, **(trainer_kwargs or {}))
     loader = torch.utils.data.DataLoader(data, batch_size=batch_size, shuffle=True, drop_last=len(data) > batch_size,
                                          generator=torch.Generator().manual_seed(seed))
-    trainer.fit(module, loader, ckpt_path=str(last) if last.is_file() else None)
+    trainer, stats = training.fit(module, loader, work_dir, out_dir, max_steps, checkpoint_every,
+                                  {"deterministic": False, "max_epochs": None, **(trainer_kwargs or {})}, progress)
     trainer.save_checkpoint(str(Path(out_dir) / "aae.ckpt"))
-    return {"images_per_s": module.images_per_second(), "resumed_from_step": first.step or 0,
-            "steps": trainer.global_step, "final_loss": float(trainer.callback_metrics.get("train/loss", float("nan")))}
+    return stats
 
 
 def save_weights(module: AAEModule, path) -> None:

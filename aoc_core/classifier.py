@@ -17,7 +17,9 @@ import torch
 import torch.nn.functional as F
 
 from aoc_core import store
-from aoc_core.aae import Augment, CountsImages, _FirstStep, prepare_fit
+from aoc_core import training
+from aoc_core.aae import Augment
+from aoc_core.training import CountsImages, prepare_fit
 
 MEAN = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)  # ImageNet statistics, as torchvision's weights
 STD = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
@@ -99,24 +101,13 @@ class ClassifierModule(CountsImages, pl.LightningModule):
 def train(module: ClassifierModule, data: LabelledViews, work_dir, out_dir, max_steps: int, batch_size: int, seed: int,
           checkpoint_every: int, trainer_kwargs: dict | None = None, progress: bool = True) -> dict:
     """Fit for ``max_steps`` batches drawn class-balanced; resumes from ``work_dir`` like the AAE."""
-    from pytorch_lightning.callbacks import ModelCheckpoint
-    from pytorch_lightning.loggers import CSVLogger
-
     prepare_fit(seed)
     counts = np.bincount(data.labels, minlength=module.hparams.n_classes).astype(float)
     weights = torch.from_numpy(1.0 / counts[data.labels])
     sampler = torch.utils.data.WeightedRandomSampler(weights, num_samples=max_steps * batch_size, replacement=True,
                                                      generator=torch.Generator().manual_seed(seed))
     loader = torch.utils.data.DataLoader(data, batch_size=batch_size, sampler=sampler, drop_last=True)
-    last = Path(work_dir) / "checkpoints" / "last.ckpt"
-    first = _FirstStep()
-    trainer = pl.Trainer(max_steps=max_steps, max_epochs=-1, logger=CSVLogger(str(out_dir), name="logs", version=0),
-                         enable_progress_bar=progress, enable_model_summary=False,
-                         callbacks=[ModelCheckpoint(dirpath=str(last.parent), every_n_train_steps=checkpoint_every, save_last=True), first],
-                         log_every_n_steps=max(1, min(50, max_steps // 20)), **(trainer_kwargs or {}))
-    trainer.fit(module, loader, ckpt_path=str(last) if last.is_file() else None)
-    return {"images_per_s": module.images_per_second(), "resumed_from_step": first.step or 0, "steps": trainer.global_step,
-            "final_loss": float(trainer.callback_metrics.get("train/loss", float("nan")))}
+    return training.fit(module, loader, work_dir, out_dir, max_steps, checkpoint_every, trainer_kwargs, progress)[1]
 
 
 @torch.no_grad()

@@ -136,18 +136,27 @@ def camera_pose_gl(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return pose @ _GL_TO_CV
 
 
-_OFFSCREEN: dict[int, object] = {}
+_OFFSCREEN: dict[tuple[int, int], object] = {}
 
 
-def offscreen(size: int):
-    """This process's ``OffscreenRenderer`` for ``size`` x ``size``, created once and reused.
+def offscreen(width: int, height: int | None = None):
+    """This process's ``OffscreenRenderer`` of ``width`` x ``height`` (square if ``height`` is
+    None), created once and reused by the crops and the table scenes alike.
 
     Deleting one EGL renderer terminates the display that the others share, so they are never
     deleted; the process's exit releases them.
     """
+    size = (width, width if height is None else height)
     if size not in _OFFSCREEN:
-        _OFFSCREEN[size] = _import_pyrender().OffscreenRenderer(size, size)
+        _OFFSCREEN[size] = _import_pyrender().OffscreenRenderer(*size)
     return _OFFSCREEN[size]
+
+
+def textured_mesh(pyrender, v, f, uv, rgba, normals=None, roughness: float = 0.9):
+    """A ``pyrender.Mesh`` of one textured primitive (RGB or RGBA texture), matte and opaque."""
+    tex = pyrender.Texture(source=rgba, source_channels="RGBA" if rgba.shape[2] == 4 else "RGB")
+    mat = pyrender.MetallicRoughnessMaterial(baseColorTexture=tex, metallicFactor=0.0, roughnessFactor=roughness, alphaMode="OPAQUE")
+    return pyrender.Mesh([pyrender.Primitive(positions=v, normals=normals, texcoord_0=uv, indices=f, material=mat)])
 
 
 class Renderer:
@@ -162,13 +171,9 @@ class Renderer:
         self.hull = np.asarray(trimesh.Trimesh(v, f, process=False).convex_hull.vertices, np.float64)
         self.extent_norm = float(np.linalg.norm(v.max(0) - v.min(0)))
         self.distance = settings.distance_factor * self.extent_norm
-        tex = pyrender.Texture(source=rgba, source_channels="RGBA")
-        material = pyrender.MetallicRoughnessMaterial(
-            baseColorTexture=tex, metallicFactor=0.0, roughnessFactor=0.9, alphaMode="OPAQUE")
-        prim = pyrender.Primitive(positions=v, normals=n, texcoord_0=uv, indices=f, material=material)
         bg = np.array([*settings.background, 0], np.float64) / 255.0
         self.scene = pyrender.Scene(bg_color=bg, ambient_light=[settings.ambient] * 3)
-        self.scene.add(pyrender.Mesh([prim]))
+        self.scene.add(textured_mesh(pyrender, v, f, uv, rgba, n))
         self.camera = pyrender.IntrinsicsCamera(1.0, 1.0, 0.0, 0.0, znear=0.01 * self.distance, zfar=10 * self.distance)
         self.cam_node = self.scene.add(self.camera, pose=np.eye(4))
         self.light = pyrender.DirectionalLight(intensity=settings.light_intensity)

@@ -95,22 +95,6 @@ def sensor_noise(color: np.ndarray, rng: np.random.Generator, noise_std: float, 
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
-_OFFSCREEN: dict[tuple[int, int], object] = {}
-
-
-def _offscreen(width: int, height: int):
-    """This process's full-frame renderer, never deleted (see :func:`aoc_core.render.offscreen`)."""
-    if (width, height) not in _OFFSCREEN:
-        _OFFSCREEN[(width, height)] = render._import_pyrender().OffscreenRenderer(width, height)
-    return _OFFSCREEN[(width, height)]
-
-
-def _textured_mesh(pyrender, v, f, uv, rgba, normals=None):
-    tex = pyrender.Texture(source=rgba, source_channels="RGBA" if rgba.shape[2] == 4 else "RGB")
-    mat = pyrender.MetallicRoughnessMaterial(baseColorTexture=tex, metallicFactor=0.0, roughnessFactor=0.8, alphaMode="OPAQUE")
-    return pyrender.Mesh([pyrender.Primitive(positions=v, normals=normals, texcoord_0=uv, indices=f, material=mat)])
-
-
 def _box(size) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     import trimesh
 
@@ -141,7 +125,7 @@ class TableScene:
         self.scene = pyrender.Scene(bg_color=bg, ambient_light=[rng.uniform(*ambient)] * 3)
         pose = np.eye(4)
         pose[:3, :3], pose[:3, 3] = self.R_w2o, self.t_w2o
-        self.object_node = self.scene.add(_textured_mesh(pyrender, v, f, uv, rgba, n), pose=pose)
+        self.object_node = self.scene.add(render.textured_mesh(pyrender, v, f, uv, rgba, n, roughness=0.8), pose=pose)
         # the table: a textured square at z = 0, texture tiled a few times
         tex = table_image(table_texture, rng)
         h = table_m / 2
@@ -149,7 +133,7 @@ class TableScene:
         tf = np.array([[0, 1, 2], [0, 2, 3]], np.uint32)
         tuv = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float32) * 3
         tn = np.tile(np.array([[0, 0, 1]], np.float32), (4, 1))
-        self.other_nodes = [self.scene.add(_textured_mesh(pyrender, tv, tf, tuv, tex, tn))]
+        self.other_nodes = [self.scene.add(render.textured_mesh(pyrender, tv, tf, tuv, tex, tn, roughness=0.8))]
         for _ in range(distractors):  # boxes of random size and texture, 0.2-0.4 m from the object
             size = rng.uniform(0.03, 0.1, 3)
             bv, bf, bn, buv = _box(size)
@@ -158,7 +142,7 @@ class TableScene:
             bp[:3, :3] = rot_z(rng.uniform(0, np.pi))
             bp[:3, 3] = [self.center[0] + r * np.cos(a), self.center[1] + r * np.sin(a), size[2] / 2]
             btex = backgrounds.procedural(1, 64, int(rng.integers(1 << 30)))[0]
-            self.other_nodes.append(self.scene.add(_textured_mesh(pyrender, bv, bf, buv, btex, bn), pose=bp))
+            self.other_nodes.append(self.scene.add(render.textured_mesh(pyrender, bv, bf, buv, btex, bn, roughness=0.8), pose=bp))
         # one room light from the upper hemisphere
         el, az = np.radians(rng.uniform(35, 80)), rng.uniform(0, 2 * np.pi)
         direction = -np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])  # where the light travels
@@ -183,7 +167,7 @@ class TableScene:
         pyrender = self.pyrender
         pose = render.camera_pose_gl(R_w2c, t_w2c)
         self.scene.set_pose(self.cam_node, pose)
-        r = _offscreen(self.camera_model.width, self.camera_model.height)
+        r = render.offscreen(self.camera_model.width, self.camera_model.height)
         color, depth = r.render(self.scene)
         if not masks:  # colour only (the online loop): one render pass
             return {"rgb": sensor_noise(color, rng, noise_std, blur_sigma)}

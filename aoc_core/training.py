@@ -1,0 +1,66 @@
+"""One Lightning fit for every model of the project (the AAE and the classifier): seeded, quiet,
+checkpointed every ``checkpoint_every`` steps into ``work_dir`` and resumed from its
+``checkpoints/last.ckpt`` after a kill, CSV logs under ``out_dir/logs``."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import pytorch_lightning as pl
+import torch
+
+
+class CountsImages:
+    """Mixin for a LightningModule: training images/s since fitting started (``_images`` is
+    incremented by ``training_step``)."""
+
+    _images, _t0 = 0, None
+
+    def on_train_start(self):
+        self._t0, self._images = time.perf_counter(), 0
+
+    def images_per_second(self) -> float:
+        return self._images / max(time.perf_counter() - self._t0, 1e-9) if self._t0 else 0.0
+
+
+def prepare_fit(seed: int) -> None:
+    """Quiet Lightning's banners and known warnings, and seed everything, before a fit."""
+    import logging
+    import warnings
+
+    for name in ("pytorch_lightning", "lightning.pytorch", "lightning_fabric"):
+        logging.getLogger(name).setLevel(logging.WARNING)  # no "GPU available" banners
+    warnings.filterwarnings("ignore", message=".*(LeafSpec|log_every_n_steps|litlogger|weights_only|num_workers).*")
+    pl.seed_everything(seed, workers=True, verbose=False)
+
+
+class _FirstStep(pl.Callback):
+    """Remembers the global step at which fitting started (non-zero after a resume)."""
+
+    def __init__(self):
+        self.step = None
+
+    def on_train_batch_start(self, trainer, *args):
+        if self.step is None:
+            self.step = trainer.global_step
+
+
+def fit(module: CountsImages, loader: torch.utils.data.DataLoader, work_dir, out_dir, max_steps: int,
+        checkpoint_every: int, trainer_kwargs: dict | None = None, progress: bool = True) -> tuple[pl.Trainer, dict]:
+    """Fit ``module`` for ``max_steps`` batches of ``loader`` (call :func:`prepare_fit` before
+    building the loader); returns the trainer and ``images_per_s``, ``resumed_from_step``,
+    ``steps``, ``final_loss``."""
+    from pytorch_lightning.callbacks import ModelCheckpoint
+    from pytorch_lightning.loggers import CSVLogger
+
+    last = Path(work_dir) / "checkpoints" / "last.ckpt"
+    first = _FirstStep()
+    kwargs = {"max_epochs": -1, "log_every_n_steps": max(1, min(50, max_steps // 20)), **(trainer_kwargs or {})}
+    trainer = pl.Trainer(max_steps=max_steps, logger=CSVLogger(str(out_dir), name="logs", version=0),
+                         enable_progress_bar=progress, enable_model_summary=False,
+                         callbacks=[ModelCheckpoint(dirpath=str(last.parent), every_n_train_steps=checkpoint_every, save_last=True),
+                                    first], **kwargs)
+    trainer.fit(module, loader, ckpt_path=str(last) if last.is_file() else None)
+    return trainer, {"images_per_s": module.images_per_second(), "resumed_from_step": first.step or 0,
+                     "steps": trainer.global_step, "final_loss": float(trainer.callback_metrics.get("train/loss", float("nan")))}
