@@ -107,13 +107,13 @@ def main(cfg: DictConfig) -> None:
     bank = backgrounds.background_bank(c.backgrounds, size, cfg.seed, c.get("background_folder"))
     torch.manual_seed(cfg.seed)
     module = classifier.ClassifierModule(len(names), lr=c.lr, weight_decay=c.weight_decay, weights_path=c.weights,
-                                         augment=dict(c.augment), backgrounds=bank, size=size)
+                                         augment=dict(c.augment), backgrounds=bank, size=size, arch=c.arch,
+                                         mobilenet=dict(c.mobilenet))
     t0 = time.perf_counter()
     stats = classifier.train(module, classifier.LabelledViews(rgb[~held], mask[~held], labels[~held]), tmp / "work", tmp,
                              c.max_steps, c.batch_size, cfg.seed, c.checkpoint_every, OmegaConf.to_container(cfg.trainer), cfg.progress)
     val = classifier_stage.validation(module, rgb[held], mask[held], labels[held], names, cfg.seed)["per_class"]
-    classifier.save_weights(module, tmp / "classifier.pt")
-    store.write_json(tmp / "model.json", {"classes": names, "size": int(size), "arch": "resnet18"})
+    classifier.save(module, tmp, names, size)
     import shutil
 
     shutil.rmtree(tmp / "work", ignore_errors=True)

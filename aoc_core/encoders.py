@@ -109,18 +109,29 @@ class FeatureMapEncoder:
         self.mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
         self.std = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
 
-    def feature_map(self, images: np.ndarray):
-        """Per-position unit features ``(N, C, h, w)`` of ``(N, S, S, 3) uint8`` crops."""
+    def trunk_map(self, images: np.ndarray):
+        """The frozen trunk's raw map ``(N, C, H, W)`` of ``(N, S, S, 3) uint8`` crops (what a
+        ``mobilenet`` classifier on the same trunk continues from: one pass serves both)."""
         torch = self.torch
-        F = torch.nn.functional
         x = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float() / 255.0
         if x.shape[-1] != self.input_px:
-            x = F.interpolate(x, size=(self.input_px, self.input_px), mode="bilinear", align_corners=False)
+            x = torch.nn.functional.interpolate(x, size=(self.input_px, self.input_px), mode="bilinear", align_corners=False)
         with torch.no_grad():
-            f = self.net((x - self.mean) / self.std)
-            if self.pool > 1:
-                f = F.avg_pool2d(f, self.pool)
-            return F.normalize(f, dim=1)
+            return self.net((x - self.mean) / self.std)
+
+    def feature_map(self, images: np.ndarray, trunk=None):
+        """Per-position unit features ``(N, C, h, w)`` of ``(N, S, S, 3) uint8`` crops (or of their
+        :meth:`trunk_map`)."""
+        F = self.torch.nn.functional
+        f = self.trunk_map(images) if trunk is None else trunk
+        if self.pool > 1:
+            f = F.avg_pool2d(f, self.pool)
+        return F.normalize(f, dim=1)
+
+    def query_rows(self, trunk) -> np.ndarray:
+        """:meth:`encode`'s query rows of crops whose :meth:`trunk_map` is ``trunk``."""
+        f = self.feature_map(None, trunk)
+        return f.reshape(f.shape[0], -1).numpy().astype(np.float32)
 
     def encode(self, images: np.ndarray, masks: np.ndarray | None = None, batch: int = 128) -> np.ndarray:
         torch = self.torch

@@ -3,7 +3,6 @@ belongs to, and that group's :class:`~aoc_core.inference.ActiveClassifier` does 
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -25,10 +24,9 @@ class GroupedActiveClassifier:
 
     @classmethod
     def from_artifacts(cls, group_classifier: Path, members: dict[str, ActiveClassifier]) -> "GroupedActiveClassifier":
-        names = json.loads((Path(group_classifier) / "model.json").read_text())["classes"]
+        names, net = classifier.load_model(group_classifier)
         if sorted(names) != sorted(members):
             raise ValueError(f"the group classifier in {group_classifier} tells {names} apart, not {sorted(members)}")
-        net = classifier.load(Path(group_classifier) / "classifier.pt", len(names))
         return cls(net, {n: members[n] for n in names})
 
     def reset(self) -> None:

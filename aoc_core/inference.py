@@ -29,7 +29,6 @@ ActiveClassifier do the rest.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -93,6 +92,7 @@ class ActiveClassifier:
         # the entries the first, rough crop is matched against (every codebook entry when None)
         self._rows = [torch.from_numpy(np.ascontiguousarray(b.embeddings, np.float32)) for b in codebooks]
         self.coarse = coarse
+        self.shared = classifier.shares_trunk(net, encoder)  # one trunk pass a view for the encoder and the classifier
         self.policy = policy_module.make(policy, **policy_options) if isinstance(policy, str) else policy
         self.radius = max(float(np.linalg.norm(h, axis=1).max()) for h in hulls)
         self.reset()
@@ -103,7 +103,7 @@ class ActiveClassifier:
         ``codebook``, ``rank`` and ``classifier``."""
         import trimesh
 
-        names = json.loads((Path(paths["classifier"]) / "model.json").read_text())["classes"]
+        names, net = classifier.load_model(paths["classifier"])
         encoder = encoders.load(paths["encoder"])
         settings = render.settings_of(paths["render"])
         books, labels, hulls = [], [], []
@@ -116,7 +116,6 @@ class ActiveClassifier:
             labels.append((r["direction"][:], r["ambiguity"][:]))
             mesh = trimesh.load(Path(paths["cleanup"]) / n / "mesh.obj", force="mesh")
             hulls.append(np.asarray(mesh.convex_hull.vertices))
-        net = classifier.load(Path(paths["classifier"]) / "classifier.pt", len(names))
         if artifacts.temperature(paths["codebook"]) is not None and "temperature" not in options:
             options["temperature"] = artifacts.temperature(paths["codebook"])
         return cls(names, encoder, books, labels, net, hulls, settings.size, settings.crop_scale, **({"coarse": coarse} | options))
@@ -235,14 +234,18 @@ class ActiveClassifier:
         t_obj = R_w2c @ object_position + t_w2c
         fix = axis_correction(t_obj)
         crop = self.crop(rgb, K, t_obj, box)
-        z = self.encoder.encode(crop[None])
+        if self.shared:
+            trunk = self.encoder.trunk_map(crop[None])
+            z, probs = self.encoder.query_rows(trunk), classifier.predict_trunk(self.net, trunk)[0]
+        else:
+            z, probs = self.encoder.encode(crop[None]), classifier.predict(self.net, crop[None])[0]
         hyps = self.hypotheses(crop, t_obj, z)
         if self.memory:
             self._views.append((z[0], R_w2c, fix))
             self._pool += [(n, R_c2w @ R) for n, R, _ in hyps]
             hyps = self.verified_hypotheses(R_w2c)
         return {"crop": crop, "z": z[0], "hypotheses": hyps, "ambiguity": self.view_ambiguity(hyps, R_c2w, centre, object_position),
-                "probs": classifier.predict(self.net, crop[None])[0], "R_c2w": R_c2w, "R_w2c": R_w2c, "centre": centre,
+                "probs": probs, "R_c2w": R_c2w, "R_w2c": R_w2c, "centre": centre,
                 "target": np.asarray(object_position, float), "fix": fix}
 
     def step(self, rgb: np.ndarray, K: np.ndarray, R_w2c: np.ndarray, t_w2c: np.ndarray, object_position: np.ndarray | None = None,

@@ -1,4 +1,5 @@
-"""Stage ``classifier``: ResNet-18 fine-tuned (Lightning) on the views the split keeps.
+"""Stage ``classifier``: ResNet-18 or MobileNetV2 (``classifier.arch``) fine-tuned (Lightning) on
+the views the split keeps.
 
 The kept views are re-rendered under ``classifier.light_variants`` random lights (besides the
 clean render) and augmented like the AAE's inputs; classes are drawn equally often. A seeded
@@ -55,13 +56,13 @@ def run(ctx) -> dict:
     bank = backgrounds.background_bank(c.backgrounds, settings.size, ctx.cfg.seed, c.get("background_folder"))
     torch.manual_seed(ctx.cfg.seed)
     module = classifier.ClassifierModule(len(names), lr=c.lr, weight_decay=c.weight_decay, weights_path=c.weights,
-                                         augment=dict(c.augment), backgrounds=bank, size=settings.size)
+                                         augment=dict(c.augment), backgrounds=bank, size=settings.size, arch=c.arch,
+                                         mobilenet=dict(c.mobilenet))
     train = classifier.LabelledViews(rgb[~held], mask[~held], labels[~held])
     stats = classifier.train(module, train, ctx.work, ctx.out, c.max_steps, c.batch_size, ctx.cfg.seed, c.checkpoint_every,
                              dict(ctx.trainer) if ctx.trainer else None, ctx.progress)
     module.trainer.save_checkpoint(str(ctx.out / "classifier.ckpt"))
-    classifier.save_weights(module, ctx.out / "classifier.pt")
-    store.write_json(ctx.out / "model.json", {"classes": names, "size": settings.size, "arch": "resnet18"})
+    classifier.save(module, ctx.out, names, settings.size)
     store.write_json(ctx.out / "objects.json", listing)
     val = validation(module, rgb[held], mask[held], labels[held], names, ctx.cfg.seed)
     _inputs_sheet(module, train, names, ctx.out / "inputs.png", ctx.cfg.seed)

@@ -61,7 +61,7 @@ def run(ctx) -> dict:
     listing = artifacts.objects(ctx.inputs["classifier"])
     names = [o["name"] for o in listing]
     model_info = json.loads((ctx.inputs["classifier"] / "model.json").read_text())
-    net = classifier.load(ctx.inputs["classifier"] / "classifier.pt", len(names))
+    net = classifier.load_model(ctx.inputs["classifier"])[1]
     settings = render.settings_of(ctx.inputs["render"])
     split = Path(c.bop_split) if c.bop_split else ctx.inputs["record"] / "bop" / "test_classification"
     obj_ids = {int(k): v for k, v in c.obj_ids.items()} if c.obj_ids else {k + 1: n for k, n in enumerate(names)}

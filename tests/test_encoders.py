@@ -96,3 +96,32 @@ def test_encoder_stage_refuses_a_missing_weights_file(runner, tmp_path):
 
     with pytest.raises((StageFailed, encoders.EncoderError), match="encoder.weights: .* not found"):
         runner("encoder", f"encoder.weights={tmp_path / 'missing.pt'}")
+
+
+def test_the_mobilenet_classifier_learns_on_the_encoders_frozen_trunk_and_shares_its_pass(views, tmp_path):
+    """classifier.arch=mobilenet: the frozen trunk is the encoder's own (one pass per view serves
+    both); training moves the head only; the shared pass gives the classifier's own posteriors."""
+    from aoc_core import classifier
+
+    enc = encoders.FeatureMapEncoder(encoders.resolve_mobilenet_weights(None))
+    rgb = np.concatenate([views["a"]["rgb"], views["b"]["rgb"]])
+    mask = np.concatenate([views["a"]["mask"], views["b"]["mask"]])
+    labels = np.repeat([0, 1], len(views["a"]["rgb"]))
+    torch.manual_seed(0)
+    module = classifier.ClassifierModule(2, lr=3e-3, size=64, arch="mobilenet", mobilenet={"frozen": 7, "input_px": 128})
+    trunk0 = {k: v.clone() for k, v in module.model.trunk.state_dict().items()}
+    head0 = {k: v.clone() for k, v in module.model.head.state_dict().items()}
+    data = classifier.LabelledViews(rgb[:, None], mask[:, None], labels)
+    classifier.train(module, data, tmp_path / "work", tmp_path, 40, 16, 0, 10**6, {"accelerator": "cpu"}, progress=False)
+    assert all(torch.equal(trunk0[k], v) for k, v in module.model.trunk.state_dict().items())  # frozen, statistics too
+    assert any(not torch.equal(head0[k], v) for k, v in module.model.head.state_dict().items())  # the head learned
+    classifier.save(module, tmp_path, ["a", "b"], 64)
+    names, net = classifier.load_model(tmp_path)
+    assert names == ["a", "b"] and classifier.shares_trunk(net, enc)
+    own = classifier.predict(net, rgb)
+    shows = np.abs(views["a"]["rgb"].astype(int) - views["b"]["rgb"]).max(-1).mean((1, 2)) > 5  # the front in sight
+    assert shows.sum() >= 8 and (own.argmax(1) == labels)[np.tile(shows, 2)].mean() >= 0.9
+    shared = classifier.predict_trunk(net, enc.trunk_map(rgb))
+    assert np.abs(shared - own).max() < 1e-3
+    assert np.array_equal(enc.query_rows(enc.trunk_map(rgb[:3])), enc.encode(rgb[:3]))
+    assert not classifier.shares_trunk(classifier.build("mobilenet", 2, frozen=6), enc)  # another trunk: not shared
