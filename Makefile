@@ -111,7 +111,7 @@ bench-rank: setup
 	$(PY) -m bench.bench_rank --group $(GROUP) --preset $(PRESET) --artifacts $(abspath $(ARTIFACTS))
 
 bench-active: setup
-	$(PY) -m bench.bench_active --group $(GROUP) --preset $(PRESET) --artifacts $(abspath $(ARTIFACTS))
+	$(PY) -m bench.bench_active --group $(GROUP) --preset $(PRESET) --artifacts $(abspath $(ARTIFACTS)) $(ARGS)
 
 bench-encoder: setup
 	$(PY) -m bench.bench_encoder --preset $(PRESET) --artifacts $(abspath $(ARTIFACTS))

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from aoc_core import backgrounds, bop, classifier, inference, nbv, render, store
+from aoc_core import backgrounds, bop, classifier, encoders, inference, nbv, render, store
 from aoc_core.pipeline import Context, run_pipeline
 from bench.common import ROOT, config, record
 from stages import classifier as classifier_stage
@@ -27,9 +27,10 @@ def main():
     ap.add_argument("--artifacts", default=str(ROOT / "artifacts"))
     ap.add_argument("--steps", type=int, default=30)
     ap.add_argument("--frames", type=int, default=40)
+    ap.add_argument("overrides", nargs="*", help="Hydra overrides, e.g. classifier.arch=mobilenet")
     args = ap.parse_args()
     render.choose_gl_platform("auto")
-    cfg = config(f"group={args.group}", f"preset={args.preset}", f"artifacts_dir={args.artifacts}")
+    cfg = config(f"group={args.group}", f"preset={args.preset}", f"artifacts_dir={args.artifacts}", *args.overrides)
     out = {o.stage: o for o in run_pipeline(cfg, ROOT / "pipeline.yaml", target="active", progress=True, trainer=dict(cfg.trainer))}
 
     # classifier training images/s: a short real training on the split's views
@@ -40,7 +41,8 @@ def main():
         ctx = Context("classifier", args.group, cfg, {k: out[k].path for k in ("cleanup", "render", "split")}, Path(tmp), progress=False)
         rgb, mask, labels, _ = classifier_stage.training_views(ctx, c, settings, listing)
         bank = backgrounds.background_bank(c.backgrounds, settings.size, cfg.seed, c.get("background_folder"))
-        module = classifier.ClassifierModule(len(listing), lr=c.lr, augment=dict(c.augment), backgrounds=bank, size=settings.size)
+        module = classifier.ClassifierModule(len(listing), lr=c.lr, weights_path=c.weights, augment=dict(c.augment), backgrounds=bank,
+                                             size=settings.size, arch=c.arch, mobilenet=dict(c.mobilenet))
         stats = classifier.train(module, classifier.LabelledViews(rgb, mask, labels), Path(tmp) / "work", Path(tmp), args.steps,
                                  c.batch_size, cfg.seed, 10**9, dict(cfg.trainer), progress=False)
 
@@ -74,19 +76,23 @@ def main():
     t_obj = f.R_w2c @ f.object_position() + f.t_w2c
     crop = clf.crop(f.rgb, f.K, t_obj)
     parts = {}
+    trunk = clf.encoder.trunk_map(crop[None]) if clf.shared else None
     for label, fn in (("crop (incl. one encode + codebooks)", lambda: clf.crop(f.rgb, f.K, t_obj)),
                       ("encode one crop", lambda: clf.encoder.encode(crop[None])),
-                      ("classifier forward", lambda: classifier.predict(clf.net, crop[None]))):
+                      ("classifier forward" + (" (head on the shared trunk)" if clf.shared else ""),
+                       (lambda: classifier.predict_trunk(clf.net, trunk)) if clf.shared else (lambda: classifier.predict(clf.net, crop[None])))):
         ts = []
         for _ in range(10):
             t0 = time.perf_counter()
-            fn()
+            with encoders.one_thread():  # as ActiveClassifier runs them (threads=1)
+                fn()
             ts.append(time.perf_counter() - t0)
         parts[label] = 1000 * float(np.median(ts))
 
     walls = {name: store.read_manifest(o.path)["wall_s"] for name, o in out.items()}
     print(f"active benchmark: group {args.group}, preset {args.preset}")
-    print(f"classifier training: {stats['images_per_s']:.1f} images/s ({args.steps} steps of {c.batch_size}, ResNet-18 at {settings.size} px)")
+    print(f"classifier training: {stats['images_per_s']:.1f} images/s ({args.steps} steps of {c.batch_size}, classifier.arch={c.arch}, "
+          f"crops of {settings.size} px)")
     for name, lat in latency.items():
         print(f"step ({name} policy): {lat['step_ms']:.1f} ms median over {len(frames)} recorded frames ({len(cands)} candidates, "
               f"top-{a.top_k}): observe {lat['observe_ms']:.1f} ms, decide {lat['decide_ms']:.1f} ms")
@@ -96,7 +102,7 @@ def main():
     for name, w in walls.items():
         print(f"{name:<14}{w:>9.1f}")
     print(f"{'total':<14}{sum(walls.values()):>9.1f}")
-    record({"classifier_train_img_per_s": round(stats["images_per_s"], 1), "inference_step_ms": {n: {k: round(v, 1) for k, v in lat.items()} for n, lat in latency.items()},
+    record({"classifier_arch": c.arch, "classifier_train_img_per_s": round(stats["images_per_s"], 1), "inference_step_ms": {n: {k: round(v, 1) for k, v in lat.items()} for n, lat in latency.items()},
             "observe_parts_ms": {k: round(v, 1) for k, v in parts.items()},
             "stage_wall_s": {k: round(v, 1) for k, v in walls.items()}})
 
