@@ -15,7 +15,8 @@ either's stop rule (``active.offline.random_runs`` per start). A run of ``max_mo
 every smaller budget: the answer after ``b`` moves is the one the loop held there.
 
 *Online*: ``active.online.trials`` trials with a random object, placement and reachable start
-pose; at every step the scene is rendered from the current camera pose as in the recordings (the
+pose; at every step the scene is rendered from the current camera pose as in the recordings, by
+the same renderer (``record.renderer``: the rasteriser, or the path tracer of the same scene; the
 same pose gives the same picture under every policy: a static scene, seeded noise), up to
 ``active.max_moves`` moves. Policies: paper, belief, a random next view with
 ``active.policy``'s stop rule, and (``active.online.detected``) ``active.policy`` with the object's
@@ -38,14 +39,14 @@ import json
 import numpy as np
 from tqdm import tqdm
 
-from aoc_core import bop, inference, nbv, policy, render, report, scene, store
+from aoc_core import bop, inference, nbv, pathtrace, policy, render, report, scene, store
 from aoc_core.detection import NoObjectFound
 from stages.record import camera_from, source_model
 
 NAME = "active"
 VERSION = 2
 PARAMS = ["active", "record.camera", "record.noise_std", "record.blur_sigma", "record.light_intensity", "record.ambient",
-          "record.table_texture", "record.mesh", "record.distractors", "record.offset_m", "seed"]
+          "record.table_texture", "record.mesh", "record.distractors", "record.offset_m", "record.renderer", "record.mitsuba", "seed"]
 OUTPUTS = ["metrics.json", "trials.csv", "offline.csv", "offline.png", "moves.png"]  # what the runner checks before it publishes
 
 
@@ -222,6 +223,10 @@ def online(ctx, clf, pols):
         seed = int(rng.integers(1 << 31))
         tab = scene.TableScene(_model(ctx, names[j]), cam, yaw, offset, seed, light_intensity=tuple(rec.light_intensity),
                                ambient=tuple(rec.ambient), distractors=rec.distractors, table_texture=rec.table_texture)
+        camera = tab  # what takes the pictures: the rasteriser, or with record.renderer=mitsuba the path tracer of the same scene
+        if rec.renderer == "mitsuba":
+            m = rec.mitsuba
+            camera = pathtrace.PathTracedScene(tab, np.random.default_rng([seed, 2]), spp=m.spp, max_depth=m.max_depth, variant=m.variant)
         c = reach[names[j]]
         shift = np.array([offset[0], offset[1], 0.0])
         cands = nbv.Candidates(c.R_w2c, c.t_w2c - np.einsum("nij,j->ni", c.R_w2c, shift), c.elevation_deg, c.azimuth_deg)
@@ -230,15 +235,15 @@ def online(ctx, clf, pols):
         reachable_ok.append(bool(true_amb.min() < a.threshold))
         seen: dict[int, dict] = {}
 
-        def see(i, tab=tab, cands=cands, seed=seed, seen=seen):
+        def see(i, tab=tab, camera=camera, cands=cands, seed=seed, seen=seen):
             if i not in seen or clf.memory:  # with memory, observe depends on the views before
-                shot = tab.capture(cands.R_w2c[i], cands.t_w2c[i], np.random.default_rng([seed, i]), rec.noise_std,
+                shot = camera.capture(cands.R_w2c[i], cands.t_w2c[i], np.random.default_rng([seed, i]), rec.noise_std,
                                    rec.blur_sigma, masks=False)
                 seen[i] = clf.observe(shot["rgb"], cam.K, cands.R_w2c[i], cands.t_w2c[i], tab.center)
             return seen[i]
 
-        def see_depth(i, tab=tab, cands=cands, seed=seed):  # the same picture, the object found in its depth image
-            shot = tab.capture(cands.R_w2c[i], cands.t_w2c[i], np.random.default_rng([seed, i]), rec.noise_std, rec.blur_sigma)
+        def see_depth(i, camera=camera, cands=cands, seed=seed):  # the same picture, the object found in its depth image
+            shot = camera.capture(cands.R_w2c[i], cands.t_w2c[i], np.random.default_rng([seed, i]), rec.noise_std, rec.blur_sigma)
             return clf.observe(shot["rgb"], cam.K, cands.R_w2c[i], cands.t_w2c[i], None, depth=shot["depth"] / 1000.0)
 
         for name, pol in runs.items():
@@ -272,7 +277,7 @@ def online(ctx, clf, pols):
                          "ambiguities": " ".join(f"{d.ambiguity:.3f}" for d in dec),
                          "true_ambiguities": " ".join(f"{true_amb[i]:.3f}" for i in path),
                          "best_reachable_true_ambiguity": round(float(true_amb.min()), 6)})
-        tab.close()
+        camera.close()
         bar.update(1)
     bar.close()
     clf.policy = pols[a.policy]

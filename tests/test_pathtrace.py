@@ -100,3 +100,22 @@ def test_a_camera_with_non_square_pixels_is_refused():
     tab = scene.TableScene(model, scene.CameraModel(200, 150, 190.0, 200.0, 99.5, 74.5), 0.4)
     with pytest.raises(ValueError, match="square pixels"):
         pathtrace.PathTracedScene(tab, np.random.default_rng(0), spp=1)
+
+
+def test_active_runs_its_online_trials_on_the_path_tracer_too(shared):
+    """record.renderer=mitsuba: the offline replay reads the path-traced recordings and the online
+    trials path-trace their views of the same simulated scenes."""
+    import csv
+
+    raster = next(o for o in shared("active") if o.stage == "active").path
+    traced = next(o for o in shared("active", "record.renderer=mitsuba", "record.mitsuba.spp=2") if o.stage == "active").path
+    assert traced != raster
+
+    def trials(folder):
+        with open(folder / "trials.csv") as f:
+            return list(csv.DictReader(f))
+
+    a, b = trials(raster), trials(traced)
+    assert [(r["trial"], r["policy"], r["object"], r["start"]) for r in a] == [(r["trial"], r["policy"], r["object"], r["start"]) for r in b]
+    first = lambda rows: [r["ambiguities"].split()[0] for r in rows]  # noqa: E731  the start view's ambiguity: another picture
+    assert first(a) != first(b)
