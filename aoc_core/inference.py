@@ -72,7 +72,9 @@ def axis_correction(t: np.ndarray) -> np.ndarray:
 
 
 DEFAULT_TEMPERATURE = 0.02  # codebook similarity -> log likelihood, when a codebook has no calibration
-COARSE_STEP = 4  # the first, rough crop is matched against every 4th direction of the codebooks
+COARSE_STEP = 4  # the coarse pass matches every 4th direction of the codebooks (every in-plane angle)
+FINE_RADIUS = 2.5  # the fine pass: the directions within this many grid steps of the coarse pass's best
+FINE_SEEDS = 8  # around the coarse pass's best this many entries
 
 
 class ActiveClassifier:
@@ -92,6 +94,10 @@ class ActiveClassifier:
         # the entries the first, rough crop is matched against (every codebook entry when None)
         self._rows = [torch.from_numpy(np.ascontiguousarray(b.embeddings, np.float32)) for b in codebooks]
         self.coarse = coarse
+        # each entry's viewing direction in the object frame, and the codebook grid's step (rad)
+        self._dirs = [np.ascontiguousarray(b.R[:, 2, :], np.float32) for b in codebooks]
+        n_dirs = [len(np.unique(np.round(d, 4), axis=0)) for d in self._dirs]  # in-plane turns keep the direction
+        self._near = [np.cos(FINE_RADIUS * np.sqrt(4 * np.pi / n)) for n in n_dirs]
         self.shared = classifier.shares_trunk(net, encoder)  # one trunk pass a view for the encoder and the classifier
         self.policy = policy_module.make(policy, **policy_options) if isinstance(policy, str) else policy
         self.radius = max(float(np.linalg.norm(h, axis=1).max()) for h in hulls)
@@ -156,19 +162,24 @@ class ActiveClassifier:
 
     def hypotheses(self, crop: np.ndarray, t_obj_cam: np.ndarray, z: np.ndarray | None = None, coarse: bool = False) -> list:
         """Top-k (object, R_m2c, similarity) of every object's codebook for one crop (or its
-        embedding ``z (1, D)``); ``coarse``: among the coarse subset of the entries only."""
+        embedding ``z (1, D)``). Coarse to fine: the coarse subset of the entries first, then every
+        entry whose direction is near one of its top-k (``coarse``: the coarse pass only)."""
         import torch
 
-        z = self.encoder.encode(crop[None]) if z is None else z
+        z = torch.from_numpy(np.asarray(self.encoder.encode(crop[None]) if z is None else z, np.float32))
         fix = axis_correction(t_obj_cam)
         out = []
         for j, (n, book) in enumerate(zip(self.names, self.codebooks)):
-            rows, R = self._rows[j], book.R
-            if coarse and self.coarse is not None:
-                rows, R = rows[self.coarse[j]], R[self.coarse[j]]
-            sims = (torch.from_numpy(np.asarray(z, np.float32)) @ rows.T)[0]
-            best = torch.topk(sims, min(self.top_k, len(sims))).indices.numpy()  # best first
-            out += [(n, fix @ R[i], float(sims[i])) for i in best]
+            idx = np.arange(len(book.R)) if self.coarse is None else self.coarse[j]
+            sims = (z @ self._rows[j][idx].T)[0]
+            fine = not coarse and self.coarse is not None
+            best = idx[torch.topk(sims, min(FINE_SEEDS if fine else self.top_k, len(sims))).indices.numpy()]
+            if fine:  # the fine pass around the coarse pass's best
+                idx = np.flatnonzero((self._dirs[j] @ self._dirs[j][best].T).max(1) >= self._near[j])
+                sims = (z @ self._rows[j][idx].T)[0]
+                best = idx[torch.topk(sims, min(self.top_k, len(sims))).indices.numpy()]
+            sims = (z @ self._rows[j][best].T)[0]
+            out += [(n, fix @ book.R[i], float(s)) for i, s in zip(best, sims)]  # best first
         return out
 
     def _threads(self):
