@@ -113,6 +113,8 @@ class BeliefPolicy:
     temperature: float | None = None  # codebook similarity -> log likelihood; None: the codebook's calibration
     max_moves: int = 3
     motion_cost: float = 0.0
+    evidence: str = "joint"  # joint: the codebooks' likelihoods weigh the objects too | classifier: they rank each object's orientations only
+    plan: str = "posterior"  # the next view under: the whole posterior | top_k: each object's top_k hypotheses, equally
     name = "belief"
 
     def reset(self) -> None:
@@ -163,10 +165,18 @@ class BeliefPolicy:
         return self.classifier_weight * ((1.0 - self.amb)[:, None] * self.cls).sum(0)
 
     def hypothesis_posterior(self, model, with_classifier: bool = True) -> np.ndarray:
-        """``(H,)`` posterior of the pooled hypotheses: each object's hypotheses share its prior."""
+        """``(H,)`` posterior of the pooled hypotheses: each object's hypotheses share its prior.
+        With ``evidence="classifier"`` the codebooks' likelihoods are normalised within each object
+        (they say which orientation, not which object), and only the classifier moves the objects."""
         J = len(model.names)
         counts = np.bincount(self.objs, minlength=J).astype(float)
         logp = self.loglik.sum(0) - np.log(counts[self.objs])
+        if self.evidence == "classifier":
+            for j in range(J):
+                sel = self.objs == j
+                if sel.any():
+                    x = logp[sel]
+                    logp[sel] = x - (x.max() + np.log(np.exp(x - x.max()).sum()))
         if with_classifier:
             logp = logp + self._class_log_evidence(J)[self.objs]
         return _softmax(logp)
@@ -179,6 +189,12 @@ class BeliefPolicy:
         if candidates is None or not len(candidates) or probs.max() >= self.confidence or len(self.views) > self.max_moves:
             return Choice("classify", probs)
         post = self.hypothesis_posterior(model)
+        if self.plan == "top_k":  # each object's top_k hypotheses, equally: robust to a confident wrong orientation
+            w = np.zeros_like(post)
+            for j in range(len(model.names)):
+                sel = np.flatnonzero(self.objs == j)
+                w[sel[np.argsort(-post[sel], kind="stable")[: model.top_k]]] = 1.0
+            post = w / w.sum()
         discriminative = post @ (1.0 - self._label_ambiguity(model, candidates.centres, target))
         gain = discriminative * (1.0 - probs.max())
         value = gain - self.motion_cost * np.linalg.norm(candidates.centres - self.views[-1]["centre"], axis=1)

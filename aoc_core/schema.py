@@ -139,6 +139,8 @@ RULES: dict[str, object] = {
     "classifier.light_variants": POS_INT,
     "validate.crop": OneOf(("pose", "mask")),
     "active.policy": OneOf(("paper", "belief")),
+    "active.evidence": OneOf(("joint", "classifier")),
+    "active.plan": OneOf(("posterior", "top_k")),
     "active.threshold": FRACTION,
     "active.confidence": FRACTION,
     "active.min_gain": Number(float, 0.0),

@@ -134,6 +134,9 @@ active:                # active classification (inference loop, next best view, 
   confidence: 0.95     # belief: classify once the top class probability reaches this
   min_gain: 0.02       # belief: move only where the expected gain in P(correct), less the motion cost, is at least this
   classifier_weight: 1.0   # belief: weight of the classifier's log posteriors (each view's also times 1 - its ambiguity)
+  evidence: joint      # belief: joint: the codebooks' likelihoods weigh the objects as well as the orientations | classifier: only the
+                       #   classifier weighs the objects, the codebooks rank each object's orientations
+  plan: posterior      # belief: the next view's expected gain under the whole posterior | top_k: each object's top_k hypotheses, equally
   top_k: 3             # orientation hypotheses per object's codebook
   aggregate: mean      # expected ambiguity over hypotheses: mean (paper) | max (reference code)
   motion_cost: 0.0     # added to a candidate's expected ambiguity per metre of camera motion

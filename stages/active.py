@@ -53,7 +53,8 @@ OUTPUTS = ["metrics.json", "trials.csv", "offline.csv", "offline.png", "moves.pn
 def policy_options(a) -> dict:
     """The options of every policy, from the ``active`` config."""
     return {"threshold": a.threshold, "aggregate": a.aggregate, "confidence": a.confidence, "min_gain": a.min_gain,
-            "classifier_weight": a.classifier_weight, "max_moves": a.max_moves, "motion_cost": a.motion_cost}
+            "classifier_weight": a.classifier_weight, "max_moves": a.max_moves, "motion_cost": a.motion_cost,
+            "evidence": a.evidence, "plan": a.plan}
 
 
 def make_classifier(ctx, name: str | None = None) -> inference.ActiveClassifier:
