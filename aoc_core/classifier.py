@@ -111,8 +111,7 @@ def shares_trunk(net: torch.nn.Module, encoder) -> bool:
 @torch.no_grad()
 def predict_trunk(net: MobileNetClassifier, trunk: torch.Tensor) -> np.ndarray:
     """Class probabilities from the shared trunk's map (see :func:`shares_trunk`)."""
-    if net.training:
-        net.eval()
+    net.eval()
     return F.softmax(net.classify_trunk(trunk), 1).numpy()
 
 
@@ -187,8 +186,7 @@ def train(module: ClassifierModule, data: LabelledViews, work_dir, out_dir, max_
 def predict(model: torch.nn.Module, images: np.ndarray, batch: int = 128) -> np.ndarray:
     """Class probabilities ``(N, C)`` of ``(N, S, S, 3) uint8`` crops; ``model``: the ResNet
     (``ClassifierModule.model`` or :func:`load`)."""
-    if model.training:
-        model.eval()
+    model.eval()
     out = []
     for s in range(0, len(images), batch):
         x = torch.from_numpy(np.ascontiguousarray(images[s:s + batch])).permute(0, 3, 1, 2).float() / 255.0

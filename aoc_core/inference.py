@@ -99,6 +99,7 @@ class ActiveClassifier:
         n_dirs = [len(np.unique(np.round(d, 4), axis=0)) for d in self._dirs]  # in-plane turns keep the direction
         self._near = [np.cos(FINE_RADIUS * np.sqrt(4 * np.pi / n)) for n in n_dirs]
         self.shared = classifier.shares_trunk(net, encoder)  # one trunk pass a view for the encoder and the classifier
+        net.eval()
         self.policy = policy_module.make(policy, **policy_options) if isinstance(policy, str) else policy
         self.radius = max(float(np.linalg.norm(h, axis=1).max()) for h in hulls)
         self.reset()
@@ -182,6 +183,13 @@ class ActiveClassifier:
             out += [(n, fix @ book.R[i], float(s)) for i, s in zip(best, sims)]  # best first
         return out
 
+    def _head(self, trunk) -> np.ndarray:
+        """The classifier's posteriors from the shared trunk's map (the net is in eval mode)."""
+        import torch
+
+        with torch.no_grad():
+            return torch.softmax(self.net.classify_trunk(trunk), 1)[0].numpy()
+
     def _threads(self):
         """torch on ``threads`` threads inside (one by default: one picture is too little work to share)."""
         import contextlib
@@ -247,7 +255,7 @@ class ActiveClassifier:
         crop = self.crop(rgb, K, t_obj, box)
         if self.shared:
             trunk = self.encoder.trunk_map(crop[None])
-            z, probs = self.encoder.query_rows(trunk), classifier.predict_trunk(self.net, trunk)[0]
+            z, probs = self.encoder.query_rows(trunk), self._head(trunk)
         else:
             z, probs = self.encoder.encode(crop[None]), classifier.predict(self.net, crop[None])[0]
         hyps = self.hypotheses(crop, t_obj, z)

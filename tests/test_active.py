@@ -520,3 +520,26 @@ def test_hypotheses_command_measures_the_codebooks_on_the_recorded_frames(tiny_a
     assert "recorded views" in res.stdout and "\nstrawberry |" in res.stdout and "\n2 |" in res.stdout
     res = subprocess.run(cmd + ["classifier.lr=0.5"], cwd=ROOT, capture_output=True, text=True)
     assert res.returncode == 1 and "no complete artifact of ['classifier']" in res.stderr
+
+
+def test_belief_evidence_classifier_leaves_the_objects_to_the_classifier():
+    """evidence=joint: the codebooks' likelihoods weigh the objects too; evidence=classifier: they only
+    rank each object's orientations, and an unsure classifier leaves the objects even."""
+    from aoc_core.codebook import Codebook
+
+    toy, cands = Toy(), nbv.sphere_candidates([0, 0, 0], 0.5, [0.0], 8)
+    R = toy.codebooks[0].R
+    toy.codebooks = [Codebook(np.ones((len(R), 8), np.float32) / np.sqrt(8), R), Codebook(np.zeros((len(R), 8), np.float32), R)]
+    view = toy.view(cands, 0, [0.5, 0.5], 0.9) | {"z": np.ones(8, np.float32) / np.sqrt(8)}  # a's codebook matches, b's does not
+    probs = {}
+    for evidence in ("joint", "classifier"):
+        pol = policy.BeliefPolicy(evidence=evidence)
+        pol.reset()
+        pol.update(toy, view)
+        probs[evidence] = pol.probs_of(toy)
+    assert probs["joint"][0] > 0.99
+    assert np.allclose(probs["classifier"], [0.5, 0.5])
+    pol = policy.BeliefPolicy(evidence="classifier")
+    pol.reset()
+    pol.update(toy, toy.view(cands, 2, [0.1, 0.9], 0.0) | {"z": view["z"]})  # the label side: a discriminative view
+    assert pol.probs_of(toy)[1] == pytest.approx(0.9, abs=1e-6)  # the classifier's word alone
