@@ -99,7 +99,6 @@ class ActiveClassifier:
         n_dirs = [len(np.unique(np.round(d, 4), axis=0)) for d in self._dirs]  # in-plane turns keep the direction
         self._near = [np.cos(FINE_RADIUS * np.sqrt(4 * np.pi / n)) for n in n_dirs]
         self.shared = classifier.shares_trunk(net, encoder)  # one trunk pass a view for the encoder and the classifier
-        net.eval()
         self.policy = policy_module.make(policy, **policy_options) if isinstance(policy, str) else policy
         self.radius = max(float(np.linalg.norm(h, axis=1).max()) for h in hulls)
         self.reset()
@@ -184,9 +183,11 @@ class ActiveClassifier:
         return out
 
     def _head(self, trunk) -> np.ndarray:
-        """The classifier's posteriors from the shared trunk's map (the net is in eval mode)."""
+        """The classifier's posteriors from the shared trunk's map."""
         import torch
 
+        if self.net.training:
+            self.net.eval()
         with torch.no_grad():
             return torch.softmax(self.net.classify_trunk(trunk), 1)[0].numpy()
 
