@@ -94,6 +94,7 @@ class ActiveClassifier:
         # the entries the first, rough crop is matched against (every codebook entry when None)
         self._rows = [torch.from_numpy(np.ascontiguousarray(b.embeddings, np.float32)) for b in codebooks]
         self.coarse = coarse
+        self._coarse_rows = None if coarse is None else [r[c].contiguous() for r, c in zip(self._rows, coarse)]  # gathered once
         # each entry's viewing direction in the object frame, and the codebook grid's step (rad)
         self._dirs = [np.ascontiguousarray(b.R[:, 2, :], np.float32) for b in codebooks]
         n_dirs = [len(np.unique(np.round(d, 4), axis=0)) for d in self._dirs]  # in-plane turns keep the direction
@@ -171,7 +172,7 @@ class ActiveClassifier:
         out = []
         for j, (n, book) in enumerate(zip(self.names, self.codebooks)):
             idx = np.arange(len(book.R)) if self.coarse is None else self.coarse[j]
-            sims = (z @ self._rows[j][idx].T)[0]
+            sims = (z @ (self._rows[j] if self.coarse is None else self._coarse_rows[j]).T)[0]
             fine = not coarse and self.coarse is not None
             best = idx[torch.topk(sims, min(FINE_SEEDS if fine else self.top_k, len(sims))).indices.numpy()]
             if fine:  # the fine pass around the coarse pass's best
