@@ -8,7 +8,8 @@ render:
   size: 64
   chunk: 64
 rank:
-  # 8 x 26 + 1 = 209 renders a view (under a fifth of the reference schedule's 1080), spent on small steps: the first
-  # two steps of the 0.4-rad schedule rarely improve on the codebook start, and its last steps still gain
-  steps: 8
+  # 10 x 26 + 1 = 261 renders a view (a quarter of the reference schedule's 1080), spent on small steps: the first
+  # two steps of the 0.4-rad schedule rarely improve on the codebook start, and its last steps still gain (with 8
+  # steps the last one still raised the best similarity on most views; 10 steps end at 0.3 degrees)
+  steps: 10
   radius: 0.18
