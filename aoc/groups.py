@@ -6,11 +6,12 @@ used). ResNet-18 as in the ``classifier`` stage, trained on the rendered views o
 (their ``render`` artifacts must exist: ``make render GROUP=<name>``), with the same
 augmentation. Written to ``<artifacts>/_groups/<key>/``: ``classifier.pt``, ``model.json``
 (``classes`` = the group names), ``logs/`` and the per-group validation accuracy in the manifest.
-The key covers the groups' render keys and the ``classifier`` config.
+It runs as a stage outside the DAG (:func:`aoc_core.pipeline.run_keyed`): the key covers the
+groups' render keys, the ``classifier`` config, the seed and this code; an interrupted training
+resumes from its last checkpoint.
 """
 
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -18,9 +19,14 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from aoc_core import artifacts, backgrounds, classifier, render, store
-from aoc_core.cachekey import code_digest
+from aoc_core.pipeline import run_keyed
 from stages import classifier as classifier_stage
 from aoc.app import active_classifier, artifact_paths, cli, compose
+
+
+NAME = "groups"
+VERSION = 1
+OUTPUTS = ["classifier.pt", "model.json"]  # what the runner checks before it publishes
 
 
 def render_paths(names: list[str], preset: str, overrides: list[str]) -> dict[str, tuple[Path, bool]]:
@@ -28,18 +34,22 @@ def render_paths(names: list[str], preset: str, overrides: list[str]) -> dict[st
     return {n: artifact_paths(n, preset, "render", overrides)["render"] for n in names}
 
 
-def artifact_key(cfg: DictConfig, render_keys: dict[str, str]) -> str:
-    params = OmegaConf.to_container(cfg.classifier, resolve=True)
-    return store.digest({"groups": render_keys, "classifier": params, "seed": cfg.seed, "code": code_digest("aoc.groups")})[:16]  # by name: also right when run as __main__
+def params_of(cfg: DictConfig) -> dict:
+    return {"classifier": OmegaConf.to_container(cfg.classifier, resolve=True), "seed": cfg.seed}
+
+
+def _run(cfg: DictConfig, paths: dict[str, Path], dry_run: bool = False, echo=print):
+    return run_keyed(sys.modules[__name__], params_of(cfg), paths, Path(cfg.artifacts_dir) / "_groups", "+".join(paths),
+                     dry_run=dry_run, progress=cfg.progress, gl_platform=cfg.gl_platform,
+                     trainer=OmegaConf.to_container(cfg.trainer), echo=echo)
 
 
 def locate(names: list[str], preset: str, overrides: list[str]) -> tuple[Path, bool]:
     """The group classifier's folder for ``names`` under ``preset`` and Hydra ``overrides``, and
     whether it is complete (runs nothing)."""
     cfg = compose(names[0], preset, overrides)
-    keys = {n: p.name for n, (p, _) in render_paths(names, preset, overrides).items()}
-    final = Path(cfg.artifacts_dir) / "_groups" / artifact_key(cfg, keys)
-    return final, store.is_complete(final)
+    outcome = _run(cfg, {n: p for n, (p, _) in render_paths(names, preset, overrides).items()}, dry_run=True, echo=lambda *a: None)
+    return outcome.path, outcome.status == "skipped"
 
 
 def group_views(paths: dict[str, Path]):
@@ -70,6 +80,25 @@ def grouped_active_classifier(groups: list[str], preset: str = "cpu", overrides:
     return GroupedActiveClassifier.from_artifacts(path, members)
 
 
+def run(ctx) -> dict:
+    """Train the group classifier on every rendered view of the groups ``ctx.inputs`` (their render folders)."""
+    names, c, seed = list(ctx.inputs), ctx.cfg.classifier, ctx.cfg.seed
+    rgb, mask, labels, size = group_views(ctx.inputs)
+    rng = np.random.default_rng(seed)
+    held = rng.random(len(labels)) < c.val_fraction
+    bank = backgrounds.background_bank(c.backgrounds, size, seed, c.get("background_folder"))
+    torch.manual_seed(seed)
+    module = classifier.ClassifierModule(len(names), lr=c.lr, weight_decay=c.weight_decay, weights_path=c.weights,
+                                         augment=dict(c.augment), backgrounds=bank, size=size, arch=c.arch,
+                                         mobilenet=dict(c.mobilenet))
+    stats = classifier.train(module, classifier.LabelledViews(rgb[~held], mask[~held], labels[~held]), ctx.work, ctx.out,
+                             c.max_steps, c.batch_size, seed, c.checkpoint_every, ctx.trainer or {}, ctx.progress)
+    val = classifier_stage.validation(module, rgb[held], mask[held], labels[held], names, seed)["per_class"]
+    classifier.save(module, ctx.out, names, size)
+    print(f"[groups] validation accuracy per group {val}")
+    return {k: (round(v, 5) if isinstance(v, float) else v) for k, v in stats.items()} | {"val_per_group": val, "views": int(len(labels))}
+
+
 @cli
 def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
@@ -88,39 +117,7 @@ def main(cfg: DictConfig) -> None:
             print(f"error: group {name!r} has no render artifact for preset {preset!r}; "
                   f"run `make render GROUP={name} PRESET={preset}` first", file=sys.stderr)
             sys.exit(1)
-    try:
-        rgb, mask, labels, size = group_views({n: p for n, (p, _) in paths.items()})
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(1)
-    c = cfg.classifier
-    params = OmegaConf.to_container(c, resolve=True)
-    keys = {n: p.name for n, (p, _) in paths.items()}
-    key = artifact_key(cfg, keys)
-    final = Path(cfg.artifacts_dir) / "_groups" / key
-    if store.is_complete(final):
-        print(f"[groups] skipped (up to date)  {final}")
-        return
-    tmp = store.temporary_folder(final)
-    rng = np.random.default_rng(cfg.seed)
-    held = rng.random(len(labels)) < c.val_fraction
-    bank = backgrounds.background_bank(c.backgrounds, size, cfg.seed, c.get("background_folder"))
-    torch.manual_seed(cfg.seed)
-    module = classifier.ClassifierModule(len(names), lr=c.lr, weight_decay=c.weight_decay, weights_path=c.weights,
-                                         augment=dict(c.augment), backgrounds=bank, size=size, arch=c.arch,
-                                         mobilenet=dict(c.mobilenet))
-    t0 = time.perf_counter()
-    stats = classifier.train(module, classifier.LabelledViews(rgb[~held], mask[~held], labels[~held]), tmp / "work", tmp,
-                             c.max_steps, c.batch_size, cfg.seed, c.checkpoint_every, OmegaConf.to_container(cfg.trainer), cfg.progress)
-    val = classifier_stage.validation(module, rgb[held], mask[held], labels[held], names, cfg.seed)["per_class"]
-    classifier.save(module, tmp, names, size)
-    import shutil
-
-    shutil.rmtree(tmp / "work", ignore_errors=True)
-    summary = {k: (round(v, 5) if isinstance(v, float) else v) for k, v in stats.items()} | {"val_per_group": val, "views": int(len(labels))}
-    store.publish(tmp, final, {"stage": "groups", "key": key, "groups": keys, "params": params, "summary": summary,
-                               "wall_s": round(time.perf_counter() - t0, 3), "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
-    print(f"[groups] ran: {names}, validation accuracy per group {val}  {final}")
+    _run(cfg, {n: p for n, (p, _) in paths.items()})
 
 
 if __name__ == "__main__":

@@ -5,26 +5,33 @@ current config (by computing its cache key, as a dry run would), and collects th
 ``summary.json`` (``best_threshold``, ``rows`` of ``{threshold, bucket, accuracy, n}``),
 ``table.md`` and ``accuracy.png`` (accuracy vs training threshold, one curve per test bucket: the
 paper's figure). The best threshold is the one most accurate on views with ambiguity < 0.5 (then
-on all views). Written to ``<artifacts>/<group>/summary/<key>/``, keyed by the validate keys.
+on all views). Written to ``<artifacts>/<group>/summary/<key>/`` by the runner of every stage
+(:func:`aoc_core.pipeline.run_keyed`): keyed by the split and validate keys of each threshold and
+this code.
 """
 
 import json
 import sys
-import time
 from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
-from aoc_core import report, store
+from aoc_core import artifacts, report, store
+from aoc_core.pipeline import run_keyed
 from aoc.app import ROOT, cli
 
+NAME = "summary"
+VERSION = 1
+OUTPUTS = ["summary.json", "table.md", "accuracy.png"]  # what the runner checks before it publishes
 BEST_BUCKET = "lt_0.5"
 
 
-def collect(cfg: DictConfig) -> tuple[list[dict], dict, list[float]]:
+def locate_inputs(cfg: DictConfig) -> tuple[dict[str, Path], list[float]]:
+    """The split and validate folders of every ``sweep.thresholds`` under ``cfg`` (found by their
+    keys, as a dry run finds them), and the thresholds that have no complete validate artifact."""
     from aoc_core.pipeline import run_pipeline
 
-    rows, found, missing = [], {}, []
+    inputs, missing = {}, []
     for t in cfg.sweep.thresholds:
         c = cfg.copy()
         c.split.threshold = float(t)
@@ -32,13 +39,28 @@ def collect(cfg: DictConfig) -> tuple[list[dict], dict, list[float]]:
         if out["validate"].status != "skipped":
             missing.append(float(t))
             continue
-        metrics = json.loads((out["validate"].path / "metrics.json").read_text())
-        kept = store.read_manifest(out["split"].path)["summary"]["views"]
-        found[float(t)] = {"validate": out["validate"].key, "path": str(out["validate"].path),
-                           "train_fraction": {k: v["fraction"] for k, v in kept.items()},
-                           "one_class_fraction": metrics["one_class_fraction"]}
-        rows += [{"threshold": float(t), "bucket": b["bucket"], "accuracy": b["accuracy"], "n": b["n"]} for b in metrics["buckets"]]
-    return rows, found, missing
+        inputs[f"split@{float(t):g}"], inputs[f"validate@{float(t):g}"] = out["split"].path, out["validate"].path
+    return inputs, missing
+
+
+def kept_fractions(split: Path) -> dict[str, float]:
+    """The share of each object's rendered views a split artifact keeps for training."""
+    out = {}
+    for o in artifacts.objects(split):
+        g = store.open_zarr(split / o["name"] / "split.zarr")
+        out[o["name"]] = g["index"].shape[0] / max(g["ambiguity"].shape[0], 1)
+    return out
+
+
+def collect(inputs: dict[str, Path], thresholds: list[float]) -> tuple[list[dict], dict]:
+    rows, found = [], {}
+    for t in thresholds:
+        validate = inputs[f"validate@{t:g}"]
+        metrics = json.loads((validate / "metrics.json").read_text())
+        found[t] = {"validate": validate.name, "path": str(validate), "train_fraction": kept_fractions(inputs[f"split@{t:g}"]),
+                    "one_class_fraction": metrics["one_class_fraction"]}
+        rows += [{"threshold": t, "bucket": b["bucket"], "accuracy": b["accuracy"], "n": b["n"]} for b in metrics["buckets"]]
+    return rows, found
 
 
 def best_threshold(rows: list[dict]) -> float:
@@ -60,26 +82,30 @@ def table(rows: list[dict], found: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def run(ctx) -> dict:
+    thresholds = [float(t) for t in ctx.cfg.thresholds]
+    rows, found = collect(ctx.inputs, thresholds)
+    best = best_threshold(rows)
+    summary = {"group": ctx.group, "best_threshold": best, "best_bucket": BEST_BUCKET, "rows": rows,
+               "thresholds": {str(t): v for t, v in found.items()}}
+    store.write_json(ctx.out / "summary.json", summary)
+    (ctx.out / "table.md").write_text(table(rows, found))
+    report.threshold_figure(rows, ctx.group, best, ctx.out / "accuracy.png")
+    print(table(rows, found) + f"\nbest threshold: {best:g} (most accurate on {BEST_BUCKET})")
+    return {"best_threshold": best}
+
+
 @cli
 def main(cfg: DictConfig) -> None:
     OmegaConf.set_struct(cfg, False)
-    rows, found, missing = collect(cfg)
+    inputs, missing = locate_inputs(cfg)
     if missing:
         print(f"error: no validate result for split.threshold={missing} with this config; run "
               f"`make sweep GROUP={cfg.group.name} PRESET=...` first", file=sys.stderr)
         sys.exit(1)
-    best = best_threshold(rows)
-    key = store.digest(sorted(v["validate"] for v in found.values()))[:16]
-    final = Path(cfg.artifacts_dir) / cfg.group.name / "summary" / key
-    tmp = store.temporary_folder(final)
-    summary = {"group": cfg.group.name, "best_threshold": best, "best_bucket": BEST_BUCKET, "rows": rows,
-               "thresholds": {str(t): v for t, v in found.items()}}
-    store.write_json(tmp / "summary.json", summary)
-    (tmp / "table.md").write_text(table(rows, found))
-    report.threshold_figure(rows, cfg.group.name, best, tmp / "accuracy.png")
-    store.publish(tmp, final, {"stage": "summary", "group": cfg.group.name, "key": key, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-                               "inputs": {str(t): v["validate"] for t, v in found.items()}})
-    print(table(rows, found) + f"\nbest threshold: {best:g} (most accurate on {BEST_BUCKET})\n{final}")
+    params = {"thresholds": sorted(float(t) for t in cfg.sweep.thresholds), "best_bucket": BEST_BUCKET}
+    run_keyed(sys.modules[__name__], params, inputs, Path(cfg.artifacts_dir) / cfg.group.name / "summary", cfg.group.name,
+              progress=cfg.progress)
 
 
 if __name__ == "__main__":

@@ -158,6 +158,32 @@ def run_pipeline(cfg: DictConfig, pipeline_file: Path, target: str = "all", dry_
     return outcomes
 
 
+def run_keyed(module, params: dict, inputs: dict[str, Path], root: Path, group: str, force: bool = False,
+              dry_run: bool = False, progress: bool = True, gl_platform: str = "auto", trainer: dict | None = None,
+              echo=print) -> Outcome:
+    """One stage outside the DAG, e.g. a tool over several groups (``aoc.groups``) or several configs
+    (``aoc.summary``): the same key rule (name, version, params, its inputs' keys, its code),
+    temporary folder, declared ``OUTPUTS`` and manifest as a DAG stage. ``inputs``: the artifact
+    folders it reads (a folder's name is its key); the artifact is ``root/<key>``."""
+    name = module.__spec__.name if getattr(module, "__spec__", None) else module.__name__  # also right as __main__
+    material = {"stage": module.NAME, "version": module.VERSION, "params": params,
+                "inputs": {k: Path(p).name for k, p in inputs.items()}, "code": code_digest(name)}
+    key = store.digest(material)[:16]
+    final = root / key
+    if store.is_complete(final) and not force:
+        outcome = Outcome(module.NAME, "skipped", "up to date", key, final)
+    elif dry_run:
+        outcome = Outcome(module.NAME, "would run", why_changed(material, root), key, final)
+    else:
+        ctx = Context(module.NAME, group, OmegaConf.create(params), {k: Path(p) for k, p in inputs.items()}, final,
+                      progress=progress, gl_platform=gl_platform, trainer=trainer)
+        reason = "forced" if force and store.is_complete(final) else why_changed(material, root)
+        outcome = _run_stage(module, params, material, ctx, reason, replace=force and store.is_complete(final))
+    wall = f" in {outcome.wall_s:.1f}s" if outcome.status == "ran" else ""
+    echo(f"[{module.NAME}] {outcome.status} ({outcome.reason}){wall}  {outcome.path}")
+    return outcome
+
+
 def _run_stage(module, params: dict, material: dict, ctx: Context, reason: str, replace: bool = False) -> Outcome:
     """Run one stage into a temporary folder beside its final one (``ctx.out``) and publish it."""
     final = ctx.out
