@@ -37,8 +37,8 @@ def test_training_killed_with_sigkill_resumes_from_its_checkpoint(tmp_path, stag
     art = tmp_path / "a"
     upstream = {"encoder": "render", "classifier": "split"}[stage]
     Runner(art)(upstream)
-    args = [f"target={stage}", "preset=tiny", f"artifacts_dir={art}", "progress=false", "encoder=aae",
-            f"{steps}.max_steps={total}", f"{steps}.checkpoint_every=10"]
+    args = [f"target={stage}", "preset=tiny", f"artifacts_dir={art}", "progress=false",
+            f"{steps}.max_steps={total}", f"{steps}.checkpoint_every=10"] + (["encoder=aae"] if stage == "encoder" else [])
     proc = subprocess.Popen([sys.executable, "-m", "aoc.run", *args], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, start_new_session=True)
     folder = art / "foodboxes" / stage
