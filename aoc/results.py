@@ -13,6 +13,7 @@ in it can be traced to an artifact and remade by the command in its row.
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 
@@ -76,8 +77,8 @@ def _fmt(v) -> str:
         return "-"
     if isinstance(v, list):
         return " / ".join(_fmt(x) for x in v)
-    if isinstance(v, float):
-        return f"{v:.3f}"
+    if isinstance(v, float):  # cut, not rounded, to 3 decimals: 0.9499 reads 0.949, never as a 0.95 it is not
+        return f"{math.floor(v * 1000 + 1e-9) / 1000:.3f}" if math.isfinite(v) else str(v)
     return str(v)
 
 

@@ -7,7 +7,9 @@ their difference masks). Per encoder:
 * margin kept: on the views that show the difference, the share where an augmented view of A (a
   photo background, brightness, contrast, saturation, blur, noise) stays closer to A's template
   than to B's at the same pose;
-* encode ms/view (a batch of 200) and ms for one crop, on this machine's threads.
+* encode ms/view (a batch of 200) and ms for one crop, on this machine's threads;
+* training time (the encoder stage's wall time) and codebook views/s (the codebook stage's), from
+  the manifests of the group's artifacts where they exist.
 The AAE is measured where its encoder artifact exists for the group (`make train_aae GROUP=...`).
 Prints a table and writes it to bench.json; asserts nothing.
 """
@@ -19,7 +21,7 @@ import time
 import numpy as np
 import torch
 
-from aoc_core import aae, backgrounds, encoders, geometry, render
+from aoc_core import aae, backgrounds, encoders, geometry, render, store
 from aoc_core.pipeline import run_pipeline
 from bench.common import ROOT, config, record
 
@@ -39,9 +41,26 @@ def views_of(group: str, preset: str, artifacts: str, n: int = 200):
     for name in names:
         dm = clean / name / "diff_mask.png"
         views[name] = render.render_range(clean / name / "mesh.obj", dm if dm.is_file() else None, s, R)
-    aae_dir = run_pipeline(config(f"group={group}", f"preset={preset}", f"artifacts_dir={artifacts}", "encoder=aae"),
-                           ROOT / "pipeline.yaml", target="encoder", dry_run=True, echo=lambda line: None)[-1]
-    return names, views, s.size, (aae_dir.path if aae_dir.status == "skipped" else None)
+    return names, views, s.size, built(group, preset, artifacts, "aae")["encoder"]
+
+
+def built(group: str, preset: str, artifacts: str, encoder: str) -> dict:
+    """The complete ``encoder`` and ``codebook`` artifact folders of one encoder for a group (None where absent)."""
+    out = run_pipeline(config(f"group={group}", f"preset={preset}", f"artifacts_dir={artifacts}", f"encoder={encoder}"),
+                       ROOT / "pipeline.yaml", target="codebook", dry_run=True, echo=lambda line: None)
+    return {o.stage: (o.path if o.status == "skipped" else None) for o in out}
+
+
+def costs(found: dict) -> dict:
+    """Training time (the encoder stage's wall time) and codebook views/s, from the manifests."""
+    out = {"train_s": None, "codebook_views_per_s": None}
+    if found.get("encoder") is not None:
+        out["train_s"] = round(store.read_manifest(found["encoder"])["wall_s"], 1)
+    if found.get("codebook") is not None:
+        book = found["codebook"]
+        n = sum(store.open_zarr(p)["R"].shape[0] for p in book.glob("*/codebook.zarr"))
+        out["codebook_views_per_s"] = round(n / store.read_manifest(book)["wall_s"], 1)
+    return out
 
 
 def measure(enc, a: dict, b: dict, size: int) -> dict:
@@ -84,16 +103,18 @@ def main():
         if aae_dir is not None:
             candidates["aae"] = encoders.load(aae_dir)
         for label, enc in candidates.items():
-            rows[f"{group}/{label}"] = measure(enc, views[names[0]], views[names[1]], size)
+            rows[f"{group}/{label}"] = measure(enc, views[names[0]], views[names[1]], size) | costs(built(group, args.preset, args.artifacts, label))
         if aae_dir is None:
             rows[f"{group}/aae"] = {"note": f"no trained AAE for {group} at preset {args.preset}: make train_aae GROUP={group}"}
     print(f"encoder benchmark, preset {args.preset}, 200 rotations per group, torch threads {torch.get_num_threads()}")
-    print(f"{'group/encoder':<24}{'gap':>8}{'margin kept':>13}{'ms/view':>9}{'ms one':>8}{'dim':>7}")
+    print(f"{'group/encoder':<24}{'gap':>8}{'margin kept':>13}{'ms/view':>9}{'ms one':>8}{'dim':>7}{'train s':>9}{'codebook views/s':>18}")
+    show = lambda v: "-" if v is None else f"{v:g}"  # noqa: E731  (no artifact of that stage yet)
     for k, r in rows.items():
         if "note" in r:
             print(f"{k:<24}  {r['note']}")
             continue
-        print(f"{k:<24}{r['gap']:>8.4f}{r['margin_kept']:>13.3f}{r['encode_ms_per_view']:>9.2f}{r['encode_ms_one_crop']:>8.2f}{r['dim']:>7}")
+        print(f"{k:<24}{r['gap']:>8.4f}{r['margin_kept']:>13.3f}{r['encode_ms_per_view']:>9.2f}{r['encode_ms_one_crop']:>8.2f}{r['dim']:>7}"
+              f"{show(r['train_s']):>9}{show(r['codebook_views_per_s']):>18}")
     record({"encoders": rows})
 
 

@@ -71,6 +71,7 @@ def test_report_opens_in_headless_chromium_with_every_image_loaded(shared):
 
 def test_results_tables_are_the_metrics_files_of_the_current_config(shared, tmp_path):
     import json
+    import math
     import os
 
     docs = tmp_path / "docs"
@@ -86,7 +87,7 @@ def test_results_tables_are_the_metrics_files_of_the_current_config(shared, tmp_
     gt = json.loads(folder.read_text())["group_mean"]["spearman_gt"]
     assert rank["values"]["spearman_gt"] == gt and rank["encoder"] == "mobilenet" and rank["overrides"] == []
     text = (docs / "results.md").read_text()
-    assert f"| `foodboxes` | tiny | (default) | mobilenet | {gt:.3f} |" in text
+    assert f"| `foodboxes` | tiny | (default) | mobilenet | {math.floor(gt * 1000 + 1e-9) / 1000:.3f} |" in text  # cut, not rounded
     # a second config adds its own rows and keeps the first's
     res = subprocess.run([*cmd, "rank.normalize=rank"], cwd=ROOT, capture_output=True, text=True, env=env)
     assert res.returncode == 0 and "0 rows measured" in res.stdout  # not computed: nothing is run
