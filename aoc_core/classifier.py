@@ -111,7 +111,8 @@ def shares_trunk(net: torch.nn.Module, encoder) -> bool:
 @torch.no_grad()
 def predict_trunk(net: MobileNetClassifier, trunk: torch.Tensor) -> np.ndarray:
     """Class probabilities from the shared trunk's map (see :func:`shares_trunk`)."""
-    net.eval()
+    if net.training:  # a no-op eval() on every call costs a step's worth of module walks
+        net.eval()
     return F.softmax(net.classify_trunk(trunk), 1).numpy()
 
 
@@ -195,7 +196,7 @@ def predict(model: torch.nn.Module, images: np.ndarray, batch: int = 128) -> np.
 
 
 def save_weights(module: ClassifierModule, path) -> None:
-    """The ResNet's state dict (``torch.load(..., weights_only=True)``)."""
+    """The network's state dict (``torch.load(..., weights_only=True)``)."""
     torch.save({k: v.detach().cpu() for k, v in module.model.state_dict().items()}, path)
 
 

@@ -183,15 +183,6 @@ class ActiveClassifier:
             out += [(n, fix @ book.R[i], float(s)) for i, s in zip(best, sims)]  # best first
         return out
 
-    def _head(self, trunk) -> np.ndarray:
-        """The classifier's posteriors from the shared trunk's map."""
-        import torch
-
-        if self.net.training:
-            self.net.eval()
-        with torch.no_grad():
-            return torch.softmax(self.net.classify_trunk(trunk), 1)[0].numpy()
-
     def _threads(self):
         """torch on ``threads`` threads inside (one by default: one picture is too little work to share)."""
         import contextlib
@@ -257,7 +248,7 @@ class ActiveClassifier:
         crop = self.crop(rgb, K, t_obj, box)
         if self.shared:
             trunk = self.encoder.trunk_map(crop[None])
-            z, probs = self.encoder.query_rows(trunk), self._head(trunk)
+            z, probs = self.encoder.query_rows(trunk), classifier.predict_trunk(self.net, trunk)[0]
         else:
             z, probs = self.encoder.encode(crop[None]), classifier.predict(self.net, crop[None])[0]
         hyps = self.hypotheses(crop, t_obj, z)

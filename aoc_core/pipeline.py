@@ -127,34 +127,24 @@ def run_pipeline(cfg: DictConfig, pipeline_file: Path, target: str = "all", dry_
     for name in order:
         module = importlib.import_module(stages[name].module)
         params = declared_params(cfg, list(module.PARAMS))
-        hashed = module.key_material(params) if hasattr(module, "key_material") else params
-        material = {"stage": name, "version": module.VERSION, "params": hashed,
-                    "inputs": {d: keys[d] for d in stages[name].deps}, "code": code_digest(module)}
+        material = _material(name, module, params, {d: keys[d] for d in stages[name].deps}, code_digest(module))
         keys[name] = store.digest(material)[:16]
         final = paths[name] = root / name / keys[name]
-        if store.is_complete(final) and force != name:
-            outcome = Outcome(name, "skipped", "up to date", keys[name], final)
-        elif shard is not None and not dry_run:
+        inputs = {d: paths[d] for d in stages[name].deps}
+        if shard is not None and not dry_run and not (store.is_complete(final) and force != name):
             if name != target:
                 raise ValueError(f"stage {name!r} is not complete; shard jobs need complete upstream artifacts: "
                                  f"run `make {name}` first")
             if not shards.shardable(module):
                 raise ValueError(f"stage {name!r} cannot be sharded (it has no units/compute/assemble)")
-            ctx = Context(name, group, OmegaConf.create(params), {d: paths[d] for d in stages[name].deps},
-                          final, workers, progress, gl_platform, trainer)
+            ctx = Context(name, group, OmegaConf.create(params), inputs, final, workers, progress, gl_platform, trainer)
             status, part = shards.run_shard(module, ctx, *shard, workers=workers)
             outcome = Outcome(name, status, f"shard {shard[0]} of {shard[1]}", keys[name], part)
         else:
-            reason = "forced" if force == name and store.is_complete(final) else why_changed(material, root / name)
-            if dry_run:
-                outcome = Outcome(name, "would run", reason, keys[name], final)
-            else:
-                ctx = Context(name, group, OmegaConf.create(params), {d: paths[d] for d in stages[name].deps},
-                              final, workers, progress, gl_platform, trainer)
-                outcome = _run_stage(module, params, material, ctx, reason, replace=force == name)
+            outcome = _step(module, params, material, inputs, final, group, force=force == name, dry_run=dry_run,
+                            workers=workers, progress=progress, gl_platform=gl_platform, trainer=trainer)
         outcomes.append(outcome)
-        wall = f" in {outcome.wall_s:.1f}s" if outcome.status == "ran" else ""
-        echo(f"[{name:<{width}}] {outcome.status} ({outcome.reason}){wall}  {outcome.path}")
+        echo(_line(outcome, width))
     return outcomes
 
 
@@ -166,22 +156,38 @@ def run_keyed(module, params: dict, inputs: dict[str, Path], root: Path, group: 
     temporary folder, declared ``OUTPUTS`` and manifest as a DAG stage. ``inputs``: the artifact
     folders it reads (a folder's name is its key); the artifact is ``root/<key>``."""
     name = module.__spec__.name if getattr(module, "__spec__", None) else module.__name__  # also right as __main__
-    material = {"stage": module.NAME, "version": module.VERSION, "params": params,
-                "inputs": {k: Path(p).name for k, p in inputs.items()}, "code": code_digest(name)}
-    key = store.digest(material)[:16]
-    final = root / key
-    if store.is_complete(final) and not force:
-        outcome = Outcome(module.NAME, "skipped", "up to date", key, final)
-    elif dry_run:
-        outcome = Outcome(module.NAME, "would run", why_changed(material, root), key, final)
-    else:
-        ctx = Context(module.NAME, group, OmegaConf.create(params), {k: Path(p) for k, p in inputs.items()}, final,
-                      progress=progress, gl_platform=gl_platform, trainer=trainer)
-        reason = "forced" if force and store.is_complete(final) else why_changed(material, root)
-        outcome = _run_stage(module, params, material, ctx, reason, replace=force and store.is_complete(final))
-    wall = f" in {outcome.wall_s:.1f}s" if outcome.status == "ran" else ""
-    echo(f"[{module.NAME}] {outcome.status} ({outcome.reason}){wall}  {outcome.path}")
+    inputs = {k: Path(p) for k, p in inputs.items()}
+    material = _material(module.NAME, module, params, {k: p.name for k, p in inputs.items()}, code_digest(name))
+    final = root / store.digest(material)[:16]
+    outcome = _step(module, params, material, inputs, final, group, force=force, dry_run=dry_run,
+                    progress=progress, gl_platform=gl_platform, trainer=trainer)
+    echo(_line(outcome, len(module.NAME)))
     return outcome
+
+
+def _material(name: str, module, params: dict, input_keys: dict[str, str], code: str) -> dict:
+    """What a stage's key is the digest of (``key_material(params)`` replaces the params where a stage has it)."""
+    hashed = module.key_material(params) if hasattr(module, "key_material") else params
+    return {"stage": name, "version": module.VERSION, "params": hashed, "inputs": input_keys, "code": code}
+
+
+def _step(module, params: dict, material: dict, inputs: dict[str, Path], final: Path, group: str, force: bool,
+          dry_run: bool, **context) -> Outcome:
+    """One keyed stage, in the DAG or outside it: skip it when complete (unless forced), say why it
+    would run on a dry run, else run and publish it."""
+    complete = store.is_complete(final)
+    if complete and not force:
+        return Outcome(material["stage"], "skipped", "up to date", final.name, final)
+    reason = "forced" if complete else why_changed(material, final.parent)
+    if dry_run:
+        return Outcome(material["stage"], "would run", reason, final.name, final)
+    ctx = Context(material["stage"], group, OmegaConf.create(params), inputs, final, **context)
+    return _run_stage(module, params, material, ctx, reason, replace=force)
+
+
+def _line(outcome: Outcome, width: int) -> str:
+    wall = f" in {outcome.wall_s:.1f}s" if outcome.status == "ran" else ""
+    return f"[{outcome.stage:<{width}}] {outcome.status} ({outcome.reason}){wall}  {outcome.path}"
 
 
 def _run_stage(module, params: dict, material: dict, ctx: Context, reason: str, replace: bool = False) -> Outcome:

@@ -11,7 +11,7 @@ loop's limits (moves, revisits, motion cost, when to stop) are the policy's own 
   expected ambiguity (plus ``motion_cost`` per metre) that it has not visited.
 - :class:`BeliefPolicy` (``belief``): a posterior over (object, orientation) in the world frame.
   Every view adds its top-k hypotheses of every object (``top_k`` of the classifier), pooled in
-  the world frame by the known camera pose,, and scores every pooled hypothesis with the codebook similarity it predicts in
+  the world frame by the known camera pose, and scores every pooled hypothesis with the codebook similarity it predicts in
   that view, turned into a likelihood by a temperature calibrated on rendered views (the
   ``codebook`` stage's ``calibration.json``); the classifier's posteriors of every view are
   multiplied in, each weighted by how discriminative the view is under the belief (1 - its
@@ -23,7 +23,8 @@ loop's limits (moves, revisits, motion cost, when to stop) are the policy's own 
   baseline every next-view choice is measured against).
 
 Everything here works on cached per-view tables (embeddings, codebooks, label-view ambiguities):
-nothing is rendered in the loop.
+nothing is rendered in the loop. :func:`calibration` scores how far the final class probabilities
+of a set of trials are from their accuracy.
 """
 
 from __future__ import annotations
@@ -248,3 +249,17 @@ def with_limits(policy, **changes):
     if isinstance(policy, RandomPolicy):
         return RandomPolicy(with_limits(policy.base, **changes), policy.seed)
     return replace(policy, **changes)
+
+
+def calibration(conf: list[float], correct: list[bool], bins: int = 10) -> dict:
+    """Expected calibration error over ``bins`` equal-width confidence bins, and the mean negative
+    log-likelihood of the truth (``conf`` is the probability given to the answer)."""
+    conf, correct = np.asarray(conf, float), np.asarray(correct, bool)
+    if not len(conf):
+        return {"ece": float("nan"), "nll": float("nan")}
+    edges = np.linspace(0.0, 1.0, bins + 1)
+    which = np.clip(np.digitize(conf, edges[1:-1]), 0, bins - 1)
+    ece = sum(abs(correct[which == b].mean() - conf[which == b].mean()) * (which == b).mean() for b in range(bins) if (which == b).any())
+    # with two or more classes the truth's probability is conf when right; when wrong at most 1 - conf
+    p_truth = np.where(correct, conf, np.clip(1.0 - conf, 1e-6, 1.0))
+    return {"ece": float(ece), "nll": float(-np.log(np.clip(p_truth, 1e-6, 1.0)).mean())}

@@ -191,20 +191,6 @@ def _offline_row(sid, ids, start, name, path, decisions, names, truth) -> dict:
 
 
 # ---------------------------------------------------------------------------- online
-def calibration(conf: list[float], correct: list[bool], bins: int = 10) -> dict:
-    """Expected calibration error over ``bins`` equal-width confidence bins, and the mean negative
-    log-likelihood of the truth (``conf`` is the probability given to the answer)."""
-    conf, correct = np.asarray(conf, float), np.asarray(correct, bool)
-    if not len(conf):
-        return {"ece": float("nan"), "nll": float("nan")}
-    edges = np.linspace(0.0, 1.0, bins + 1)
-    which = np.clip(np.digitize(conf, edges[1:-1]), 0, bins - 1)
-    ece = sum(abs(correct[which == b].mean() - conf[which == b].mean()) * (which == b).mean() for b in range(bins) if (which == b).any())
-    # with two or more classes the truth's probability is conf when right; when wrong at most 1 - conf
-    p_truth = np.where(correct, conf, np.clip(1.0 - conf, 1e-6, 1.0))
-    return {"ece": float(ece), "nll": float(-np.log(np.clip(p_truth, 1e-6, 1.0)).mean())}
-
-
 def online(ctx, clf, pols):
     a, rec = ctx.cfg.active, ctx.cfg.record
     names = clf.names
@@ -287,7 +273,7 @@ def online(ctx, clf, pols):
     for name, st in stats.items():
         curve = np.mean(st["by_budget"], 0).tolist() if st["by_budget"] else [mean(st["correct"])] * len(budgets)
         per[name] = {"online_accuracy": mean(st["correct"]), "mean_moves": mean(st["moves"]) if st["moves"] else 0.0,
-                     "mean_path_length_m": mean(st["length"]) if st["length"] else 0.0, **calibration(st["conf"], st["correct"]),
+                     "mean_path_length_m": mean(st["length"]) if st["length"] else 0.0, **policy.calibration(st["conf"], st["correct"]),
                      "accuracy_vs_moves": curve}
     chosen = per[a.policy]
     ok = stats[a.policy]["correct"]

@@ -543,3 +543,13 @@ def test_belief_evidence_classifier_leaves_the_objects_to_the_classifier():
     pol.reset()
     pol.update(toy, toy.view(cands, 2, [0.1, 0.9], 0.0) | {"z": view["z"]})  # the label side: a discriminative view
     assert pol.probs_of(toy)[1] == pytest.approx(0.9, abs=1e-6)  # the classifier's word alone
+
+
+def test_calibration_is_zero_when_confidence_is_accuracy_and_grows_when_overconfident():
+    # 10 trials at confidence 0.8, 8 right: calibrated; the same answers at 0.99: off by 0.19
+    right = [True] * 8 + [False] * 2
+    assert policy.calibration([0.8] * 10, right)["ece"] == pytest.approx(0.0, abs=1e-12)
+    over = policy.calibration([0.99] * 10, right)
+    assert over["ece"] == pytest.approx(0.19)
+    assert over["nll"] > policy.calibration([0.8] * 10, right)["nll"]
+    assert np.isnan(policy.calibration([], [])["ece"])
