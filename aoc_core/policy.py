@@ -114,7 +114,8 @@ class BeliefPolicy:
     temperature: float | None = None  # codebook similarity -> log likelihood; None: the codebook's calibration
     max_moves: int = 3
     motion_cost: float = 0.0
-    evidence: str = "joint"  # joint: the codebooks' likelihoods weigh the objects too | classifier: they rank each object's orientations only
+    evidence: str = "joint"  # joint: the codebooks' likelihoods weigh the objects too | classifier: they rank each object's orientations only |
+    # weighted: they weigh the objects by 1 - the view's ambiguity, as the classifier's posteriors are
     plan: str = "posterior"  # the next view under: the whole posterior | top_k: each object's top_k hypotheses, equally
     name = "belief"
 
@@ -168,9 +169,12 @@ class BeliefPolicy:
     def hypothesis_posterior(self, model, with_classifier: bool = True) -> np.ndarray:
         """``(H,)`` posterior of the pooled hypotheses: each object's hypotheses share its prior.
         With ``evidence="classifier"`` the codebooks' likelihoods are normalised within each object
-        (they say which orientation, not which object), and only the classifier moves the objects."""
+        (they say which orientation, not which object), and only the classifier moves the objects;
+        with ``evidence="weighted"`` see :meth:`_weighted_posterior`."""
         J = len(model.names)
         counts = np.bincount(self.objs, minlength=J).astype(float)
+        if self.evidence == "weighted":
+            return self._weighted_posterior(model, counts, with_classifier)
         logp = self.loglik.sum(0) - np.log(counts[self.objs])
         if self.evidence == "classifier":
             for j in range(J):
@@ -178,6 +182,28 @@ class BeliefPolicy:
                 if sel.any():
                     x = logp[sel]
                     logp[sel] = x - (x.max() + np.log(np.exp(x - x.max()).sum()))
+        if with_classifier:
+            logp = logp + self._class_log_evidence(J)[self.objs]
+        return _softmax(logp)
+
+    def _weighted_posterior(self, model, counts: np.ndarray, with_classifier: bool) -> np.ndarray:
+        """``evidence="weighted"``: each view's codebook likelihood split into what it says about the
+        orientation (within each object) and about the object (each object's log-sum-exp), the
+        latter weighted by 1 - the view's ambiguity under the belief, as the classifier's posteriors
+        are: at a view that shows no difference the other object imitates this one, so its
+        likelihood ratio between the objects is noise. A view not weighted yet counts for its
+        orientation only."""
+        J = len(model.names)
+        w = np.zeros(len(self.loglik))
+        w[: len(self.amb)] = 1.0 - self.amb
+        per_object = np.full((len(self.loglik), J), -np.inf)
+        for j in range(J):
+            sel = self.objs == j
+            if sel.any():
+                x = self.loglik[:, sel]
+                top = x.max(1, keepdims=True)
+                per_object[:, j] = (top + np.log(np.exp(x - top).sum(1, keepdims=True)))[:, 0] - np.log(counts[j])
+        logp = (self.loglik - per_object[:, self.objs] + w[:, None] * per_object[:, self.objs]).sum(0) - np.log(counts[self.objs])
         if with_classifier:
             logp = logp + self._class_log_evidence(J)[self.objs]
         return _softmax(logp)

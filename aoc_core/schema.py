@@ -139,7 +139,7 @@ RULES: dict[str, object] = {
     "classifier.light_variants": POS_INT,
     "validate.crop": OneOf(("pose", "mask")),
     "active.policy": OneOf(("paper", "belief")),
-    "active.evidence": OneOf(("joint", "classifier")),
+    "active.evidence": OneOf(("joint", "classifier", "weighted")),
     "active.plan": OneOf(("posterior", "top_k")),
     "active.threshold": FRACTION,
     "active.confidence": FRACTION,

@@ -543,6 +543,12 @@ def test_belief_evidence_classifier_leaves_the_objects_to_the_classifier():
     pol.reset()
     pol.update(toy, toy.view(cands, 2, [0.1, 0.9], 0.0) | {"z": view["z"]})  # the label side: a discriminative view
     assert pol.probs_of(toy)[1] == pytest.approx(0.9, abs=1e-6)  # the classifier's word alone
+    # evidence=weighted: the codebooks weigh the objects times 1 - the view's ambiguity
+    for i, expected in ((0, 0.5), (2, probs["joint"][0])):  # azimuth 0: ambiguous (weight 0); 90: the label (weight 1)
+        pol = policy.BeliefPolicy(evidence="weighted")
+        pol.reset()
+        pol.update(toy, toy.view(cands, i, [0.5, 0.5], 0.9) | {"z": view["z"]})
+        assert pol.probs_of(toy)[0] == pytest.approx(expected, abs=1e-6)
 
 
 def test_calibration_is_zero_when_confidence_is_accuracy_and_grows_when_overconfident():
