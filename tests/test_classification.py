@@ -88,7 +88,7 @@ def test_classifier_writes_weights_that_load_and_is_seeded(tiny):
     model = json.loads((folder / "model.json").read_text())
     assert model["classes"] == ["strawberry", "blueberry"] and model["size"] == 32
     state = torch.load(folder / "classifier.pt", weights_only=True)
-    assert state["fc.weight"].shape == (2, 512)
+    assert model["arch"] == "mobilenet" and state["fc.1.weight"].shape == (2, 1280)  # the default: the encoder's trunk, a new head
     summary = store.read_manifest(folder)["summary"]
     assert summary["steps"] == 3 and summary["images_per_s"] > 0 and set(summary["val"]["per_class"]) == set(model["classes"])
     assert (folder / "inputs.png").is_file() and list((folder / "logs").rglob("metrics.csv"))
@@ -96,6 +96,9 @@ def test_classifier_writes_weights_that_load_and_is_seeded(tiny):
     assert again.status == "ran" and again.key == out["classifier"].key
     state2 = torch.load(again.path / "classifier.pt", weights_only=True)
     assert all(torch.equal(state[k], state2[k]) for k in state)
+    r18 = runner("classifier", "classifier.arch=resnet18")[-1].path  # the paper's classifier, an option
+    assert json.loads((r18 / "model.json").read_text())["arch"] == "resnet18"
+    assert torch.load(r18 / "classifier.pt", weights_only=True)["fc.weight"].shape == (2, 512)
 
 
 def test_validate_reports_buckets_and_confusion(tiny):
@@ -179,5 +182,5 @@ def test_group_classifier_over_two_groups(tmp_path):
     assert model["classes"] == ["foodboxes", "bottles"]
     summary = json.loads(folder.read_text())["summary"]
     assert summary["views"] == 2 * 2 * 24 and set(summary["val_per_group"]) == {"foodboxes", "bottles"}
-    assert torch.load(folder.parent / "classifier.pt", weights_only=True)["fc.weight"].shape == (2, 512)
+    assert torch.load(folder.parent / "classifier.pt", weights_only=True)["fc.1.weight"].shape == (2, 1280)
     assert "skipped (up to date)" in run("groups=[foodboxes,bottles]").stdout

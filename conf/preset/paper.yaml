@@ -34,6 +34,7 @@ record:
     classification: {radius_m: 0.5, elevations_deg: [20, 40, 60], azimuths: 128}
     active: {radius_m: 0.3, elevations_deg: [10, 25, 40, 55, 70], azimuths: 32}
 classifier:
+  arch: resnet18     # the paper's classifier
   batch_size: 64
   max_steps: 5000
   checkpoint_every: 500
