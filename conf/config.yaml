@@ -135,8 +135,8 @@ active:                # active classification (inference loop, next best view, 
   min_gain: 0.02       # belief: move only where the expected gain in P(correct), less the motion cost, is at least this
   classifier_weight: 1.0   # belief: weight of the classifier's log posteriors (each view's also times 1 - its ambiguity)
   evidence: joint      # belief: joint: the codebooks' likelihoods weigh the objects as well as the orientations | classifier: only the
-                       #   classifier weighs the objects, the codebooks rank each object's orientations | weighted: the codebooks'
-                       #   say on the objects counts times 1 - the view's ambiguity, as the classifier's does
+                       #   classifier weighs the objects, the codebooks rank each object's orientations | weighted: what the
+                       #   codebooks say on the objects counts times 1 - the view's ambiguity, as the classifier's does
   plan: posterior      # belief: the next view's expected gain under the whole posterior | top_k: each object's top_k hypotheses, equally
   top_k: 3             # orientation hypotheses per object's codebook
   aggregate: mean      # expected ambiguity over hypotheses: mean (paper) | max (reference code)
