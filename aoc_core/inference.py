@@ -77,6 +77,13 @@ FINE_RADIUS = 2.5  # the fine pass: the directions within this many grid steps o
 FINE_SEEDS = 8  # around the coarse pass's best this many entries
 
 
+def _top(x: np.ndarray, k: int) -> np.ndarray:
+    """Indices of the ``k`` largest of ``x``, largest first (ties: the lower index first)."""
+    k = min(k, len(x))
+    part = np.argpartition(-x, k - 1)[:k] if k < len(x) else np.arange(len(x))
+    return part[np.lexsort((part, -x[part]))]
+
+
 class ActiveClassifier:
     """``policy``: ``"paper"`` (default), ``"belief"``, or a policy object of :mod:`aoc_core.policy`;
     ``threshold``, ``aggregate``, ``fuse``, ``confidence``, ``min_gain``, ``max_moves``,
@@ -90,15 +97,21 @@ class ActiveClassifier:
         self.names, self.encoder, self.codebooks, self.labels, self.net = names, encoder, codebooks, labels, net
         self.hulls, self.size, self.crop_scale, self.detector = hulls, size, crop_scale, detector
         self.top_k, self.memory, self.temperature, self.threads = top_k, memory, temperature, threads
-        # the codebooks' rows for torch's matrix product (one thread pool with the networks'), and
-        # the entries the first, rough crop is matched against (every codebook entry when None)
+        # the codebooks' rows, for torch's matrix-vector products (on the networks' one thread) and as
+        # numpy views of the same memory, and the entries the first, rough crop is matched against
+        # (every entry when None)
         self._rows = [torch.from_numpy(np.ascontiguousarray(b.embeddings, np.float32)) for b in codebooks]
+        self._rows_np = [r.numpy() for r in self._rows]
         self.coarse = coarse
         self._coarse_rows = None if coarse is None else [r[c].contiguous() for r, c in zip(self._rows, coarse)]  # gathered once
-        # each entry's viewing direction in the object frame, and the codebook grid's step (rad)
-        self._dirs = [np.ascontiguousarray(b.R[:, 2, :], np.float32) for b in codebooks]
-        n_dirs = [len(np.unique(np.round(d, 4), axis=0)) for d in self._dirs]  # in-plane turns keep the direction
-        self._near = [np.cos(FINE_RADIUS * np.sqrt(4 * np.pi / n)) for n in n_dirs]
+        # the fine pass's neighbourhoods, once: each entry's viewing direction in the object frame
+        # (in-plane turns keep it), and for every direction the directions within FINE_RADIUS grid steps
+        self._dir_of, self._near = [], []
+        for b in codebooks:
+            dirs, self_dir = np.unique(np.round(b.R[:, 2, :], 4), axis=0, return_inverse=True)
+            self._dir_of.append(self_dir.ravel())
+            self._near.append(dirs @ dirs.T >= np.cos(FINE_RADIUS * np.sqrt(4 * np.pi / len(dirs))))
+        self._R9 = [np.ascontiguousarray(b.R.reshape(len(b.R), 9).T) for b in codebooks]  # (9, N): nearest entry by one product
         self.shared = classifier.shares_trunk(net, encoder)  # one trunk pass a view for the encoder and the classifier
         self.policy = policy_module.make(policy, **policy_options) if isinstance(policy, str) else policy
         self.radius = max(float(np.linalg.norm(h, axis=1).max()) for h in hulls)
@@ -167,21 +180,26 @@ class ActiveClassifier:
         entry whose direction is near one of its top-k (``coarse``: the coarse pass only)."""
         import torch
 
-        z = torch.from_numpy(np.asarray(self.encoder.encode(crop[None]) if z is None else z, np.float32))
+        z = torch.from_numpy(np.asarray(self.encoder.encode(crop[None]) if z is None else z, np.float32)[0])
         fix = axis_correction(t_obj_cam)
         out = []
         for j, (n, book) in enumerate(zip(self.names, self.codebooks)):
             idx = np.arange(len(book.R)) if self.coarse is None else self.coarse[j]
-            sims = (z @ (self._rows[j] if self.coarse is None else self._coarse_rows[j]).T)[0]
+            sims = torch.mv(self._rows[j] if self.coarse is None else self._coarse_rows[j], z).numpy()
             fine = not coarse and self.coarse is not None
-            best = idx[torch.topk(sims, min(FINE_SEEDS if fine else self.top_k, len(sims))).indices.numpy()]
-            if fine:  # the fine pass around the coarse pass's best
-                idx = np.flatnonzero((self._dirs[j] @ self._dirs[j][best].T).max(1) >= self._near[j])
-                sims = (z @ self._rows[j][idx].T)[0]
-                best = idx[torch.topk(sims, min(self.top_k, len(sims))).indices.numpy()]
-            sims = (z @ self._rows[j][best].T)[0]
+            best = idx[_top(sims, FINE_SEEDS if fine else self.top_k)]
+            if fine:  # the fine pass: every entry whose direction is near one of the coarse pass's best
+                idx = np.flatnonzero(self._near[j][self._dir_of[j][best]].any(0)[self._dir_of[j]])
+                best = idx[_top(torch.mv(torch.index_select(self._rows[j], 0, torch.from_numpy(idx)), z).numpy(), self.top_k)]
+            sims = self._rows_np[j][best] @ z.numpy()
             out += [(n, fix @ book.R[i], float(s)) for i, s in zip(best, sims)]  # best first
         return out
+
+    def similarity_at(self, j: int, R_m2c: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """The similarity of embedding ``z (D,)`` to object ``j``'s codebook entry nearest each of
+        the rotations ``R_m2c (M, 3, 3)`` (the entry of the largest trace of ``R_entry^T R``)."""
+        idx = np.argmax(np.asarray(R_m2c).reshape(len(R_m2c), 9) @ self._R9[j], axis=1)
+        return self._rows_np[j][idx] @ z
 
     def _threads(self):
         """torch on ``threads`` threads inside (one by default: one picture is too little work to share)."""
@@ -196,10 +214,9 @@ class ActiveClassifier:
         R_wo = np.stack([R for _, R in self._pool])
         score = np.zeros(len(objs))
         for z, Rw2c, fix in self._views:
-            for j, book in enumerate(self.codebooks):
+            for j in range(len(self.codebooks)):
                 sel = objs == j
-                idx = book.nearest(fix.T @ Rw2c @ R_wo[sel])
-                score[sel] += book.embeddings[idx] @ z
+                score[sel] += self.similarity_at(j, fix.T @ Rw2c @ R_wo[sel], z)
         score /= len(self._views)
         out = []
         for j, n in enumerate(self.names):

@@ -133,10 +133,10 @@ class BeliefPolicy:
         T = self.temperature if self.temperature is not None else model.temperature
         out = np.zeros(len(objs))
         R_m2c = view["fix"].T @ view["R_w2c"] @ R_wo
-        for j, book in enumerate(model.codebooks):
+        for j in range(len(model.codebooks)):
             sel = objs == j
             if sel.any():
-                out[sel] = book.embeddings[book.nearest(R_m2c[sel])] @ view["z"]
+                out[sel] = model.similarity_at(j, R_m2c[sel], view["z"])
         return out / T
 
     def update(self, model, view: dict) -> None:

@@ -80,6 +80,10 @@ class Toy:
     def world_hypotheses(self, hyps, R_c2w):
         return np.array([self.names.index(h[0]) for h in hyps]), np.stack([R_c2w @ h[1] for h in hyps])
 
+    def similarity_at(self, j, R_m2c, z):
+        book = self.codebooks[j]
+        return book.embeddings[book.nearest(R_m2c)] @ z
+
     def view(self, cands, i, probs, amb):
         R_w2c = cands.R_w2c[i]
         R_m2c = R_w2c  # the hypothesis: the object unrotated in the world
@@ -488,6 +492,36 @@ def test_memory_of_one_view_is_the_view_alone(tiny_active):
     assert len(mem._pool) == 2 * len(plain["hypotheses"]) and len(second["hypotheses"]) == len(plain["hypotheses"])
     mem.reset()
     assert mem._pool == [] and mem._views == []
+
+
+def test_codebook_search_is_the_brute_force_answer_near_its_best(tiny_active):
+    """The coarse-to-fine search returns, per object, entries best first with their true
+    similarities, none beaten by an entry near the coarse pass's best; ``similarity_at`` is the
+    similarity to the codebook's nearest entry (:meth:`Codebook.nearest`)."""
+    from aoc_core import bop
+    from aoc_core.inference import FINE_RADIUS, axis_correction
+
+    _, out = tiny_active
+    paths = {k: out[k].path for k in ("cleanup", "render", "encoder", "codebook", "rank", "classifier")}
+    clf = inference.ActiveClassifier.from_artifacts(paths, top_k=2)
+    sc = bop.scenes(out["record"].path / "bop" / "test_active")[0]
+    f = sc.frame(sc.im_ids[0])
+    t_obj = f.R_w2c @ f.object_position() + f.t_w2c
+    crop = clf.crop(f.rgb, f.K, t_obj)
+    z = clf.encoder.encode(crop[None])
+    hyps = clf.hypotheses(crop, t_obj, z)
+    fix = axis_correction(t_obj)
+    for j, book in enumerate(clf.codebooks):
+        mine = [h for h in hyps if h[0] == clf.names[j]]
+        sims = book.embeddings @ z[0]
+        best = np.array([int(np.argmin([np.abs(fix.T @ h[1] - R).sum() for R in book.R])) for h in mine])
+        assert np.allclose([h[2] for h in mine], sims[best], atol=1e-5) and (np.diff(sims[best]) <= 1e-7).all()
+        c = clf.coarse[j][int(np.argmax(sims[clf.coarse[j]]))]  # the coarse pass's best: no entry near it scores higher
+        d = book.R[:, 2, :]
+        near = d @ d[c] >= np.cos(FINE_RADIUS * np.sqrt(4 * np.pi / len(np.unique(np.round(d, 4), axis=0))))
+        assert sims[near].max() <= sims[best[0]] + 1e-6
+        R = np.stack([h[1] for h in hyps])
+        assert np.allclose(clf.similarity_at(j, R, z[0]), book.embeddings[book.nearest(R)] @ z[0])
 
 
 def test_hypotheses_command_measures_the_codebooks_on_the_recorded_frames(tiny_active):
