@@ -20,7 +20,8 @@ loop's limits (moves, revisits, motion cost, when to stop) are the policy's own 
   chance that the view is discriminative under the belief, times what is still uncertain), less
   ``motion_cost`` per metre, and stops when no candidate's gain reaches ``min_gain``.
 - :class:`RandomPolicy`: another policy's evidence and stop rule, a seeded random next view (the
-  baseline every next-view choice is measured against).
+  baseline every next-view choice is measured against); :class:`GivenNextView`: the same with the
+  next views given in order (the truly least ambiguous first: the ceiling of any next-view choice).
 
 Everything here works on cached per-view tables (embeddings, codebooks, label-view ambiguities):
 nothing is rendered in the loop. :func:`calibration` scores how far the final class probabilities
@@ -253,6 +254,33 @@ class RandomPolicy:
             return choice
         free = np.flatnonzero(_unvisited(candidates, [v["centre"] for v in self.base.views]))
         return Choice("move", choice.probs, int(self.rng.choice(free)))
+
+    @property
+    def views(self):
+        return self.base.views
+
+
+@dataclass
+class GivenNextView:
+    """``base``'s evidence and stop rule, the next view the first unvisited candidate of ``order``:
+    with the candidates in order of their true ambiguity, the ceiling of any next-view choice."""
+
+    base: PaperPolicy | BeliefPolicy
+    order: np.ndarray  # candidate indices, the first preferred
+    name = "given"
+
+    def reset(self) -> None:
+        self.base.reset()
+
+    def update(self, model, view: dict) -> None:
+        self.base.update(model, view)
+
+    def decide(self, model, candidates: nbv.Candidates | None, target: np.ndarray) -> Choice:
+        choice = self.base.decide(model, candidates, target)
+        if choice.kind != "move":
+            return choice
+        free = _unvisited(candidates, [v["centre"] for v in self.base.views])
+        return Choice("move", choice.probs, int(next(i for i in self.order if free[i])))
 
     @property
     def views(self):

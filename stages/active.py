@@ -11,8 +11,11 @@ and both are reported under ``policies.<name>``.
 pose, moves go only to reachable recorded poses; each recorded view is observed once (its
 picture alone decides what ``observe`` says) and the loop is run from every start for every stop
 threshold of the paper policy, for the belief policy, and for a seeded random next view with
-either's stop rule (``active.offline.random_runs`` per start). A run of ``max_moves`` also gives
-every smaller budget: the answer after ``b`` moves is the one the loop held there.
+either's stop rule (``active.offline.random_runs`` per start), and with the truly least ambiguous
+unvisited pose as the next view (``best_view``: the true object and pose of the recording decide,
+a ceiling on what any next-view choice reaches with that policy's evidence and stop rule). A run
+of ``max_moves`` also gives every smaller budget: the answer after ``b`` moves is the one the loop
+held there.
 
 *Online*: ``active.online.trials`` trials with a random object, placement and reachable start
 pose; at every step the scene is rendered from the current camera pose as in the recordings, by
@@ -98,7 +101,7 @@ def run(ctx) -> dict:
     chosen = off["policies"][a.policy]
     metrics = {
         "policy": a.policy, "threshold": a.threshold, "n_trials": on["n_trials"],
-        "offline_nbv_success": chosen["nbv"], "offline_random_success": chosen["random"],
+        "offline_nbv_success": chosen["nbv"], "offline_random_success": chosen["random"], "offline_best_view_success": chosen["best_view"],
         "offline_fused_success": off["paper_fused"][k] if k is not None else None,
         "offline": off, **on,
     }
@@ -126,7 +129,7 @@ def offline(ctx, clf, pols) -> tuple[dict, list[dict]]:
     paper_t = {t: policy.with_limits(pols["paper"], threshold=t) for t in thresholds}
     wins = {"paper": np.zeros((len(thresholds), len(budgets))), "paper_random": np.zeros((len(thresholds), len(budgets))),
             "paper_fused": np.zeros(len(thresholds))}
-    per = {n: {"nbv": np.zeros(len(budgets)), "random": np.zeros(len(budgets))} for n in pols}
+    per = {n: {"nbv": np.zeros(len(budgets)), "random": np.zeros(len(budgets)), "best_view": np.zeros(len(budgets))} for n in pols}
     n_starts, n_random, rows = 0, 0, []
     total = sum(len(s["images"]) for s in scenes.values())
     bar = tqdm(total=total, desc="active (offline)", unit="view", disable=not ctx.progress)
@@ -139,15 +142,20 @@ def offline(ctx, clf, pols) -> tuple[dict, list[dict]]:
         truth = clf.names.index(info["object"])
         cands = nbv.Candidates.from_scene(sc, ids)
         position = sc.frame(ids[0]).object_position()  # the object's known position (it does not move)
-        views = []
+        views, true_amb = [], []
         for i in ids:
             f = sc.frame(i)
             clf.reset()
             views.append(clf.observe(f.rgb, f.K, f.R_w2c, f.t_w2c, position))
+            true_amb.append(nbv.view_ambiguity(*clf.labels[truth], bop.view_direction(f.gt[0].R_m2c, f.gt[0].t_m2c)))
             bar.update(1)
         see = views.__getitem__
+        best_first = np.argsort(true_amb, kind="stable")  # the ceiling's next views: the truly least ambiguous first
         for start in range(len(ids)):
             n_starts += 1
+            for name in pols:
+                given = policy.GivenNextView(pols[name], best_first)
+                per[name]["best_view"] += np.array(answers_by_budget(run_loop(clf, given, start, see, cands, position)[1], budgets)) == truth
             for ti, t in enumerate(thresholds):
                 path, dec = run_loop(clf, paper_t[t], start, see, cands, position)
                 right = np.array(answers_by_budget(dec, budgets)) == truth
@@ -180,8 +188,8 @@ def offline(ctx, clf, pols) -> tuple[dict, list[dict]]:
     return ({"thresholds": thresholds, "extra_moves": budgets, "starts": n_starts, "random_runs": n_random,
              "nbv": (wins["paper"] / n_starts).tolist(), "random": (wins["paper_random"] / max(n_random, 1)).tolist(),
              "paper_fused": (wins["paper_fused"] / n_starts).tolist(),
-             "policies": {n: {"nbv": (v["nbv"] / n_starts).tolist(), "random": (v["random"] / max(n_random, 1)).tolist()}
-                          for n, v in per.items()}}, rows)
+             "policies": {n: {"nbv": (v["nbv"] / n_starts).tolist(), "random": (v["random"] / max(n_random, 1)).tolist(),
+                              "best_view": (v["best_view"] / n_starts).tolist()} for n, v in per.items()}}, rows)
 
 
 def _offline_row(sid, ids, start, name, path, decisions, names, truth) -> dict:

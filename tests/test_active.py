@@ -148,6 +148,14 @@ def test_belief_policy_fuses_views_and_moves_to_where_the_label_shows():
             break
         visited.append(c.next_index)
     assert len(set(visited)) == len(visited)
+    # given next views: the first unvisited of the order, the base's stop rule
+    given = policy.GivenNextView(policy.BeliefPolicy(confidence=0.999, max_moves=7, min_gain=0.0), np.array([0, 5, 3, 1, 2, 4, 6, 7]))
+    given.reset()
+    visited = [0]
+    for _ in range(3):
+        given.update(toy, toy.view(cands, visited[-1], [0.5, 0.5], 0.9))
+        visited.append(given.decide(toy, cands, np.zeros(3)).next_index)
+    assert visited == [0, 5, 3, 1]
 
 
 def test_panda_reaches_in_front_of_it_not_behind_its_base_or_under_the_table():
@@ -236,8 +244,10 @@ def test_active_stage_writes_the_metrics_and_trial_log(tiny_active):
     for key in ("online_accuracy", "online_mean_moves", "online_random_accuracy", "online_nomove_accuracy", "online_fused_accuracy",
                 "online_reachable_unambiguous"):
         assert 0.0 <= m[key] <= (3 if "moves" in key else 1)
-    for key in ("offline_nbv_success", "offline_random_success"):
+    for key in ("offline_nbv_success", "offline_random_success", "offline_best_view_success"):
         assert len(m[key]) == 4 and all(0.0 <= v <= 1.0 for v in m[key])
+    for name, curves in m["offline"]["policies"].items():  # before any move the ceiling's answer is the policy's own
+        assert curves["best_view"][0] == curves["nbv"][0], name
     assert m["n_trials"] == 4
     rows = list(csv.DictReader(open(out["active"].path / "trials.csv")))
     assert len(rows) == 16 and {r["policy"] for r in rows} == {"paper", "belief", "random", "detected"}
