@@ -53,9 +53,10 @@ def main():
     frames = [sc.frame(i) for i in sc.im_ids[:args.frames]]
     a = cfg.active
     latency = {}
-    for name in ("paper", "belief"):
-        clf = inference.ActiveClassifier.from_artifacts(paths, top_k=a.top_k, policy=name, threshold=a.threshold,
-                                                        confidence=a.confidence, min_gain=a.min_gain, max_moves=a.max_moves)
+    for name, threads in (("paper", 1), ("belief", 1), ("belief_every_core", None)):
+        clf = inference.ActiveClassifier.from_artifacts(paths, top_k=a.top_k, policy=name.split("_")[0], threshold=a.threshold,
+                                                        confidence=a.confidence, min_gain=a.min_gain, max_moves=a.max_moves,
+                                                        threads=threads)
         times, observe, decide = [], [], []
         for n, f in enumerate(frames):
             if n % (a.max_moves + 1) == 0:
@@ -71,13 +72,14 @@ def main():
             decide.append(t2 - t1)
         median = lambda x: 1000 * float(np.median(x[1:] if len(x) > 1 else x))  # noqa: E731
         latency[name] = {"step_ms": median(times), "observe_ms": median(observe), "decide_ms": median(decide)}
+    clf = inference.ActiveClassifier.from_artifacts(paths, top_k=a.top_k, policy="belief")
     # where observe spends it: the crops' encodes and the classifier
     f = frames[0]
     t_obj = f.R_w2c @ f.object_position() + f.t_w2c
     crop = clf.crop(f.rgb, f.K, t_obj)
     parts = {}
     trunk = clf.encoder.trunk_map(crop[None]) if clf.shared else None
-    for label, fn in (("crop (incl. one encode + codebooks)", lambda: clf.crop(f.rgb, f.K, t_obj)),
+    for label, fn in (("crop (incl. the first crop's rough orientation)", lambda: clf.crop(f.rgb, f.K, t_obj)),
                       ("encode one crop", lambda: clf.encoder.encode(crop[None])),
                       ("classifier forward" + (" (head on the shared trunk)" if clf.shared else ""),
                        (lambda: classifier.predict_trunk(clf.net, trunk)) if clf.shared else (lambda: classifier.predict(clf.net, crop[None])))):
@@ -90,11 +92,18 @@ def main():
         parts[label] = 1000 * float(np.median(ts))
 
     walls = {name: store.read_manifest(o.path)["wall_s"] for name, o in out.items()}
+    t0 = time.perf_counter()
+    x = 0
+    for i in range(10**7):  # how fast this machine is right now: timings of other runs compare through it
+        x += i
+    loop_s = time.perf_counter() - t0
     print(f"active benchmark: group {args.group}, preset {args.preset}")
     print(f"classifier training: {stats['images_per_s']:.1f} images/s ({args.steps} steps of {c.batch_size}, classifier.arch={c.arch}, "
           f"crops of {settings.size} px)")
+    print(f"machine speed: a pure-Python loop of 10^7 additions took {loop_s:.2f} s")
     for name, lat in latency.items():
-        print(f"step ({name} policy): {lat['step_ms']:.1f} ms median over {len(frames)} recorded frames ({len(cands)} candidates, "
+        how = "threads=None: torch on every core" if name.endswith("every_core") else "one thread, the default"
+        print(f"step ({name.split('_')[0]} policy, {how}): {lat['step_ms']:.1f} ms median over {len(frames)} recorded frames ({len(cands)} candidates, "
               f"top-{a.top_k}): observe {lat['observe_ms']:.1f} ms, decide {lat['decide_ms']:.1f} ms")
     for label, ms in parts.items():
         print(f"  {label}: {ms:.1f} ms")
@@ -103,7 +112,7 @@ def main():
         print(f"{name:<14}{w:>9.1f}")
     print(f"{'total':<14}{sum(walls.values()):>9.1f}")
     record({"classifier_arch": c.arch, "classifier_train_img_per_s": round(stats["images_per_s"], 1), "inference_step_ms": {n: {k: round(v, 1) for k, v in lat.items()} for n, lat in latency.items()},
-            "observe_parts_ms": {k: round(v, 1) for k, v in parts.items()},
+            "observe_parts_ms": {k: round(v, 1) for k, v in parts.items()}, "python_loop_1e7_s": round(loop_s, 2),
             "stage_wall_s": {k: round(v, 1) for k, v in walls.items()}})
 
 
