@@ -21,7 +21,7 @@ loop's limits (moves, revisits, motion cost, when to stop) are the policy's own 
   ``motion_cost`` per metre, and stops when no candidate's gain reaches ``min_gain``.
 - :class:`RandomPolicy`: another policy's evidence and stop rule, a seeded random next view (the
   baseline every next-view choice is measured against); :class:`GivenNextView`: the same with the
-  next views given in order (the truly least ambiguous first: the ceiling of any next-view choice).
+  next views given in order (the truly least ambiguous first: a next-view choice that knew the truth).
 
 Everything here works on cached per-view tables (embeddings, codebooks, label-view ambiguities):
 nothing is rendered in the loop. :func:`calibration` scores how far the final class probabilities
@@ -262,8 +262,8 @@ class RandomPolicy:
 
 @dataclass
 class GivenNextView:
-    """``base``'s evidence and stop rule, the next view the first unvisited candidate of ``order``:
-    with the candidates in order of their true ambiguity, the ceiling of any next-view choice."""
+    """``base``'s evidence and stop rule, the next view the first unvisited candidate of ``order``
+    (e.g. the candidates in order of their true ambiguity: a choice by ambiguity that knew the truth)."""
 
     base: PaperPolicy | BeliefPolicy
     order: np.ndarray  # candidate indices, the first preferred

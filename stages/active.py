@@ -12,10 +12,11 @@ pose, moves go only to reachable recorded poses; each recorded view is observed 
 picture alone decides what ``observe`` says) and the loop is run from every start for every stop
 threshold of the paper policy, for the belief policy, and for a seeded random next view with
 either's stop rule (``active.offline.random_runs`` per start), and with the truly least ambiguous
-unvisited pose as the next view (``best_view``: the true object and pose of the recording decide,
-a ceiling on what any next-view choice reaches with that policy's evidence and stop rule). A run
-of ``max_moves`` also gives every smaller budget: the answer after ``b`` moves is the one the loop
-held there.
+unvisited pose as the next view (``best_view``: the recording's true object and pose decide; what
+a next-view choice by ambiguity reaches with that policy's evidence and stop rule if it knew the
+truth). Each also over the starts from which some other pose is truly below ``active.threshold``
+(``*_reachable``): there a view that shows the difference exists. A run of ``max_moves`` also
+gives every smaller budget: the answer after ``b`` moves is the one the loop held there.
 
 *Online*: ``active.online.trials`` trials with a random object, placement and reachable start
 pose; at every step the scene is rendered from the current camera pose as in the recordings, by
@@ -102,6 +103,7 @@ def run(ctx) -> dict:
     metrics = {
         "policy": a.policy, "threshold": a.threshold, "n_trials": on["n_trials"],
         "offline_nbv_success": chosen["nbv"], "offline_random_success": chosen["random"], "offline_best_view_success": chosen["best_view"],
+        "offline_reachable": {k: chosen[k + "_reachable"] for k in ("nbv", "random", "best_view")} | {"starts": off["starts_reachable"]},
         "offline_fused_success": off["paper_fused"][k] if k is not None else None,
         "offline": off, **on,
     }
@@ -129,8 +131,9 @@ def offline(ctx, clf, pols) -> tuple[dict, list[dict]]:
     paper_t = {t: policy.with_limits(pols["paper"], threshold=t) for t in thresholds}
     wins = {"paper": np.zeros((len(thresholds), len(budgets))), "paper_random": np.zeros((len(thresholds), len(budgets))),
             "paper_fused": np.zeros(len(thresholds))}
-    per = {n: {"nbv": np.zeros(len(budgets)), "random": np.zeros(len(budgets)), "best_view": np.zeros(len(budgets))} for n in pols}
-    n_starts, n_random, rows = 0, 0, []
+    kinds = ("nbv", "random", "best_view")
+    per = {n: {k + part: np.zeros(len(budgets)) for k in kinds for part in ("", "_reachable")} for n in pols}
+    n_starts, n_random, n_reach, rows = 0, 0, 0, []
     total = sum(len(s["images"]) for s in scenes.values())
     bar = tqdm(total=total, desc="active (offline)", unit="view", disable=not ctx.progress)
     for sid, info in scenes.items():
@@ -153,21 +156,28 @@ def offline(ctx, clf, pols) -> tuple[dict, list[dict]]:
         best_first = np.argsort(true_amb, kind="stable")  # the ceiling's next views: the truly least ambiguous first
         for start in range(len(ids)):
             n_starts += 1
+            shows = bool(np.delete(true_amb, start).min() < a.threshold)  # some other pose truly shows the difference
+            n_reach += shows
+
+            def count(name, kind, right, shows=shows):
+                per[name][kind] += right
+                per[name][kind + "_reachable"] += right * shows
+
             for name in pols:
                 given = policy.GivenNextView(pols[name], best_first)
-                per[name]["best_view"] += np.array(answers_by_budget(run_loop(clf, given, start, see, cands, position)[1], budgets)) == truth
+                count(name, "best_view", np.array(answers_by_budget(run_loop(clf, given, start, see, cands, position)[1], budgets)) == truth)
             for ti, t in enumerate(thresholds):
                 path, dec = run_loop(clf, paper_t[t], start, see, cands, position)
                 right = np.array(answers_by_budget(dec, budgets)) == truth
                 wins["paper"][ti] += right
                 wins["paper_fused"][ti] += int(np.argmax(policy.fused_evidence([views[v] for v in path]))) == truth
                 if t == a.threshold:
-                    per["paper"]["nbv"] += right
+                    count("paper", "nbv", right)
                     rows.append(_offline_row(sid, ids, start, "paper", path, dec, clf.names, truth))
             for name in pols:
                 if name != "paper":
                     path, dec = run_loop(clf, pols[name], start, see, cands, position)
-                    per[name]["nbv"] += np.array(answers_by_budget(dec, budgets)) == truth
+                    count(name, "nbv", np.array(answers_by_budget(dec, budgets)) == truth)
                     rows.append(_offline_row(sid, ids, start, name, path, dec, clf.names, truth))
             for r in range(a.offline.random_runs):
                 seed = [ctx.cfg.seed, int(sid), start, r]
@@ -176,11 +186,11 @@ def offline(ctx, clf, pols) -> tuple[dict, list[dict]]:
                     _, dec = run_loop(clf, policy.RandomPolicy(paper_t[t], seed), start, see, cands, position)
                     wins["paper_random"][ti] += np.array(answers_by_budget(dec, budgets)) == truth
                     if t == a.threshold:
-                        per["paper"]["random"] += np.array(answers_by_budget(dec, budgets)) == truth
+                        count("paper", "random", np.array(answers_by_budget(dec, budgets)) == truth)
                 for name in pols:
                     if name != "paper":
                         _, dec = run_loop(clf, policy.RandomPolicy(pols[name], seed), start, see, cands, position)
-                        per[name]["random"] += np.array(answers_by_budget(dec, budgets)) == truth
+                        count(name, "random", np.array(answers_by_budget(dec, budgets)) == truth)
     bar.close()
     if not n_starts:
         raise ValueError("no recorded active scene has two or more reachable poses: check active.robot")
@@ -188,8 +198,18 @@ def offline(ctx, clf, pols) -> tuple[dict, list[dict]]:
     return ({"thresholds": thresholds, "extra_moves": budgets, "starts": n_starts, "random_runs": n_random,
              "nbv": (wins["paper"] / n_starts).tolist(), "random": (wins["paper_random"] / max(n_random, 1)).tolist(),
              "paper_fused": (wins["paper_fused"] / n_starts).tolist(),
-             "policies": {n: {"nbv": (v["nbv"] / n_starts).tolist(), "random": (v["random"] / max(n_random, 1)).tolist(),
-                              "best_view": (v["best_view"] / n_starts).tolist()} for n, v in per.items()}}, rows)
+             "starts_reachable": n_reach, "policies": {n: _rates(v, n_starts, n_random, n_reach, a.offline.random_runs) for n, v in per.items()}}, rows)
+
+
+def _rates(v: dict, n_starts: int, n_random: int, n_reach: int, runs: int) -> dict:
+    """Counts of right answers by budget -> success rates; ``*_reachable``: over the starts from
+    which some other recorded pose is truly below the threshold."""
+    out = {}
+    for k, c in v.items():
+        n = (n_random if k.startswith("random") else n_starts) if not k.endswith("_reachable") else \
+            n_reach * (runs if k.startswith("random") else 1)
+        out[k] = (c / max(n, 1)).tolist()
+    return out
 
 
 def _offline_row(sid, ids, start, name, path, decisions, names, truth) -> dict:

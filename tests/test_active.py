@@ -246,8 +246,11 @@ def test_active_stage_writes_the_metrics_and_trial_log(tiny_active):
         assert 0.0 <= m[key] <= (3 if "moves" in key else 1)
     for key in ("offline_nbv_success", "offline_random_success", "offline_best_view_success"):
         assert len(m[key]) == 4 and all(0.0 <= v <= 1.0 for v in m[key])
-    for name, curves in m["offline"]["policies"].items():  # before any move the ceiling's answer is the policy's own
+    for name, curves in m["offline"]["policies"].items():  # before any move the best view's answer is the policy's own
         assert curves["best_view"][0] == curves["nbv"][0], name
+        for k in ("nbv", "random", "best_view"):
+            assert len(curves[k + "_reachable"]) == 4 and all(0.0 <= v <= 1.0 for v in curves[k + "_reachable"])
+    assert set(m["offline_reachable"]) == {"nbv", "random", "best_view", "starts"} and 0 <= m["offline_reachable"]["starts"] <= m["offline"]["starts"]
     assert m["n_trials"] == 4
     rows = list(csv.DictReader(open(out["active"].path / "trials.csv")))
     assert len(rows) == 16 and {r["policy"] for r in rows} == {"paper", "belief", "random", "detected"}
