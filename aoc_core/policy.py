@@ -234,16 +234,13 @@ class BeliefPolicy:
 
 
 @dataclass
-class RandomPolicy:
-    """``base``'s evidence and stop rule, a random unvisited candidate as the next view."""
+class _OtherNextView:
+    """``base``'s evidence and stop rule, another rule for the next view (``pick``)."""
 
     base: PaperPolicy | BeliefPolicy
-    seed: int | tuple = 0
-    name = "random"
 
     def reset(self) -> None:
         self.base.reset()
-        self.rng = np.random.default_rng(self.seed)
 
     def update(self, model, view: dict) -> None:
         self.base.update(model, view)
@@ -252,8 +249,7 @@ class RandomPolicy:
         choice = self.base.decide(model, candidates, target)
         if choice.kind != "move":
             return choice
-        free = np.flatnonzero(_unvisited(candidates, [v["centre"] for v in self.base.views]))
-        return Choice("move", choice.probs, int(self.rng.choice(free)))
+        return Choice("move", choice.probs, self.pick(_unvisited(candidates, [v["centre"] for v in self.base.views])))
 
     @property
     def views(self):
@@ -261,30 +257,30 @@ class RandomPolicy:
 
 
 @dataclass
-class GivenNextView:
+class RandomPolicy(_OtherNextView):
+    """``base``'s evidence and stop rule, a random unvisited candidate as the next view."""
+
+    seed: int | tuple = 0
+    name = "random"
+
+    def reset(self) -> None:
+        super().reset()
+        self.rng = np.random.default_rng(self.seed)
+
+    def pick(self, free: np.ndarray) -> int:
+        return int(self.rng.choice(np.flatnonzero(free)))
+
+
+@dataclass
+class GivenNextView(_OtherNextView):
     """``base``'s evidence and stop rule, the next view the first unvisited candidate of ``order``
     (e.g. the candidates in order of their true ambiguity: a choice by ambiguity that knew the truth)."""
 
-    base: PaperPolicy | BeliefPolicy
-    order: np.ndarray  # candidate indices, the first preferred
+    order: np.ndarray = None  # candidate indices, the first preferred
     name = "given"
 
-    def reset(self) -> None:
-        self.base.reset()
-
-    def update(self, model, view: dict) -> None:
-        self.base.update(model, view)
-
-    def decide(self, model, candidates: nbv.Candidates | None, target: np.ndarray) -> Choice:
-        choice = self.base.decide(model, candidates, target)
-        if choice.kind != "move":
-            return choice
-        free = _unvisited(candidates, [v["centre"] for v in self.base.views])
-        return Choice("move", choice.probs, int(next(i for i in self.order if free[i])))
-
-    @property
-    def views(self):
-        return self.base.views
+    def pick(self, free: np.ndarray) -> int:
+        return int(next(i for i in self.order if free[i]))
 
 
 POLICIES = {"paper": PaperPolicy, "belief": BeliefPolicy}
