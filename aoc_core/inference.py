@@ -84,6 +84,19 @@ def _top(x: np.ndarray, k: int) -> np.ndarray:
     return part[np.lexsort((part, -x[part]))]
 
 
+def _folded(encoder, net):
+    """Copies of a feature-map encoder and of the classifier head on its trunk with every batch
+    norm folded into the convolution before it (torch.fx): a tenth less time a step, the same
+    function up to float rounding (about 1e-5 on the class probabilities)."""
+    import copy
+
+    from torch.fx.experimental.optimization import fuse
+
+    enc, head = copy.copy(encoder), copy.deepcopy(net)
+    enc.net, head.head = fuse(encoder.net), fuse(net.head)
+    return enc, head
+
+
 class ActiveClassifier:
     """``policy``: ``"paper"`` (default), ``"belief"``, or a policy object of :mod:`aoc_core.policy`;
     ``threshold``, ``aggregate``, ``fuse``, ``confidence``, ``min_gain``, ``max_moves``,
@@ -111,9 +124,10 @@ class ActiveClassifier:
             dirs, self_dir = np.unique(np.round(b.R[:, 2, :], 4), axis=0, return_inverse=True)
             self._dir_of.append(self_dir.ravel())
             self._near.append(dirs @ dirs.T >= np.cos(FINE_RADIUS * np.sqrt(4 * np.pi / len(dirs))))
-        self._half = self._half_resolution_rows()  # the first crop's coarse pass at half size (feature-map encoders)
         self._R9 = [np.ascontiguousarray(b.R.reshape(len(b.R), 9).T) for b in codebooks]  # (9, N): nearest entry by one product
         self.shared = classifier.shares_trunk(net, encoder)  # one trunk pass a view for the encoder and the classifier
+        if self.shared:  # each convolution's batch norm folded into it, on copies (the same function, to float rounding)
+            self.encoder, self.net = _folded(encoder, net)
         self.policy = policy_module.make(policy, **policy_options) if isinstance(policy, str) else policy
         self.radius = max(float(np.linalg.norm(h, axis=1).max()) for h in hulls)
         self.reset()
@@ -171,29 +185,9 @@ class ActiveClassifier:
         first = bop.crop_square(rgb, self.first_box(rgb, K, t_obj_cam, box), self.size)
         if self.detector is not None or box is not None:
             return first
-        j, R = self.rough_orientation(first, t_obj_cam)
+        j, R, _ = max(self.hypotheses(first, t_obj_cam, coarse=True), key=lambda h: h[2])
         box = bop.box_from_pose(K, R, t_obj_cam, self.hulls[self.names.index(j)], self.crop_scale)
         return bop.crop_square(rgb, box, self.size)
-
-    def rough_orientation(self, first: np.ndarray, t_obj_cam: np.ndarray) -> tuple[str, np.ndarray]:
-        """The object and R_m2c of the first crop's best coarse codebook entry. With a feature-map
-        encoder the crop goes through the trunk at half its input size and is matched against the
-        coarse entries summed over 2x2 cells (a quarter of the trunk's work; on the recorded frames
-        the box it gives is as close to the true pose's box as the full-size pass's)."""
-        if self._half is None:
-            j, R, _ = max(self.hypotheses(first, t_obj_cam, coarse=True), key=lambda h: h[2])
-            return j, R
-        import torch
-
-        enc = self.encoder
-        x = torch.from_numpy(np.ascontiguousarray(first[None])).permute(0, 3, 1, 2).float() / 255.0
-        if x.shape[-1] != enc.input_px // 2:
-            x = torch.nn.functional.interpolate(x, size=(enc.input_px // 2,) * 2, mode="bilinear", align_corners=False)
-        with torch.no_grad():
-            z = enc.feature_map(None, enc.net((x - enc.mean) / enc.std)).reshape(-1)
-        best = [(float(s.max()), j, int(s.argmax())) for j, s in enumerate(torch.mv(h, z) for h in self._half)]
-        _, j, i = max(best)
-        return self.names[j], axis_correction(t_obj_cam) @ self.codebooks[j].R[self.coarse[j][i]]
 
     def hypotheses(self, crop: np.ndarray, t_obj_cam: np.ndarray, z: np.ndarray | None = None, coarse: bool = False) -> list:
         """Top-k (object, R_m2c, similarity) of every object's codebook for one crop (or its
@@ -215,21 +209,6 @@ class ActiveClassifier:
             sims = self._rows_np[j][best] @ z.numpy()
             out += [(n, fix @ book.R[i], float(s)) for i, s in zip(best, sims)]  # best first
         return out
-
-    def _half_resolution_rows(self):
-        """The coarse entries' template rows summed over 2x2 cells of the feature map, when the
-        encoder is a feature map whose cells halve evenly at half the input size; else None."""
-        enc = self.encoder
-        if self.coarse is None or getattr(enc, "kind", None) != "mobilenet" or any(g % 2 for g in enc.grid) or enc.input_px % 2:
-            return None
-        import torch
-
-        with torch.no_grad():
-            half = enc.feature_map(None, enc.net(torch.zeros(1, 3, enc.input_px // 2, enc.input_px // 2))).shape[2:]
-        (h, w), C = enc.grid, enc.channels
-        if tuple(half) != (h // 2, w // 2):
-            return None
-        return [r.reshape(-1, C, h // 2, 2, w // 2, 2).sum((3, 5)).reshape(len(r), -1).contiguous() for r in self._coarse_rows]
 
     def similarity_at(self, j: int, R_m2c: np.ndarray, z: np.ndarray) -> np.ndarray:
         """The similarity of embedding ``z (D,)`` to object ``j``'s codebook entry nearest each of

@@ -535,6 +535,14 @@ def test_codebook_search_is_the_brute_force_answer_near_its_best(tiny_active):
         assert sims[near].max() <= sims[best[0]] + 1e-6
         R = np.stack([h[1] for h in hyps])
         assert np.allclose(clf.similarity_at(j, R, z[0]), book.embeddings[book.nearest(R)] @ z[0])
+    # the batch norms folded into the convolutions: the same embedding and class probabilities
+    from aoc_core import classifier, encoders
+
+    enc, (_, net) = encoders.load(paths["encoder"]), classifier.load_model(paths["classifier"])
+    assert clf.shared and clf.encoder.net is not enc.net
+    trunk = enc.trunk_map(crop[None])
+    assert np.allclose(enc.query_rows(trunk), z, atol=1e-4)
+    assert np.allclose(classifier.predict_trunk(net, trunk), classifier.predict_trunk(clf.net, clf.encoder.trunk_map(crop[None])), atol=1e-4)
 
 
 def test_hypotheses_command_measures_the_codebooks_on_the_recorded_frames(tiny_active):
