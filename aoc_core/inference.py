@@ -126,8 +126,9 @@ class ActiveClassifier:
             self._near.append(dirs @ dirs.T >= np.cos(FINE_RADIUS * np.sqrt(4 * np.pi / len(dirs))))
         self._R9 = [np.ascontiguousarray(b.R.reshape(len(b.R), 9).T) for b in codebooks]  # (9, N): nearest entry by one product
         self.shared = classifier.shares_trunk(net, encoder)  # one trunk pass a view for the encoder and the classifier
-        if self.shared:  # each convolution's batch norm folded into it, on copies (the same function, to float rounding)
-            self.encoder, self.net = _folded(encoder, net)
+        # what a step runs: with a shared trunk, copies with each batch norm folded into its
+        # convolution (the same function, to float rounding); encoder and net stay as given
+        self._enc, self._net = _folded(encoder, net) if self.shared else (encoder, net)
         self.policy = policy_module.make(policy, **policy_options) if isinstance(policy, str) else policy
         self.radius = max(float(np.linalg.norm(h, axis=1).max()) for h in hulls)
         self.reset()
@@ -195,7 +196,7 @@ class ActiveClassifier:
         entry whose direction is near one of its top-k (``coarse``: the coarse pass only)."""
         import torch
 
-        z = torch.from_numpy(np.asarray(self.encoder.encode(crop[None]) if z is None else z, np.float32)[0])
+        z = torch.from_numpy(np.asarray(self._enc.encode(crop[None]) if z is None else z, np.float32)[0])
         fix = axis_correction(t_obj_cam)
         out = []
         for j, (n, book) in enumerate(zip(self.names, self.codebooks)):
@@ -279,10 +280,10 @@ class ActiveClassifier:
         fix = axis_correction(t_obj)
         crop = self.crop(rgb, K, t_obj, box)
         if self.shared:
-            trunk = self.encoder.trunk_map(crop[None])
-            z, probs = self.encoder.query_rows(trunk), classifier.predict_trunk(self.net, trunk)[0]
+            trunk = self._enc.trunk_map(crop[None])
+            z, probs = self._enc.query_rows(trunk), classifier.predict_trunk(self._net, trunk)[0]
         else:
-            z, probs = self.encoder.encode(crop[None]), classifier.predict(self.net, crop[None])[0]
+            z, probs = self._enc.encode(crop[None]), classifier.predict(self._net, crop[None])[0]
         hyps = self.hypotheses(crop, t_obj, z)
         if self.memory:
             self._views.append((z[0], R_w2c, fix))
