@@ -153,7 +153,7 @@ def offline(ctx, clf, pols) -> tuple[dict, list[dict]]:
             true_amb.append(nbv.view_ambiguity(*clf.labels[truth], bop.view_direction(f.gt[0].R_m2c, f.gt[0].t_m2c)))
             bar.update(1)
         see = views.__getitem__
-        best_first = np.argsort(true_amb, kind="stable")  # the ceiling's next views: the truly least ambiguous first
+        best_first = np.argsort(true_amb, kind="stable")  # the reference's next views: the truly least ambiguous first
         for start in range(len(ids)):
             n_starts += 1
             shows = bool(np.delete(true_amb, start).min() < a.threshold)  # some other pose truly shows the difference
@@ -198,18 +198,14 @@ def offline(ctx, clf, pols) -> tuple[dict, list[dict]]:
     return ({"thresholds": thresholds, "extra_moves": budgets, "starts": n_starts, "random_runs": n_random,
              "nbv": (wins["paper"] / n_starts).tolist(), "random": (wins["paper_random"] / max(n_random, 1)).tolist(),
              "paper_fused": (wins["paper_fused"] / n_starts).tolist(),
-             "starts_reachable": n_reach, "policies": {n: _rates(v, n_starts, n_random, n_reach, a.offline.random_runs) for n, v in per.items()}}, rows)
+             "starts_reachable": n_reach, "policies": {n: _rates(v, n_starts, n_reach, a.offline.random_runs) for n, v in per.items()}}, rows)
 
 
-def _rates(v: dict, n_starts: int, n_random: int, n_reach: int, runs: int) -> dict:
-    """Counts of right answers by budget -> success rates; ``*_reachable``: over the starts from
-    which some other recorded pose is truly below the threshold."""
-    out = {}
-    for k, c in v.items():
-        n = (n_random if k.startswith("random") else n_starts) if not k.endswith("_reachable") else \
-            n_reach * (runs if k.startswith("random") else 1)
-        out[k] = (c / max(n, 1)).tolist()
-    return out
+def _rates(v: dict, n_starts: int, n_reach: int, runs: int) -> dict:
+    """Counts of right answers by budget -> success rates: over every start (``runs`` random runs
+    each) or, for ``*_reachable``, over the starts from which some other pose is truly below the threshold."""
+    return {k: (c / max((n_reach if k.endswith("_reachable") else n_starts) * (runs if k.startswith("random") else 1), 1)).tolist()
+            for k, c in v.items()}
 
 
 def _offline_row(sid, ids, start, name, path, decisions, names, truth) -> dict:
