@@ -53,8 +53,10 @@ def main():
     frames = [sc.frame(i) for i in sc.im_ids[:args.frames]]
     a = cfg.active
     latency = {}
-    for name, threads in (("paper", 1), ("belief", 1), ("belief_every_core", None)):
-        clf = inference.ActiveClassifier.from_artifacts(paths, top_k=a.top_k, policy=name.split("_")[0], threshold=a.threshold,
+    runs = {"paper, one thread (the default)": ("paper", 1), "belief, threads=None: torch on every core": ("belief", None),
+            "belief, one thread (the default)": ("belief", 1)}
+    for name, (pol, threads) in runs.items():
+        clf = inference.ActiveClassifier.from_artifacts(paths, top_k=a.top_k, policy=pol, threshold=a.threshold,
                                                         confidence=a.confidence, min_gain=a.min_gain, max_moves=a.max_moves,
                                                         threads=threads)
         times, observe, decide = [], [], []
@@ -72,17 +74,18 @@ def main():
             decide.append(t2 - t1)
         median = lambda x: 1000 * float(np.median(x[1:] if len(x) > 1 else x))  # noqa: E731
         latency[name] = {"step_ms": median(times), "observe_ms": median(observe), "decide_ms": median(decide)}
-    clf = inference.ActiveClassifier.from_artifacts(paths, top_k=a.top_k, policy="belief")
-    # where observe spends it: the crops' encodes and the classifier
+    # where observe spends it (the last classifier: belief, one thread): the crops' encodes and the
+    # classifier, as the step runs them (its own folded copies of the encoder and the head)
     f = frames[0]
     t_obj = f.R_w2c @ f.object_position() + f.t_w2c
     crop = clf.crop(f.rgb, f.K, t_obj)
     parts = {}
-    trunk = clf.encoder.trunk_map(crop[None]) if clf.shared else None
+    enc, net = clf._enc, clf._net
+    trunk = enc.trunk_map(crop[None]) if clf.shared else None
     for label, fn in (("crop (incl. the first crop's rough orientation)", lambda: clf.crop(f.rgb, f.K, t_obj)),
-                      ("encode one crop", lambda: clf.encoder.encode(crop[None])),
+                      ("encode one crop", lambda: enc.encode(crop[None])),
                       ("classifier forward" + (" (head on the shared trunk)" if clf.shared else ""),
-                       (lambda: classifier.predict_trunk(clf.net, trunk)) if clf.shared else (lambda: classifier.predict(clf.net, crop[None])))):
+                       (lambda: classifier.predict_trunk(net, trunk)) if clf.shared else (lambda: classifier.predict(net, crop[None])))):
         ts = []
         for _ in range(10):
             t0 = time.perf_counter()
@@ -102,8 +105,7 @@ def main():
           f"crops of {settings.size} px)")
     print(f"machine speed: a pure-Python loop of 10^7 additions took {loop_s:.2f} s")
     for name, lat in latency.items():
-        how = "threads=None: torch on every core" if name.endswith("every_core") else "one thread, the default"
-        print(f"step ({name.split('_')[0]} policy, {how}): {lat['step_ms']:.1f} ms median over {len(frames)} recorded frames ({len(cands)} candidates, "
+        print(f"step ({name}): {lat['step_ms']:.1f} ms median over {len(frames)} recorded frames ({len(cands)} candidates, "
               f"top-{a.top_k}): observe {lat['observe_ms']:.1f} ms, decide {lat['decide_ms']:.1f} ms")
     for label, ms in parts.items():
         print(f"  {label}: {ms:.1f} ms")
