@@ -58,7 +58,7 @@ TABLES = {
         ("offline 0/1/2/3 moves", ("offline_nbv_success",)), ("offline random", ("offline_random_success",)),
         ("offline, truly best next view", ("offline_best_view_success",)),
         ("1 move, where a view shows the difference: chosen / random / truly best",
-         lambda m: [_get(m, ("offline_reachable", k))[1] if _get(m, ("offline_reachable", k)) else None for k in ("nbv", "random", "best_view")]),
+         lambda m: [(_get(m, ("offline_reachable", k)) or [None, None])[1] for k in ("nbv", "random", "best_view")]),
         ("starts there", ("offline_reachable", "starts"))]),
     "compare": ("The encoder's similarity against other metrics (Spearman with the ambiguity, mean over objects)", [
         ("encoder similarity", _object_mean("encoder")), ("pixel MSE", _object_mean("mse")), ("SIFT", _object_mean("sift")),
