@@ -84,16 +84,23 @@ def _top(x: np.ndarray, k: int) -> np.ndarray:
     return part[np.lexsort((part, -x[part]))]
 
 
-def _folded(encoder, net):
-    """Copies of a feature-map encoder and of the classifier head on its trunk with every batch
-    norm folded into the convolution before it (torch.fx): a tenth less time a step, the same
-    function up to float rounding (about 1e-5 on the class probabilities)."""
+def _compiled(encoder, net):
+    """Copies of a feature-map encoder and of the classifier head on its trunk, each traced and
+    frozen by TorchScript: every batch norm folded into its convolution, the weights constants,
+    and the trunk's convolutions on oneDNN (``optimize_for_inference``; it does not pay on the head's
+    small maps). The same function up to float rounding (about 1e-5 on the class probabilities),
+    a quarter less time a step on one core."""
     import copy
+    import warnings
 
-    from torch.fx.experimental.optimization import fuse
+    import torch
 
     enc, head = copy.copy(encoder), copy.deepcopy(net)
-    enc.net, head.head = fuse(encoder.net), fuse(net.head)
+    x = torch.zeros(1, 3, encoder.input_px, encoder.input_px)
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # tracing's and optimize_for_inference's notices: nothing to act on here
+        enc.net = torch.jit.optimize_for_inference(torch.jit.freeze(torch.jit.trace(encoder.net.eval(), x)))
+        head.head = torch.jit.freeze(torch.jit.trace(net.head.eval(), encoder.net(x)))
     return enc, head
 
 
@@ -126,9 +133,9 @@ class ActiveClassifier:
             self._near.append(dirs @ dirs.T >= np.cos(FINE_RADIUS * np.sqrt(4 * np.pi / len(dirs))))
         self._R9 = [np.ascontiguousarray(b.R.reshape(len(b.R), 9).T) for b in codebooks]  # (9, N): nearest entry by one product
         self.shared = classifier.shares_trunk(net, encoder)  # one trunk pass a view for the encoder and the classifier
-        # what a step runs: with a shared trunk, copies with each batch norm folded into its
-        # convolution (the same function, to float rounding); encoder and net stay as given
-        self._enc, self._net = _folded(encoder, net) if self.shared else (encoder, net)
+        # what a step runs: with a shared trunk, compiled copies (the same function, to float
+        # rounding); encoder and net stay as given
+        self.step_encoder, self.step_net = _compiled(encoder, net) if self.shared else (encoder, net)
         self.policy = policy_module.make(policy, **policy_options) if isinstance(policy, str) else policy
         self.radius = max(float(np.linalg.norm(h, axis=1).max()) for h in hulls)
         self.reset()
@@ -196,7 +203,7 @@ class ActiveClassifier:
         entry whose direction is near one of its top-k (``coarse``: the coarse pass only)."""
         import torch
 
-        z = torch.from_numpy(np.asarray(self._enc.encode(crop[None]) if z is None else z, np.float32)[0])
+        z = torch.from_numpy(np.asarray(self.step_encoder.encode(crop[None]) if z is None else z, np.float32)[0])
         fix = axis_correction(t_obj_cam)
         out = []
         for j, (n, book) in enumerate(zip(self.names, self.codebooks)):
@@ -280,10 +287,10 @@ class ActiveClassifier:
         fix = axis_correction(t_obj)
         crop = self.crop(rgb, K, t_obj, box)
         if self.shared:
-            trunk = self._enc.trunk_map(crop[None])
-            z, probs = self._enc.query_rows(trunk), classifier.predict_trunk(self._net, trunk)[0]
+            trunk = self.step_encoder.trunk_map(crop[None])
+            z, probs = self.step_encoder.query_rows(trunk), classifier.predict_trunk(self.step_net, trunk)[0]
         else:
-            z, probs = self._enc.encode(crop[None]), classifier.predict(self._net, crop[None])[0]
+            z, probs = self.step_encoder.encode(crop[None]), classifier.predict(self.step_net, crop[None])[0]
         hyps = self.hypotheses(crop, t_obj, z)
         if self.memory:
             self._views.append((z[0], R_w2c, fix))

@@ -75,12 +75,12 @@ def main():
         median = lambda x: 1000 * float(np.median(x[1:] if len(x) > 1 else x))  # noqa: E731
         latency[name] = {"step_ms": median(times), "observe_ms": median(observe), "decide_ms": median(decide)}
     # where observe spends it (the last classifier: belief, one thread): the crops' encodes and the
-    # classifier, as the step runs them (its own folded copies of the encoder and the head)
+    # classifier, as the step runs them (its own compiled copies of the encoder and the head)
     f = frames[0]
     t_obj = f.R_w2c @ f.object_position() + f.t_w2c
     crop = clf.crop(f.rgb, f.K, t_obj)
     parts = {}
-    enc, net = clf._enc, clf._net
+    enc, net = clf.step_encoder, clf.step_net
     trunk = enc.trunk_map(crop[None]) if clf.shared else None
     for label, fn in (("crop (incl. the first crop's rough orientation)", lambda: clf.crop(f.rgb, f.K, t_obj)),
                       ("encode one crop", lambda: enc.encode(crop[None])),

@@ -521,7 +521,7 @@ def test_codebook_search_is_the_brute_force_answer_near_its_best(tiny_active):
     f = sc.frame(sc.im_ids[0])
     t_obj = f.R_w2c @ f.object_position() + f.t_w2c
     crop = clf.crop(f.rgb, f.K, t_obj)
-    z = clf._enc.encode(crop[None])
+    z = clf.step_encoder.encode(crop[None])
     hyps = clf.hypotheses(crop, t_obj, z)
     fix = axis_correction(t_obj)
     for j, book in enumerate(clf.codebooks):
@@ -535,14 +535,14 @@ def test_codebook_search_is_the_brute_force_answer_near_its_best(tiny_active):
         assert sims[near].max() <= sims[best[0]] + 1e-6
         R = np.stack([h[1] for h in hyps])
         assert np.allclose(clf.similarity_at(j, R, z[0]), book.embeddings[book.nearest(R)] @ z[0])
-    # the batch norms folded into the convolutions: the same embedding and class probabilities
+    # the compiled copies a step runs: the same embedding and class probabilities
     from aoc_core import classifier, encoders
 
     enc, (_, net) = encoders.load(paths["encoder"]), classifier.load_model(paths["classifier"])
-    assert clf.shared and clf._enc.net is not clf.encoder.net
+    assert clf.shared and clf.step_encoder.net is not clf.encoder.net
     trunk = enc.trunk_map(crop[None])
     assert np.allclose(enc.query_rows(trunk), z, atol=1e-4)
-    assert np.allclose(classifier.predict_trunk(net, trunk), classifier.predict_trunk(clf._net, clf._enc.trunk_map(crop[None])), atol=1e-4)
+    assert np.allclose(classifier.predict_trunk(net, trunk), classifier.predict_trunk(clf.step_net, clf.step_encoder.trunk_map(crop[None])), atol=1e-4)
     again = inference.ActiveClassifier(clf.names, clf.encoder, clf.codebooks, clf.labels, clf.net, clf.hulls, clf.size, clf.crop_scale)
     assert again.shared  # what a classifier was given can build another
 
