@@ -7,7 +7,9 @@ classification (``active/metrics.json``) and the metric comparison (``compare/me
 Each row names the config (preset and overrides), the encoder, the source revision the artifact
 was computed from and when. Rows are kept in ``docs/results.json`` (one per group, stage and
 config, replaced when measured again) and written out as ``docs/results.md``, so every figure
-in it can be traced to an artifact and remade by the command in its row.
+in it can be traced to an artifact and remade by the command in its row. The gap between the
+rasterised and the path-traced recordings of the same config is also written into the README,
+between its ``renderer-gap`` markers.
 """
 
 from __future__ import annotations
@@ -66,6 +68,13 @@ TABLES = {
 }
 
 
+# the renderer gap: each figure on the rasterised and on the path-traced recordings of one config
+PATH_TRACED = "record.renderer=mitsuba"
+GAP_FIGURES = [("validate", "< 0.5"), ("validate", "all"), ("active", "online"), ("active", "paper"),
+               ("active", "random next view"), ("active", "no move"), ("active", "position from depth")]
+README_BLOCK = ("<!-- renderer-gap: written by make results -->", "<!-- /renderer-gap -->")
+
+
 def _get(d, path):
     if callable(path):
         return path(d)
@@ -113,6 +122,37 @@ def merge(old: list[dict], new: list[dict]) -> list[dict]:
     return sorted(out.values(), key=lambda r: (list(TABLES).index(r["stage"]), r["group"], r["preset"], r["overrides"]))
 
 
+def renderer_gap(rows: list[dict]) -> str:
+    """The table of :data:`GAP_FIGURES` for every config measured on both recordings: the
+    rasterised figure, the path-traced one (the same config plus ``record.renderer=mitsuba``) and
+    path-traced minus rasterised ("" when no config has both)."""
+    by = {(r["group"], r["stage"], r["preset"], tuple(r["overrides"])): r for r in rows}
+    lines = []
+    for (group, stage, preset, over), traced in sorted(by.items()):
+        base = by.get((group, stage, preset, tuple(o for o in over if o != PATH_TRACED)))
+        if PATH_TRACED not in over or base is None:
+            continue
+        rest = " ".join(f"`{o}`" for o in over if o != PATH_TRACED) or "(default)"
+        for st, col in GAP_FIGURES:
+            a, b = base["values"].get(col), traced["values"].get(col)
+            if st != stage or not isinstance(a, (int, float)) or not isinstance(b, (int, float)):
+                continue
+            src = " / ".join((x.get("source") or "-")[:7] for x in (base, traced))
+            lines.append(f"| `{group}` | {preset} | {rest} | {stage}: {col} | {_fmt(a)} | {_fmt(b)} | {b - a:+.3f} | {src} |")
+    if not lines:
+        return ""
+    return "\n".join(["| group | preset | overrides | figure | rasterised | path-traced | difference | sources |", "|---|---|---|---|---|---|---|---|", *lines])
+
+
+def with_block(text: str, table: str) -> str:
+    """``text`` with what stands between the :data:`README_BLOCK` markers replaced by ``table``."""
+    start, end = README_BLOCK
+    if start not in text or end not in text:
+        return text
+    head, rest = text.split(start, 1)
+    return head + start + "\n" + table + "\n" + end + rest.split(end, 1)[1]
+
+
 def markdown(rows: list[dict]) -> str:
     lines = ["# Measured results", "",
              "Written by `make results` from the artifacts' metrics files (never by hand). Each row: the",
@@ -132,10 +172,15 @@ def markdown(rows: list[dict]) -> str:
             lines.append(f"| `{r['group']}` | {r['preset']} | {over} | {r['encoder']} | {vals} | "
                          f"{r['source'] or '-'} | {(r['created'] or '-')[:10]} |")
         lines.append("")
+    gap = renderer_gap(rows)
+    if gap:
+        lines += ["## renderer gap: path-traced against rasterised recordings, the same config", "", gap, ""]
     return "\n".join(lines)
 
 
-def write(rows: list[dict], docs: Path = DOCS) -> Path:
+def write(rows: list[dict], docs: Path = DOCS, readme: Path | None = None) -> Path:
+    """Merge ``rows`` into ``docs/results.json``, write ``docs/results.md``, and the renderer gap
+    into ``readme``'s block (:data:`README_BLOCK`) when given."""
     docs.mkdir(parents=True, exist_ok=True)
     table = docs / "results.json"
     old = json.loads(table.read_text()) if table.is_file() else []
@@ -143,6 +188,11 @@ def write(rows: list[dict], docs: Path = DOCS) -> Path:
     store.write_json(table, merged)
     out = docs / "results.md"
     out.write_text(markdown(merged) + "\n")
+    if readme is not None and readme.is_file():
+        text = readme.read_text()
+        new = with_block(text, renderer_gap(merged) or "(no config measured on both recordings yet)")
+        if new != text:
+            readme.write_text(new)
     return out
 
 
@@ -154,7 +204,8 @@ def main(cfg: DictConfig) -> None:
     groups = list(cfg.groups) or sorted(p.stem for p in (ROOT / "conf" / "group").glob("*.yaml"))
     overrides = [a for a in hc.overrides.task if a.split("=", 1)[0].lstrip("+~") not in NOT_CONFIG]
     rows = collect(cfg, groups, hc.runtime.choices["preset"], overrides)
-    out = write(rows, Path(os.environ.get(DOCS_ENV) or DOCS))
+    docs = os.environ.get(DOCS_ENV)
+    out = write(rows, Path(docs) if docs else DOCS, None if docs else ROOT / "README.md")
     print(f"{len(rows)} rows measured ({', '.join(sorted({r['group'] + ':' + r['stage'] for r in rows})) or 'none'}); wrote {out}")
 
 

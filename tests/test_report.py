@@ -92,3 +92,24 @@ def test_results_tables_are_the_metrics_files_of_the_current_config(shared, tmp_
     res = subprocess.run([*cmd, "rank.normalize=rank"], cwd=ROOT, capture_output=True, text=True, env=env)
     assert res.returncode == 0 and "0 rows measured" in res.stdout  # not computed: nothing is run
     assert json.loads((docs / "results.json").read_text()) == rows
+
+
+def test_renderer_gap_pairs_each_config_with_its_path_traced_twin():
+    from aoc import results
+
+    def row(stage, over, **values):
+        return {"group": "g", "stage": stage, "preset": "cpu", "overrides": over, "values": values, "source": "abcdef0123"}
+
+    rows = [row("validate", [], **{"< 0.5": 1.0, "all": 0.75}), row("validate", ["record.renderer=mitsuba"], **{"< 0.5": 0.9, "all": 0.7}),
+            row("active", ["x=1"], online=0.95), row("active", ["x=1", "record.renderer=mitsuba"], online=0.9),
+            row("active", ["y=2", "record.renderer=mitsuba"], online=0.5)]  # no rasterised twin: no line
+    table = results.renderer_gap(rows)
+    lines = table.splitlines()[2:]
+    assert lines == ["| `g` | cpu | `x=1` | active: online | 0.950 | 0.900 | -0.050 | abcdef0 / abcdef0 |",
+                     "| `g` | cpu | (default) | validate: < 0.5 | 1.000 | 0.900 | -0.100 | abcdef0 / abcdef0 |",
+                     "| `g` | cpu | (default) | validate: all | 0.750 | 0.700 | -0.050 | abcdef0 / abcdef0 |"]
+    assert results.renderer_gap(rows[:1]) == ""
+    start, end = results.README_BLOCK
+    text = f"intro\n{start}\nold table\n{end}\nrest\n"
+    assert results.with_block(text, table) == f"intro\n{start}\n{table}\n{end}\nrest\n"
+    assert results.with_block("no markers", table) == "no markers"
