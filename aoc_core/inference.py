@@ -161,6 +161,8 @@ class ActiveClassifier:
             hulls.append(np.asarray(mesh.convex_hull.vertices))
         if artifacts.temperature(paths["codebook"]) is not None and "temperature" not in options:
             options["temperature"] = artifacts.temperature(paths["codebook"])
+        if artifacts.training_threshold(paths["classifier"]) is not None and "trusted_below" not in options:
+            options["trusted_below"] = artifacts.training_threshold(paths["classifier"])  # the belief trusts the views it was trained on
         return cls(names, encoder, books, labels, net, hulls, settings.size, settings.crop_scale, **({"coarse": coarse} | options))
 
     def reset(self) -> None:

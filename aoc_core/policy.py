@@ -15,7 +15,8 @@ loop's limits (moves, revisits, motion cost, when to stop) are the policy's own 
   that view, turned into a likelihood by a temperature calibrated on rendered views (the
   ``codebook`` stage's ``calibration.json``); the classifier's posteriors of every view are
   multiplied in, each weighted by how discriminative the view is under the belief (1 - its
-  expected ambiguity). It classifies when the top class reaches ``confidence``; otherwise it moves
+  expected ambiguity; nothing past ``trusted_below``, the ambiguity up to which the classifier
+  was trained). It classifies when the top class reaches ``confidence``; otherwise it moves
   to the candidate with the largest expected gain in the probability of a correct decision (the
   chance that the view is discriminative under the belief, times what is still uncertain), less
   ``motion_cost`` per metre, and stops when no candidate's gain reaches ``min_gain``.
@@ -112,6 +113,7 @@ class BeliefPolicy:
     confidence: float = 0.95  # classify once the top class probability reaches this
     min_gain: float = 0.02  # move only where the expected gain in P(correct) pays at least this (after motion cost)
     classifier_weight: float = 1.0  # the classifier's log posteriors, times (1 - ambiguity) of their view
+    trusted_below: float = 0.5  # a view's evidence about the object counts only up to this ambiguity (split.threshold: the classifier's training views)
     temperature: float | None = None  # codebook similarity -> log likelihood; None: the codebook's calibration
     max_moves: int = 3
     motion_cost: float = 0.0
@@ -162,10 +164,18 @@ class BeliefPolicy:
             out[h] = nbv.view_ambiguity(*model.labels[j], v @ R)
         return out
 
+    def _view_weights(self) -> np.ndarray:
+        """``(views,)``: how much each view's evidence about the object counts: 1 - its ambiguity
+        under the belief, and nothing past ``trusted_below``. The classifier was trained on views
+        up to that ambiguity only; past it its answer is a guess, and a confident one (on the
+        side both objects share it says the same for either), which more such views would only
+        repeat."""
+        return np.where(self.amb <= self.trusted_below, 1.0 - self.amb, 0.0)
+
     def _class_log_evidence(self, n_classes: int) -> np.ndarray:
         if self.cls is None:
             return np.zeros(n_classes)
-        return self.classifier_weight * ((1.0 - self.amb)[:, None] * self.cls).sum(0)
+        return self.classifier_weight * (self._view_weights()[:, None] * self.cls).sum(0)
 
     def hypothesis_posterior(self, model, with_classifier: bool = True) -> np.ndarray:
         """``(H,)`` posterior of the pooled hypotheses: each object's hypotheses share its prior.
@@ -196,7 +206,7 @@ class BeliefPolicy:
         orientation only."""
         J = len(model.names)
         w = np.zeros(len(self.loglik))
-        w[: len(self.amb)] = 1.0 - self.amb
+        w[: len(self.amb)] = self._view_weights()
         per_object = np.full((len(self.loglik), J), -np.inf)
         for j in range(J):
             sel = self.objs == j

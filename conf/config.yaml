@@ -133,7 +133,7 @@ active:                # active classification (inference loop, next best view, 
   threshold: 0.4       # paper: classify when the view's ambiguity is below this (paper: 0.4), else move
   confidence: 0.95     # belief: classify once the top class probability reaches this
   min_gain: 0.02       # belief: move only where the expected gain in P(correct), less the motion cost, is at least this
-  classifier_weight: 1.0   # belief: weight of the classifier's log posteriors (each view's also times 1 - its ambiguity)
+  classifier_weight: 1.0   # belief: weight of the classifier's log posteriors (each view's also times 1 - its ambiguity, 0 past split.threshold)
   evidence: joint      # belief: joint: the codebooks' likelihoods weigh the objects as well as the orientations | classifier: only the
                        #   classifier weighs the objects, the codebooks rank each object's orientations | weighted: what the
                        #   codebooks say on the objects counts times 1 - the view's ambiguity, as the classifier's does

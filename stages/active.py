@@ -50,13 +50,15 @@ from stages.record import camera_from, source_model
 NAME = "active"
 VERSION = 2
 PARAMS = ["active", "record.camera", "record.noise_std", "record.blur_sigma", "record.light_intensity", "record.ambient",
-          "record.table_texture", "record.mesh", "record.distractors", "record.offset_m", "record.renderer", "record.mitsuba", "seed"]
+          "record.table_texture", "record.mesh", "record.distractors", "record.offset_m", "record.renderer", "record.mitsuba", "split.threshold", "seed"]
 OUTPUTS = ["metrics.json", "trials.csv", "offline.csv", "offline.png", "moves.png"]  # what the runner checks before it publishes
 
 
-def policy_options(a) -> dict:
-    """The options of every policy, from the ``active`` config."""
-    return {"threshold": a.threshold, "aggregate": a.aggregate, "confidence": a.confidence, "min_gain": a.min_gain,
+def policy_options(cfg) -> dict:
+    """The options of every policy, from the ``active`` config and the classifier's training
+    threshold (``split.threshold``: up to which ambiguity the belief trusts a view)."""
+    a = cfg.active
+    return {"threshold": a.threshold, "trusted_below": cfg.split.threshold, "aggregate": a.aggregate, "confidence": a.confidence, "min_gain": a.min_gain,
             "classifier_weight": a.classifier_weight, "max_moves": a.max_moves, "motion_cost": a.motion_cost,
             "evidence": a.evidence, "plan": a.plan}
 
@@ -65,7 +67,7 @@ def make_classifier(ctx, name: str | None = None) -> inference.ActiveClassifier:
     """The ActiveClassifier a robot program gets for this config (``name``: another policy)."""
     a = ctx.cfg.active
     return inference.ActiveClassifier.from_artifacts(ctx.inputs, top_k=a.top_k, memory=a.memory, policy=name or a.policy,
-                                                     **policy_options(a))
+                                                     **policy_options(ctx.cfg))
 
 
 def run_loop(clf: inference.ActiveClassifier, pol, start: int, see, candidates: nbv.Candidates, target: np.ndarray):
@@ -94,7 +96,7 @@ def run(ctx) -> dict:
     render.choose_gl_platform(ctx.gl_platform)
     a = ctx.cfg.active
     clf = make_classifier(ctx)
-    opts = policy_options(a)
+    opts = policy_options(ctx.cfg)
     pols = {n: policy.make(n, **opts) for n in policy.POLICIES}
     off, off_rows = offline(ctx, clf, pols)
     on, rows, shown = online(ctx, clf, pols)

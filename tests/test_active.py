@@ -331,7 +331,8 @@ def test_the_stage_decides_as_a_loop_of_step_calls_does(tiny_active, name):
     a = json.loads((folder / "manifest.json").read_text())["params"]["active"]
     clf = app.active_classifier("foodboxes", preset="tiny", overrides=(f"artifacts_dir={runner.artifacts}",), policy=name,
                                 top_k=a["top_k"], threshold=a["threshold"], confidence=a["confidence"], min_gain=a["min_gain"],
-                                classifier_weight=a["classifier_weight"], max_moves=a["max_moves"], motion_cost=a["motion_cost"])
+                                classifier_weight=a["classifier_weight"], max_moves=a["max_moves"], motion_cost=a["motion_cost"],
+                                trusted_below=json.loads((folder / "manifest.json").read_text())["params"]["split"]["threshold"])
     reach = store.open_zarr(out["reachability"].path / "recorded.zarr")
     ok = {(int(s), int(i)) for s, i, r in zip(reach["scene"][:], reach["im_id"][:], reach["reachable"][:]) if r}
     for r in rows:
@@ -356,6 +357,8 @@ def test_from_config_finds_the_artifacts_by_their_keys(tiny_active):
     overrides = (f"artifacts_dir={runner.artifacts}",)
     clf = app.active_classifier("foodboxes", preset="tiny", overrides=overrides, threshold=0.3)
     assert clf.names == ["strawberry", "blueberry"] and clf.policy.threshold == 0.3
+    split = app.compose("foodboxes", "tiny", list(overrides)).split.threshold
+    assert app.active_classifier("foodboxes", preset="tiny", overrides=overrides, policy="belief").policy.trusted_below == split
     with pytest.raises(FileNotFoundError, match="run `make classifier GROUP=foodboxes PRESET=tiny` first"):
         app.active_classifier("foodboxes", preset="tiny", overrides=(*overrides, "classifier.lr=0.5"))
 
@@ -606,6 +609,24 @@ def test_belief_evidence_classifier_leaves_the_objects_to_the_classifier():
         pol.reset()
         pol.update(toy, toy.view(cands, i, [0.5, 0.5], 0.9) | {"z": view["z"]})
         assert pol.probs_of(toy)[0] == pytest.approx(expected, abs=1e-6)
+
+
+def test_belief_trusts_the_classifier_only_on_views_like_its_training_views():
+    """A view's classifier posteriors count times 1 - its ambiguity, and not at all past
+    ``trusted_below`` (the classifier's training threshold): there its answer is a guess."""
+    toy, cands = Toy(), nbv.sphere_candidates([0, 0, 0], 0.5, [0.0], 8)
+    dirs = toy.labels[0][0]
+    toy.labels = [(dirs, np.where(dirs[:, 1] > 0.9, 0.0, 0.7))] * 2  # every side but the label: ambiguity 0.7
+    probs = {}
+    for trusted in (0.5, 1.0):
+        pol = policy.BeliefPolicy(trusted_below=trusted)
+        pol.reset()
+        pol.update(toy, toy.view(cands, 0, [0.1, 0.9], 0.7))  # azimuth 0: ambiguity 0.7
+        probs[trusted] = pol.probs_of(toy)
+    assert np.allclose(probs[0.5], [0.5, 0.5])  # past the threshold: the codebooks' (even) word alone
+    assert probs[1.0][1] / probs[1.0][0] == pytest.approx(9.0 ** 0.3, rel=1e-6)  # weighted by 1 - 0.7
+    pol.update(toy, toy.view(cands, 2, [0.1, 0.9], 0.0))  # the label side: fully trusted
+    assert pol.probs_of(toy)[1] / pol.probs_of(toy)[0] == pytest.approx(9.0 ** 1.3, rel=1e-6)
 
 
 def test_calibration_is_zero_when_confidence_is_accuracy_and_grows_when_overconfident():
