@@ -38,16 +38,6 @@ def temperature(codebook_dir: Path) -> float | None:
     return json.loads(path.read_text()).get("temperature") if path.is_file() else None
 
 
-def training_threshold(classifier_dir: Path) -> float | None:
-    """The ``split.threshold`` a classifier artifact was trained with (from its split input, the
-    sibling stage folder of the same key), or None when that is not on disk."""
-    split = store.read_manifest(Path(classifier_dir)).get("inputs", {}).get("split")
-    folder = Path(classifier_dir).parent.parent / "split" / split["key"] if split else None
-    if folder is None or not (folder / store.MANIFEST).is_file():
-        return None
-    return params(folder).get("split", {}).get("threshold")
-
-
 def params(folder: Path) -> dict:
     """The config subtrees the artifact in ``folder`` was computed from (its key's params)."""
     return store.read_manifest(Path(folder))["params"]

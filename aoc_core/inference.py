@@ -104,6 +104,16 @@ def _compiled(encoder, net):
     return enc, head
 
 
+def _training_threshold(classifier_dir: Path) -> float | None:
+    """The ``split.threshold`` a classifier artifact was trained with (from its split input, the
+    sibling stage folder of the same key), or None when that is not on disk."""
+    split = store.read_manifest(Path(classifier_dir)).get("inputs", {}).get("split")
+    folder = Path(classifier_dir).parent.parent / "split" / split["key"] if split else None
+    if folder is None or not (folder / store.MANIFEST).is_file():
+        return None
+    return artifacts.params(folder).get("split", {}).get("threshold")
+
+
 class ActiveClassifier:
     """``policy``: ``"paper"`` (default), ``"belief"``, or a policy object of :mod:`aoc_core.policy`;
     ``threshold``, ``aggregate``, ``fuse``, ``confidence``, ``min_gain``, ``max_moves``,
@@ -161,8 +171,8 @@ class ActiveClassifier:
             hulls.append(np.asarray(mesh.convex_hull.vertices))
         if artifacts.temperature(paths["codebook"]) is not None and "temperature" not in options:
             options["temperature"] = artifacts.temperature(paths["codebook"])
-        if artifacts.training_threshold(paths["classifier"]) is not None and "trusted_below" not in options:
-            options["trusted_below"] = artifacts.training_threshold(paths["classifier"])  # the belief trusts the views it was trained on
+        if _training_threshold(paths["classifier"]) is not None and "trusted_below" not in options:
+            options["trusted_below"] = _training_threshold(paths["classifier"])  # the belief trusts the views it was trained on
         return cls(names, encoder, books, labels, net, hulls, settings.size, settings.crop_scale, **({"coarse": coarse} | options))
 
     def reset(self) -> None:
