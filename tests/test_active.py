@@ -318,6 +318,41 @@ def test_the_tabletop_detector_finds_the_object_in_the_depth_image(tiny_active):
     assert m["online_detected_accuracy"] == m["policies"]["detected"]["online_accuracy"]
 
 
+def test_the_tabletop_detector_survives_holes_and_finds_nothing_on_an_empty_table(tiny_active):
+    """A recorded depth image with missing measurements (0, as a depth camera leaves them: blocks
+    anywhere, the object included) still gives the object's region; the depth of the
+    same table without the object gives None."""
+    from PIL import Image
+
+    from aoc_core import bop, tabletop
+
+    _, out = tiny_active
+    sc = bop.scenes(out["record"].path / "bop" / "test_active")[0]
+    i = sc.im_ids[0]
+    f = sc.frame(i, depth=True)
+    up = f.R_w2c @ np.array([0.0, 0.0, 1.0])
+    whole = tabletop.detect(f.depth, f.K, up=up)
+    holed = f.depth.copy()
+    for y, x in np.random.default_rng(0).integers(0, holed.shape, (20, 2)):
+        holed[y:y + 8, x:x + 8] = 0.0  # blocks anywhere, the object included
+    assert (holed[whole.mask] == 0).any() and (holed[~whole.mask] == 0).any()
+    found = tabletop.detect(holed, f.K, up=up)
+    assert found is not None and (found.mask & whole.mask).sum() / (found.mask | whole.mask).sum() > 0.6
+    # the empty table: every pixel's ray met with the table's plane (its height: the median of the
+    # recorded table pixels in the world), from the same camera
+    visible = np.asarray(Image.open(sc.mask_path(i, 0))) > 0
+    v, u = np.nonzero((f.depth > 0) & ~visible)
+    rays = np.linalg.inv(f.K) @ np.stack([u + 0.5, v + 0.5, np.ones_like(u, float)])
+    world = f.R_w2c.T @ (rays * f.depth[v, u] - f.t_w2c[:, None])
+    height, centre = np.median(world[2]), -f.R_w2c.T @ f.t_w2c
+    H, W = f.depth.shape
+    gv, gu = np.mgrid[0:H, 0:W]
+    d = f.R_w2c.T @ (np.linalg.inv(f.K) @ np.stack([gu.ravel() + 0.5, gv.ravel() + 0.5, np.ones(H * W)]))
+    t = (height - centre[2]) / d[2]
+    table = np.where(t > 0, t, 0.0).reshape(H, W).astype(np.float32)  # depth = t: each ray's camera z is 1
+    assert tabletop.detect(table, f.K, up=up) is None
+
+
 @pytest.mark.parametrize("name", ["paper", "belief"])
 def test_the_stage_decides_as_a_loop_of_step_calls_does(tiny_active, name):
     """The offline replay's paths and answers are those of a robot program calling step() on the
