@@ -102,7 +102,7 @@ demo: setup
 test: setup
 	@command -v chromium >/dev/null || timeout 120 apt-get install -y --no-install-recommends chromium >/dev/null 2>&1 \
 	  || echo "chromium could not be installed: the browser test of the report page will be skipped"
-	$(PY) -m pytest -q -n $(TEST_WORKERS)
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup
 
 bench-render: setup
 	$(PY) -m bench.bench_render --group $(GROUP) --preset $(PRESET)

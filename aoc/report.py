@@ -10,6 +10,7 @@ import html
 import json
 import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 from hydra.core.hydra_config import HydraConfig
@@ -65,13 +66,30 @@ def section_body(sid, folder, out: Path, cfg) -> str:
     return "\n".join(parts)
 
 
+def _swap_in(tmp: Path, out: Path) -> None:
+    """Put the finished folder ``tmp`` where ``out`` is; the old page goes only once the new one is complete."""
+    for _ in range(10):  # another build may put its own page back in between
+        old = Path(tempfile.mkdtemp(prefix=".report.old.", dir=out.parent))
+        try:
+            out.rename(old / "report")
+        except FileNotFoundError:
+            pass
+        try:
+            tmp.rename(out)
+            return
+        except OSError:  # out reappeared (another build finished first): go round again
+            continue
+        finally:
+            shutil.rmtree(old, ignore_errors=True)
+    raise RuntimeError(f"could not replace {out}: other report builds keep writing it")
+
+
 def build(cfg: DictConfig, preset: str) -> Path:
     group = cfg.group.name
     paths = artifact_paths(group, preset, "all", [f"artifacts_dir={cfg.artifacts_dir}"])
     out = Path(cfg.artifacts_dir) / group / "report"
-    tmp = out.with_name("report.tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".report.", dir=out.parent))  # one per build: two builds at once do not mix
     body = []
     for sid, title, stage, pictures, target in SECTIONS:
         body.append(f'<section id="{sid}"><h2>{html.escape(title)}</h2>')
@@ -109,8 +127,7 @@ def build(cfg: DictConfig, preset: str) -> Path:
     page = (f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(group)}</title><style>{style}</style>{check}</head>"
             f"<body><h1>Group {html.escape(group)} (preset {html.escape(preset)})</h1>" + "\n".join(body) + "</body></html>")
     (tmp / "index.html").write_text(page)
-    shutil.rmtree(out, ignore_errors=True)
-    tmp.rename(out)
+    _swap_in(tmp, out)
     groups = sorted(p.parent.parent.name for p in Path(cfg.artifacts_dir).glob("*/report/index.html"))
     (Path(cfg.artifacts_dir) / "index.html").write_text(
         "<!doctype html><html><head><meta charset='utf-8'><title>groups</title></head><body><h1>Groups</h1><ul>"

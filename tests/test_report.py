@@ -4,6 +4,7 @@ import subprocess
 import sys
 from html.parser import HTMLParser
 
+import pytest
 from PIL import Image
 
 from aoc.report import SECTIONS
@@ -23,6 +24,11 @@ class Page(HTMLParser):
             self.sections.append(a["id"])
 
 
+# the tests that write the shared page run on one test process, one after another
+one_writer = pytest.mark.xdist_group("report_page")
+
+
+@one_writer
 def test_report_page_has_every_section_and_its_images(shared):
     runner = shared
     res = subprocess.run([sys.executable, "-m", "aoc.report", "preset=tiny", f"artifacts_dir={runner.artifacts}"],
@@ -43,11 +49,39 @@ def test_report_page_has_every_section_and_its_images(shared):
     assert 'href="foodboxes/report/index.html"' in (runner.artifacts / "index.html").read_text()
 
 
-def test_report_opens_in_headless_chromium_with_every_image_loaded(shared):
-    import re
+@one_writer
+def test_a_report_built_while_another_is_half_written_leaves_one_whole_page(shared, monkeypatch):
+    """Two builds of one group's page at once (two users, two make targets): a second build runs
+    whole while the first is copying its pictures. Both finish, the page that stays has every
+    image, and no half-built folder is left beside it."""
     import shutil
 
-    import pytest
+    from aoc import report
+    from aoc.app import compose
+
+    cfg = compose(preset="tiny", overrides=[f"artifacts_dir={shared.artifacts}"])
+    copy, other = shutil.copyfile, []
+
+    def copy_then_let_another_build_run(src, dst):
+        if not other:
+            other.append(None)
+            other[0] = report.build(cfg, "tiny")  # the second build, from start to end, in the middle of the first
+        return copy(src, dst)
+
+    monkeypatch.setattr(report.shutil, "copyfile", copy_then_let_another_build_run)
+    first = report.build(cfg, "tiny")
+    assert other == [first]
+    page = Page()
+    page.feed(first.read_text())
+    assert page.sections == [s[0] for s in SECTIONS] and len(page.images) >= 8
+    assert all((first.parent / src).is_file() for src in page.images)
+    assert [p.name for p in first.parent.parent.iterdir() if p.name.startswith(".report")] == []
+
+
+@one_writer
+def test_report_opens_in_headless_chromium_with_every_image_loaded(shared, tmp_path):
+    import re
+    import shutil
 
     browser = shutil.which("chromium") or shutil.which("chromium-browser")
     if browser is None:
@@ -55,7 +89,8 @@ def test_report_opens_in_headless_chromium_with_every_image_loaded(shared):
     runner = shared
     subprocess.run([sys.executable, "-m", "aoc.report", "preset=tiny", f"artifacts_dir={runner.artifacts}"], cwd=ROOT, check=True,
                    capture_output=True)
-    page = runner.artifacts / "foodboxes" / "report" / "index.html"
+    page = tmp_path / "report" / "index.html"  # a copy: the shared page stays whole for the other tests
+    shutil.copytree(runner.artifacts / "foodboxes" / "report", page.parent)
 
     def loaded():
         dom = subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu", "--virtual-time-budget=5000", "--dump-dom",
