@@ -7,9 +7,9 @@ classification (``active/metrics.json``) and the metric comparison (``compare/me
 Each row names the config (preset and overrides), the encoder, the source revision the artifact
 was computed from and when. Rows are kept in ``docs/results.json`` (one per group, stage and
 config, replaced when measured again) and written out as ``docs/results.md``, so every figure
-in it can be traced to an artifact and remade by the command in its row. The gap between the
-rasterised and the path-traced recordings of the same config is also written into the README,
-between its ``renderer-gap`` markers.
+in it can be traced to an artifact and remade by the command in its row. Two tables are also
+written into the README, between their markers (:data:`README_BLOCKS`): the gap between the
+rasterised and the path-traced recordings of the same config, and the ranking by each encoder.
 """
 
 from __future__ import annotations
@@ -72,7 +72,12 @@ TABLES = {
 PATH_TRACED = "record.renderer=mitsuba"
 GAP_FIGURES = [("validate", "< 0.5"), ("validate", "all"), ("active", "online"), ("active", "paper"),
                ("active", "random next view"), ("active", "no move"), ("active", "position from depth")]
-README_BLOCK = ("<!-- renderer-gap: written by make results -->", "<!-- /renderer-gap -->")
+# the ranking by each encoder, without the same-pose start (meshes that need not share a frame)
+NO_SAME_POSE = "rank.same_pose_start=false"
+ENCODER_FIGURES = ["spearman_gt", "ambiguity, non-discriminative views", "ambiguity, discriminative views",
+                   "codebook median error (deg)"]
+README_BLOCKS = {name: (f"<!-- {name}: written by make results -->", f"<!-- /{name} -->") for name in ("renderer-gap", "encoders")}
+README_BLOCK = README_BLOCKS["renderer-gap"]
 
 
 def _get(d, path):
@@ -144,9 +149,27 @@ def renderer_gap(rows: list[dict]) -> str:
     return "\n".join(["| group | preset | overrides | figure | rasterised | path-traced | difference | sources |", "|---|---|---|---|---|---|---|---|", *lines])
 
 
-def with_block(text: str, table: str) -> str:
-    """``text`` with what stands between the :data:`README_BLOCK` markers replaced by ``table``."""
-    start, end = README_BLOCK
+def encoder_table(rows: list[dict]) -> str:
+    """Per group, the rank figures (:data:`ENCODER_FIGURES`) of every encoder measured without the
+    same-pose start and with no other override than the encoder ("" when there is none)."""
+    lines = []
+    for r in rows:
+        rest = [o for o in r["overrides"] if o != NO_SAME_POSE and not o.startswith("encoder=")]
+        if r["stage"] != "rank" or NO_SAME_POSE not in r["overrides"] or rest:
+            continue
+        vals = " | ".join(_fmt(r["values"].get(c)) for c in ENCODER_FIGURES)
+        lines.append((r["group"], r["preset"], r["encoder"],
+                      f"| `{r['group']}` | {r['preset']} | {r['encoder']} | {vals} | {(r.get('source') or '-')[:7]} |"))
+    if not lines:
+        return ""
+    head = "| group | preset | encoder | " + " | ".join(ENCODER_FIGURES) + " | source |"
+    return "\n".join([head, "|" + "---|" * (len(ENCODER_FIGURES) + 4), *(line for *_, line in sorted(lines))])
+
+
+def with_block(text: str, table: str, name: str = "renderer-gap") -> str:
+    """``text`` with what stands between the markers of block ``name`` (:data:`README_BLOCKS`)
+    replaced by ``table``."""
+    start, end = README_BLOCKS[name]
     if start not in text or end not in text:
         return text
     head, rest = text.split(start, 1)
@@ -175,12 +198,15 @@ def markdown(rows: list[dict]) -> str:
     gap = renderer_gap(rows)
     if gap:
         lines += ["## renderer gap: path-traced against rasterised recordings, the same config", "", gap, ""]
+    enc = encoder_table(rows)
+    if enc:
+        lines += [f"## encoders: the ranking by each encoder, `{NO_SAME_POSE}`", "", enc, ""]
     return "\n".join(lines)
 
 
 def write(rows: list[dict], docs: Path = DOCS, readme: Path | None = None) -> Path:
     """Merge ``rows`` into ``docs/results.json``, write ``docs/results.md``, and the renderer gap
-    into ``readme``'s block (:data:`README_BLOCK`) when given."""
+    and the encoder table into ``readme``'s blocks (:data:`README_BLOCKS`) when given."""
     docs.mkdir(parents=True, exist_ok=True)
     table = docs / "results.json"
     old = json.loads(table.read_text()) if table.is_file() else []
@@ -191,6 +217,7 @@ def write(rows: list[dict], docs: Path = DOCS, readme: Path | None = None) -> Pa
     if readme is not None and readme.is_file():
         text = readme.read_text()
         new = with_block(text, renderer_gap(merged) or "(no config measured on both recordings yet)")
+        new = with_block(new, encoder_table(merged) or "(no ranking without the same-pose start yet)", "encoders")
         if new != text:
             readme.write_text(new)
     return out

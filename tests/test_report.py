@@ -148,3 +148,22 @@ def test_renderer_gap_pairs_each_config_with_its_path_traced_twin():
     text = f"intro\n{start}\nold table\n{end}\nrest\n"
     assert results.with_block(text, table) == f"intro\n{start}\n{table}\n{end}\nrest\n"
     assert results.with_block("no markers", table) == "no markers"
+
+
+def test_encoder_table_lists_each_encoders_ranking_without_the_same_pose_start():
+    from aoc import results
+
+    def row(group, encoder, over, rho, stage="rank"):
+        return {"group": group, "stage": stage, "preset": "cpu", "overrides": over, "encoder": encoder, "source": "abcdef0123",
+                "values": {"spearman_gt": rho, "codebook median error (deg)": 7.25}}
+
+    rows = [row("g", "mobilenet", ["rank.same_pose_start=false"], 0.9), row("g", "aae", ["encoder=aae", "rank.same_pose_start=false"], 0.55),
+            row("g", "mobilenet", [], 0.95),  # with the same-pose start: not this table's
+            row("g", "mobilenet", ["rank.same_pose_start=false", "rank.steps=3"], 0.1),  # another override: not an encoder's row
+            row("g", "mobilenet", ["rank.same_pose_start=false"], 0.2, stage="validate")]
+    lines = results.encoder_table(rows).splitlines()
+    assert lines[2:] == ["| `g` | cpu | aae | 0.550 | - | - | 7.250 | abcdef0 |", "| `g` | cpu | mobilenet | 0.900 | - | - | 7.250 | abcdef0 |"]
+    assert results.encoder_table(rows[2:]) == ""
+    start, end = results.README_BLOCKS["encoders"]
+    text = f"{start}\nold\n{end}\n{results.README_BLOCK[0]}\ngap\n{results.README_BLOCK[1]}\n"
+    assert results.with_block(text, "new", "encoders") == f"{start}\nnew\n{end}\n{results.README_BLOCK[0]}\ngap\n{results.README_BLOCK[1]}\n"
