@@ -189,8 +189,13 @@ def markdown(rows: list[dict]) -> str:
         lines += [f"## {stage}: {title}", "",
                   "| group | preset | overrides | encoder | " + " | ".join(c for c, _ in cols) + " | source | created |",
                   "|" + "---|" * (len(cols) + 6)]
+        configs = {}  # one line per artifact: configs that differ only where this stage does not look share it
         for r in mine:
-            over = " ".join(f"`{o}`" for o in r["overrides"]) or "(default)"
+            configs.setdefault((r["group"], r["key"]), []).append(" ".join(f"`{o}`" for o in r["overrides"]) or "(default)")
+        for r in mine:
+            over = " / ".join(configs.pop((r["group"], r["key"]), []))
+            if not over:
+                continue
             vals = " | ".join(_fmt(r["values"].get(c)) for c, _ in cols)
             lines.append(f"| `{r['group']}` | {r['preset']} | {over} | {r['encoder']} | {vals} | "
                          f"{r['source'] or '-'} | {(r['created'] or '-')[:10]} |")

@@ -167,3 +167,19 @@ def test_encoder_table_lists_each_encoders_ranking_without_the_same_pose_start()
     start, end = results.README_BLOCKS["encoders"]
     text = f"{start}\nold\n{end}\n{results.README_BLOCK[0]}\ngap\n{results.README_BLOCK[1]}\n"
     assert results.with_block(text, "new", "encoders") == f"{start}\nnew\n{end}\n{results.README_BLOCK[0]}\ngap\n{results.README_BLOCK[1]}\n"
+
+
+def test_configs_that_share_an_artifact_share_its_line():
+    """A rank artifact that the default and an active-only override both point to is one line
+    naming both configs, not two lines with the same figures."""
+    from aoc import results
+
+    def row(over, key, rho):
+        return {"group": "g", "stage": "rank", "preset": "cpu", "overrides": over, "encoder": "mobilenet", "key": key,
+                "source": "abcdef0", "created": "2026-01-01", "values": {"spearman_gt": rho}}
+
+    text = results.markdown([row([], "k1", 0.9), row(["active.policy=paper"], "k1", 0.9), row(["encoder=aae"], "k2", 0.5)])
+    lines = [line for line in text.splitlines() if line.startswith("| `g`")]
+    assert len(lines) == 2
+    assert lines[0].startswith("| `g` | cpu | (default) / `active.policy=paper` | mobilenet | 0.900 |")
+    assert lines[1].startswith("| `g` | cpu | `encoder=aae` | mobilenet | 0.500 |")
