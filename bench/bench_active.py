@@ -2,7 +2,8 @@
 
 Needs the group's artifacts up to ``active`` (built if missing, with the chosen preset). Trains
 the classifier for ``--steps`` batches on the split's views to measure images/s, times
-``ActiveClassifier.step`` on recorded frames (median of ``--frames``), and reads every stage's
+``ActiveClassifier.step`` on recorded frames (median of ``--frames``, after a few untimed steps;
+the first step after loading is given apart), and reads every stage's
 wall time from its manifest. Prints figures; asserts nothing.
 """
 
@@ -18,6 +19,10 @@ from aoc_core import backgrounds, bop, classifier, encoders, inference, nbv, ren
 from aoc_core.pipeline import Context, run_pipeline
 from bench.common import ROOT, config, record
 from stages import classifier as classifier_stage
+
+
+WARM_UP = 5  # steps run before the timed ones, by each classifier
+REPEATS = 3  # turns of every run through the frames
 
 
 def main():
@@ -52,28 +57,40 @@ def main():
     cands = nbv.Candidates.from_scene(sc)
     frames = [sc.frame(i) for i in sc.im_ids[:args.frames]]
     a = cfg.active
-    latency = {}
     runs = {"paper, one thread (the default)": ("paper", 1), "belief, threads=None: torch on every core": ("belief", None),
             "belief, one thread (the default)": ("belief", 1)}
+    clfs, first = {}, {}
     for name, (pol, threads) in runs.items():
-        clf = inference.ActiveClassifier.from_artifacts(paths, top_k=a.top_k, policy=pol, threshold=a.threshold,
-                                                        confidence=a.confidence, min_gain=a.min_gain, max_moves=a.max_moves,
-                                                        threads=threads)
-        times, observe, decide = [], [], []
-        for n, f in enumerate(frames):
-            if n % (a.max_moves + 1) == 0:
-                clf.reset()  # a new object every max_moves + 1 views: the belief holds up to that many
-            position = f.object_position()
-            t0 = time.perf_counter()
-            obs = clf.observe(f.rgb, f.K, f.R_w2c, f.t_w2c, position)
-            t1 = time.perf_counter()
-            clf.decide(obs, cands, position)
-            t2 = time.perf_counter()
-            times.append(t2 - t0)
-            observe.append(t1 - t0)
-            decide.append(t2 - t1)
-        median = lambda x: 1000 * float(np.median(x[1:] if len(x) > 1 else x))  # noqa: E731
-        latency[name] = {"step_ms": median(times), "observe_ms": median(observe), "decide_ms": median(decide)}
+        clf = clfs[name] = inference.ActiveClassifier.from_artifacts(paths, top_k=a.top_k, policy=pol, threshold=a.threshold,
+                                                                     confidence=a.confidence, min_gain=a.min_gain,
+                                                                     max_moves=a.max_moves, threads=threads)
+        t0 = time.perf_counter()
+        clf.step(frames[0].rgb, frames[0].K, frames[0].R_w2c, frames[0].t_w2c, frames[0].object_position(), cands)
+        first[name] = time.perf_counter() - t0  # the first call: TorchScript's optimising runs, the codebooks paged in
+        for f in frames[1:WARM_UP]:  # the rest of the warm-up, untimed: a robot's loop runs for many steps
+            clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), cands)
+        clf.reset()
+    # each run steps through the frames alone, as a robot's loop would (its codebooks warm in the
+    # caches), and the runs take turns REPEATS times, so that the machine's changes of speed hit them alike
+    times, observe, decide = ({name: [] for name in runs} for _ in range(3))
+    for rep in range(REPEATS):
+        for name, clf in clfs.items():
+            for n, f in enumerate(frames):
+                position = f.object_position()
+                if n % (a.max_moves + 1) == 0:
+                    clf.reset()  # a new object every max_moves + 1 views: the belief holds up to that many
+                t0 = time.perf_counter()
+                obs = clf.observe(f.rgb, f.K, f.R_w2c, f.t_w2c, position)
+                t1 = time.perf_counter()
+                clf.decide(obs, cands, position)
+                t2 = time.perf_counter()
+                times[name].append(t2 - t0)
+                observe[name].append(t1 - t0)
+                decide[name].append(t2 - t1)
+    median = lambda x: 1000 * float(np.median(x))  # noqa: E731
+    latency = {name: {"step_ms": median(times[name]), "observe_ms": median(observe[name]), "decide_ms": median(decide[name]),
+                      "first_step_ms": 1000 * first[name]} for name in runs}
+    clf = clfs["belief, one thread (the default)"]
     # where observe spends it (the last classifier: belief, one thread): the crops' encodes and the
     # classifier, as the step runs them (its own compiled copies of the encoder and the head)
     f = frames[0]
@@ -105,8 +122,9 @@ def main():
           f"crops of {settings.size} px)")
     print(f"machine speed: a pure-Python loop of 10^7 additions took {loop_s:.2f} s")
     for name, lat in latency.items():
-        print(f"step ({name}): {lat['step_ms']:.1f} ms median over {len(frames)} recorded frames ({len(cands)} candidates, "
-              f"top-{a.top_k}): observe {lat['observe_ms']:.1f} ms, decide {lat['decide_ms']:.1f} ms")
+        print(f"step ({name}): {lat['step_ms']:.1f} ms median over {len(frames)} recorded frames x {REPEATS} ({len(cands)} candidates, "
+              f"top-{a.top_k}): observe {lat['observe_ms']:.1f} ms, decide {lat['decide_ms']:.1f} ms; "
+              f"the first step after loading {lat['first_step_ms']:.0f} ms")
     for label, ms in parts.items():
         print(f"  {label}: {ms:.1f} ms")
     print(f"{'stage':<14}{'wall s':>9}")
