@@ -158,12 +158,11 @@ def encoder_table(rows: list[dict]) -> str:
         if r["stage"] != "rank" or NO_SAME_POSE not in r["overrides"] or rest:
             continue
         vals = " | ".join(_fmt(r["values"].get(c)) for c in ENCODER_FIGURES)
-        lines.append((r["group"], r["preset"], r["encoder"],
-                      f"| `{r['group']}` | {r['preset']} | {r['encoder']} | {vals} | {(r.get('source') or '-')[:7]} |"))
+        lines.append(f"| `{r['group']}` | {r['preset']} | {r['encoder']} | {vals} | {(r.get('source') or '-')[:7]} |")
     if not lines:
         return ""
     head = "| group | preset | encoder | " + " | ".join(ENCODER_FIGURES) + " | source |"
-    return "\n".join([head, "|" + "---|" * (len(ENCODER_FIGURES) + 4), *(line for *_, line in sorted(lines))])
+    return "\n".join([head, "|" + "---|" * (len(ENCODER_FIGURES) + 4), *sorted(lines)])  # by group, preset, encoder
 
 
 def with_block(text: str, table: str, name: str = "renderer-gap") -> str:

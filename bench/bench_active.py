@@ -64,16 +64,16 @@ def main():
         clf = clfs[name] = inference.ActiveClassifier.from_artifacts(paths, top_k=a.top_k, policy=pol, threshold=a.threshold,
                                                                      confidence=a.confidence, min_gain=a.min_gain,
                                                                      max_moves=a.max_moves, threads=threads)
-        t0 = time.perf_counter()
-        clf.step(frames[0].rgb, frames[0].K, frames[0].R_w2c, frames[0].t_w2c, frames[0].object_position(), cands)
-        first[name] = time.perf_counter() - t0  # the first call: TorchScript's optimising runs, the codebooks paged in
-        for f in frames[1:WARM_UP]:  # the rest of the warm-up, untimed: a robot's loop runs for many steps
+        for i, f in enumerate(frames[:WARM_UP]):  # warm-up, not in the medians: a robot's loop runs for many steps
+            t0 = time.perf_counter()
             clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), cands)
+            if i == 0:
+                first[name] = time.perf_counter() - t0  # the first call: TorchScript's optimising runs, the codebooks paged in
         clf.reset()
     # each run steps through the frames alone, as a robot's loop would (its codebooks warm in the
     # caches), and the runs take turns REPEATS times, so that the machine's changes of speed hit them alike
     times, observe, decide = ({name: [] for name in runs} for _ in range(3))
-    for rep in range(REPEATS):
+    for _ in range(REPEATS):
         for name, clf in clfs.items():
             for n, f in enumerate(frames):
                 position = f.object_position()
