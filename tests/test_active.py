@@ -341,15 +341,11 @@ def test_the_tabletop_detector_survives_holes_and_finds_nothing_on_an_empty_tabl
     # the empty table: every pixel's ray met with the table's plane (its height: the median of the
     # recorded table pixels in the world), from the same camera
     visible = np.asarray(Image.open(sc.mask_path(i, 0))) > 0
-    v, u = np.nonzero((f.depth > 0) & ~visible)
-    rays = np.linalg.inv(f.K) @ np.stack([u + 0.5, v + 0.5, np.ones_like(u, float)])
-    world = f.R_w2c.T @ (rays * f.depth[v, u] - f.t_w2c[:, None])
-    height, centre = np.median(world[2]), -f.R_w2c.T @ f.t_w2c
-    H, W = f.depth.shape
-    gv, gu = np.mgrid[0:H, 0:W]
-    d = f.R_w2c.T @ (np.linalg.inv(f.K) @ np.stack([gu.ravel() + 0.5, gv.ravel() + 0.5, np.ones(H * W)]))
-    t = (height - centre[2]) / d[2]
-    table = np.where(t > 0, t, 0.0).reshape(H, W).astype(np.float32)  # depth = t: each ray's camera z is 1
+    points, _ = tabletop.back_project(np.where(visible, 0.0, f.depth), f.K)
+    height, centre = np.median((f.R_w2c.T @ (points.T - f.t_w2c[:, None]))[2]), -f.R_w2c.T @ f.t_w2c
+    rays, _ = tabletop.back_project(np.ones_like(f.depth), f.K)  # every pixel's ray, at camera z = 1
+    t = (height - centre[2]) / (f.R_w2c.T @ rays.T)[2]
+    table = np.where(t > 0, t, 0.0).reshape(f.depth.shape).astype(np.float32)  # depth = t: each ray's camera z is 1
     assert tabletop.detect(table, f.K, up=up) is None
 
 
