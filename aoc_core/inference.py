@@ -169,10 +169,9 @@ class ActiveClassifier:
             labels.append((r["direction"][:], r["ambiguity"][:]))
             mesh = trimesh.load(Path(paths["cleanup"]) / n / "mesh.obj", force="mesh")
             hulls.append(np.asarray(mesh.convex_hull.vertices))
-        if artifacts.temperature(paths["codebook"]) is not None and "temperature" not in options:
-            options["temperature"] = artifacts.temperature(paths["codebook"])
-        if _training_threshold(paths["classifier"]) is not None and "trusted_below" not in options:
-            options["trusted_below"] = _training_threshold(paths["classifier"])  # the belief trusts the views it was trained on
+        found = {"temperature": artifacts.temperature(paths["codebook"]),
+                 "trusted_below": _training_threshold(paths["classifier"])}  # the belief trusts the views it was trained on
+        options = {k: v for k, v in found.items() if v is not None} | options  # what the caller gives wins
         return cls(names, encoder, books, labels, net, hulls, settings.size, settings.crop_scale, **({"coarse": coarse} | options))
 
     def reset(self) -> None:

@@ -2,7 +2,8 @@
 
 The table is the dominant plane of the depth image (RANSAC on a subsample of the back-projected
 pixels, refined by least squares on its inliers); what stands above it by more than
-``min_height_m`` and less than ``max_height_m`` is clustered into connected regions of the image;
+``min_height_m`` and less than ``max_height_m`` is clustered into connected regions of the image
+(holes in the depth between such pixels count as theirs);
 the region nearest the image centre (by default; a robot looks at what it wants to classify) is
 the object. The result is its box in pixels and its position in the camera frame: above the mean
 of the region's points dropped onto the table, at half its height (the visible surface's mean is
@@ -72,11 +73,14 @@ def fit_plane(points: np.ndarray, rng: np.random.Generator, iterations: int = 20
 
 def detect(depth: np.ndarray, K: np.ndarray, min_height_m: float = 0.01, max_height_m: float = 0.5,
            min_pixels: int = 200, stride: int = 4, seed: int = 0, choose: str = "centre",
-           up: np.ndarray | None = None, iterations: int = 200) -> Found | None:
+           up: np.ndarray | None = None, iterations: int = 200, gap_px: int = 8) -> Found | None:
     """The object on the table in ``depth (H, W)`` metres with intrinsics ``K``, or None when
     nothing of at least ``min_pixels`` pixels stands on it. ``choose``: ``centre`` (the region
     nearest the image centre) or ``largest``; ``up``: the world's up in the camera frame
-    (``R_w2c @ (0, 0, 1)``) when the camera pose is known."""
+    (``R_w2c @ (0, 0, 1)``) when the camera pose is known. Pixels with no measurement (0 or not
+    finite: a depth camera's holes, speckle, a band it missed) count as the object where they lie
+    within ``gap_px`` pixels between measured pixels above the table, so that holes neither erase
+    it nor split it in two; they never add a point to its position."""
     from scipy import ndimage
 
     depth = np.asarray(depth, np.float32)
@@ -90,6 +94,10 @@ def detect(depth: np.ndarray, K: np.ndarray, min_height_m: float = 0.01, max_hei
     above = np.zeros(depth.shape, bool)
     keep = (height > min_height_m) & (height < max_height_m)
     above[pix[keep, 0], pix[keep, 1]] = True
+    missing = np.ones(depth.shape, bool)
+    missing[pix[:, 0], pix[:, 1]] = False
+    if gap_px > 0 and missing.any():  # a pixel with no measurement between pixels above the table is part of what stands there
+        above |= missing & ndimage.binary_closing(above, np.ones((3, 3), bool), iterations=gap_px)
     above = ndimage.binary_opening(above, np.ones((3, 3), bool))
     labels, n = ndimage.label(above)
     if n == 0:

@@ -320,7 +320,8 @@ def test_the_tabletop_detector_finds_the_object_in_the_depth_image(tiny_active):
 
 def test_the_tabletop_detector_survives_holes_and_finds_nothing_on_an_empty_table(tiny_active):
     """A recorded depth image with missing measurements (0, as a depth camera leaves them: blocks
-    anywhere, the object included) still gives the object's region; the depth of the
+    anywhere, the object included; a fifth of the pixels one by one; a band across the object)
+    still gives the object's whole region and its position; the depth of the
     same table without the object gives None."""
     from PIL import Image
 
@@ -336,8 +337,19 @@ def test_the_tabletop_detector_survives_holes_and_finds_nothing_on_an_empty_tabl
     for y, x in np.random.default_rng(0).integers(0, holed.shape, (20, 2)):
         holed[y:y + 8, x:x + 8] = 0.0  # blocks anywhere, the object included
     assert (holed[whole.mask] == 0).any() and (holed[~whole.mask] == 0).any()
+    iou = lambda m: (m & whole.mask).sum() / (m | whole.mask).sum()  # noqa: E731
     found = tabletop.detect(holed, f.K, up=up)
-    assert found is not None and (found.mask & whole.mask).sum() / (found.mask | whole.mask).sum() > 0.6
+    assert found is not None and iou(found.mask) > 0.6
+    speckled = np.where(np.random.default_rng(1).random(f.depth.shape) < 0.2, 0.0, f.depth)  # a fifth of the pixels, one by one
+    found = tabletop.detect(speckled, f.K, up=up)
+    assert found is not None and iou(found.mask) > 0.8
+    rows = np.flatnonzero(whole.mask.any(1))
+    banded = f.depth.copy()
+    middle = (rows[0] + rows[-1]) // 2
+    banded[middle - 5:middle + 5] = 0.0  # a band across the whole image, through the object's middle
+    found = tabletop.detect(banded, f.K, up=up)
+    assert found is not None and iou(found.mask) > 0.8  # one region, not the half nearer the image centre
+    assert np.linalg.norm(found.position_cam - whole.position_cam) < 0.02
     # the empty table: every pixel's ray met with the table's plane (its height: the median of the
     # recorded table pixels in the world), from the same camera
     visible = np.asarray(Image.open(sc.mask_path(i, 0))) > 0
