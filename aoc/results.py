@@ -61,11 +61,19 @@ TABLES = {
         ("offline, truly best next view", ("offline_best_view_success",)),
         ("1 move, where a view shows the difference: chosen / random / truly best",
          lambda m: [(_get(m, ("offline_reachable", k)) or [None, None])[1] for k in ("nbv", "random", "best_view")]),
-        ("starts there", ("offline_reachable", "starts"))]),
+        ("starts there", ("offline_reachable", "starts")),
+        ("offline, 1 move, chosen minus random next view: paper / belief", lambda m: [_gap_at_one_move(m, n) for n in ("paper", "belief")])]),
     "compare": ("The encoder's similarity against other metrics (Spearman with the ambiguity, mean over objects)", [
         ("encoder similarity", _object_mean("encoder")), ("pixel MSE", _object_mean("mse")), ("SIFT", _object_mean("sift")),
         ("CNN", _object_mean("cnn"))]),
 }
+
+
+def _gap_at_one_move(m: dict, name: str) -> float | None:
+    """How much policy ``name``'s next view beats a random next view (its own evidence and stop
+    rule) after one move on the recorded circles (the active stage's ``offline.policies``)."""
+    p = _get(m, ("offline", "policies", name))
+    return p["nbv"][1] - p["random"][1] if p and len(p.get("nbv", [])) > 1 else None
 
 
 # the renderer gap: each figure on the rasterised and on the path-traced recordings of one config

@@ -123,6 +123,10 @@ def test_results_tables_are_the_metrics_files_of_the_current_config(shared, tmp_
     assert rank["values"]["spearman_gt"] == gt and rank["encoder"] == "mobilenet" and rank["overrides"] == []
     text = (docs / "results.md").read_text()
     assert f"| `foodboxes` | tiny | (default) | mobilenet | {math.floor(gt * 1000 + 1e-9) / 1000:.3f} |" in text  # cut, not rounded
+    active = next(r for r in rows if r["stage"] == "active")
+    off = json.loads((shared.artifacts / "foodboxes" / "active" / active["key"] / "metrics.json").read_text())["offline"]["policies"]
+    gap = active["values"]["offline, 1 move, chosen minus random next view: paper / belief"]
+    assert gap == [off[n]["nbv"][1] - off[n]["random"][1] for n in ("paper", "belief")]
     # a second config adds its own rows and keeps the first's
     res = subprocess.run([*cmd, "rank.normalize=rank"], cwd=ROOT, capture_output=True, text=True, env=env)
     assert res.returncode == 0 and "0 rows measured" in res.stdout  # not computed: nothing is run
