@@ -62,7 +62,8 @@ TABLES = {
         ("1 move, where a view shows the difference: chosen / random / truly best",
          lambda m: [(_get(m, ("offline_reachable", k)) or [None, None])[1] for k in ("nbv", "random", "best_view")]),
         ("starts there", ("offline_reachable", "starts")),
-        ("offline, 1 move, chosen minus random next view: paper / belief", lambda m: [_gap_at_one_move(m, n) for n in ("paper", "belief")])]),
+        ("offline, 1 move, chosen minus random next view: paper / belief", lambda m: [_gap_at_one_move(m, n) for n in ("paper", "belief")]),
+        ("its ceiling", lambda m: _gap_ceiling(m))]),
     "compare": ("The encoder's similarity against other metrics (Spearman with the ambiguity, mean over objects)", [
         ("encoder similarity", _object_mean("encoder")), ("pixel MSE", _object_mean("mse")), ("SIFT", _object_mean("sift")),
         ("CNN", _object_mean("cnn"))]),
@@ -74,6 +75,16 @@ def _gap_at_one_move(m: dict, name: str) -> float | None:
     rule) after one move on the recorded circles (the active stage's ``offline.policies``)."""
     p = _get(m, ("offline", "policies", name))
     return p["nbv"][1] - p["random"][1] if p and len(p.get("nbv", [])) > 1 else None
+
+
+def _gap_ceiling(m: dict) -> float | None:
+    """The most ``active.policy``'s next view can beat a random one by after one move, if it did as
+    well as the random one where no pose truly shows the difference (there the answer is luck):
+    the share of starts where some pose shows it, times what the random next view leaves wrong there."""
+    reach, off = m.get("offline_reachable"), m.get("offline")
+    if not reach or not off or not off.get("starts") or len(reach.get("random", [])) < 2:
+        return None
+    return reach["starts"] / off["starts"] * (1.0 - reach["random"][1])
 
 
 # the renderer gap: each figure on the rasterised and on the path-traced recordings of one config
@@ -120,7 +131,7 @@ def collect(cfg: DictConfig, groups: list[str], preset: str, overrides: list[str
                 continue
             manifest = store.read_manifest(folder)
             metrics = json.loads((folder / "metrics.json").read_text())
-            rows.append({"group": group, "stage": stage, "preset": preset, "overrides": list(overrides),
+            rows.append({"group": group, "stage": stage, "preset": preset, "overrides": sorted(overrides),
                          "encoder": c.encoder.kind, "key": folder.name, "source": manifest.get("source"),
                          "created": manifest.get("created"), "wall_s": manifest.get("wall_s"),
                          "values": {col: _get(metrics, path) for col, path in TABLES[stage][1]}})
@@ -128,9 +139,12 @@ def collect(cfg: DictConfig, groups: list[str], preset: str, overrides: list[str
 
 
 def merge(old: list[dict], new: list[dict]) -> list[dict]:
-    """``old`` with the rows of ``new`` replacing those of the same group, stage and config."""
+    """``old`` with the rows of ``new`` replacing those of the same group, stage and config (the
+    same overrides in any order are one config)."""
     ident = lambda r: (r["group"], r["stage"], r["preset"], tuple(r["overrides"]))  # noqa: E731
-    out = {ident(r): r for r in old}
+    out = {}
+    for r in old:
+        out[ident(r := r | {"overrides": sorted(r["overrides"])})] = r
     out.update({ident(r): r for r in new})
     return sorted(out.values(), key=lambda r: (list(TABLES).index(r["stage"]), r["group"], r["preset"], r["overrides"]))
 

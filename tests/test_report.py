@@ -127,6 +127,9 @@ def test_results_tables_are_the_metrics_files_of_the_current_config(shared, tmp_
     off = json.loads((shared.artifacts / "foodboxes" / "active" / active["key"] / "metrics.json").read_text())["offline"]["policies"]
     gap = active["values"]["offline, 1 move, chosen minus random next view: paper / belief"]
     assert gap == [off[n]["nbv"][1] - off[n]["random"][1] for n in ("paper", "belief")]
+    m = json.loads((shared.artifacts / "foodboxes" / "active" / active["key"] / "metrics.json").read_text())
+    ceiling = m["offline_reachable"]["starts"] / m["offline"]["starts"] * (1 - m["offline_reachable"]["random"][1])
+    assert active["values"]["its ceiling"] == ceiling
     # a second config adds its own rows and keeps the first's
     res = subprocess.run([*cmd, "rank.normalize=rank"], cwd=ROOT, capture_output=True, text=True, env=env)
     assert res.returncode == 0 and "0 rows measured" in res.stdout  # not computed: nothing is run
@@ -187,3 +190,15 @@ def test_configs_that_share_an_artifact_share_its_line():
     assert len(lines) == 2
     assert lines[0].startswith("| `g` | cpu | (default) / `active.policy=paper` | mobilenet | 0.900 |")
     assert lines[1].startswith("| `g` | cpu | `encoder=aae` | mobilenet | 0.500 |")
+
+
+def test_the_same_overrides_in_another_order_replace_a_configs_row():
+    """``ARGS='a=1 b=2'`` and ``ARGS='b=2 a=1'`` are one config: its row is replaced, not repeated."""
+    from aoc import results
+
+    def row(over, rho):
+        return {"group": "g", "stage": "rank", "preset": "cpu", "overrides": over, "encoder": "mobilenet", "key": "k",
+                "source": "abcdef0", "created": "2026-01-01", "values": {"spearman_gt": rho}}
+
+    merged = results.merge([row(["rank.b=2", "rank.a=1"], 0.1), row([], 0.3)], [row(["rank.a=1", "rank.b=2"], 0.2)])
+    assert [(r["overrides"], r["values"]["spearman_gt"]) for r in merged] == [([], 0.3), (["rank.a=1", "rank.b=2"], 0.2)]
