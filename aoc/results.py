@@ -29,7 +29,6 @@ DOCS_ENV = "AOC_RESULTS_DIR"  # where results.json/.md go instead of docs/ (test
 # overrides that say what to run or where, not what is computed: never part of a row's config
 NOT_CONFIG = {"group", "groups", "preset", "artifacts_dir", "workers", "progress", "gl_platform", "target", "dry_run", "force"}
 
-# stage -> (title, [(column, path of keys in metrics.json, or a function of it)])
 def _object_mean(metric: str):
     """The mean over objects of one metric's Spearman with the ambiguity (compare's metrics.json)."""
     def get(m):
@@ -38,6 +37,24 @@ def _object_mean(metric: str):
     return get
 
 
+def _gap_at_one_move(m: dict, name: str) -> float | None:
+    """How much policy ``name``'s next view beats a random next view (its own evidence and stop
+    rule) after one move on the recorded circles (the active stage's ``offline.policies``)."""
+    p = _get(m, ("offline", "policies", name))
+    return p["nbv"][1] - p["random"][1] if p and len(p.get("nbv", [])) > 1 else None
+
+
+def _gap_ceiling(m: dict) -> float | None:
+    """The most ``active.policy``'s next view can beat a random one by after one move, if it did as
+    well as the random one where no pose truly shows the difference (there the answer is luck):
+    the share of starts where some pose shows it, times what the random next view leaves wrong there."""
+    reach, off = m.get("offline_reachable"), m.get("offline")
+    if not reach or not off or not off.get("starts") or len(reach.get("random", [])) < 2:
+        return None
+    return reach["starts"] / off["starts"] * (1.0 - reach["random"][1])
+
+
+# stage -> (title, [(column, path of keys in metrics.json, or a function of it)])
 TABLES = {
     "rank": ("Ranking: ambiguity of the label views against the difference masks", [
         ("spearman_gt", ("group_mean", "spearman_gt")),
@@ -63,28 +80,11 @@ TABLES = {
          lambda m: [(_get(m, ("offline_reachable", k)) or [None, None])[1] for k in ("nbv", "random", "best_view")]),
         ("starts there", ("offline_reachable", "starts")),
         ("offline, 1 move, chosen minus random next view: paper / belief", lambda m: [_gap_at_one_move(m, n) for n in ("paper", "belief")]),
-        ("its ceiling", lambda m: _gap_ceiling(m))]),
+        ("its ceiling", _gap_ceiling)]),
     "compare": ("The encoder's similarity against other metrics (Spearman with the ambiguity, mean over objects)", [
         ("encoder similarity", _object_mean("encoder")), ("pixel MSE", _object_mean("mse")), ("SIFT", _object_mean("sift")),
         ("CNN", _object_mean("cnn"))]),
 }
-
-
-def _gap_at_one_move(m: dict, name: str) -> float | None:
-    """How much policy ``name``'s next view beats a random next view (its own evidence and stop
-    rule) after one move on the recorded circles (the active stage's ``offline.policies``)."""
-    p = _get(m, ("offline", "policies", name))
-    return p["nbv"][1] - p["random"][1] if p and len(p.get("nbv", [])) > 1 else None
-
-
-def _gap_ceiling(m: dict) -> float | None:
-    """The most ``active.policy``'s next view can beat a random one by after one move, if it did as
-    well as the random one where no pose truly shows the difference (there the answer is luck):
-    the share of starts where some pose shows it, times what the random next view leaves wrong there."""
-    reach, off = m.get("offline_reachable"), m.get("offline")
-    if not reach or not off or not off.get("starts") or len(reach.get("random", [])) < 2:
-        return None
-    return reach["starts"] / off["starts"] * (1.0 - reach["random"][1])
 
 
 # the renderer gap: each figure on the rasterised and on the path-traced recordings of one config
@@ -144,7 +144,8 @@ def merge(old: list[dict], new: list[dict]) -> list[dict]:
     ident = lambda r: (r["group"], r["stage"], r["preset"], tuple(r["overrides"]))  # noqa: E731
     out = {}
     for r in old:
-        out[ident(r := r | {"overrides": sorted(r["overrides"])})] = r
+        r = r | {"overrides": sorted(r["overrides"])}
+        out[ident(r)] = r
     out.update({ident(r): r for r in new})
     return sorted(out.values(), key=lambda r: (list(TABLES).index(r["stage"]), r["group"], r["preset"], r["overrides"]))
 

@@ -124,10 +124,10 @@ def test_results_tables_are_the_metrics_files_of_the_current_config(shared, tmp_
     text = (docs / "results.md").read_text()
     assert f"| `foodboxes` | tiny | (default) | mobilenet | {math.floor(gt * 1000 + 1e-9) / 1000:.3f} |" in text  # cut, not rounded
     active = next(r for r in rows if r["stage"] == "active")
-    off = json.loads((shared.artifacts / "foodboxes" / "active" / active["key"] / "metrics.json").read_text())["offline"]["policies"]
+    m = json.loads((shared.artifacts / "foodboxes" / "active" / active["key"] / "metrics.json").read_text())
+    off = m["offline"]["policies"]
     gap = active["values"]["offline, 1 move, chosen minus random next view: paper / belief"]
     assert gap == [off[n]["nbv"][1] - off[n]["random"][1] for n in ("paper", "belief")]
-    m = json.loads((shared.artifacts / "foodboxes" / "active" / active["key"] / "metrics.json").read_text())
     ceiling = m["offline_reachable"]["starts"] / m["offline"]["starts"] * (1 - m["offline_reachable"]["random"][1])
     assert active["values"]["its ceiling"] == ceiling
     # a second config adds its own rows and keeps the first's
