@@ -29,6 +29,7 @@ DOCS_ENV = "AOC_RESULTS_DIR"  # where results.json/.md go instead of docs/ (test
 # overrides that say what to run or where, not what is computed: never part of a row's config
 NOT_CONFIG = {"group", "groups", "preset", "artifacts_dir", "workers", "progress", "gl_platform", "target", "dry_run", "force"}
 
+
 def _object_mean(metric: str):
     """The mean over objects of one metric's Spearman with the ambiguity (compare's metrics.json)."""
     def get(m):
