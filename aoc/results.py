@@ -142,11 +142,8 @@ def collect(cfg: DictConfig, groups: list[str], preset: str, overrides: list[str
 def merge(old: list[dict], new: list[dict]) -> list[dict]:
     """``old`` with the rows of ``new`` replacing those of the same group, stage and config (the
     same overrides in any order are one config)."""
-    ident = lambda r: (r["group"], r["stage"], r["preset"], tuple(r["overrides"]))  # noqa: E731
-    out = {}
-    for r in old:
-        r = r | {"overrides": sorted(r["overrides"])}
-        out[ident(r)] = r
+    ident = lambda r: (r["group"], r["stage"], r["preset"], tuple(sorted(r["overrides"])))  # noqa: E731
+    out = {ident(r): r for r in old}
     out.update({ident(r): r for r in new})
     return sorted(out.values(), key=lambda r: (list(TABLES).index(r["stage"]), r["group"], r["preset"], r["overrides"]))
 
