@@ -21,12 +21,15 @@ RUN_ARGS = $(CONF) workers=$(WORKERS) $(if $(FORCE),force=$(FORCE))
 export AOC_ARGS = $(ARGS)
 RUN = $(PY) -m aoc.run $(RUN_ARGS)
 
-.PHONY: help setup demo test all dry-run sweep summary groups report results hypotheses train_aae bench bench-render bench-rank bench-encoder bench-active clean $(STAGES)
+.PHONY: help setup demo test test-fast lint format reference all dry-run sweep summary groups report results hypotheses train_aae bench bench-render bench-rank bench-encoder bench-active clean $(STAGES)
 
 help:  ## list the targets
 	@echo "make setup                 create .venv and install the project (idempotent)"
 	@echo "make demo                  set up, then run the whole pipeline on the example group 'foodboxes'"
-	@echo "make test                  set up, then run the test suite"
+	@echo "make test                  set up, lint, run the test suite, then diff the tiny pipeline's figures against docs/reference-tiny.json"
+	@echo "make test-fast             the fast layer: the library's logic without building a pipeline (< 1 min)"
+	@echo "make lint / make format    ruff: check, or rewrite the code in the project's style"
+	@echo "make reference             rewrite docs/reference-tiny.json from the tiny pipeline's figures (after a change meant to move them)"
 	@echo "make all                   every stage of the DAG for GROUP/PRESET"
 	@echo "make <stage>               one stage and everything upstream of it; stages: $(STAGES)"
 	@echo "make sweep                 split -> classifier -> validate for every THRESHOLDS (Hydra multirun), then the summary"
@@ -99,10 +102,28 @@ demo: setup
 	@$(PY) -m aoc.where $(abspath $(ARTIFACTS)) $(GROUP) $(PRESET)
 	@$(PY) -m aoc.report $(CONF)
 
-test: setup
+# the tests' own folder: the tiny pipelines they build are the guard's artifacts afterwards
+TEST_TMP := .cache/pytest
+
+test: setup lint
 	@command -v chromium >/dev/null || timeout 120 apt-get install -y --no-install-recommends chromium >/dev/null 2>&1 \
 	  || echo "chromium could not be installed: the browser test of the report page will be skipped"
-	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup --basetemp=$(TEST_TMP)
+	$(PY) -m aoc.reference --artifacts $(TEST_TMP)/shared/artifacts
+
+test-fast: setup  ## the library's logic alone, no pipeline built (under a minute)
+	$(PY) -m pytest -q -n $(TEST_WORKERS) -m "not slow" --basetemp=.cache/pytest-fast
+
+lint: setup
+	$(PY) -m ruff check .
+	$(PY) -m ruff format --check .
+
+format: setup
+	$(PY) -m ruff format .
+	$(PY) -m ruff check --fix .
+
+reference: setup  ## rewrite docs/reference-tiny.json from the tiny pipeline's figures now (on purpose)
+	$(PY) -m aoc.reference --write
 
 bench-render: setup
 	$(PY) -m bench.bench_render --group $(GROUP) --preset $(PRESET)

@@ -46,7 +46,9 @@ def locate(cfg: DictConfig, target: str = "all") -> dict[str, tuple[Path, bool]]
     return {o.stage: (o.path, o.status == "skipped") for o in outcomes}
 
 
-def artifact_paths(group: str, preset: str, target: str, overrides: list[str] | None = None) -> dict[str, tuple[Path, bool]]:
+def artifact_paths(
+    group: str, preset: str, target: str, overrides: list[str] | None = None
+) -> dict[str, tuple[Path, bool]]:
     """:func:`locate` for a config composed from ``group``, ``preset`` and ``overrides``."""
     return locate(compose(group, preset, overrides or []), target)
 
@@ -138,7 +140,8 @@ def active_classifier(group: str, preset: str = "cpu", overrides: tuple[str, ...
     paths = artifact_paths(group, preset, "classifier", list(overrides))
     missing = [s for s, (p, done) in paths.items() if not done]
     if missing:
-        raise FileNotFoundError(f"no complete artifact of {missing} for group={group} preset={preset} {list(overrides)}; "
-                                f"run `make classifier GROUP={group} PRESET={preset}` first")
+        raise FileNotFoundError(
+            f"no complete artifact of {missing} for group={group} preset={preset} {list(overrides)}; "
+            f"run `make classifier GROUP={group} PRESET={preset}` first"
+        )
     return ActiveClassifier.from_artifacts({s: p for s, (p, _) in paths.items()}, **options)
-

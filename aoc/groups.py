@@ -18,11 +18,10 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from aoc.app import active_classifier, artifact_paths, cli, compose
 from aoc_core import artifacts, backgrounds, classifier, render, store
 from aoc_core.pipeline import run_keyed
 from stages import classifier as classifier_stage
-from aoc.app import active_classifier, artifact_paths, cli, compose
-
 
 NAME = "groups"
 VERSION = 1
@@ -39,16 +38,27 @@ def params_of(cfg: DictConfig) -> dict:
 
 
 def _run(cfg: DictConfig, paths: dict[str, Path], dry_run: bool = False, echo=print):
-    return run_keyed(sys.modules[__name__], params_of(cfg), paths, Path(cfg.artifacts_dir) / "_groups", "+".join(paths),
-                     dry_run=dry_run, progress=cfg.progress, gl_platform=cfg.gl_platform,
-                     trainer=OmegaConf.to_container(cfg.trainer), echo=echo)
+    return run_keyed(
+        sys.modules[__name__],
+        params_of(cfg),
+        paths,
+        Path(cfg.artifacts_dir) / "_groups",
+        "+".join(paths),
+        dry_run=dry_run,
+        progress=cfg.progress,
+        gl_platform=cfg.gl_platform,
+        trainer=OmegaConf.to_container(cfg.trainer),
+        echo=echo,
+    )
 
 
 def locate(names: list[str], preset: str, overrides: list[str]) -> tuple[Path, bool]:
     """The group classifier's folder for ``names`` under ``preset`` and Hydra ``overrides``, and
     whether it is complete (runs nothing)."""
     cfg = compose(names[0], preset, overrides)
-    outcome = _run(cfg, {n: p for n, (p, _) in render_paths(names, preset, overrides).items()}, dry_run=True, echo=lambda *a: None)
+    outcome = _run(
+        cfg, {n: p for n, (p, _) in render_paths(names, preset, overrides).items()}, dry_run=True, echo=lambda *a: None
+    )
     return outcome.path, outcome.status == "skipped"
 
 
@@ -74,8 +84,10 @@ def grouped_active_classifier(groups: list[str], preset: str = "cpu", overrides:
 
     path, done = locate(groups, preset, list(overrides))
     if not done:
-        raise FileNotFoundError(f"no complete group classifier for {groups} preset={preset} {list(overrides)}; "
-                                f"run `make groups GROUPS={','.join(groups)} PRESET={preset}` first")
+        raise FileNotFoundError(
+            f"no complete group classifier for {groups} preset={preset} {list(overrides)}; "
+            f"run `make groups GROUPS={','.join(groups)} PRESET={preset}` first"
+        )
     members = {g: active_classifier(g, preset, overrides, **options) for g in groups}
     return GroupedActiveClassifier.from_artifacts(path, members)
 
@@ -88,15 +100,36 @@ def run(ctx) -> dict:
     held = rng.random(len(labels)) < c.val_fraction
     bank = backgrounds.background_bank(c.backgrounds, size, seed, c.get("background_folder"))
     torch.manual_seed(seed)
-    module = classifier.ClassifierModule(len(names), lr=c.lr, weight_decay=c.weight_decay, weights_path=c.weights,
-                                         augment=dict(c.augment), backgrounds=bank, size=size, arch=c.arch,
-                                         mobilenet=dict(c.mobilenet))
-    stats = classifier.train(module, classifier.LabelledViews(rgb[~held], mask[~held], labels[~held]), ctx.work, ctx.out,
-                             c.max_steps, c.batch_size, seed, c.checkpoint_every, ctx.trainer or {}, ctx.progress)
+    module = classifier.ClassifierModule(
+        len(names),
+        lr=c.lr,
+        weight_decay=c.weight_decay,
+        weights_path=c.weights,
+        augment=dict(c.augment),
+        backgrounds=bank,
+        size=size,
+        arch=c.arch,
+        mobilenet=dict(c.mobilenet),
+    )
+    stats = classifier.train(
+        module,
+        classifier.LabelledViews(rgb[~held], mask[~held], labels[~held]),
+        ctx.work,
+        ctx.out,
+        c.max_steps,
+        c.batch_size,
+        seed,
+        c.checkpoint_every,
+        ctx.trainer or {},
+        ctx.progress,
+    )
     val = classifier_stage.validation(module, rgb[held], mask[held], labels[held], names, seed)["per_class"]
     classifier.save(module, ctx.out, names, size)
     print(f"[groups] validation accuracy per group {val}")
-    return {k: (round(v, 5) if isinstance(v, float) else v) for k, v in stats.items()} | {"val_per_group": val, "views": int(len(labels))}
+    return {k: (round(v, 5) if isinstance(v, float) else v) for k, v in stats.items()} | {
+        "val_per_group": val,
+        "views": int(len(labels)),
+    }
 
 
 @cli
@@ -109,13 +142,18 @@ def main(cfg: DictConfig) -> None:
         print("error: name two or more groups: 'groups=[foodboxes,bottles]'", file=sys.stderr)
         sys.exit(1)
     preset = HydraConfig.get().runtime.choices["preset"]
-    overrides = [o for o in HydraConfig.get().overrides.task if o.split("=")[0].lstrip("+~") not in ("groups", "preset", "group")]
+    overrides = [
+        o for o in HydraConfig.get().overrides.task if o.split("=")[0].lstrip("+~") not in ("groups", "preset", "group")
+    ]
     render.choose_gl_platform(cfg.gl_platform)
     paths = render_paths(names, preset, overrides)
-    for name, (path, done) in paths.items():
+    for name, (_path, done) in paths.items():
         if not done:
-            print(f"error: group {name!r} has no render artifact for preset {preset!r}; "
-                  f"run `make render GROUP={name} PRESET={preset}` first", file=sys.stderr)
+            print(
+                f"error: group {name!r} has no render artifact for preset {preset!r}; "
+                f"run `make render GROUP={name} PRESET={preset}` first",
+                file=sys.stderr,
+            )
             sys.exit(1)
     _run(cfg, {n: p for n, (p, _) in paths.items()})
 

@@ -20,12 +20,18 @@ import numpy as np
 from omegaconf import DictConfig
 from tqdm import tqdm
 
-from aoc_core import bop, geometry, inference, nbv, render
 from aoc.app import ROOT, cli
+from aoc_core import bop, geometry, inference, nbv, render
 
 
-def measure(clf: inference.ActiveClassifier, bop_root, ks=(1, 3, 10), every: int = 3, threshold: float = 0.4,
-            progress: bool = False) -> dict:
+def measure(
+    clf: inference.ActiveClassifier,
+    bop_root,
+    ks=(1, 3, 10),
+    every: int = 3,
+    threshold: float = 0.4,
+    progress: bool = False,
+) -> dict:
     """The figures the module docstring lists, for the ``ActiveClassifier`` ``clf`` (its ``top_k``
     is raised to ``max(ks)``) on the recordings under ``bop_root``; ``per_view``: each frame's true
     and estimated ambiguities."""
@@ -53,29 +59,58 @@ def measure(clf: inference.ActiveClassifier, bop_root, ks=(1, 3, 10), every: int
             for k in ks:
                 d[f"best_of_{k}"].append(float(errors[:k].min()))
             true = nbv.view_ambiguity(*clf.labels[clf.names.index(obj)], bop.view_direction(R_true, f.gt[0].t_m2c))
-            views.append({"scene": int(sid), "im_id": int(i), "object": obj, "true": float(true), "estimated": {
-                k: clf.view_ambiguity([h for hs in by_obj.values() for h in hs[:k]], obs["R_c2w"], obs["centre"], position)
-                for k in ks}})
+            views.append(
+                {
+                    "scene": int(sid),
+                    "im_id": int(i),
+                    "object": obj,
+                    "true": float(true),
+                    "estimated": {
+                        k: clf.view_ambiguity(
+                            [h for hs in by_obj.values() for h in hs[:k]], obs["R_c2w"], obs["centre"], position
+                        )
+                        for k in ks
+                    },
+                }
+            )
     if not views:
         raise ValueError(f"no recorded active frame under {bop_root}")
     t = np.array([v["true"] for v in views])
-    out = {"views": len(t), "truly_unambiguous": int((t < threshold).sum()), "threshold": threshold,
-           "per_view": views, "objects": {n: {"views": len(d["total"]), **{f"median_{m}_deg": float(np.median(v)) for m, v in d.items()}}
-                       for n, d in per_obj.items() if d["total"]}, "estimate": {}}
+    out = {
+        "views": len(t),
+        "truly_unambiguous": int((t < threshold).sum()),
+        "threshold": threshold,
+        "per_view": views,
+        "objects": {
+            n: {"views": len(d["total"]), **{f"median_{m}_deg": float(np.median(v)) for m, v in d.items()}}
+            for n, d in per_obj.items()
+            if d["total"]
+        },
+        "estimate": {},
+    }
     for k in ks:
         e = np.array([v["estimated"][k] for v in views])
-        out["estimate"][k] = {"spearman": float(spearmanr(e, t)[0]) if np.ptp(e) > 0 and np.ptp(t) > 0 else float("nan"),
-                              "below_when_below": float((e[t < threshold] < threshold).mean()) if (t < threshold).any() else float("nan"),
-                              "above_when_above": float((e[t >= threshold] >= threshold).mean()) if (t >= threshold).any() else float("nan")}
+        out["estimate"][k] = {
+            "spearman": float(spearmanr(e, t)[0]) if np.ptp(e) > 0 and np.ptp(t) > 0 else float("nan"),
+            "below_when_below": float((e[t < threshold] < threshold).mean()) if (t < threshold).any() else float("nan"),
+            "above_when_above": float((e[t >= threshold] >= threshold).mean())
+            if (t >= threshold).any()
+            else float("nan"),
+        }
     return out
 
 
 def table(res: dict, ks) -> str:
-    lines = [f"{res['views']} recorded views, {res['truly_unambiguous']} truly below {res['threshold']}",
-             "object | views | best hypothesis (deg) | " + " | ".join(f"best of {k}" for k in ks) + " | z axis (deg)"]
+    lines = [
+        f"{res['views']} recorded views, {res['truly_unambiguous']} truly below {res['threshold']}",
+        "object | views | best hypothesis (deg) | " + " | ".join(f"best of {k}" for k in ks) + " | z axis (deg)",
+    ]
     for n, d in res["objects"].items():
-        lines.append(f"{n} | {d['views']} | {d['median_total_deg']:.1f} | "
-                     + " | ".join(f"{d[f'median_best_of_{k}_deg']:.1f}" for k in ks) + f" | {d['median_axis_deg']:.1f}")
+        lines.append(
+            f"{n} | {d['views']} | {d['median_total_deg']:.1f} | "
+            + " | ".join(f"{d[f'median_best_of_{k}_deg']:.1f}" for k in ks)
+            + f" | {d['median_axis_deg']:.1f}"
+        )
     lines.append("k | Spearman (estimated vs true ambiguity) | estimated below when truly below | above when above")
     for k, e in res["estimate"].items():
         lines.append(f"{k} | {e['spearman']:.3f} | {e['below_when_below']:.2f} | {e['above_when_above']:.2f}")
@@ -87,12 +122,18 @@ def main(cfg: DictConfig) -> None:
     from aoc_core.pipeline import run_pipeline
 
     ks, every = list(cfg.hypotheses.ks), int(cfg.hypotheses.every)
-    out = {o.stage: o for o in run_pipeline(cfg, ROOT / "pipeline.yaml", target="active", dry_run=True, echo=lambda *a: None)}
+    out = {
+        o.stage: o
+        for o in run_pipeline(cfg, ROOT / "pipeline.yaml", target="active", dry_run=True, echo=lambda *a: None)
+    }
     need = ["cleanup", "render", "encoder", "codebook", "rank", "classifier", "record"]
     missing = [s for s in need if out[s].status != "skipped"]
     if missing:
-        print(f"error: no complete artifact of {missing} with this config; run "
-              f"`make active GROUP={cfg.group.name} PRESET=...` (or those stages) first", file=sys.stderr)
+        print(
+            f"error: no complete artifact of {missing} with this config; run "
+            f"`make active GROUP={cfg.group.name} PRESET=...` (or those stages) first",
+            file=sys.stderr,
+        )
         sys.exit(1)
     render.choose_gl_platform(cfg.gl_platform)
     clf = inference.ActiveClassifier.from_artifacts({s: out[s].path for s in need})

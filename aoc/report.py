@@ -34,8 +34,13 @@ SECTIONS = [  # (id, title, stage, pictures, what to run)
 
 def _table(rows: list[list], head: list[str]) -> str:
     cell = lambda v: html.escape(f"{v:.3f}" if isinstance(v, float) else str(v))
-    return ("<table><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in head) + "</tr>"
-            + "".join("<tr>" + "".join(f"<td>{cell(v)}</td>" for v in r) + "</tr>" for r in rows) + "</table>")
+    return (
+        "<table><tr>"
+        + "".join(f"<th>{html.escape(h)}</th>" for h in head)
+        + "</tr>"
+        + "".join("<tr>" + "".join(f"<td>{cell(v)}</td>" for v in r) + "</tr>" for r in rows)
+        + "</table>"
+    )
 
 
 def section_body(sid, folder, out: Path, cfg) -> str:
@@ -43,26 +48,55 @@ def section_body(sid, folder, out: Path, cfg) -> str:
     parts = []
     if sid == "ground-truth":
         m = json.loads((folder / "metrics.json").read_text())
-        keys = ["spearman_gt", "mean_ambiguity_nondiscriminative", "mean_ambiguity_discriminative", "orientation_median_error_deg"]
+        keys = [
+            "spearman_gt",
+            "mean_ambiguity_nondiscriminative",
+            "mean_ambiguity_discriminative",
+            "orientation_median_error_deg",
+        ]
         parts.append(_table([[o] + [m[o].get(k) for k in keys] for o in m], ["object"] + keys))
     if sid == "comparison":
         m = json.loads((folder / "metrics.json").read_text())
-        rows = [[o, k, v["spearman_vs_ambiguity"], v["spearman_vs_ground_truth"]]
-                for o in m if o != "cnn_weights" for k, v in m[o].items() if k != "light_stability_spearman"]
+        rows = [
+            [o, k, v["spearman_vs_ambiguity"], v["spearman_vs_ground_truth"]]
+            for o in m
+            if o != "cnn_weights"
+            for k, v in m[o].items()
+            if k != "light_stability_spearman"
+        ]
         parts.append(_table(rows, ["object", "metric", "Spearman vs ambiguity", "Spearman vs ground truth"]))
     if sid == "validation":
         m = json.loads((folder / "metrics.json").read_text())
-        parts.append(_table([[b["bucket"], b["accuracy"], b["n"]] for b in m["buckets"]], ["test views", "accuracy", "n"]))
+        parts.append(
+            _table([[b["bucket"], b["accuracy"], b["n"]] for b in m["buckets"]], ["test views", "accuracy", "n"])
+        )
     if sid == "active":
         m = json.loads((folder / "metrics.json").read_text())
         keys = [k for k in m if k.startswith("online") or k in ("n_trials", "policy")]
         parts.append(_table([[k, m[k]] for k in keys], ["online", "value"]))
         per = m.get("policies", {})
-        parts.append(_table([[n, p["online_accuracy"], p["mean_moves"], p["ece"], p["nll"],
-                              " / ".join(f"{v:.3f}" for v in p["accuracy_vs_moves"])] for n, p in per.items()],
-                            ["policy (same trials)", "online accuracy", "mean moves", "ECE", "NLL", "accuracy after 0/1/2/3 moves"]))
-        parts.append(_table([["NBV"] + m["offline_nbv_success"], ["random"] + m["offline_random_success"]],
-                            ["offline success", "0 moves", "1", "2", "3"]))
+        parts.append(
+            _table(
+                [
+                    [
+                        n,
+                        p["online_accuracy"],
+                        p["mean_moves"],
+                        p["ece"],
+                        p["nll"],
+                        " / ".join(f"{v:.3f}" for v in p["accuracy_vs_moves"]),
+                    ]
+                    for n, p in per.items()
+                ],
+                ["policy (same trials)", "online accuracy", "mean moves", "ECE", "NLL", "accuracy after 0/1/2/3 moves"],
+            )
+        )
+        parts.append(
+            _table(
+                [["NBV"] + m["offline_nbv_success"], ["random"] + m["offline_random_success"]],
+                ["offline success", "0 moves", "1", "2", "3"],
+            )
+        )
     return "\n".join(parts)
 
 
@@ -95,12 +129,17 @@ def build(cfg: DictConfig, preset: str) -> Path:
         body.append(f'<section id="{sid}"><h2>{html.escape(title)}</h2>')
         folder, done = paths.get(stage, (None, False)) if stage else (None, True)
         if sid == "sweep":
-            found = sorted((Path(cfg.artifacts_dir) / group / "summary").glob("*/summary.json"), key=lambda p: p.stat().st_mtime)
+            found = sorted(
+                (Path(cfg.artifacts_dir) / group / "summary").glob("*/summary.json"), key=lambda p: p.stat().st_mtime
+            )
             done, folder = bool(found), found[-1].parent if found else None
             if done:
                 shutil.copyfile(folder / "accuracy.png", tmp / "sweep_accuracy.png")
                 s = json.loads((folder / "summary.json").read_text())
-                body.append(f'<img src="sweep_accuracy.png" alt="accuracy vs threshold"><p>best threshold: {s["best_threshold"]}</p>')
+                body.append(
+                    '<img src="sweep_accuracy.png" alt="accuracy vs threshold">'
+                    f"<p>best threshold: {s['best_threshold']}</p>"
+                )
                 rows = sorted({(r["threshold"], r["bucket"], r["accuracy"], r["n"]) for r in s["rows"]})
                 body.append(_table([list(r) for r in rows], ["threshold", "bucket", "accuracy", "n"]))
         elif sid == "timings":
@@ -115,23 +154,35 @@ def build(cfg: DictConfig, preset: str) -> Path:
                 for pic in sorted(folder.glob(pattern)):
                     name = f"{stage}_{pic.name}"
                     shutil.copyfile(pic, tmp / name)
-                    body.append(f'<figure><img src="{name}" alt="{html.escape(pic.name)}"><figcaption>{html.escape(pic.name)}</figcaption></figure>')
+                    body.append(
+                        f'<figure><img src="{name}" alt="{html.escape(pic.name)}">'
+                        f"<figcaption>{html.escape(pic.name)}</figcaption></figure>"
+                    )
             body.append(section_body(sid, folder, tmp, cfg))
         if not done:
             body.append(f'<p class="missing">not run yet: <code>make {target} GROUP={group}</code></p>')
         body.append("</section>")
-    style = ("body{font-family:sans-serif;max-width:1200px;margin:auto}img{max-width:100%}table{border-collapse:collapse}"
-             "td,th{border:1px solid #ccc;padding:2px 6px}.missing{color:#a00}")
-    check = ("<script>window.addEventListener('load',()=>{const i=[...document.images];document.body.setAttribute("
-             "'data-images-loaded',i.filter(x=>x.complete&&x.naturalWidth>0).length+'/'+i.length)})</script>")
-    page = (f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(group)}</title><style>{style}</style>{check}</head>"
-            f"<body><h1>Group {html.escape(group)} (preset {html.escape(preset)})</h1>" + "\n".join(body) + "</body></html>")
+    style = (
+        "body{font-family:sans-serif;max-width:1200px;margin:auto}img{max-width:100%}table{border-collapse:collapse}"
+        "td,th{border:1px solid #ccc;padding:2px 6px}.missing{color:#a00}"
+    )
+    check = (
+        "<script>window.addEventListener('load',()=>{const i=[...document.images];document.body.setAttribute("
+        "'data-images-loaded',i.filter(x=>x.complete&&x.naturalWidth>0).length+'/'+i.length)})</script>"
+    )
+    page = (
+        f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(group)}</title>"
+        f"<style>{style}</style>{check}</head>"
+        f"<body><h1>Group {html.escape(group)} (preset {html.escape(preset)})</h1>" + "\n".join(body) + "</body></html>"
+    )
     (tmp / "index.html").write_text(page)
     _swap_in(tmp, out)
     groups = sorted(p.parent.parent.name for p in Path(cfg.artifacts_dir).glob("*/report/index.html"))
     (Path(cfg.artifacts_dir) / "index.html").write_text(
         "<!doctype html><html><head><meta charset='utf-8'><title>groups</title></head><body><h1>Groups</h1><ul>"
-        + "".join(f'<li><a href="{g}/report/index.html">{html.escape(g)}</a></li>' for g in groups) + "</ul></body></html>")
+        + "".join(f'<li><a href="{g}/report/index.html">{html.escape(g)}</a></li>' for g in groups)
+        + "</ul></body></html>"
+    )
     return out / "index.html"
 
 

@@ -27,14 +27,27 @@ from aoc_core import store
 DOCS = ROOT / "docs"
 DOCS_ENV = "AOC_RESULTS_DIR"  # where results.json/.md go instead of docs/ (tests)
 # overrides that say what to run or where, not what is computed: never part of a row's config
-NOT_CONFIG = {"group", "groups", "preset", "artifacts_dir", "workers", "progress", "gl_platform", "target", "dry_run", "force"}
+NOT_CONFIG = {
+    "group",
+    "groups",
+    "preset",
+    "artifacts_dir",
+    "workers",
+    "progress",
+    "gl_platform",
+    "target",
+    "dry_run",
+    "force",
+}
 
 
 def _object_mean(metric: str):
     """The mean over objects of one metric's Spearman with the ambiguity (compare's metrics.json)."""
+
     def get(m):
         vals = [v[metric]["spearman_vs_ambiguity"] for k, v in m.items() if isinstance(v, dict) and metric in v]
         return float(sum(vals) / len(vals)) if vals else None
+
     return get
 
 
@@ -57,46 +70,96 @@ def _gap_ceiling(m: dict) -> float | None:
 
 # stage -> (title, [(column, path of keys in metrics.json, or a function of it)])
 TABLES = {
-    "rank": ("Ranking: ambiguity of the label views against the difference masks", [
-        ("spearman_gt", ("group_mean", "spearman_gt")),
-        ("ambiguity, non-discriminative views", ("group_mean", "mean_ambiguity_nondiscriminative")),
-        ("ambiguity, discriminative views", ("group_mean", "mean_ambiguity_discriminative")),
-        ("codebook median error (deg)", ("group_mean", "orientation_median_error_deg"))]),
-    "validate": ("Classifier on the recorded frames, by the ambiguity of the true view", [
-        ("< 0.25", ("accuracy", "lt_0.25")), ("n", ("n", "lt_0.25")), ("< 0.5", ("accuracy", "lt_0.5")), ("n ", ("n", "lt_0.5")),
-        ("< 0.75", ("accuracy", "lt_0.75")), ("all", ("accuracy", "all")), ("one class", ("one_class_fraction",)),
-        ("RGB-D detector: IoU >= 0.7", ("detector", "iou_ge_0.7")), ("median IoU", ("detector", "median_iou")),
-        ("position error (m)", ("detector", "median_position_error_m"))]),
-    "active": ("Active classification (online: simulated trials; offline: the recorded circles)", [
-        ("policy", ("policy",)), ("online", ("online_accuracy",)), ("mean moves", ("online_mean_moves",)),
-        ("paper", ("policies", "paper", "online_accuracy")), ("belief", ("policies", "belief", "online_accuracy")),
-        ("belief moves", ("policies", "belief", "mean_moves")), ("random next view", ("online_random_accuracy",)),
-        ("no move", ("online_nomove_accuracy",)), ("fused", ("online_fused_accuracy",)),
-        ("position from depth", ("online_detected_accuracy",)),
-        ("ECE paper / belief", lambda m: [_get(m, ("policies", n, "ece")) for n in ("paper", "belief")]),
-        ("trials", ("n_trials",)),
-        ("offline 0/1/2/3 moves", ("offline_nbv_success",)), ("offline random", ("offline_random_success",)),
-        ("offline, truly best next view", ("offline_best_view_success",)),
-        ("1 move, where a view shows the difference: chosen / random / truly best",
-         lambda m: [(_get(m, ("offline_reachable", k)) or [None, None])[1] for k in ("nbv", "random", "best_view")]),
-        ("starts there", ("offline_reachable", "starts")),
-        ("offline, 1 move, chosen minus random next view: paper / belief", lambda m: [_gap_at_one_move(m, n) for n in ("paper", "belief")]),
-        ("its ceiling", _gap_ceiling)]),
-    "compare": ("The encoder's similarity against other metrics (Spearman with the ambiguity, mean over objects)", [
-        ("encoder similarity", _object_mean("encoder")), ("pixel MSE", _object_mean("mse")), ("SIFT", _object_mean("sift")),
-        ("CNN", _object_mean("cnn"))]),
+    "rank": (
+        "Ranking: ambiguity of the label views against the difference masks",
+        [
+            ("spearman_gt", ("group_mean", "spearman_gt")),
+            ("ambiguity, non-discriminative views", ("group_mean", "mean_ambiguity_nondiscriminative")),
+            ("ambiguity, discriminative views", ("group_mean", "mean_ambiguity_discriminative")),
+            ("codebook median error (deg)", ("group_mean", "orientation_median_error_deg")),
+        ],
+    ),
+    "validate": (
+        "Classifier on the recorded frames, by the ambiguity of the true view",
+        [
+            ("< 0.25", ("accuracy", "lt_0.25")),
+            ("n", ("n", "lt_0.25")),
+            ("< 0.5", ("accuracy", "lt_0.5")),
+            ("n ", ("n", "lt_0.5")),
+            ("< 0.75", ("accuracy", "lt_0.75")),
+            ("all", ("accuracy", "all")),
+            ("one class", ("one_class_fraction",)),
+            ("RGB-D detector: IoU >= 0.7", ("detector", "iou_ge_0.7")),
+            ("median IoU", ("detector", "median_iou")),
+            ("position error (m)", ("detector", "median_position_error_m")),
+        ],
+    ),
+    "active": (
+        "Active classification (online: simulated trials; offline: the recorded circles)",
+        [
+            ("policy", ("policy",)),
+            ("online", ("online_accuracy",)),
+            ("mean moves", ("online_mean_moves",)),
+            ("paper", ("policies", "paper", "online_accuracy")),
+            ("belief", ("policies", "belief", "online_accuracy")),
+            ("belief moves", ("policies", "belief", "mean_moves")),
+            ("random next view", ("online_random_accuracy",)),
+            ("no move", ("online_nomove_accuracy",)),
+            ("fused", ("online_fused_accuracy",)),
+            ("position from depth", ("online_detected_accuracy",)),
+            ("ECE paper / belief", lambda m: [_get(m, ("policies", n, "ece")) for n in ("paper", "belief")]),
+            ("trials", ("n_trials",)),
+            ("offline 0/1/2/3 moves", ("offline_nbv_success",)),
+            ("offline random", ("offline_random_success",)),
+            ("offline, truly best next view", ("offline_best_view_success",)),
+            (
+                "1 move, where a view shows the difference: chosen / random / truly best",
+                lambda m: [
+                    (_get(m, ("offline_reachable", k)) or [None, None])[1] for k in ("nbv", "random", "best_view")
+                ],
+            ),
+            ("starts there", ("offline_reachable", "starts")),
+            (
+                "offline, 1 move, chosen minus random next view: paper / belief",
+                lambda m: [_gap_at_one_move(m, n) for n in ("paper", "belief")],
+            ),
+            ("its ceiling", _gap_ceiling),
+        ],
+    ),
+    "compare": (
+        "The encoder's similarity against other metrics (Spearman with the ambiguity, mean over objects)",
+        [
+            ("encoder similarity", _object_mean("encoder")),
+            ("pixel MSE", _object_mean("mse")),
+            ("SIFT", _object_mean("sift")),
+            ("CNN", _object_mean("cnn")),
+        ],
+    ),
 }
 
 
 # the renderer gap: each figure on the rasterised and on the path-traced recordings of one config
 PATH_TRACED = "record.renderer=mitsuba"
-GAP_FIGURES = [("validate", "< 0.5"), ("validate", "all"), ("active", "online"), ("active", "paper"),
-               ("active", "random next view"), ("active", "no move"), ("active", "position from depth")]
+GAP_FIGURES = [
+    ("validate", "< 0.5"),
+    ("validate", "all"),
+    ("active", "online"),
+    ("active", "paper"),
+    ("active", "random next view"),
+    ("active", "no move"),
+    ("active", "position from depth"),
+]
 # the ranking by each encoder, without the same-pose start (meshes that need not share a frame)
 NO_SAME_POSE = "rank.same_pose_start=false"
-ENCODER_FIGURES = ["spearman_gt", "ambiguity, non-discriminative views", "ambiguity, discriminative views",
-                   "codebook median error (deg)"]
-README_BLOCKS = {name: (f"<!-- {name}: written by make results -->", f"<!-- /{name} -->") for name in ("renderer-gap", "encoders")}
+ENCODER_FIGURES = [
+    "spearman_gt",
+    "ambiguity, non-discriminative views",
+    "ambiguity, discriminative views",
+    "codebook median error (deg)",
+]
+README_BLOCKS = {
+    name: (f"<!-- {name}: written by make results -->", f"<!-- /{name} -->") for name in ("renderer-gap", "encoders")
+}
 README_BLOCK = README_BLOCKS["renderer-gap"]
 
 
@@ -132,10 +195,20 @@ def collect(cfg: DictConfig, groups: list[str], preset: str, overrides: list[str
                 continue
             manifest = store.read_manifest(folder)
             metrics = json.loads((folder / "metrics.json").read_text())
-            rows.append({"group": group, "stage": stage, "preset": preset, "overrides": sorted(overrides),
-                         "encoder": c.encoder.kind, "key": folder.name, "source": manifest.get("source"),
-                         "created": manifest.get("created"), "wall_s": manifest.get("wall_s"),
-                         "values": {col: _get(metrics, path) for col, path in TABLES[stage][1]}})
+            rows.append(
+                {
+                    "group": group,
+                    "stage": stage,
+                    "preset": preset,
+                    "overrides": sorted(overrides),
+                    "encoder": c.encoder.kind,
+                    "key": folder.name,
+                    "source": manifest.get("source"),
+                    "created": manifest.get("created"),
+                    "wall_s": manifest.get("wall_s"),
+                    "values": {col: _get(metrics, path) for col, path in TABLES[stage][1]},
+                }
+            )
     return rows
 
 
@@ -164,10 +237,18 @@ def renderer_gap(rows: list[dict]) -> str:
             if st != stage or not isinstance(a, (int, float)) or not isinstance(b, (int, float)):
                 continue
             src = " / ".join((x.get("source") or "-")[:7] for x in (base, traced))
-            lines.append(f"| `{group}` | {preset} | {rest} | {stage}: {col} | {_fmt(a)} | {_fmt(b)} | {b - a:+.3f} | {src} |")
+            lines.append(
+                f"| `{group}` | {preset} | {rest} | {stage}: {col} | {_fmt(a)} | {_fmt(b)} | {b - a:+.3f} | {src} |"
+            )
     if not lines:
         return ""
-    return "\n".join(["| group | preset | overrides | figure | rasterised | path-traced | difference | sources |", "|---|---|---|---|---|---|---|---|", *lines])
+    return "\n".join(
+        [
+            "| group | preset | overrides | figure | rasterised | path-traced | difference | sources |",
+            "|---|---|---|---|---|---|---|---|",
+            *lines,
+        ]
+    )
 
 
 def encoder_table(rows: list[dict]) -> str:
@@ -197,28 +278,39 @@ def with_block(text: str, table: str, name: str = "renderer-gap") -> str:
 
 
 def markdown(rows: list[dict]) -> str:
-    lines = ["# Measured results", "",
-             "Written by `make results` from the artifacts' metrics files (never by hand). Each row: the",
-             "config it was measured with (remake it with `make all GROUP=<group> PRESET=<preset> ARGS='<overrides>'`",
-             "then `make results GROUPS=<group> PRESET=<preset> ARGS='<overrides>'`), the encoder, the source",
-             "revision the artifact was computed from and when.", ""]
+    lines = [
+        "# Measured results",
+        "",
+        "Written by `make results` from the artifacts' metrics files (never by hand). Each row: the",
+        "config it was measured with (remake it with `make all GROUP=<group> PRESET=<preset> ARGS='<overrides>'`",
+        "then `make results GROUPS=<group> PRESET=<preset> ARGS='<overrides>'`), the encoder, the source",
+        "revision the artifact was computed from and when.",
+        "",
+    ]
     for stage, (title, cols) in TABLES.items():
         mine = [r for r in rows if r["stage"] == stage]
         if not mine:
             continue
-        lines += [f"## {stage}: {title}", "",
-                  "| group | preset | overrides | encoder | " + " | ".join(c for c, _ in cols) + " | source | created |",
-                  "|" + "---|" * (len(cols) + 6)]
+        lines += [
+            f"## {stage}: {title}",
+            "",
+            "| group | preset | overrides | encoder | " + " | ".join(c for c, _ in cols) + " | source | created |",
+            "|" + "---|" * (len(cols) + 6),
+        ]
         configs = {}  # one line per artifact: configs that differ only where this stage does not look share it
         for r in mine:
-            configs.setdefault((r["group"], r["key"]), []).append(" ".join(f"`{o}`" for o in r["overrides"]) or "(default)")
+            configs.setdefault((r["group"], r["key"]), []).append(
+                " ".join(f"`{o}`" for o in r["overrides"]) or "(default)"
+            )
         for r in mine:
             over = " / ".join(configs.pop((r["group"], r["key"]), []))
             if not over:
                 continue
             vals = " | ".join(_fmt(r["values"].get(c)) for c, _ in cols)
-            lines.append(f"| `{r['group']}` | {r['preset']} | {over} | {r['encoder']} | {vals} | "
-                         f"{r['source'] or '-'} | {(r['created'] or '-')[:10]} |")
+            lines.append(
+                f"| `{r['group']}` | {r['preset']} | {over} | {r['encoder']} | {vals} | "
+                f"{r['source'] or '-'} | {(r['created'] or '-')[:10]} |"
+            )
         lines.append("")
     gap = renderer_gap(rows)
     if gap:
@@ -258,7 +350,10 @@ def main(cfg: DictConfig) -> None:
     rows = collect(cfg, groups, hc.runtime.choices["preset"], overrides)
     docs = os.environ.get(DOCS_ENV)
     out = write(rows, Path(docs) if docs else DOCS, None if docs else ROOT / "README.md")
-    print(f"{len(rows)} rows measured ({', '.join(sorted({r['group'] + ':' + r['stage'] for r in rows})) or 'none'}); wrote {out}")
+    print(
+        f"{len(rows)} rows measured ({', '.join(sorted({r['group'] + ':' + r['stage'] for r in rows})) or 'none'}); "
+        f"wrote {out}"
+    )
 
 
 if __name__ == "__main__":

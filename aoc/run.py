@@ -14,10 +14,18 @@ from aoc.app import PIPELINE, ROOT, cli  # noqa: F401  (ROOT: importing app regi
 def main(cfg: DictConfig) -> None:
     from aoc_core.pipeline import run_pipeline
 
-    run_pipeline(cfg, PIPELINE, target=cfg.target, dry_run=cfg.dry_run, force=cfg.force,
-                 workers=cfg.workers, progress=cfg.progress, gl_platform=cfg.gl_platform,
-                 trainer=OmegaConf.to_container(cfg.trainer, resolve=True),
-                 shard=None if cfg.shard.index is None else (int(cfg.shard.index), int(cfg.shard.count)))
+    run_pipeline(
+        cfg,
+        PIPELINE,
+        target=cfg.target,
+        dry_run=cfg.dry_run,
+        force=cfg.force,
+        workers=cfg.workers,
+        progress=cfg.progress,
+        gl_platform=cfg.gl_platform,
+        trainer=OmegaConf.to_container(cfg.trainer, resolve=True),
+        shard=None if cfg.shard.index is None else (int(cfg.shard.index), int(cfg.shard.count)),
+    )
 
 
 if __name__ == "__main__":

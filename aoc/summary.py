@@ -16,9 +16,9 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
+from aoc.app import ROOT, cli
 from aoc_core import artifacts, report, store
 from aoc_core.pipeline import run_keyed
-from aoc.app import ROOT, cli
 
 NAME = "summary"
 VERSION = 1
@@ -35,7 +35,10 @@ def locate_inputs(cfg: DictConfig) -> tuple[dict[str, Path], list[float]]:
     for t in cfg.sweep.thresholds:
         c = cfg.copy()
         c.split.threshold = float(t)
-        out = {o.stage: o for o in run_pipeline(c, ROOT / "pipeline.yaml", target="validate", dry_run=True, echo=lambda *a: None)}
+        out = {
+            o.stage: o
+            for o in run_pipeline(c, ROOT / "pipeline.yaml", target="validate", dry_run=True, echo=lambda *a: None)
+        }
         if out["validate"].status != "skipped":
             missing.append(float(t))
             continue
@@ -57,9 +60,15 @@ def collect(inputs: dict[str, Path], thresholds: list[float]) -> tuple[list[dict
     for t in thresholds:
         validate = inputs[f"validate@{t:g}"]
         metrics = json.loads((validate / "metrics.json").read_text())
-        found[t] = {"validate": validate.name, "path": str(validate), "train_fraction": kept_fractions(inputs[f"split@{t:g}"]),
-                    "one_class_fraction": metrics["one_class_fraction"]}
-        rows += [{"threshold": t, "bucket": b["bucket"], "accuracy": b["accuracy"], "n": b["n"]} for b in metrics["buckets"]]
+        found[t] = {
+            "validate": validate.name,
+            "path": str(validate),
+            "train_fraction": kept_fractions(inputs[f"split@{t:g}"]),
+            "one_class_fraction": metrics["one_class_fraction"],
+        }
+        rows += [
+            {"threshold": t, "bucket": b["bucket"], "accuracy": b["accuracy"], "n": b["n"]} for b in metrics["buckets"]
+        ]
     return rows, found
 
 
@@ -70,8 +79,10 @@ def best_threshold(rows: list[dict]) -> float:
 
 def table(rows: list[dict], found: dict) -> str:
     buckets = list(dict.fromkeys(r["bucket"] for r in rows))
-    lines = ["| threshold | " + " | ".join(f"{b} (n)" for b in buckets) + " | one class | trained on |",
-             "|---" * (len(buckets) + 3) + "|"]
+    lines = [
+        "| threshold | " + " | ".join(f"{b} (n)" for b in buckets) + " | one class | trained on |",
+        "|---" * (len(buckets) + 3) + "|",
+    ]
     for t in sorted(found):
         cells = []
         for b in buckets:
@@ -86,8 +97,13 @@ def run(ctx) -> dict:
     thresholds = [float(t) for t in ctx.cfg.thresholds]
     rows, found = collect(ctx.inputs, thresholds)
     best = best_threshold(rows)
-    summary = {"group": ctx.group, "best_threshold": best, "best_bucket": BEST_BUCKET, "rows": rows,
-               "thresholds": {str(t): v for t, v in found.items()}}
+    summary = {
+        "group": ctx.group,
+        "best_threshold": best,
+        "best_bucket": BEST_BUCKET,
+        "rows": rows,
+        "thresholds": {str(t): v for t, v in found.items()},
+    }
     store.write_json(ctx.out / "summary.json", summary)
     (ctx.out / "table.md").write_text(table(rows, found))
     report.threshold_figure(rows, ctx.group, best, ctx.out / "accuracy.png")
@@ -100,12 +116,21 @@ def main(cfg: DictConfig) -> None:
     OmegaConf.set_struct(cfg, False)
     inputs, missing = locate_inputs(cfg)
     if missing:
-        print(f"error: no validate result for split.threshold={missing} with this config; run "
-              f"`make sweep GROUP={cfg.group.name} PRESET=...` first", file=sys.stderr)
+        print(
+            f"error: no validate result for split.threshold={missing} with this config; run "
+            f"`make sweep GROUP={cfg.group.name} PRESET=...` first",
+            file=sys.stderr,
+        )
         sys.exit(1)
     params = {"thresholds": sorted(float(t) for t in cfg.sweep.thresholds), "best_bucket": BEST_BUCKET}
-    run_keyed(sys.modules[__name__], params, inputs, Path(cfg.artifacts_dir) / cfg.group.name / "summary", cfg.group.name,
-              progress=cfg.progress)
+    run_keyed(
+        sys.modules[__name__],
+        params,
+        inputs,
+        Path(cfg.artifacts_dir) / cfg.group.name / "summary",
+        cfg.group.name,
+        progress=cfg.progress,
+    )
 
 
 if __name__ == "__main__":

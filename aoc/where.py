@@ -5,9 +5,16 @@ import sys
 
 from aoc.app import artifact_paths
 
-PICTURES = {"render": ["sheet.png"], "encoder": ["reconstructions.png"], "rank": ["pairs_*.png", "ambiguity.png", "metrics.json"],
-            "record": ["frames.png"], "classifier": ["inputs.png"], "validate": ["crops.png", "confusion.png", "metrics.json"],
-            "reachability": ["reach.png"], "active": ["moves.png", "offline.png", "trial.png", "metrics.json"]}
+PICTURES = {
+    "render": ["sheet.png"],
+    "encoder": ["reconstructions.png"],
+    "rank": ["pairs_*.png", "ambiguity.png", "metrics.json"],
+    "record": ["frames.png"],
+    "classifier": ["inputs.png"],
+    "validate": ["crops.png", "confusion.png", "metrics.json"],
+    "reachability": ["reach.png"],
+    "active": ["moves.png", "offline.png", "trial.png", "metrics.json"],
+}
 
 
 def main(artifacts: str, group: str, preset: str = "cpu") -> None:

@@ -9,7 +9,6 @@ paper took them over the whole batch, available as ``bootstrap_per_image=False``
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytorch_lightning as pl
 import torch
@@ -69,16 +68,21 @@ class Augment(nn.Module):
         import kornia.augmentation as K
 
         self.register_buffer("bg", torch.from_numpy(backgrounds).permute(0, 3, 1, 2).float() / 255.0, persistent=False)
-        self.geometric = K.RandomAffine(degrees=0.0, translate=(p["shift"], p["shift"]), scale=tuple(p["scale"]), p=1.0,
-                                        padding_mode="border")
+        self.geometric = K.RandomAffine(
+            degrees=0.0, translate=(p["shift"], p["shift"]), scale=tuple(p["scale"]), p=1.0, padding_mode="border"
+        )
         self.photometric = K.AugmentationSequential(
-            K.ColorJitter(brightness=p["brightness"], contrast=p["contrast"], saturation=p["saturation"], hue=p["hue"], p=0.8),
+            K.ColorJitter(
+                brightness=p["brightness"], contrast=p["contrast"], saturation=p["saturation"], hue=p["hue"], p=0.8
+            ),
             K.RandomGaussianBlur((5, 5), (0.1, p["blur_sigma"]), p=0.5),
             K.RandomGaussianNoise(std=p["noise_std"], p=0.5),
             K.RandomInvert(p=p["invert_p"]),
         )
-        self.erasing = nn.ModuleList(K.RandomErasing(scale=tuple(p["erase_area"]), ratio=(0.3, 3.3), p=0.5, value=0.0)
-                                     for _ in range(p["erase_count"]))
+        self.erasing = nn.ModuleList(
+            K.RandomErasing(scale=tuple(p["erase_area"]), ratio=(0.3, 3.3), p=0.5, value=0.0)
+            for _ in range(p["erase_count"])
+        )
 
     def forward(self, rgb: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         idx = torch.randint(len(self.bg), (rgb.shape[0],), device=rgb.device)
@@ -92,8 +96,17 @@ class Augment(nn.Module):
 class AAEModule(CountsImages, pl.LightningModule):
     """Encoder + decoder trained with the bootstrapped L2 loss on augmented inputs."""
 
-    def __init__(self, size: int, filters: list[int], latent: int, lr: float = 2e-4, bootstrap_ratio: int = 4,
-                 bootstrap_per_image: bool = True, augment: dict | None = None, backgrounds: np.ndarray | None = None):
+    def __init__(
+        self,
+        size: int,
+        filters: list[int],
+        latent: int,
+        lr: float = 2e-4,
+        bootstrap_ratio: int = 4,
+        bootstrap_per_image: bool = True,
+        augment: dict | None = None,
+        backgrounds: np.ndarray | None = None,
+    ):
         super().__init__()
         augment = store.plain(augment)  # checkpoints hold plain data: they load with weights_only=True
         self.save_hyperparameters(ignore=["backgrounds"])
@@ -127,7 +140,7 @@ def encode(encoder: Encoder, images: np.ndarray, batch: int = 256) -> np.ndarray
     encoder.eval()
     out = []
     for s in range(0, len(images), batch):
-        x = torch.from_numpy(np.ascontiguousarray(images[s:s + batch])).permute(0, 3, 1, 2).float() / 255.0
+        x = torch.from_numpy(np.ascontiguousarray(images[s : s + batch])).permute(0, 3, 1, 2).float() / 255.0
         out.append(F.normalize(encoder(x), dim=1).numpy())
     return np.concatenate(out) if out else np.zeros((0, encoder.fc.out_features), np.float32)
 
@@ -136,7 +149,7 @@ def load_encoder(weights_path, size: int, filters, latent: int) -> Encoder:
     """The encoder from a weights file written by the encoder stage (``encoder=aae``) (``weights_only`` safe)."""
     state = torch.load(weights_path, map_location="cpu", weights_only=True)
     enc = Encoder(size, tuple(filters), latent)
-    enc.load_state_dict({k[len("encoder."):]: v for k, v in state.items() if k.startswith("encoder.")})
+    enc.load_state_dict({k[len("encoder.") :]: v for k, v in state.items() if k.startswith("encoder.")})
     return enc.eval()
 
 
@@ -159,17 +172,40 @@ class ViewPairs(torch.utils.data.Dataset):
         }
 
 
-def train(module: AAEModule, data: ViewPairs, work_dir, out_dir, max_steps: int, batch_size: int, seed: int,
-          checkpoint_every: int, trainer_kwargs: dict | None = None, progress: bool = True) -> dict:
+def train(
+    module: AAEModule,
+    data: ViewPairs,
+    work_dir,
+    out_dir,
+    max_steps: int,
+    batch_size: int,
+    seed: int,
+    checkpoint_every: int,
+    trainer_kwargs: dict | None = None,
+    progress: bool = True,
+) -> dict:
     """Fit ``module`` for ``max_steps`` (:func:`aoc_core.training.fit`: resumes from ``work_dir``);
     the final checkpoint goes to ``out_dir/aae.ckpt``."""
     from pathlib import Path
 
     prepare_fit(seed)
-    loader = torch.utils.data.DataLoader(data, batch_size=batch_size, shuffle=True, drop_last=len(data) > batch_size,
-                                         generator=torch.Generator().manual_seed(seed))
-    trainer, stats = training.fit(module, loader, work_dir, out_dir, max_steps, checkpoint_every,
-                                  {"deterministic": False, "max_epochs": None, **(trainer_kwargs or {})}, progress)
+    loader = torch.utils.data.DataLoader(
+        data,
+        batch_size=batch_size,
+        shuffle=True,
+        drop_last=len(data) > batch_size,
+        generator=torch.Generator().manual_seed(seed),
+    )
+    trainer, stats = training.fit(
+        module,
+        loader,
+        work_dir,
+        out_dir,
+        max_steps,
+        checkpoint_every,
+        {"deterministic": False, "max_epochs": None, **(trainer_kwargs or {})},
+        progress,
+    )
     trainer.save_checkpoint(str(Path(out_dir) / "aae.ckpt"))
     return stats
 

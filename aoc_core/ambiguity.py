@@ -88,7 +88,9 @@ def descent_search(z_query: np.ndarray, starts_R: np.ndarray, starts_sim: np.nda
     return best_sim, best_R, renders, np.maximum.accumulate(history)
 
 
-def normalize(sim: np.ndarray, method: str = "linear", directions: np.ndarray | None = None, smooth_k: int = 0) -> np.ndarray:
+def normalize(
+    sim: np.ndarray, method: str = "linear", directions: np.ndarray | None = None, smooth_k: int = 0
+) -> np.ndarray:
     """Map raw similarities ``(N,)`` of one object's label views to ambiguity in [0, 1].
 
     ``linear`` (the paper's text): (s - min) / (max - min). ``rank`` (the reference code): the rank
@@ -141,8 +143,9 @@ def search_range(job: dict) -> dict:
     """Descent search of label-view embeddings ``job['z'] (M, D)`` against one other object.
 
     ``job``: ``mesh`` (the other object's mesh), ``settings`` (RenderSettings), ``encoder`` (the
-    encoder stage's folder; the other object's views are its templates), ``codebook`` (its codebook.zarr), ``schedule``, ``start``, and with
-    ``schedule.same_pose`` the label views' rotations ``R (M, 3, 3)``. Each view depends only on its
+    encoder stage's folder; the other object's views are its templates), ``codebook`` (its
+    codebook.zarr), ``schedule``, ``start``, and with ``schedule.same_pose`` the label views'
+    rotations ``R (M, 3, 3)``. Each view depends only on its
     own inputs, so any split into jobs gives the same arrays.
     """
     import torch
@@ -152,7 +155,10 @@ def search_range(job: dict) -> dict:
 
     torch.set_num_threads(1)  # the same arithmetic in every process, so any split gives the same bits
     encoder = encoders.cached(job["encoder"])
-    book = _cached(("book", str(job["codebook"])), lambda: (lambda g: Codebook(g["embeddings"][:], g["R"][:]))(store.open_zarr(job["codebook"])))
+    book = _cached(
+        ("book", str(job["codebook"])),
+        lambda: (lambda g: Codebook(g["embeddings"][:], g["R"][:]))(store.open_zarr(job["codebook"])),
+    )
     renderer = render.cached_renderer(job["mesh"], None, job["settings"])
 
     def embed(Rc):
@@ -168,7 +174,10 @@ def search_range(job: dict) -> dict:
         cand_R = np.concatenate([starts_R, R_same[:, None]], axis=1)
         cand_sim = np.concatenate([starts_sim, sim_same[:, None].astype(starts_sim.dtype)], axis=1)
         order = np.argsort(-cand_sim, axis=1, kind="stable")[:, : schedule.starts]
-        starts_R, starts_sim = np.take_along_axis(cand_R, order[..., None, None], 1), np.take_along_axis(cand_sim, order, 1)
+        starts_R, starts_sim = (
+            np.take_along_axis(cand_R, order[..., None, None], 1),
+            np.take_along_axis(cand_sim, order, 1),
+        )
     out = {"sim": [], "R": [], "renders": [], "history": []}
     for i in range(len(z)):
         s, Rb, n, hist = descent_search(z[i], starts_R[i], starts_sim[i], embed, schedule)

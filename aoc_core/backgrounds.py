@@ -7,8 +7,23 @@ from pathlib import Path
 
 import numpy as np
 
-SKIMAGE_PHOTOS = ("astronaut", "coffee", "chelsea", "rocket", "cat", "immunohistochemistry", "brick",
-                  "grass", "gravel", "camera", "coins", "moon", "page", "text", "hubble_deep_field")
+SKIMAGE_PHOTOS = (
+    "astronaut",
+    "coffee",
+    "chelsea",
+    "rocket",
+    "cat",
+    "immunohistochemistry",
+    "brick",
+    "grass",
+    "gravel",
+    "camera",
+    "coins",
+    "moon",
+    "page",
+    "text",
+    "hubble_deep_field",
+)
 
 
 def _rgb(img: np.ndarray) -> np.ndarray:
@@ -82,5 +97,5 @@ def background_bank(kind: str, size: int, seed: int, folder: str | None = None, 
         h, w = img.shape[:2]
         side = int(rng.uniform(0.2, 1.0) * min(h, w))
         y, x = rng.integers(0, h - side + 1), rng.integers(0, w - side + 1)
-        crops.append(np.asarray(Image.fromarray(img[y:y + side, x:x + side]).resize((size, size), Image.BILINEAR)))
+        crops.append(np.asarray(Image.fromarray(img[y : y + side, x : x + side]).resize((size, size), Image.BILINEAR)))
     return np.stack(crops)

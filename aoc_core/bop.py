@@ -14,9 +14,9 @@ camera axes), the same as BOP's ``cam_R_m2c``.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterator
 
 import numpy as np
 
@@ -73,7 +73,9 @@ def model_name(obj_id: int) -> str:
     return f"obj_{int(obj_id):06d}.ply"
 
 
-def write_frame(folder: Path, im_id: int, rgb: np.ndarray, depth: np.ndarray, masks: dict[str, list[np.ndarray]]) -> None:
+def write_frame(
+    folder: Path, im_id: int, rgb: np.ndarray, depth: np.ndarray, masks: dict[str, list[np.ndarray]]
+) -> None:
     """One frame into a scene folder: ``rgb (H, W, 3) uint8``, ``depth (H, W) uint16`` (mm, or the
     camera's depth_scale) and per mask kind (``mask``, ``mask_visib``) one bool image per annotation."""
     import cv2
@@ -125,7 +127,10 @@ class BopScene:
             where = f"{self.folder / 'scene_camera.json'}[{key}]"
             if "cam_K" not in cam:
                 raise BopError(f"{where}: no cam_K")
-            entry = {"K": _matrix(cam["cam_K"], (3, 3), where + ".cam_K"), "depth_scale": float(cam.get("depth_scale", 1.0))}
+            entry = {
+                "K": _matrix(cam["cam_K"], (3, 3), where + ".cam_K"),
+                "depth_scale": float(cam.get("depth_scale", 1.0)),
+            }
             if "cam_R_w2c" in cam:
                 entry["R_w2c"] = _matrix(cam["cam_R_w2c"], (3, 3), where + ".cam_R_w2c")
                 entry["t_w2c"] = _matrix(cam.get("cam_t_w2c"), (3,), where + ".cam_t_w2c") / 1000.0
@@ -139,8 +144,13 @@ class BopScene:
                 for k in ("obj_id", "cam_R_m2c", "cam_t_m2c"):
                     if k not in a:
                         raise BopError(f"{where}[{j}]: no {k}")
-                out.append(Annotation(int(a["obj_id"]), _matrix(a["cam_R_m2c"], (3, 3), f"{where}[{j}].cam_R_m2c"),
-                                      _matrix(a["cam_t_m2c"], (3,), f"{where}[{j}].cam_t_m2c") / 1000.0))
+                out.append(
+                    Annotation(
+                        int(a["obj_id"]),
+                        _matrix(a["cam_R_m2c"], (3, 3), f"{where}[{j}].cam_R_m2c"),
+                        _matrix(a["cam_t_m2c"], (3,), f"{where}[{j}].cam_t_m2c") / 1000.0,
+                    )
+                )
             self.gt[int(key)] = out
         missing = sorted(set(self.gt) - set(self.camera))
         if missing:
@@ -191,8 +201,12 @@ def _flat(a) -> list[float]:
 
 
 def camera_entry(K, R_w2c, t_w2c_m, depth_scale: float = 1.0) -> dict:
-    return {"cam_K": _flat(K), "cam_R_w2c": _flat(R_w2c), "cam_t_w2c": _flat(np.asarray(t_w2c_m) * 1000.0),
-            "depth_scale": depth_scale}
+    return {
+        "cam_K": _flat(K),
+        "cam_R_w2c": _flat(R_w2c),
+        "cam_t_w2c": _flat(np.asarray(t_w2c_m) * 1000.0),
+        "depth_scale": depth_scale,
+    }
 
 
 def gt_entry(obj_id: int, R_m2c, t_m2c_m) -> dict:
@@ -204,7 +218,9 @@ def write_json(path: Path, obj) -> None:
 
 
 # ---------------------------------------------------------------------------- cropping
-def box_from_pose(K: np.ndarray, R_m2c: np.ndarray, t_m2c: np.ndarray, points: np.ndarray, crop_scale: float) -> np.ndarray:
+def box_from_pose(
+    K: np.ndarray, R_m2c: np.ndarray, t_m2c: np.ndarray, points: np.ndarray, crop_scale: float
+) -> np.ndarray:
     """The square ``(x0, y0, x1, y1)`` (pixel-edge coordinates) around the projection of the
     model ``points (N, 3)`` under the pose, ``crop_scale`` times its longer side: the same crop
     as the training renders (:meth:`aoc_core.render.Renderer.crop_intrinsics`)."""
@@ -239,8 +255,10 @@ def crop_square(rgb: np.ndarray, box: np.ndarray, size: int, fill: int = 0) -> n
     canvas = np.full((y1 - y0, x1 - x0, 3), fill, np.uint8)
     sx0, sy0, sx1, sy1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
     if sx1 > sx0 and sy1 > sy0:
-        canvas[sy0 - y0:sy1 - y0, sx0 - x0:sx1 - x0] = rgb[sy0:sy1, sx0:sx1]
-    return np.array(Image.fromarray(canvas).resize((size, size), Image.BOX if canvas.shape[0] > size else Image.BILINEAR))
+        canvas[sy0 - y0 : sy1 - y0, sx0 - x0 : sx1 - x0] = rgb[sy0:sy1, sx0:sx1]
+    return np.array(
+        Image.fromarray(canvas).resize((size, size), Image.BOX if canvas.shape[0] > size else Image.BILINEAR)
+    )
 
 
 # A detector takes a frame and an annotation (which object to look for, where it is known to be)
@@ -254,7 +272,9 @@ def known_pose_detector(points: dict[int, np.ndarray], crop_scale: float) -> Det
 
     def detect(frame: Frame, ann: Annotation) -> np.ndarray:
         if ann.obj_id not in points:
-            raise BopError(f"{frame.scene}: image {frame.im_id} shows obj_id {ann.obj_id}, which no object of the group has")
+            raise BopError(
+                f"{frame.scene}: image {frame.im_id} shows obj_id {ann.obj_id}, which no object of the group has"
+            )
         return box_from_pose(frame.K, ann.R_m2c, ann.t_m2c, points[ann.obj_id], crop_scale)
 
     return detect

@@ -1,7 +1,8 @@
 """Cache keys: what a stage's artifact is keyed on besides its inputs' keys.
 
 - the code: every project module the stage imports, directly or through others, found by reading
-  the sources (:func:`code_files`), so a key follows the code and is never listed by hand;
+  the sources (:func:`code_files`), so a key follows the code and is never listed by hand; a module
+  counts by its syntax tree, so comments and formatting never rerun a stage;
 - the parameters: the resolved config subtrees the stage declares (:func:`declared_params`);
 - :func:`why_changed` says, DVC-style, what differs from the stage's most recent artifact.
 """
@@ -9,6 +10,8 @@
 from __future__ import annotations
 
 import ast
+import functools
+import threading
 from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
@@ -24,6 +27,21 @@ def _module_file(name: str, roots: dict[str, Path]) -> Path | None:
         if path.is_file():
             return path
     return None
+
+
+_PARSE = threading.Lock()  # CPython 3.11's parser is not safe in two threads at once (SystemError)
+
+
+@functools.lru_cache(maxsize=1024)
+def _parse_cached(path: str, mtime_ns: int, size: int) -> ast.Module:
+    return ast.parse(Path(path).read_text(), path)
+
+
+def syntax_tree(path: Path) -> ast.Module:
+    """The parsed source of ``path``, parsed once per version of the file, one thread at a time."""
+    st = Path(path).stat()
+    with _PARSE:
+        return _parse_cached(str(path), st.st_mtime_ns, st.st_size)
 
 
 def code_files(module_name: str) -> dict[str, Path]:
@@ -45,7 +63,7 @@ def code_files(module_name: str) -> dict[str, Path]:
         if path is None:
             continue  # a name imported from a module (``from aoc_core.aae import Augment``)
         found[name] = path
-        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        for node in ast.walk(syntax_tree(path)):
             if isinstance(node, ast.Import):
                 names = [a.name for a in node.names]
             elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
@@ -57,9 +75,12 @@ def code_files(module_name: str) -> dict[str, Path]:
 
 
 def code_digest(module) -> str:
-    """Hash of the source of a module (or its dotted name) and of every project module it imports."""
+    """Hash of the syntax of a module (or its dotted name) and of every project module it imports
+    (docstrings count; comments, blank lines and line breaks do not)."""
     name = module if isinstance(module, str) else module.__name__
-    return store.digest({n: path.read_text() for n, path in code_files(name).items()})
+    trees = {n: syntax_tree(p) for n, p in code_files(name).items()}
+    with _PARSE:  # the trees are shared between threads
+        return store.digest({n: ast.dump(t) for n, t in trees.items()})
 
 
 def declared_params(cfg: DictConfig, paths: list[str]) -> dict:

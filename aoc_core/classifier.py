@@ -21,8 +21,7 @@ import pytorch_lightning as pl
 import torch
 import torch.nn.functional as F
 
-from aoc_core import store
-from aoc_core import encoders, training
+from aoc_core import encoders, store, training
 from aoc_core.aae import Augment
 from aoc_core.training import CountsImages, prepare_fit
 
@@ -41,10 +40,14 @@ def resnet18(n_classes: int, weights_path: str | None = None) -> torch.nn.Module
             raise FileNotFoundError(f"{path}: classifier weights file not found (classifier.weights)")
         state = torch.load(path, map_location="cpu", weights_only=True)
         state = state.get("state_dict", state)
-        state = {k.removeprefix("model."): v for k, v in state.items() if not k.removeprefix("model.").startswith("fc.")}
+        state = {
+            k.removeprefix("model."): v for k, v in state.items() if not k.removeprefix("model.").startswith("fc.")
+        }
         missing, unexpected = model.load_state_dict(state, strict=False)
         if [k for k in missing if not k.startswith("fc.")] or unexpected:
-            raise ValueError(f"{path}: not a torchvision resnet18 state dict (missing {missing[:3]}, unexpected {unexpected[:3]})")
+            raise ValueError(
+                f"{path}: not a torchvision resnet18 state dict (missing {missing[:3]}, unexpected {unexpected[:3]})"
+            )
     model.fc = torch.nn.Linear(model.fc.in_features, n_classes)
     return model
 
@@ -54,8 +57,14 @@ class MobileNetClassifier(torch.nn.Module):
     as they are and in eval mode: the mobilenet encoder's trunk) -> ``head`` (the other blocks,
     fine-tuned) -> average pool -> a new linear layer. Input: normalised ``(B, 3, S, S)``."""
 
-    def __init__(self, n_classes: int, weights_path: str | None = None, frozen: int = 7, input_px: int = 128,
-                 pretrained: bool = True):
+    def __init__(
+        self,
+        n_classes: int,
+        weights_path: str | None = None,
+        frozen: int = 7,
+        input_px: int = 128,
+        pretrained: bool = True,
+    ):
         import torchvision
 
         super().__init__()
@@ -88,7 +97,9 @@ class MobileNetClassifier(torch.nn.Module):
 ARCHS = ("resnet18", "mobilenet")
 
 
-def build(arch: str, n_classes: int, weights_path: str | None = None, pretrained: bool = True, **mobilenet) -> torch.nn.Module:
+def build(
+    arch: str, n_classes: int, weights_path: str | None = None, pretrained: bool = True, **mobilenet
+) -> torch.nn.Module:
     """The network of ``arch`` (:data:`ARCHS`); ``mobilenet``: ``frozen``, ``input_px``."""
     if arch == "resnet18":
         return resnet18(n_classes, weights_path if pretrained else None)
@@ -133,16 +144,31 @@ class LabelledViews(torch.utils.data.Dataset):
 
     def __getitem__(self, i: int) -> dict:
         v = int(torch.randint(self.rgb.shape[1], ()))
-        return {"rgb": torch.from_numpy(self.rgb[i, v]).permute(2, 0, 1).float() / 255.0,
-                "mask": torch.from_numpy(self.mask[i, v]), "label": int(self.labels[i])}
+        return {
+            "rgb": torch.from_numpy(self.rgb[i, v]).permute(2, 0, 1).float() / 255.0,
+            "mask": torch.from_numpy(self.mask[i, v]),
+            "label": int(self.labels[i]),
+        }
 
 
 class ClassifierModule(CountsImages, pl.LightningModule):
-    def __init__(self, n_classes: int, lr: float = 1e-3, weight_decay: float = 1e-4, weights_path: str | None = None,
-                 augment: dict | None = None, backgrounds: np.ndarray | None = None, size: int = 64, arch: str = "resnet18",
-                 mobilenet: dict | None = None):
+    def __init__(
+        self,
+        n_classes: int,
+        lr: float = 1e-3,
+        weight_decay: float = 1e-4,
+        weights_path: str | None = None,
+        augment: dict | None = None,
+        backgrounds: np.ndarray | None = None,
+        size: int = 64,
+        arch: str = "resnet18",
+        mobilenet: dict | None = None,
+    ):
         super().__init__()
-        augment, mobilenet = store.plain(augment), store.plain(mobilenet or {})  # plain data: loads with weights_only=True
+        augment, mobilenet = (
+            store.plain(augment),
+            store.plain(mobilenet or {}),
+        )  # plain data: loads with weights_only=True
         self.save_hyperparameters(ignore=["backgrounds"])
         self.model = build(arch, n_classes, weights_path, **mobilenet)
         bg = backgrounds if backgrounds is not None else np.full((1, size, size, 3), 127, np.uint8)
@@ -165,20 +191,40 @@ class ClassifierModule(CountsImages, pl.LightningModule):
         return loss
 
     def configure_optimizers(self):
-        opt = torch.optim.AdamW([p for p in self.parameters() if p.requires_grad], lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
+        opt = torch.optim.AdamW(
+            [p for p in self.parameters() if p.requires_grad],
+            lr=self.hparams.lr,
+            weight_decay=self.hparams.weight_decay,
+        )
         total = max(1, self.trainer.max_steps)
-        return {"optimizer": opt, "lr_scheduler": {"scheduler": torch.optim.lr_scheduler.OneCycleLR(opt, self.hparams.lr, total_steps=total),
-                                                   "interval": "step"}}
+        return {
+            "optimizer": opt,
+            "lr_scheduler": {
+                "scheduler": torch.optim.lr_scheduler.OneCycleLR(opt, self.hparams.lr, total_steps=total),
+                "interval": "step",
+            },
+        }
 
 
-def train(module: ClassifierModule, data: LabelledViews, work_dir, out_dir, max_steps: int, batch_size: int, seed: int,
-          checkpoint_every: int, trainer_kwargs: dict | None = None, progress: bool = True) -> dict:
+def train(
+    module: ClassifierModule,
+    data: LabelledViews,
+    work_dir,
+    out_dir,
+    max_steps: int,
+    batch_size: int,
+    seed: int,
+    checkpoint_every: int,
+    trainer_kwargs: dict | None = None,
+    progress: bool = True,
+) -> dict:
     """Fit for ``max_steps`` batches drawn class-balanced; resumes from ``work_dir`` like the AAE."""
     prepare_fit(seed)
     counts = np.bincount(data.labels, minlength=module.hparams.n_classes).astype(float)
     weights = torch.from_numpy(1.0 / counts[data.labels])
-    sampler = torch.utils.data.WeightedRandomSampler(weights, num_samples=max_steps * batch_size, replacement=True,
-                                                     generator=torch.Generator().manual_seed(seed))
+    sampler = torch.utils.data.WeightedRandomSampler(
+        weights, num_samples=max_steps * batch_size, replacement=True, generator=torch.Generator().manual_seed(seed)
+    )
     loader = torch.utils.data.DataLoader(data, batch_size=batch_size, sampler=sampler, drop_last=True)
     return training.fit(module, loader, work_dir, out_dir, max_steps, checkpoint_every, trainer_kwargs, progress)[1]
 
@@ -190,7 +236,7 @@ def predict(model: torch.nn.Module, images: np.ndarray, batch: int = 128) -> np.
     model.eval()
     out = []
     for s in range(0, len(images), batch):
-        x = torch.from_numpy(np.ascontiguousarray(images[s:s + batch])).permute(0, 3, 1, 2).float() / 255.0
+        x = torch.from_numpy(np.ascontiguousarray(images[s : s + batch])).permute(0, 3, 1, 2).float() / 255.0
         out.append(F.softmax(model(to_input(x)), 1).numpy())
     return np.concatenate(out) if out else np.zeros((0, 0), np.float32)
 
@@ -205,8 +251,11 @@ def save(module: ClassifierModule, folder, names: list[str], size: int) -> None:
     ``folder``: what :func:`load_model` reads."""
     hp = module.hparams
     save_weights(module, Path(folder) / "classifier.pt")
-    store.write_json(Path(folder) / "model.json", {"classes": list(names), "size": int(size), "arch": hp.arch}
-                     | ({"mobilenet": dict(hp.mobilenet)} if hp.arch == "mobilenet" else {}))
+    store.write_json(
+        Path(folder) / "model.json",
+        {"classes": list(names), "size": int(size), "arch": hp.arch}
+        | ({"mobilenet": dict(hp.mobilenet)} if hp.arch == "mobilenet" else {}),
+    )
 
 
 def load(path, n_classes: int, arch: str = "resnet18", **mobilenet) -> torch.nn.Module:
@@ -223,5 +272,6 @@ def load_model(folder) -> tuple[list[str], torch.nn.Module]:
     import json
 
     spec = json.loads((Path(folder) / "model.json").read_text())
-    return spec["classes"], load(Path(folder) / "classifier.pt", len(spec["classes"]), spec.get("arch", "resnet18"),
-                                 **spec.get("mobilenet", {}))
+    return spec["classes"], load(
+        Path(folder) / "classifier.pt", len(spec["classes"]), spec.get("arch", "resnet18"), **spec.get("mobilenet", {})
+    )

@@ -42,7 +42,10 @@ class Codebook:
         return self.topk(encoder.encode(crops), k)
 
 
-def fit_temperature(sims: np.ndarray, truth: np.ndarray, grid=np.geomspace(1e-3, 1.0, 121)) -> dict:
+TEMPERATURES = np.geomspace(1e-3, 1.0, 121)  # the grid the temperature is fitted on
+
+
+def fit_temperature(sims: np.ndarray, truth: np.ndarray, grid=TEMPERATURES) -> dict:
     """The temperature ``T`` that makes ``softmax(sims / T)`` over objects the most likely
     explanation of the truth: ``sims (B, J)`` a query's best similarity in each object's codebook,
     ``truth (B,)`` its object. Returns ``temperature``, the ``nll`` at it and the top-1 ``accuracy``."""
@@ -57,5 +60,9 @@ def fit_temperature(sims: np.ndarray, truth: np.ndarray, grid=np.geomspace(1e-3,
 
     losses = [nll(T) for T in grid]
     best = int(np.argmin(losses))
-    return {"temperature": float(grid[best]), "nll": losses[best], "accuracy": float(np.mean(sims.argmax(1) == truth)),
-            "queries": int(len(sims))}
+    return {
+        "temperature": float(grid[best]),
+        "nll": losses[best],
+        "accuracy": float(np.mean(sims.argmax(1) == truth)),
+        "queries": int(len(sims)),
+    }

@@ -26,8 +26,9 @@ class NoObjectFound(LookupError):
     """The detector found nothing to crop in the image."""
 
 
-def faster_rcnn(weights: str | Path, arch: str = "resnet50_fpn", score_threshold: float = 0.5,
-                labels: Sequence[int] | None = None) -> Detector:
+def faster_rcnn(
+    weights: str | Path, arch: str = "resnet50_fpn", score_threshold: float = 0.5, labels: Sequence[int] | None = None
+) -> Detector:
     """A detector from a torchvision Faster R-CNN state dict at ``weights`` (its number of classes
     is read from the file). It returns the box of the highest-scoring detection at or above
     ``score_threshold`` whose label is in ``labels`` (any label when None), or None."""
@@ -44,8 +45,9 @@ def faster_rcnn(weights: str | Path, arch: str = "resnet50_fpn", score_threshold
         state = state["state_dict"]
     if not isinstance(state, dict) or _HEAD not in state:
         raise ValueError(f"{path} is not a torchvision Faster R-CNN state dict (it has no {_HEAD!r})")
-    model = getattr(torchvision.models.detection, ARCHS[arch])(weights=None, weights_backbone=None,
-                                                                num_classes=int(state[_HEAD].shape[0]))
+    model = getattr(torchvision.models.detection, ARCHS[arch])(
+        weights=None, weights_backbone=None, num_classes=int(state[_HEAD].shape[0])
+    )
     try:
         model.load_state_dict(state)
     except RuntimeError as e:

@@ -64,9 +64,7 @@ def inplane_rotation(theta: np.ndarray) -> np.ndarray:
     t = np.asarray(theta, dtype=np.float64)
     c, s = np.cos(t), np.sin(t)
     zero, one = np.zeros_like(t), np.ones_like(t)
-    return np.stack(
-        [np.stack([c, -s, zero], -1), np.stack([s, c, zero], -1), np.stack([zero, zero, one], -1)], -2
-    )
+    return np.stack([np.stack([c, -s, zero], -1), np.stack([s, c, zero], -1), np.stack([zero, zero, one], -1)], -2)
 
 
 def view_grid(n_directions: int, n_inplane: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

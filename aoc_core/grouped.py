@@ -23,7 +23,7 @@ class GroupedActiveClassifier:
         self.reset()
 
     @classmethod
-    def from_artifacts(cls, group_classifier: Path, members: dict[str, ActiveClassifier]) -> "GroupedActiveClassifier":
+    def from_artifacts(cls, group_classifier: Path, members: dict[str, ActiveClassifier]) -> GroupedActiveClassifier:
         names, net = classifier.load_model(group_classifier)
         if sorted(names) != sorted(members):
             raise ValueError(f"the group classifier in {group_classifier} tells {names} apart, not {sorted(members)}")
@@ -43,15 +43,26 @@ class GroupedActiveClassifier:
                 found[id(m.detector)] = m.detect(rgb)
         return {g: found[id(m.detector)] if m.detector is not None else None for g, m in self.members.items()}
 
-    def group_probs(self, rgb: np.ndarray, K: np.ndarray, t_obj_cam: np.ndarray, boxes: dict | None = None) -> np.ndarray:
+    def group_probs(
+        self, rgb: np.ndarray, K: np.ndarray, t_obj_cam: np.ndarray, boxes: dict | None = None
+    ) -> np.ndarray:
         """Group posteriors of one view: group g's probability on the crop group g would take."""
         boxes = self.detections(rgb) if boxes is None else boxes
-        crops = np.stack([bop.crop_square(rgb, m.first_box(rgb, K, t_obj_cam, boxes[g]), self.size) for g, m in self.members.items()])
+        crops = np.stack(
+            [bop.crop_square(rgb, m.first_box(rgb, K, t_obj_cam, boxes[g]), self.size) for g, m in self.members.items()]
+        )
         p = classifier.predict(self.group_net, crops)
         return np.diag(p) / np.diag(p).sum()
 
-    def step(self, rgb: np.ndarray, K: np.ndarray, R_w2c: np.ndarray, t_w2c: np.ndarray, object_position: np.ndarray,
-             candidates: nbv.Candidates | None = None) -> Decision:
+    def step(
+        self,
+        rgb: np.ndarray,
+        K: np.ndarray,
+        R_w2c: np.ndarray,
+        t_w2c: np.ndarray,
+        object_position: np.ndarray,
+        candidates: nbv.Candidates | None = None,
+    ) -> Decision:
         boxes = self.detections(rgb)
         p = self.group_probs(rgb, K, R_w2c @ object_position + t_w2c, boxes)
         self._log_evidence += np.log(np.clip(p, 1e-6, 1.0))

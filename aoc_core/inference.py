@@ -119,9 +119,25 @@ class ActiveClassifier:
     ``threshold``, ``aggregate``, ``fuse``, ``confidence``, ``min_gain``, ``max_moves``,
     ``motion_cost`` ... are handed to the policy made by name (each takes its own)."""
 
-    def __init__(self, names, encoder, codebooks, labels, net, hulls, size: int, crop_scale: float, top_k: int = 3,
-                 detector: Detector | None = None, memory: bool = False, policy="paper", temperature: float = DEFAULT_TEMPERATURE,
-                 threads: int | None = 1, coarse: list[np.ndarray] | None = None, **policy_options):
+    def __init__(
+        self,
+        names,
+        encoder,
+        codebooks,
+        labels,
+        net,
+        hulls,
+        size: int,
+        crop_scale: float,
+        top_k: int = 3,
+        detector: Detector | None = None,
+        memory: bool = False,
+        policy="paper",
+        temperature: float = DEFAULT_TEMPERATURE,
+        threads: int | None = 1,
+        coarse: list[np.ndarray] | None = None,
+        **policy_options,
+    ):
         import torch
 
         self.names, self.encoder, self.codebooks, self.labels, self.net = names, encoder, codebooks, labels, net
@@ -133,7 +149,9 @@ class ActiveClassifier:
         self._rows = [torch.from_numpy(np.ascontiguousarray(b.embeddings, np.float32)) for b in codebooks]
         self._rows_np = [r.numpy() for r in self._rows]
         self.coarse = coarse
-        self._coarse_rows = None if coarse is None else [r[c].contiguous() for r, c in zip(self._rows, coarse)]  # gathered once
+        self._coarse_rows = (
+            None if coarse is None else [r[c].contiguous() for r, c in zip(self._rows, coarse)]
+        )  # gathered once
         # the fine pass's neighbourhoods, once: each entry's viewing direction in the object frame
         # (in-plane turns keep it), and for every direction the directions within FINE_RADIUS grid steps
         self._dir_of, self._near = [], []
@@ -141,7 +159,9 @@ class ActiveClassifier:
             dirs, self_dir = np.unique(np.round(b.R[:, 2, :], 4), axis=0, return_inverse=True)
             self._dir_of.append(self_dir.ravel())
             self._near.append(dirs @ dirs.T >= np.cos(FINE_RADIUS * np.sqrt(4 * np.pi / len(dirs))))
-        self._R9 = [np.ascontiguousarray(b.R.reshape(len(b.R), 9).T) for b in codebooks]  # (9, N): nearest entry by one product
+        self._R9 = [
+            np.ascontiguousarray(b.R.reshape(len(b.R), 9).T) for b in codebooks
+        ]  # (9, N): nearest entry by one product
         self.shared = classifier.shares_trunk(net, encoder)  # one trunk pass a view for the encoder and the classifier
         # what a step runs: with a shared trunk, compiled copies (the same function, to float
         # rounding); encoder and net stay as given
@@ -151,7 +171,7 @@ class ActiveClassifier:
         self.reset()
 
     @classmethod
-    def from_artifacts(cls, paths: dict[str, Path], **options) -> "ActiveClassifier":
+    def from_artifacts(cls, paths: dict[str, Path], **options) -> ActiveClassifier:
         """From the artifact folders of one group: ``cleanup``, ``render``, ``encoder``,
         ``codebook``, ``rank`` and ``classifier``."""
         import trimesh
@@ -169,10 +189,22 @@ class ActiveClassifier:
             labels.append((r["direction"][:], r["ambiguity"][:]))
             mesh = trimesh.load(Path(paths["cleanup"]) / n / "mesh.obj", force="mesh")
             hulls.append(np.asarray(mesh.convex_hull.vertices))
-        found = {"temperature": artifacts.temperature(paths["codebook"]),
-                 "trusted_below": _training_threshold(paths["classifier"])}  # the belief trusts the views it was trained on
+        found = {
+            "temperature": artifacts.temperature(paths["codebook"]),
+            "trusted_below": _training_threshold(paths["classifier"]),
+        }  # the belief trusts the views it was trained on
         options = {k: v for k, v in found.items() if v is not None} | options  # what the caller gives wins
-        return cls(names, encoder, books, labels, net, hulls, settings.size, settings.crop_scale, **({"coarse": coarse} | options))
+        return cls(
+            names,
+            encoder,
+            books,
+            labels,
+            net,
+            hulls,
+            settings.size,
+            settings.crop_scale,
+            **({"coarse": coarse} | options),
+        )
 
     def reset(self) -> None:
         """Forget the views of the previous object."""
@@ -184,10 +216,14 @@ class ActiveClassifier:
         """The detector's box ``(x0, y0, x1, y1)`` in one image; :class:`NoObjectFound` if none."""
         box = self.detector(rgb)
         if box is None:
-            raise NoObjectFound("the detector found no object in the image; move the camera or lower its score_threshold")
+            raise NoObjectFound(
+                "the detector found no object in the image; move the camera or lower its score_threshold"
+            )
         return np.asarray(box, float)
 
-    def first_box(self, rgb: np.ndarray, K: np.ndarray, t_obj_cam: np.ndarray, box: np.ndarray | None = None) -> np.ndarray:
+    def first_box(
+        self, rgb: np.ndarray, K: np.ndarray, t_obj_cam: np.ndarray, box: np.ndarray | None = None
+    ) -> np.ndarray:
         """The detector's box (``box`` when one already ran on this image) squared as the training
         crops are, or without one a square around the projection of the object's bounding sphere."""
         if self.detector is not None or box is not None:
@@ -208,7 +244,9 @@ class ActiveClassifier:
         box = bop.box_from_pose(K, R, t_obj_cam, self.hulls[self.names.index(j)], self.crop_scale)
         return bop.crop_square(rgb, box, self.size)
 
-    def hypotheses(self, crop: np.ndarray, t_obj_cam: np.ndarray, z: np.ndarray | None = None, coarse: bool = False) -> list:
+    def hypotheses(
+        self, crop: np.ndarray, t_obj_cam: np.ndarray, z: np.ndarray | None = None, coarse: bool = False
+    ) -> list:
         """Top-k (object, R_m2c, similarity) of every object's codebook for one crop (or its
         embedding ``z (1, D)``). Coarse to fine: the coarse subset of the entries first, then every
         entry whose direction is near one of its top-k (``coarse``: the coarse pass only)."""
@@ -224,7 +262,9 @@ class ActiveClassifier:
             best = idx[_top(sims, FINE_SEEDS if fine else self.top_k)]
             if fine:  # the fine pass: every entry whose direction is near one of the coarse pass's best
                 idx = np.flatnonzero(self._near[j][self._dir_of[j][best]].any(0)[self._dir_of[j]])
-                best = idx[_top(torch.mv(torch.index_select(self._rows[j], 0, torch.from_numpy(idx)), z).numpy(), self.top_k)]
+                best = idx[
+                    _top(torch.mv(torch.index_select(self._rows[j], 0, torch.from_numpy(idx)), z).numpy(), self.top_k)
+                ]
             sims = self._rows_np[j][best] @ z.numpy()
             out += [(n, fix @ book.R[i], float(s)) for i, s in zip(best, sims)]  # best first
         return out
@@ -269,7 +309,9 @@ class ActiveClassifier:
         return np.array([self.names.index(h[0]) for h in hyps]), np.stack([R_c2w @ h[1] for h in hyps])
 
     # ------------------------------------------------------------------ the step
-    def locate(self, depth: np.ndarray, K: np.ndarray, R_w2c: np.ndarray, t_w2c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def locate(
+        self, depth: np.ndarray, K: np.ndarray, R_w2c: np.ndarray, t_w2c: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """The object's position in the world and its box in the image, found in the depth image
         (:func:`aoc_core.tabletop.detect`: the table plane, what stands on it, the region nearest
         the image centre); :class:`NoObjectFound` when nothing stands on the table."""
@@ -278,8 +320,16 @@ class ActiveClassifier:
             raise NoObjectFound("nothing stands on the table in the depth image; move the camera")
         return R_w2c.T @ (found.position_cam - t_w2c), found.box
 
-    def observe(self, rgb: np.ndarray, K: np.ndarray, R_w2c: np.ndarray, t_w2c: np.ndarray, object_position: np.ndarray | None,
-                box: np.ndarray | None = None, depth: np.ndarray | None = None) -> dict:
+    def observe(
+        self,
+        rgb: np.ndarray,
+        K: np.ndarray,
+        R_w2c: np.ndarray,
+        t_w2c: np.ndarray,
+        object_position: np.ndarray | None,
+        box: np.ndarray | None = None,
+        depth: np.ndarray | None = None,
+    ) -> dict:
         """What one view says, before any decision: the crop, its embedding, the hypotheses (object,
         R_m2c, similarity), the view's ambiguity and the classifier's posteriors, with the pose.
         Without ``memory`` it depends on the picture and the pose alone. ``object_position`` None:
@@ -307,12 +357,30 @@ class ActiveClassifier:
             self._views.append((z[0], R_w2c, fix))
             self._pool += [(n, R_c2w @ R) for n, R, _ in hyps]
             hyps = self.verified_hypotheses(R_w2c)
-        return {"crop": crop, "z": z[0], "hypotheses": hyps, "ambiguity": self.view_ambiguity(hyps, R_c2w, centre, object_position),
-                "probs": probs, "R_c2w": R_c2w, "R_w2c": R_w2c, "centre": centre,
-                "target": np.asarray(object_position, float), "fix": fix}
+        return {
+            "crop": crop,
+            "z": z[0],
+            "hypotheses": hyps,
+            "ambiguity": self.view_ambiguity(hyps, R_c2w, centre, object_position),
+            "probs": probs,
+            "R_c2w": R_c2w,
+            "R_w2c": R_w2c,
+            "centre": centre,
+            "target": np.asarray(object_position, float),
+            "fix": fix,
+        }
 
-    def step(self, rgb: np.ndarray, K: np.ndarray, R_w2c: np.ndarray, t_w2c: np.ndarray, object_position: np.ndarray | None = None,
-             candidates: nbv.Candidates | None = None, box: np.ndarray | None = None, depth: np.ndarray | None = None) -> Decision:
+    def step(
+        self,
+        rgb: np.ndarray,
+        K: np.ndarray,
+        R_w2c: np.ndarray,
+        t_w2c: np.ndarray,
+        object_position: np.ndarray | None = None,
+        candidates: nbv.Candidates | None = None,
+        box: np.ndarray | None = None,
+        depth: np.ndarray | None = None,
+    ) -> Decision:
         """One observation: ``rgb (H, W, 3)``, intrinsics, world-to-camera pose (m), the object's
         centre in the world (m; None: found in ``depth``, the depth image in metres), and the
         reachable candidate poses for the next view; ``box``: the detector's box in this image if
@@ -326,10 +394,20 @@ class ActiveClassifier:
         self.policy.update(self, obs)
         choice = self.policy.decide(self, candidates, np.asarray(object_position, float))
         paper = isinstance(getattr(self.policy, "base", self.policy), policy_module.PaperPolicy)
-        d = Decision(choice.kind, obs["ambiguity"], choice.probs, hypotheses=obs["hypotheses"],
-                     expected_ambiguity=choice.score if paper else None, expected_gain=None if paper else choice.score)
+        d = Decision(
+            choice.kind,
+            obs["ambiguity"],
+            choice.probs,
+            hypotheses=obs["hypotheses"],
+            expected_ambiguity=choice.score if paper else None,
+            expected_gain=None if paper else choice.score,
+        )
         if choice.kind == "move":
-            d.next_index, d.next_R_w2c, d.next_t_w2c = choice.next_index, candidates.R_w2c[choice.next_index], candidates.t_w2c[choice.next_index]
+            d.next_index, d.next_R_w2c, d.next_t_w2c = (
+                choice.next_index,
+                candidates.R_w2c[choice.next_index],
+                candidates.t_w2c[choice.next_index],
+            )
         k = int(np.argmax(d.probs))
         d.label, d.confidence = self.names[k], float(d.probs[k])
         return d

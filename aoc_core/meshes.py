@@ -70,8 +70,10 @@ def check_mesh_file(path: Path, allow_external_textures: bool = False):
     refs = referenced_files(path)
     for ref in refs:
         if not allow_external_textures and os.path.commonpath([folder, ref.resolve()]) != str(folder):
-            raise MeshError(f"{path}: refers to {ref}, outside the mesh's folder; move it beside the "
-                            "mesh or set allow_external_textures=true in the group config")
+            raise MeshError(
+                f"{path}: refers to {ref}, outside the mesh's folder; move it beside the "
+                "mesh or set allow_external_textures=true in the group config"
+            )
         if not ref.is_file():
             raise MeshError(f"{path}: refers to {ref}, which does not exist")
     try:
@@ -86,8 +88,10 @@ def check_mesh_file(path: Path, allow_external_textures: bool = False):
         raise MeshError(f"{path}: mesh has no UV coordinates; a textured mesh is needed")
     maps = [r for r in refs if r.suffix.lower() != ".mtl"]
     if path.suffix.lower() == ".ply" and not maps:
-        raise MeshError(f"{path}: PLY mesh names no texture file (a 'comment TextureFile <image>' header line "
-                        "is needed for a textured PLY)")
+        raise MeshError(
+            f"{path}: PLY mesh names no texture file (a 'comment TextureFile <image>' header line "
+            "is needed for a textured PLY)"
+        )
     if maps and (path.suffix.lower() == ".ply" or image is None and allow_external_textures):
         # trimesh only looks beside the mesh, and puts a grey placeholder where a PLY's texture is missing
         from PIL import Image
@@ -107,8 +111,12 @@ def export_textured(mesh, folder: Path, name: str = "mesh") -> Path:
     from aoc_core.objects import TexturedMesh, write_obj
 
     image = np.asarray(mesh.visual.material.image.convert("RGB"))
-    tm = TexturedMesh(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64),
-                      np.asarray(mesh.visual.uv, np.float64), image)
+    tm = TexturedMesh(
+        np.asarray(mesh.vertices, np.float64),
+        np.asarray(mesh.faces, np.int64),
+        np.asarray(mesh.visual.uv, np.float64),
+        image,
+    )
     return write_obj(tm, folder, name)
 
 
@@ -126,8 +134,14 @@ def _counts(ms) -> dict:
     return {"vertices": int(m.vertex_number()), "faces": int(m.face_number())}
 
 
-def clean_mesh(src: Path, dst_folder: Path, units: str = "auto", merge_fraction: float = 1e-5,
-               min_component_fraction: float = 0.02, max_faces: int | None = None) -> dict:
+def clean_mesh(
+    src: Path,
+    dst_folder: Path,
+    units: str = "auto",
+    merge_fraction: float = 1e-5,
+    min_component_fraction: float = 0.02,
+    max_faces: int | None = None,
+) -> dict:
     """Clean ``src`` (an OBJ with texture) into ``dst_folder/mesh.obj``; return counts and scale.
 
     ``merge_fraction`` and ``min_component_fraction`` are fractions of the bbox diagonal: vertices
@@ -163,9 +177,20 @@ def clean_mesh(src: Path, dst_folder: Path, units: str = "auto", merge_fraction:
     bbox = ms.current_mesh().bounding_box()
     dst_folder.mkdir(parents=True, exist_ok=True)
     texture_names = list(ms.current_mesh().textures().keys())
-    ms.save_current_mesh(str(dst_folder / "mesh.obj"), save_vertex_color=False, save_vertex_normal=False,
-                         save_textures=False, save_wedge_texcoord=True, save_wedge_normal=False)
+    ms.save_current_mesh(
+        str(dst_folder / "mesh.obj"),
+        save_vertex_color=False,
+        save_vertex_normal=False,
+        save_textures=False,
+        save_wedge_texcoord=True,
+        save_wedge_normal=False,
+    )
     for name in texture_names:  # copy the original image files byte for byte
         shutil.copyfile(Path(src).parent / name, dst_folder / name)
-    return {"before": before, "after": after, "units": units, "scale_to_m": scale,
-            "extent_m": [float(x) for x in np.asarray(bbox.max()) - np.asarray(bbox.min())]}
+    return {
+        "before": before,
+        "after": after,
+        "units": units,
+        "scale_to_m": scale,
+        "extent_m": [float(x) for x in np.asarray(bbox.max()) - np.asarray(bbox.min())],
+    }

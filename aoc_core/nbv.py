@@ -30,19 +30,23 @@ class Candidates:
     def centres(self) -> np.ndarray:
         return -np.einsum("nji,nj->ni", self.R_w2c, self.t_w2c)
 
-    def subset(self, keep: np.ndarray) -> "Candidates":
+    def subset(self, keep: np.ndarray) -> Candidates:
         return Candidates(self.R_w2c[keep], self.t_w2c[keep], self.elevation_deg[keep], self.azimuth_deg[keep])
 
     def __len__(self) -> int:
         return len(self.R_w2c)
 
     @classmethod
-    def from_scene(cls, sc, ids=None) -> "Candidates":
+    def from_scene(cls, sc, ids=None) -> Candidates:
         """The recorded camera poses of a :class:`aoc_core.bop.BopScene` (all, or images ``ids``);
         elevation and azimuth are unknown there (zeros)."""
         ids = sc.im_ids if ids is None else ids
-        return cls(np.stack([sc.camera[i]["R_w2c"] for i in ids]), np.stack([sc.camera[i]["t_w2c"] for i in ids]),
-                   np.zeros(len(ids)), np.zeros(len(ids)))
+        return cls(
+            np.stack([sc.camera[i]["R_w2c"] for i in ids]),
+            np.stack([sc.camera[i]["t_w2c"] for i in ids]),
+            np.zeros(len(ids)),
+            np.zeros(len(ids)),
+        )
 
 
 def sphere_candidates(center, radius: float, elevations_deg, n_azimuths: int) -> Candidates:
@@ -55,8 +59,11 @@ def geometric_workspace(c: Candidates, elevation_deg=(0.0, 90.0), azimuth_deg=(0
     """Reachability without a robot model: candidates inside elevation and azimuth limits."""
     az = c.azimuth_deg % 360.0
     lo, hi = azimuth_deg[0] % 360.0, azimuth_deg[1] % 360.0
-    in_az = np.ones(len(c), bool) if azimuth_deg[1] - azimuth_deg[0] >= 360.0 else (
-        (az >= lo) & (az <= hi) if lo <= hi else (az >= lo) | (az <= hi))
+    in_az = (
+        np.ones(len(c), bool)
+        if azimuth_deg[1] - azimuth_deg[0] >= 360.0
+        else ((az >= lo) & (az <= hi) if lo <= hi else (az >= lo) | (az <= hi))
+    )
     return in_az & (c.elevation_deg >= elevation_deg[0]) & (c.elevation_deg <= elevation_deg[1])
 
 
@@ -65,8 +72,14 @@ def view_ambiguity(directions: np.ndarray, ambiguity: np.ndarray, d: np.ndarray)
     return ambiguity[np.argmax(d @ directions.T, axis=-1)]
 
 
-def expected_ambiguity(hyp_objects: np.ndarray, hyp_R_wo: np.ndarray, centres: np.ndarray, target: np.ndarray,
-                       labels: list[tuple[np.ndarray, np.ndarray]], aggregate: str = "mean") -> np.ndarray:
+def expected_ambiguity(
+    hyp_objects: np.ndarray,
+    hyp_R_wo: np.ndarray,
+    centres: np.ndarray,
+    target: np.ndarray,
+    labels: list[tuple[np.ndarray, np.ndarray]],
+    aggregate: str = "mean",
+) -> np.ndarray:
     """Per candidate centre ``(N, 3)``: the ambiguity of its view aggregated over hypotheses.
 
     ``hyp_objects (H,)`` object indices, ``hyp_R_wo (H, 3, 3)`` object-to-world rotations;

@@ -100,13 +100,20 @@ def _paint_box(layout, tex_px, variant, seed, brand) -> np.ndarray:
         frng = np.random.default_rng([seed, sum(map(ord, variant))])
         d.rectangle((x0 + w // 20, y0 + h // 5, x0 + 19 * w // 20, y0 + 19 * h // 20), fill=tx.tint(variant))
         tx.flavour_picture(d, frng, (x0 + w // 10, y0 + h // 4, x0 + 9 * w // 10, y0 + 3 * h // 4), variant)
-        tx.fit_text(d, (x0 + w // 10, y0 + 4 * h // 5, x0 + 9 * w // 10, y0 + 37 * h // 40), tx.flavour(variant)["word"], (30, 30, 30))
+        tx.fit_text(
+            d,
+            (x0 + w // 10, y0 + 4 * h // 5, x0 + 9 * w // 10, y0 + 37 * h // 40),
+            tx.flavour(variant)["word"],
+            (30, 30, 30),
+        )
         rng.bit_generator.state = state
 
     return tx.to_image(draw, (tex_px, tex_px), base)
 
 
-def foodbox(variant: str, size_m=(0.19, 0.07, 0.26), tex_px: int = 1024, seed: int = 0, brand: str = "OAT CRUNCH") -> TexturedMesh:
+def foodbox(
+    variant: str, size_m=(0.19, 0.07, 0.26), tex_px: int = 1024, seed: int = 0, brand: str = "OAT CRUNCH"
+) -> TexturedMesh:
     """A cereal-style box; ``size_m`` is (width X, depth Y, height Z)."""
     layout = _box_layout(tuple(size_m), tex_px)
     v, f, uv = _box_mesh(tuple(size_m), layout, tex_px)
@@ -114,7 +121,9 @@ def foodbox(variant: str, size_m=(0.19, 0.07, 0.26), tex_px: int = 1024, seed: i
 
 
 # ------------------------------------------------------------------------------------ bottles
-def _label_texture(tex_px: int, variant: str, seed: int, brand: str, body, front_u=(0.6, 0.9), label_v=(0.25, 0.75)) -> np.ndarray:
+def _label_texture(
+    tex_px: int, variant: str, seed: int, brand: str, body, front_u=(0.6, 0.9), label_v=(0.25, 0.75)
+) -> np.ndarray:
     """A wrap-around label: u is the angle around the bottle (0.75 faces -Y, the front)."""
     rng = np.random.default_rng(seed)
     S = tex_px
@@ -125,8 +134,12 @@ def _label_texture(tex_px: int, variant: str, seed: int, brand: str, body, front
         d.rectangle((0, ly0, S, ly1), fill=(245, 240, 225))
         d.rectangle((0, ly0, S, ly0 + (ly1 - ly0) // 6), fill=(180, 20, 30))
         for k in range(4):  # the brand all around, so the back is not blank
-            tx.fit_text(d, (k * S // 4 + 10, ly0 + 4, (k + 1) * S // 4 - 10, ly0 + (ly1 - ly0) // 6 - 4), brand, (255, 255, 255))
-        tx.pseudo_text(d, rng, (int(0.05 * S), ly0 + (ly1 - ly0) // 4, int(0.55 * S), ly1 - 10), max(6, S // 80), (60, 60, 60))
+            tx.fit_text(
+                d, (k * S // 4 + 10, ly0 + 4, (k + 1) * S // 4 - 10, ly0 + (ly1 - ly0) // 6 - 4), brand, (255, 255, 255)
+            )
+        tx.pseudo_text(
+            d, rng, (int(0.05 * S), ly0 + (ly1 - ly0) // 4, int(0.55 * S), ly1 - 10), max(6, S // 80), (60, 60, 60)
+        )
         tx.barcode(d, rng, (int(0.33 * S), ly1 - (ly1 - ly0) // 4, int(0.45 * S), ly1 - 8))
         fx0, fx1 = int(front_u[0] * S), int(front_u[1] * S)
         frng = np.random.default_rng([seed, sum(map(ord, variant))])
@@ -163,7 +176,15 @@ def _revolve(profile_r: np.ndarray, profile_z: np.ndarray, n_theta: int) -> tupl
     return np.concatenate(out_v), np.concatenate(out_f).astype(np.int64), np.concatenate(out_uv)
 
 
-def bottle(variant: str, height_m: float = 0.22, radius_m: float = 0.035, tex_px: int = 1024, seed: int = 0, brand: str = "FRESH SODA", n_theta: int = 96) -> TexturedMesh:
+def bottle(
+    variant: str,
+    height_m: float = 0.22,
+    radius_m: float = 0.035,
+    tex_px: int = 1024,
+    seed: int = 0,
+    brand: str = "FRESH SODA",
+    n_theta: int = 96,
+) -> TexturedMesh:
     """A bottle revolved from a body/shoulder/neck profile, with a wrap-around label."""
     z = np.linspace(0.0, 1.0, 48)
     shoulder = np.clip((z - 0.62) / 0.2, 0.0, 1.0)
@@ -211,7 +232,9 @@ def mustard(variant: str, tex_px: int = 1024, seed: int = 0, brand: str = "MUSTA
 GENERATORS = {"foodbox": foodbox, "bottle": bottle, "mustard": mustard}
 
 
-def make_group(generator: str, variants: list[str], seed: int = 0, **params) -> tuple[list[TexturedMesh], list[np.ndarray]]:
+def make_group(
+    generator: str, variants: list[str], seed: int = 0, **params
+) -> tuple[list[TexturedMesh], list[np.ndarray]]:
     """Meshes of every variant and their texture-space difference masks ``(H, W) bool``."""
     if generator not in GENERATORS:
         raise ValueError(f"unknown generator {generator!r}; known: {sorted(GENERATORS)}")
@@ -225,9 +248,7 @@ def write_obj(mesh: TexturedMesh, folder: Path, name: str = "mesh") -> Path:
     """Write ``name.obj``, ``name.mtl`` and ``texture.png`` into ``folder``; return the OBJ path."""
     folder.mkdir(parents=True, exist_ok=True)
     Image.fromarray(mesh.texture).save(folder / "texture.png")
-    (folder / f"{name}.mtl").write_text(
-        "newmtl material0\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nillum 1\nmap_Kd texture.png\n"
-    )
+    (folder / f"{name}.mtl").write_text("newmtl material0\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nillum 1\nmap_Kd texture.png\n")
     lines = [f"mtllib {name}.mtl", "usemtl material0"]
     lines += [f"v {x:.7f} {y:.7f} {z:.7f}" for x, y, z in mesh.vertices]
     lines += [f"vt {u:.7f} {v:.7f}" for u, v in mesh.uv]

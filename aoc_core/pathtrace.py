@@ -51,8 +51,10 @@ def import_mitsuba(variant: str = "auto", threads: int | None = None):
         import drjit as dr
         import mitsuba as mi
     except ImportError as e:
-        raise RuntimeError("record.renderer=mitsuba needs the mitsuba package: `make setup` installs it "
-                           "(.venv/bin/pip install 'mitsuba==3.9.0')") from e
+        raise RuntimeError(
+            "record.renderer=mitsuba needs the mitsuba package: `make setup` installs it "
+            "(.venv/bin/pip install 'mitsuba==3.9.0')"
+        ) from e
     if mi.variant() != variant:
         mi.set_variant(variant)
     if threads is not None:
@@ -89,44 +91,75 @@ class PathTracedScene:
     """Mitsuba's copy of one :class:`~aoc_core.scene.TableScene`; :meth:`capture` returns the same
     dictionary as ``TableScene.capture``."""
 
-    def __init__(self, table: scene.TableScene, rng: np.random.Generator, spp: int = 16, max_depth: int = 4,
-                 variant: str = "auto", threads: int | None = None, roughness=(0.25, 0.6), light_size_m: float = 0.5,
-                 light_distance_m: float = 2.0, exposure_ev=(-0.5, 0.5)):
+    def __init__(
+        self,
+        table: scene.TableScene,
+        rng: np.random.Generator,
+        spp: int = 16,
+        max_depth: int = 4,
+        variant: str = "auto",
+        threads: int | None = None,
+        roughness=(0.25, 0.6),
+        light_size_m: float = 0.5,
+        light_distance_m: float = 2.0,
+        exposure_ev=(-0.5, 0.5),
+    ):
         self.mi = mi = import_mitsuba(variant, threads)
         self.table, self.spp, self.exposure_ev = table, spp, exposure_ev
         pr = table.scene
         self.shapes = shapes = {}
         for k, node in enumerate(pr.mesh_nodes):
-            shapes[f"shape{k}"] = self._mesh(f"shape{k}", node.mesh.primitives[0], pr.get_pose(node), float(rng.uniform(*roughness)))
+            shapes[f"shape{k}"] = self._mesh(
+                f"shape{k}", node.mesh.primitives[0], pr.get_pose(node), float(rng.uniform(*roughness))
+            )
         self.object_key = f"shape{list(pr.mesh_nodes).index(table.object_node)}"
         (light,) = pr.directional_light_nodes
         travel = -pr.get_pose(light)[:3, 2]  # pyrender lights shine along their -Z
         eye = table.center - light_distance_m * travel
-        area = light_size_m ** 2
-        radiance = float(light.light.intensity) * light_distance_m ** 2 / area  # irradiance at the object ~ intensity
-        self.scene = mi.load_dict({
-            "type": "scene",
-            "integrator": {"type": "path", "max_depth": max_depth},
-            "sensor": self._sensor(np.eye(3), np.zeros(3)),
-            "room": {"type": "envmap", "bitmap": mi.Bitmap(room_environment(rng, float(pr.ambient_light[0]))),
-                     "to_world": mi.ScalarTransform4f().rotate([1, 0, 0], 90)},  # the map's up (+Y) to +Z
-            "lamp": {"type": "rectangle", "emitter": {"type": "area", "radiance": {"type": "rgb", "value": radiance}},
-                     "to_world": mi.ScalarTransform4f().look_at(origin=eye.tolist(), target=table.center.tolist(), up=[0, 0, 1])
-                     @ mi.ScalarTransform4f().scale([light_size_m / 2, light_size_m / 2, 1.0])},
-            **shapes})
+        area = light_size_m**2
+        radiance = float(light.light.intensity) * light_distance_m**2 / area  # irradiance at the object ~ intensity
+        self.scene = mi.load_dict(
+            {
+                "type": "scene",
+                "integrator": {"type": "path", "max_depth": max_depth},
+                "sensor": self._sensor(np.eye(3), np.zeros(3)),
+                "room": {
+                    "type": "envmap",
+                    "bitmap": mi.Bitmap(room_environment(rng, float(pr.ambient_light[0]))),
+                    "to_world": mi.ScalarTransform4f().rotate([1, 0, 0], 90),
+                },  # the map's up (+Y) to +Z
+                "lamp": {
+                    "type": "rectangle",
+                    "emitter": {"type": "area", "radiance": {"type": "rgb", "value": radiance}},
+                    "to_world": mi.ScalarTransform4f().look_at(
+                        origin=eye.tolist(), target=table.center.tolist(), up=[0, 0, 1]
+                    )
+                    @ mi.ScalarTransform4f().scale([light_size_m / 2, light_size_m / 2, 1.0]),
+                },
+                **shapes,
+            }
+        )
         self.params = mi.traverse(self.scene)
 
     def _mesh(self, name: str, prim, pose: np.ndarray, roughness: float):
         mi = self.mi
         tex = prim.material.baseColorTexture.source
         props = mi.Properties()
-        props["bsdf"] = mi.load_dict({"type": "principled", "roughness": roughness, "specular": 0.5,
-                                      "base_color": {"type": "bitmap", "bitmap": mi.Bitmap(_linear(np.asarray(tex))), "raw": True}})
+        props["bsdf"] = mi.load_dict(
+            {
+                "type": "principled",
+                "roughness": roughness,
+                "specular": 0.5,
+                "base_color": {"type": "bitmap", "bitmap": mi.Bitmap(_linear(np.asarray(tex))), "raw": True},
+            }
+        )
         v = (np.asarray(prim.positions, np.float64) @ pose[:3, :3].T + pose[:3, 3]).astype(np.float32)
         n = None if prim.normals is None else (np.asarray(prim.normals, np.float64) @ pose[:3, :3].T).astype(np.float32)
         uv = np.asarray(prim.texcoord_0, np.float32).copy()
         uv[:, 1] = 1.0 - uv[:, 1]  # glTF texture rows from the top, Mitsuba's v from the bottom
-        m = mi.Mesh(name, len(v), len(prim.indices), has_vertex_normals=n is not None, has_vertex_texcoords=True, props=props)
+        m = mi.Mesh(
+            name, len(v), len(prim.indices), has_vertex_normals=n is not None, has_vertex_texcoords=True, props=props
+        )
         p = mi.traverse(m)
         p["vertex_positions"] = v.ravel()
         p["faces"] = np.asarray(prim.indices, np.uint32).ravel()
@@ -146,16 +179,26 @@ class PathTracedScene:
     def _sensor(self, R_w2c, t_w2c) -> dict:
         c = self.table.camera_model
         if abs(c.fx - c.fy) > 1e-6 * c.fx:  # Mitsuba's pinhole has square pixels: one focal length
-            raise ValueError(f"record.renderer=mitsuba needs square pixels (record.camera.fx == fy), got fx={c.fx}, fy={c.fy}")
-        return {"type": "perspective", "fov_axis": "x", "fov": float(np.degrees(2 * np.arctan(c.width / (2 * c.fx)))),
-                "principal_point_offset_x": -(c.cx + 0.5 - c.width / 2) / c.width,
-                "principal_point_offset_y": -(c.cy + 0.5 - c.height / 2) / c.height,
-                "near_clip": 0.02, "far_clip": 10.0, "to_world": self._to_world(R_w2c, t_w2c),
-                # a box filter: each sample lands in its own pixel only (see radiance() on why)
-                "film": {"type": "hdrfilm", "width": c.width, "height": c.height, "rfilter": {"type": "box"}},
-                "sampler": {"type": "independent", "sample_count": self.spp}}
+            raise ValueError(
+                f"record.renderer=mitsuba needs square pixels (record.camera.fx == fy), got fx={c.fx}, fy={c.fy}"
+            )
+        return {
+            "type": "perspective",
+            "fov_axis": "x",
+            "fov": float(np.degrees(2 * np.arctan(c.width / (2 * c.fx)))),
+            "principal_point_offset_x": -(c.cx + 0.5 - c.width / 2) / c.width,
+            "principal_point_offset_y": -(c.cy + 0.5 - c.height / 2) / c.height,
+            "near_clip": 0.02,
+            "far_clip": 10.0,
+            "to_world": self._to_world(R_w2c, t_w2c),
+            # a box filter: each sample lands in its own pixel only (see radiance() on why)
+            "film": {"type": "hdrfilm", "width": c.width, "height": c.height, "rfilter": {"type": "box"}},
+            "sampler": {"type": "independent", "sample_count": self.spp},
+        }
 
-    def radiance(self, R_w2c: np.ndarray, t_w2c: np.ndarray, seed: int, spp: int | None = None, integrator=None) -> np.ndarray:
+    def radiance(
+        self, R_w2c: np.ndarray, t_w2c: np.ndarray, seed: int, spp: int | None = None, integrator=None
+    ) -> np.ndarray:
         """The path-traced linear RGB ``(H, W, 3) float32`` of a world-to-camera pose, the same for
         any number of render threads.
 
@@ -170,8 +213,13 @@ class PathTracedScene:
         passes = [1 << b for b in reversed(range(spp.bit_length())) if spp >> b & 1]
         total = None
         for k, n in enumerate(passes):
-            img = np.asarray(self.mi.render(self.scene, self.params, seed=(seed + k) & 0xFFFFFFFF, spp=n,
-                                            integrator=integrator), np.float64)[..., :3] * n
+            img = (
+                np.asarray(
+                    self.mi.render(self.scene, self.params, seed=(seed + k) & 0xFFFFFFFF, spp=n, integrator=integrator),
+                    np.float64,
+                )[..., :3]
+                * n
+            )
             total = img if total is None else total + img
         return (total / spp).astype(np.float32)
 
@@ -181,12 +229,26 @@ class PathTracedScene:
         sensor = self._sensor(R_w2c, t_w2c)
         sensor["film"]["rfilter"] = {"type": "box"}
         sensor["sampler"] = {"type": "stratified", "sample_count": 1, "jitter": False}
-        alone = self.mi.load_dict({"type": "scene", "integrator": {"type": "aov", "aovs": "z:depth"}, "sensor": sensor,
-                                   "object": self.shapes[self.object_key]})
+        alone = self.mi.load_dict(
+            {
+                "type": "scene",
+                "integrator": {"type": "aov", "aovs": "z:depth"},
+                "sensor": sensor,
+                "object": self.shapes[self.object_key],
+            }
+        )
         return np.asarray(self.mi.render(alone, spp=1))[..., 0] > 0
 
-    def capture(self, R_w2c: np.ndarray, t_w2c: np.ndarray, rng: np.random.Generator, noise_std: float = 0.02,
-                blur_sigma: float = 0.6, depth_noise: float = 0.003, masks: bool = True) -> dict:
+    def capture(
+        self,
+        R_w2c: np.ndarray,
+        t_w2c: np.ndarray,
+        rng: np.random.Generator,
+        noise_std: float = 0.02,
+        blur_sigma: float = 0.6,
+        depth_noise: float = 0.003,
+        masks: bool = True,
+    ) -> dict:
         """One frame as :meth:`TableScene.capture`, its colour path-traced, auto-exposed with a
         random offset, then the same sensor noise; ``rgb_raster``: the rasterised colour."""
         shot = self.table.capture(R_w2c, t_w2c, rng, noise_std, blur_sigma, depth_noise, masks)
@@ -200,4 +262,3 @@ class PathTracedScene:
 
     def close(self) -> None:
         self.table.close()
-

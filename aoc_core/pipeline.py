@@ -101,9 +101,19 @@ def execution_order(stages: dict[str, StageSpec], target: str) -> list[str]:
     return order
 
 
-def run_pipeline(cfg: DictConfig, pipeline_file: Path, target: str = "all", dry_run: bool = False,
-                 force: str | None = None, workers: int = 1, progress: bool = True, gl_platform: str = "auto",
-                 trainer: dict | None = None, shard: tuple[int, int] | None = None, echo=print) -> list[Outcome]:
+def run_pipeline(
+    cfg: DictConfig,
+    pipeline_file: Path,
+    target: str = "all",
+    dry_run: bool = False,
+    force: str | None = None,
+    workers: int = 1,
+    progress: bool = True,
+    gl_platform: str = "auto",
+    trainer: dict | None = None,
+    shard: tuple[int, int] | None = None,
+    echo=print,
+) -> list[Outcome]:
     """Run ``target`` and its upstream stages for ``cfg.group.name``; return one outcome each.
 
     ``shard=(index, count)``: compute only that shard of ``target`` (:mod:`aoc_core.shards`); its
@@ -133,24 +143,48 @@ def run_pipeline(cfg: DictConfig, pipeline_file: Path, target: str = "all", dry_
         inputs = {d: paths[d] for d in stages[name].deps}
         if shard is not None and not dry_run and not (store.is_complete(final) and force != name):
             if name != target:
-                raise ValueError(f"stage {name!r} is not complete; shard jobs need complete upstream artifacts: "
-                                 f"run `make {name}` first")
+                raise ValueError(
+                    f"stage {name!r} is not complete; shard jobs need complete upstream artifacts: "
+                    f"run `make {name}` first"
+                )
             if not shards.shardable(module):
                 raise ValueError(f"stage {name!r} cannot be sharded (it has no units/compute/assemble)")
             ctx = Context(name, group, OmegaConf.create(params), inputs, final, workers, progress, gl_platform, trainer)
             status, part = shards.run_shard(module, ctx, *shard, workers=workers)
             outcome = Outcome(name, status, f"shard {shard[0]} of {shard[1]}", keys[name], part)
         else:
-            outcome = _step(module, params, material, inputs, final, group, force=force == name, dry_run=dry_run,
-                            workers=workers, progress=progress, gl_platform=gl_platform, trainer=trainer)
+            outcome = _step(
+                module,
+                params,
+                material,
+                inputs,
+                final,
+                group,
+                force=force == name,
+                dry_run=dry_run,
+                workers=workers,
+                progress=progress,
+                gl_platform=gl_platform,
+                trainer=trainer,
+            )
         outcomes.append(outcome)
         echo(_line(outcome, width))
     return outcomes
 
 
-def run_keyed(module, params: dict, inputs: dict[str, Path], root: Path, group: str, force: bool = False,
-              dry_run: bool = False, progress: bool = True, gl_platform: str = "auto", trainer: dict | None = None,
-              echo=print) -> Outcome:
+def run_keyed(
+    module,
+    params: dict,
+    inputs: dict[str, Path],
+    root: Path,
+    group: str,
+    force: bool = False,
+    dry_run: bool = False,
+    progress: bool = True,
+    gl_platform: str = "auto",
+    trainer: dict | None = None,
+    echo=print,
+) -> Outcome:
     """One stage outside the DAG, e.g. a tool over several groups (``aoc.groups``) or several configs
     (``aoc.summary``): the same key rule (name, version, params, its inputs' keys, its code),
     temporary folder, declared ``OUTPUTS`` and manifest as a DAG stage. ``inputs``: the artifact
@@ -159,8 +193,19 @@ def run_keyed(module, params: dict, inputs: dict[str, Path], root: Path, group: 
     inputs = {k: Path(p) for k, p in inputs.items()}
     material = _material(module.NAME, module, params, {k: p.name for k, p in inputs.items()}, code_digest(name))
     final = root / store.digest(material)[:16]
-    outcome = _step(module, params, material, inputs, final, group, force=force, dry_run=dry_run,
-                    progress=progress, gl_platform=gl_platform, trainer=trainer)
+    outcome = _step(
+        module,
+        params,
+        material,
+        inputs,
+        final,
+        group,
+        force=force,
+        dry_run=dry_run,
+        progress=progress,
+        gl_platform=gl_platform,
+        trainer=trainer,
+    )
     echo(_line(outcome, len(module.NAME)))
     return outcome
 
@@ -171,8 +216,17 @@ def _material(name: str, module, params: dict, input_keys: dict[str, str], code:
     return {"stage": name, "version": module.VERSION, "params": hashed, "inputs": input_keys, "code": code}
 
 
-def _step(module, params: dict, material: dict, inputs: dict[str, Path], final: Path, group: str, force: bool,
-          dry_run: bool, **context) -> Outcome:
+def _step(
+    module,
+    params: dict,
+    material: dict,
+    inputs: dict[str, Path],
+    final: Path,
+    group: str,
+    force: bool,
+    dry_run: bool,
+    **context,
+) -> Outcome:
     """One keyed stage, in the DAG or outside it: skip it when complete (unless forced), say why it
     would run on a dry run, else run and publish it."""
     complete = store.is_complete(final)
@@ -215,10 +269,20 @@ def _run_stage(module, params: dict, material: dict, ctx: Context, reason: str, 
         shutil.rmtree(tmp, ignore_errors=True)
         raise StageFailed(f"stage {ctx.stage!r} failed: it did not write its declared outputs {missing}")
     manifest = {
-        "stage": ctx.stage, "group": ctx.group, "key": final.name, "key_material": material, "params": params,
+        "stage": ctx.stage,
+        "group": ctx.group,
+        "key": final.name,
+        "key_material": material,
+        "params": params,
         "inputs": {d: {"key": p.name, "path": str(p)} for d, p in ctx.inputs.items()},
-        "summary": summary, "wall_s": round(wall, 3), "trainer": ctx.trainer, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "source": source_revision(), "libraries": store.library_versions(), "python": platform.python_version(), "reason": reason,
+        "summary": summary,
+        "wall_s": round(wall, 3),
+        "trainer": ctx.trainer,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "source": source_revision(),
+        "libraries": store.library_versions(),
+        "python": platform.python_version(),
+        "reason": reason,
     }
     try:
         store.publish(tmp, final, manifest, replace=replace)
@@ -236,8 +300,13 @@ def source_revision() -> str | None:
     import subprocess
 
     try:
-        r = subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=12"], cwd=Path(__file__).resolve().parents[1],
-                           capture_output=True, text=True, timeout=10)
+        r = subprocess.run(
+            ["git", "describe", "--always", "--dirty", "--abbrev=12"],
+            cwd=Path(__file__).resolve().parents[1],
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
     except (OSError, subprocess.SubprocessError):
         return None
     return r.stdout.strip() or None if r.returncode == 0 else None

@@ -11,8 +11,8 @@ loop's limits (moves, revisits, motion cost, when to stop) are the policy's own 
   expected ambiguity (plus ``motion_cost`` per metre) that it has not visited.
 - :class:`BeliefPolicy` (``belief``): a posterior over (object, orientation) in the world frame.
   Every view adds its top-k hypotheses of every object (``top_k`` of the classifier), pooled in
-  the world frame by the known camera pose, and scores every pooled hypothesis with the codebook similarity it predicts in
-  that view, turned into a likelihood by a temperature calibrated on rendered views (the
+  the world frame by the known camera pose, and scores every pooled hypothesis with the codebook
+  similarity it predicts in that view, turned into a likelihood by a temperature calibrated on rendered views (the
   ``codebook`` stage's ``calibration.json``); the classifier's posteriors of every view are
   multiplied in, each weighted by how discriminative the view is under the belief (1 - its
   expected ambiguity; nothing past ``trusted_below``, the ambiguity up to which the classifier
@@ -96,7 +96,12 @@ class PaperPolicy:
 
     def decide(self, model, candidates: nbv.Candidates | None, target: np.ndarray) -> Choice:
         view, probs = self.views[-1], self.probs()
-        if candidates is None or not len(candidates) or view["ambiguity"] < self.threshold or len(self.views) > self.max_moves:
+        if (
+            candidates is None
+            or not len(candidates)
+            or view["ambiguity"] < self.threshold
+            or len(self.views) > self.max_moves
+        ):
             return Choice("classify", probs)
         cost = self.expected(model, view, candidates, target)
         total = cost + self.motion_cost * np.linalg.norm(candidates.centres - view["centre"], axis=1)
@@ -113,12 +118,15 @@ class BeliefPolicy:
     confidence: float = 0.95  # classify once the top class probability reaches this
     min_gain: float = 0.02  # move only where the expected gain in P(correct) pays at least this (after motion cost)
     classifier_weight: float = 1.0  # the classifier's log posteriors, times (1 - ambiguity) of their view
-    trusted_below: float = 0.5  # a view's evidence about the object counts only up to this ambiguity (split.threshold: the classifier's training views)
+    # a view's evidence about the object counts only up to this ambiguity (split.threshold: the
+    # classifier's training views)
+    trusted_below: float = 0.5
     temperature: float | None = None  # codebook similarity -> log likelihood; None: the codebook's calibration
     max_moves: int = 3
     motion_cost: float = 0.0
-    evidence: str = "joint"  # joint: the codebooks' likelihoods weigh the objects too | classifier: they rank each object's orientations only |
-    # weighted: they weigh the objects by 1 - the view's ambiguity, as the classifier's posteriors are
+    # joint: the codebooks' likelihoods weigh the objects too | classifier: they rank each object's orientations
+    # only | weighted: they weigh the objects by 1 - the view's ambiguity, as the classifier's posteriors are
+    evidence: str = "joint"
     plan: str = "posterior"  # the next view under: the whole posterior | top_k: each object's top_k hypotheses, equally
     name = "belief"
 
@@ -214,7 +222,9 @@ class BeliefPolicy:
                 x = self.loglik[:, sel]
                 top = x.max(1, keepdims=True)
                 per_object[:, j] = (top + np.log(np.exp(x - top).sum(1, keepdims=True)))[:, 0] - np.log(counts[j])
-        logp = (self.loglik - per_object[:, self.objs] + w[:, None] * per_object[:, self.objs]).sum(0) - np.log(counts[self.objs])
+        logp = (self.loglik - per_object[:, self.objs] + w[:, None] * per_object[:, self.objs]).sum(0) - np.log(
+            counts[self.objs]
+        )
         if with_classifier:
             logp = logp + self._class_log_evidence(J)[self.objs]
         return _softmax(logp)
@@ -224,7 +234,12 @@ class BeliefPolicy:
 
     def decide(self, model, candidates: nbv.Candidates | None, target: np.ndarray) -> Choice:
         probs = self.probs_of(model)
-        if candidates is None or not len(candidates) or probs.max() >= self.confidence or len(self.views) > self.max_moves:
+        if (
+            candidates is None
+            or not len(candidates)
+            or probs.max() >= self.confidence
+            or len(self.views) > self.max_moves
+        ):
             return Choice("classify", probs)
         post = self.hypothesis_posterior(model)
         if self.plan == "top_k":  # each object's top_k hypotheses, equally: robust to a confident wrong orientation
@@ -319,7 +334,11 @@ def calibration(conf: list[float], correct: list[bool], bins: int = 10) -> dict:
         return {"ece": float("nan"), "nll": float("nan")}
     edges = np.linspace(0.0, 1.0, bins + 1)
     which = np.clip(np.digitize(conf, edges[1:-1]), 0, bins - 1)
-    ece = sum(abs(correct[which == b].mean() - conf[which == b].mean()) * (which == b).mean() for b in range(bins) if (which == b).any())
+    ece = sum(
+        abs(correct[which == b].mean() - conf[which == b].mean()) * (which == b).mean()
+        for b in range(bins)
+        if (which == b).any()
+    )
     # with two or more classes the truth's probability is conf when right; when wrong at most 1 - conf
     p_truth = np.where(correct, conf, np.clip(1.0 - conf, 1e-6, 1.0))
     return {"ece": float(ece), "nll": float(-np.log(np.clip(p_truth, 1e-6, 1.0)).mean())}

@@ -32,9 +32,18 @@ class Reach:
 
 
 class Panda:
-    def __init__(self, base_xyz=(-0.6, 0.0, 0.0), base_yaw_deg: float = 0.0, camera_xyz=(0.0, -0.06, 0.03),
-                 camera_rpy_deg=(0.0, 0.0, 0.0), object_box: tuple | None = None, pos_tol_m: float = 0.01,
-                 rot_tol_deg: float = 3.0, restarts: int = 4, seed: int = 0):
+    def __init__(
+        self,
+        base_xyz=(-0.6, 0.0, 0.0),
+        base_yaw_deg: float = 0.0,
+        camera_xyz=(0.0, -0.06, 0.03),
+        camera_rpy_deg=(0.0, 0.0, 0.0),
+        object_box: tuple | None = None,
+        pos_tol_m: float = 0.01,
+        rot_tol_deg: float = 3.0,
+        restarts: int = 4,
+        seed: int = 0,
+    ):
         import pybullet as p
         import pybullet_data
 
@@ -42,8 +51,13 @@ class Panda:
         self.cid = p.connect(p.DIRECT)
         p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=self.cid)
         orn = p.getQuaternionFromEuler([0, 0, np.radians(base_yaw_deg)])
-        self.robot = p.loadURDF("franka_panda/panda.urdf", list(base_xyz), orn, useFixedBase=True, physicsClientId=self.cid)
-        info = [p.getJointInfo(self.robot, j, physicsClientId=self.cid) for j in range(p.getNumJoints(self.robot, physicsClientId=self.cid))]
+        self.robot = p.loadURDF(
+            "franka_panda/panda.urdf", list(base_xyz), orn, useFixedBase=True, physicsClientId=self.cid
+        )
+        info = [
+            p.getJointInfo(self.robot, j, physicsClientId=self.cid)
+            for j in range(p.getNumJoints(self.robot, physicsClientId=self.cid))
+        ]
         self.movable = [j for j, i in enumerate(info) if i[2] != p.JOINT_FIXED]
         self.lower = np.array([info[j][8] for j in self.movable])
         self.upper = np.array([info[j][9] for j in self.movable])
@@ -92,10 +106,21 @@ class Panda:
         for attempt in range(self.restarts):
             rest = self.home if attempt == 0 else self.rng.uniform(self.lower, self.upper)
             self._set(rest)
-            q = np.array(self.p.calculateInverseKinematics(
-                self.robot, FLANGE, target_pos, target_orn, lowerLimits=self.lower.tolist(), upperLimits=self.upper.tolist(),
-                jointRanges=(self.upper - self.lower).tolist(), restPoses=rest.tolist(), maxNumIterations=200,
-                residualThreshold=1e-5, physicsClientId=self.cid))[:7]
+            q = np.array(
+                self.p.calculateInverseKinematics(
+                    self.robot,
+                    FLANGE,
+                    target_pos,
+                    target_orn,
+                    lowerLimits=self.lower.tolist(),
+                    upperLimits=self.upper.tolist(),
+                    jointRanges=(self.upper - self.lower).tolist(),
+                    restPoses=rest.tolist(),
+                    maxNumIterations=200,
+                    residualThreshold=1e-5,
+                    physicsClientId=self.cid,
+                )
+            )[:7]
             r = self._check(q, T_wc)
             if r.ok:
                 return r
@@ -131,7 +156,9 @@ class Panda:
         if any(self._touch(self.robot, self.robot, a, b) for a, b in self.pairs):
             return Reach(False, q, pos, rot, "self-collision")
         links = range(1, self.p.getNumJoints(self.robot, physicsClientId=self.cid))  # link0 stands on the table
-        if any(self.p.getClosestPoints(self.robot, self.table, 0.0, linkIndexA=l, physicsClientId=self.cid) for l in links):
+        if any(
+            self.p.getClosestPoints(self.robot, self.table, 0.0, linkIndexA=l, physicsClientId=self.cid) for l in links
+        ):
             return Reach(False, q, pos, rot, "table")
         if self.object is not None and self.p.getClosestPoints(self.robot, self.object, 0.0, physicsClientId=self.cid):
             return Reach(False, q, pos, rot, "object")

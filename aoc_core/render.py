@@ -35,10 +35,10 @@ def _import_pyrender():
     """Import pyrender, after torch and Lightning: importing Lightning in a process that already
     holds a Mesa (llvmpipe) GL context crashes it, the other order is fine. A pool worker
     (:mod:`aoc_core.workers`) skips Lightning: its function loads its encoder before rendering."""
-    from aoc_core import workers
-
     import torch  # noqa: F401
     import torchvision  # noqa: F401
+
+    from aoc_core import workers
 
     if not workers.in_worker():
         import pytorch_lightning  # noqa: F401
@@ -121,11 +121,18 @@ def load_textured(mesh_path: Path, diff_mask_path: Path | None = None):
     if diff_mask_path is not None:
         dm = np.array(Image.open(diff_mask_path).convert("L")) > 127
         if dm.shape != rgba.shape[:2]:
-            raise ValueError(f"{diff_mask_path}: difference mask is {dm.shape[1]}x{dm.shape[0]} px, the texture of "
-                             f"{mesh_path} {rgba.shape[1]}x{rgba.shape[0]}")
+            raise ValueError(
+                f"{diff_mask_path}: difference mask is {dm.shape[1]}x{dm.shape[0]} px, the texture of "
+                f"{mesh_path} {rgba.shape[1]}x{rgba.shape[0]}"
+            )
         rgba[dm, 3] = 255
-    return (np.asarray(mesh.vertices, np.float32), np.asarray(mesh.faces, np.uint32),
-            np.asarray(mesh.vertex_normals, np.float32), np.asarray(uv, np.float32), rgba)
+    return (
+        np.asarray(mesh.vertices, np.float32),
+        np.asarray(mesh.faces, np.uint32),
+        np.asarray(mesh.vertex_normals, np.float32),
+        np.asarray(uv, np.float32),
+        rgba,
+    )
 
 
 def camera_pose_gl(R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -155,7 +162,9 @@ def offscreen(width: int, height: int | None = None):
 def textured_mesh(pyrender, v, f, uv, rgba, normals=None, roughness: float = 0.9):
     """A ``pyrender.Mesh`` of one textured primitive (RGB or RGBA texture), matte and opaque."""
     tex = pyrender.Texture(source=rgba, source_channels="RGBA" if rgba.shape[2] == 4 else "RGB")
-    mat = pyrender.MetallicRoughnessMaterial(baseColorTexture=tex, metallicFactor=0.0, roughnessFactor=roughness, alphaMode="OPAQUE")
+    mat = pyrender.MetallicRoughnessMaterial(
+        baseColorTexture=tex, metallicFactor=0.0, roughnessFactor=roughness, alphaMode="OPAQUE"
+    )
     return pyrender.Mesh([pyrender.Primitive(positions=v, normals=normals, texcoord_0=uv, indices=f, material=mat)])
 
 
@@ -237,7 +246,9 @@ def cached_renderer(mesh_path, diff_mask_path, settings: RenderSettings) -> Rend
     return _RENDERERS[key]
 
 
-def random_lights(n: int, seed: int, intensity: tuple[float, float], max_tilt_deg: float) -> tuple[np.ndarray, np.ndarray]:
+def random_lights(
+    n: int, seed: int, intensity: tuple[float, float], max_tilt_deg: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Per-view light intensities ``(n,)`` and tilts ``(n, 3, 3)`` drawn from ``seed``: the light
     turned away from the optical axis by up to ``max_tilt_deg`` in a random direction."""
     from scipy.spatial.transform import Rotation
@@ -250,8 +261,14 @@ def random_lights(n: int, seed: int, intensity: tuple[float, float], max_tilt_de
     return power, Rotation.from_rotvec(axes).as_matrix()
 
 
-def render_range(mesh_path, diff_mask_path, settings: RenderSettings, R: np.ndarray, start: int = 0,
-                 lights: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
+def render_range(
+    mesh_path,
+    diff_mask_path,
+    settings: RenderSettings,
+    R: np.ndarray,
+    start: int = 0,
+    lights: tuple[np.ndarray, np.ndarray] | None = None,
+) -> dict:
     """Render the views ``R (M, 3, 3)``, which are views ``start:start + M`` of a larger set.
 
     ``lights``: optional per-view ``(intensity (M,), tilt (M, 3, 3))`` from :func:`random_lights`.
@@ -273,16 +290,25 @@ def _render_range_args(args):
     return render_range(*args)
 
 
-def render_views(mesh_path, diff_mask_path, settings: RenderSettings, R: np.ndarray, workers: int = 1, chunk: int = 64,
-                 lights: tuple[np.ndarray, np.ndarray] | None = None):
+def render_views(
+    mesh_path,
+    diff_mask_path,
+    settings: RenderSettings,
+    R: np.ndarray,
+    workers: int = 1,
+    chunk: int = 64,
+    lights: tuple[np.ndarray, np.ndarray] | None = None,
+):
     """Yield the chunks of :func:`render_range` over all of ``R`` in index order.
 
     The work is split into fixed index ranges of ``chunk`` views whatever the number of workers,
     and each view depends only on its own pose, so the arrays are identical for any ``workers``.
     """
     ranges = [(s, min(s + chunk, len(R))) for s in range(0, len(R), chunk)]
-    jobs = [(mesh_path, diff_mask_path, settings, R[s:e], s, None if lights is None else (lights[0][s:e], lights[1][s:e]))
-            for s, e in ranges]
+    jobs = [
+        (mesh_path, diff_mask_path, settings, R[s:e], s, None if lights is None else (lights[0][s:e], lights[1][s:e]))
+        for s, e in ranges
+    ]
     from aoc_core import workers as pool
 
     yield from pool.imap(_render_range_args, jobs, workers)

@@ -109,9 +109,19 @@ def _box(size) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
 class TableScene:
     """One object on a table, optional distractors, one light; render it from any camera pose."""
 
-    def __init__(self, model: tuple, camera: CameraModel, yaw_rad: float, offset_xy=(0.0, 0.0), seed: int = 0,
-                 table_m: float = 1.6, light_intensity=(2.0, 8.0), ambient=(0.2, 0.45), distractors: int = 0,
-                 table_texture: str = "mixed"):
+    def __init__(
+        self,
+        model: tuple,
+        camera: CameraModel,
+        yaw_rad: float,
+        offset_xy=(0.0, 0.0),
+        seed: int = 0,
+        table_m: float = 1.6,
+        light_intensity=(2.0, 8.0),
+        ambient=(0.2, 0.45),
+        distractors: int = 0,
+        table_texture: str = "mixed",
+    ):
         """``model``: ``(vertices (V, 3) metres in the object frame, faces, normals, uv, rgba)``."""
         pyrender = render._import_pyrender()
         self.pyrender, self.camera_model = pyrender, camera
@@ -142,7 +152,9 @@ class TableScene:
             bp[:3, :3] = rot_z(rng.uniform(0, np.pi))
             bp[:3, 3] = [self.center[0] + r * np.cos(a), self.center[1] + r * np.sin(a), size[2] / 2]
             btex = backgrounds.procedural(1, 64, int(rng.integers(1 << 30)))[0]
-            self.other_nodes.append(self.scene.add(render.textured_mesh(pyrender, bv, bf, buv, btex, bn, roughness=0.8), pose=bp))
+            self.other_nodes.append(
+                self.scene.add(render.textured_mesh(pyrender, bv, bf, buv, btex, bn, roughness=0.8), pose=bp)
+            )
         # one room light from the upper hemisphere
         el, az = np.radians(rng.uniform(35, 80)), rng.uniform(0, 2 * np.pi)
         direction = -np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])  # where the light travels
@@ -160,8 +172,16 @@ class TableScene:
         """``cam_R_m2c, cam_t_m2c`` (metres) of the object for a world-to-camera pose."""
         return R_w2c @ self.R_w2o, R_w2c @ self.t_w2o + t_w2c
 
-    def capture(self, R_w2c: np.ndarray, t_w2c: np.ndarray, rng: np.random.Generator, noise_std: float = 0.02,
-                blur_sigma: float = 0.6, depth_noise: float = 0.003, masks: bool = True) -> dict:
+    def capture(
+        self,
+        R_w2c: np.ndarray,
+        t_w2c: np.ndarray,
+        rng: np.random.Generator,
+        noise_std: float = 0.02,
+        blur_sigma: float = 0.6,
+        depth_noise: float = 0.003,
+        masks: bool = True,
+    ) -> dict:
         """One frame: ``rgb (H, W, 3) uint8`` with noise, ``depth (H, W) uint16`` mm (0 = none),
         ``mask`` and ``mask_visib (H, W) bool`` of the object."""
         pyrender = self.pyrender
@@ -179,10 +199,14 @@ class TableScene:
         mask = obj_depth > 0
         visib = mask & (np.abs(depth - obj_depth) < 1e-3)
         rgb = sensor_noise(color, rng, noise_std, blur_sigma)
-        d = depth + rng.normal(0.0, 1.0, depth.shape).astype(np.float32) * depth_noise * depth ** 2
+        d = depth + rng.normal(0.0, 1.0, depth.shape).astype(np.float32) * depth_noise * depth**2
         d[(depth <= 0) | (rng.random(depth.shape) < 0.01)] = 0.0  # holes
-        return {"rgb": rgb, "depth": np.round(d * 1000.0).clip(0, 65535).astype(np.uint16),
-                "mask": mask, "mask_visib": visib}
+        return {
+            "rgb": rgb,
+            "depth": np.round(d * 1000.0).clip(0, 65535).astype(np.uint16),
+            "mask": mask,
+            "mask_visib": visib,
+        }
 
     def close(self) -> None:
         self.scene.clear()

@@ -58,6 +58,7 @@ class OneOf:
 @dataclass(frozen=True)
 class Range:
     """A pair ``[low, high]`` of numbers within ``[min, max]`` with low <= high."""
+
     min: float | None = None
     max: float | None = None
 
@@ -193,8 +194,11 @@ def check(cfg: dict) -> None:
         if v is not _MISSING and not rule.ok(v):
             raise ConfigError(f"{key}: must be {rule.allowed()}, got {v!r}")
     group = cfg.get("group") or {}
-    names = group.get("variants") if group.get("source") == "procedural" else [
-        o.get("name") if isinstance(o, dict) else o for o in group.get("objects") or []]
+    names = (
+        group.get("variants")
+        if group.get("source") == "procedural"
+        else [o.get("name") if isinstance(o, dict) else o for o in group.get("objects") or []]
+    )
     for i, name in enumerate(names or []):
         if not Name().ok(name):
             where = "group.variants" if group.get("source") == "procedural" else "group.objects"

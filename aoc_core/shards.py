@@ -10,8 +10,8 @@ A stage that can be sharded defines three functions besides ``run``:
 computes the units ``[i * N // n, (i + 1) * N // n)`` and saves their results under
 ``<key>.parts/<i>-of-<n>/`` as data only (``arrays.npz`` read with ``allow_pickle=False`` and
 ``fields.json``), atomically, with a small manifest holding their sha256: a part is checked against it
-before assembly, so a file planted or damaged in a shared folder is refused, never executed; once all ``n`` parts exist, the
-next ordinary run of the stage assembles them instead of computing. Since every unit's result
+before assembly, so a file planted or damaged in a shared folder is refused, never executed; once
+all ``n`` parts exist, the next ordinary run of the stage assembles them instead of computing. Since every unit's result
 depends only on the unit, the artifact is bit-identical for any number of shards and workers.
 Shards run as Hydra multirun jobs (``-m shard.count=4 shard.index=0,1,2,3``) on any launcher:
 the basic one, ``hydra/launcher=joblib`` (local processes) or ``submitit_slurm`` (a cluster).
@@ -87,9 +87,18 @@ def run_shard(module, ctx, index: int, count: int, workers: int = 1) -> tuple[st
     tmp = store.temporary_folder(dest)
     try:
         save_results(tmp, results)
-        store.write_json(tmp / store.MANIFEST, {
-            "stage": ctx.stage, "key": final.name, "index": index, "count": count, "units": [mine.start, mine.stop],
-            "of_units": len(units), "files": {n: store.file_digest(tmp / n) for n in PART_FILES}})
+        store.write_json(
+            tmp / store.MANIFEST,
+            {
+                "stage": ctx.stage,
+                "key": final.name,
+                "index": index,
+                "count": count,
+                "units": [mine.start, mine.stop],
+                "of_units": len(units),
+                "files": {n: store.file_digest(tmp / n) for n in PART_FILES},
+            },
+        )
         if (dest / store.MANIFEST).is_file():  # a duplicate job finished first
             shutil.rmtree(tmp)
         else:
@@ -130,8 +139,10 @@ def load_part(folder: Path) -> list[dict]:
     expected = manifest.get("files") or {}
     for name in PART_FILES:
         if name not in expected or not (folder / name).is_file() or store.file_digest(folder / name) != expected[name]:
-            raise ShardError(f"{folder}: {name} does not match the part's manifest (damaged or replaced); "
-                             f"delete {folder} and rerun that shard")
+            raise ShardError(
+                f"{folder}: {name} does not match the part's manifest (damaged or replaced); "
+                f"delete {folder} and rerun that shard"
+            )
     fields = json.loads((folder / "fields.json").read_text())
     try:
         npz = np.load(folder / "arrays.npz", allow_pickle=False)

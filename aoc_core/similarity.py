@@ -26,7 +26,9 @@ def sift_similarity(a: np.ndarray, b: np.ndarray, ratio: float = 0.75, upscale: 
     import cv2
 
     sift = cv2.SIFT_create()
-    big = lambda x: cv2.resize(cv2.cvtColor(x, cv2.COLOR_RGB2GRAY), None, fx=upscale, fy=upscale, interpolation=cv2.INTER_CUBIC)
+    big = lambda x: cv2.resize(
+        cv2.cvtColor(x, cv2.COLOR_RGB2GRAY), None, fx=upscale, fy=upscale, interpolation=cv2.INTER_CUBIC
+    )
     ka, da = sift.detectAndCompute(big(a), None)
     kb, db = sift.detectAndCompute(big(b), None)
     if da is None or db is None or len(ka) == 0 or len(kb) < 2:
@@ -49,7 +51,9 @@ class CnnEmbedder:
         torch = self.torch
         x = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float() / 255.0
         x = torch.nn.functional.interpolate(x, size=(128, 128), mode="bilinear", align_corners=False)
-        x = (x - torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)) / torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+        x = (x - torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)) / torch.tensor([0.229, 0.224, 0.225]).view(
+            1, 3, 1, 1
+        )
         with torch.no_grad():
             f = self.net(x).mean((2, 3))
         return torch.nn.functional.normalize(f, dim=1).numpy()

@@ -15,15 +15,27 @@ import re
 import shutil
 import socket
 import time
-from importlib import metadata
 from collections.abc import Mapping, Sequence
+from importlib import metadata
 from pathlib import Path
 
 import numpy as np
 
 MANIFEST = "manifest.json"
-LIBRARIES = ("numpy", "torch", "torchvision", "pytorch-lightning", "hydra-core", "pyrender-maintained",
-             "trimesh", "pymeshlab", "zarr", "scipy", "pillow", "kornia")
+LIBRARIES = (
+    "numpy",
+    "torch",
+    "torchvision",
+    "pytorch-lightning",
+    "hydra-core",
+    "pyrender-maintained",
+    "trimesh",
+    "pymeshlab",
+    "zarr",
+    "scipy",
+    "pillow",
+    "kornia",
+)
 
 
 def canonical_json(obj) -> str:
@@ -78,8 +90,11 @@ class ArtifactError(RuntimeError):
 
 def _listing(folder: Path) -> dict[str, int]:
     """``relative path -> size`` of every file under ``folder`` except the manifest."""
-    return {str(p.relative_to(folder)): p.stat().st_size for p in sorted(folder.rglob("*"))
-            if p.is_file() and p != folder / MANIFEST}
+    return {
+        str(p.relative_to(folder)): p.stat().st_size
+        for p in sorted(folder.rglob("*"))
+        if p.is_file() and p != folder / MANIFEST
+    }
 
 
 def file_table(folder: Path) -> dict[str, dict]:
@@ -169,8 +184,9 @@ def temporary_folder(final: Path) -> Path:
         tmp.mkdir(parents=True)
     except OSError as e:
         if e.errno == errno.ENOSPC:
-            raise ArtifactError(f"no space left on the device holding the artifacts ({final.parent}); "
-                                "free space and rerun") from e
+            raise ArtifactError(
+                f"no space left on the device holding the artifacts ({final.parent}); free space and rerun"
+            ) from e
         raise ArtifactError(f"cannot write artifacts under {final.parent}: {e.strerror or e}") from e
     return tmp
 

@@ -32,7 +32,7 @@ class Found:
 def back_project(depth: np.ndarray, K: np.ndarray, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """Camera-frame points ``(N, 3)`` of the valid pixels (every ``stride``-th), and their pixel
     indices ``(N, 2)`` as (row, col)."""
-    rows, cols = np.mgrid[0:depth.shape[0]:stride, 0:depth.shape[1]:stride]
+    rows, cols = np.mgrid[0 : depth.shape[0] : stride, 0 : depth.shape[1] : stride]
     z = depth[rows, cols]
     ok = np.isfinite(z) & (z > 0)
     rows, cols, z = rows[ok], cols[ok], z[ok]
@@ -41,8 +41,14 @@ def back_project(depth: np.ndarray, K: np.ndarray, stride: int = 1) -> tuple[np.
     return np.stack([x, y, z], 1), np.stack([rows, cols], 1)
 
 
-def fit_plane(points: np.ndarray, rng: np.random.Generator, iterations: int = 200, tol_m: float = 0.01,
-              up: np.ndarray | None = None, max_tilt_deg: float = 25.0) -> np.ndarray:
+def fit_plane(
+    points: np.ndarray,
+    rng: np.random.Generator,
+    iterations: int = 200,
+    tol_m: float = 0.01,
+    up: np.ndarray | None = None,
+    max_tilt_deg: float = 25.0,
+) -> np.ndarray:
     """The plane ``(n, d)`` with the most points within ``tol_m`` (RANSAC), refined by least squares
     on those points; ``n`` points towards the camera (the origin). ``up``: the world's up in the
     camera frame, when known; then only planes within ``max_tilt_deg`` of level count (an object
@@ -71,9 +77,19 @@ def fit_plane(points: np.ndarray, rng: np.random.Generator, iterations: int = 20
     return plane if plane[3] > 0 else -plane  # n . 0 + d > 0: the camera is on the positive side
 
 
-def detect(depth: np.ndarray, K: np.ndarray, min_height_m: float = 0.01, max_height_m: float = 0.5,
-           min_pixels: int = 200, stride: int = 4, seed: int = 0, choose: str = "centre",
-           up: np.ndarray | None = None, iterations: int = 200, gap_px: int = 8) -> Found | None:
+def detect(
+    depth: np.ndarray,
+    K: np.ndarray,
+    min_height_m: float = 0.01,
+    max_height_m: float = 0.5,
+    min_pixels: int = 200,
+    stride: int = 4,
+    seed: int = 0,
+    choose: str = "centre",
+    up: np.ndarray | None = None,
+    iterations: int = 200,
+    gap_px: int = 8,
+) -> Found | None:
     """The object on the table in ``depth (H, W)`` metres with intrinsics ``K``, or None when
     nothing of at least ``min_pixels`` pixels stands on it. ``choose``: ``centre`` (the region
     nearest the image centre) or ``largest``; ``up``: the world's up in the camera frame
@@ -86,7 +102,9 @@ def detect(depth: np.ndarray, K: np.ndarray, min_height_m: float = 0.01, max_hei
     depth = np.asarray(depth, np.float32)
     pts, _ = back_project(depth, K, stride)
     try:
-        plane = fit_plane(pts, np.random.default_rng(seed), iterations, up=None if up is None else np.asarray(up, float))
+        plane = fit_plane(
+            pts, np.random.default_rng(seed), iterations, up=None if up is None else np.asarray(up, float)
+        )
     except ValueError:  # too few measurements, or no level plane among them: no table in view
         return None
     full, pix = back_project(depth, K)
@@ -96,7 +114,9 @@ def detect(depth: np.ndarray, K: np.ndarray, min_height_m: float = 0.01, max_hei
     above[pix[keep, 0], pix[keep, 1]] = True
     missing = np.ones(depth.shape, bool)
     missing[pix[:, 0], pix[:, 1]] = False
-    if gap_px > 0 and missing.any():  # a pixel with no measurement between pixels above the table is part of what stands there
+    if (
+        gap_px > 0 and missing.any()
+    ):  # a pixel with no measurement between pixels above the table is part of what stands there
         above |= missing & ndimage.binary_closing(above, np.ones((3, 3), bool), iterations=gap_px)
     above = ndimage.binary_opening(above, np.ones((3, 3), bool))
     labels, n = ndimage.label(above)

@@ -46,8 +46,16 @@ class _FirstStep(pl.Callback):
             self.step = trainer.global_step
 
 
-def fit(module: CountsImages, loader: torch.utils.data.DataLoader, work_dir, out_dir, max_steps: int,
-        checkpoint_every: int, trainer_kwargs: dict | None = None, progress: bool = True) -> tuple[pl.Trainer, dict]:
+def fit(
+    module: CountsImages,
+    loader: torch.utils.data.DataLoader,
+    work_dir,
+    out_dir,
+    max_steps: int,
+    checkpoint_every: int,
+    trainer_kwargs: dict | None = None,
+    progress: bool = True,
+) -> tuple[pl.Trainer, dict]:
     """Fit ``module`` for ``max_steps`` batches of ``loader`` (call :func:`prepare_fit` before
     building the loader); returns the trainer and ``images_per_s``, ``resumed_from_step``,
     ``steps``, ``final_loss``."""
@@ -57,10 +65,21 @@ def fit(module: CountsImages, loader: torch.utils.data.DataLoader, work_dir, out
     last = Path(work_dir) / "checkpoints" / "last.ckpt"
     first = _FirstStep()
     kwargs = {"max_epochs": -1, "log_every_n_steps": max(1, min(50, max_steps // 20)), **(trainer_kwargs or {})}
-    trainer = pl.Trainer(max_steps=max_steps, logger=CSVLogger(str(out_dir), name="logs", version=0),
-                         enable_progress_bar=progress, enable_model_summary=False,
-                         callbacks=[ModelCheckpoint(dirpath=str(last.parent), every_n_train_steps=checkpoint_every, save_last=True),
-                                    first], **kwargs)
+    trainer = pl.Trainer(
+        max_steps=max_steps,
+        logger=CSVLogger(str(out_dir), name="logs", version=0),
+        enable_progress_bar=progress,
+        enable_model_summary=False,
+        callbacks=[
+            ModelCheckpoint(dirpath=str(last.parent), every_n_train_steps=checkpoint_every, save_last=True),
+            first,
+        ],
+        **kwargs,
+    )
     trainer.fit(module, loader, ckpt_path=str(last) if last.is_file() else None)
-    return trainer, {"images_per_s": module.images_per_second(), "resumed_from_step": first.step or 0,
-                     "steps": trainer.global_step, "final_loss": float(trainer.callback_metrics.get("train/loss", float("nan")))}
+    return trainer, {
+        "images_per_s": module.images_per_second(),
+        "resumed_from_step": first.step or 0,
+        "steps": trainer.global_step,
+        "final_loss": float(trainer.callback_metrics.get("train/loss", float("nan"))),
+    }

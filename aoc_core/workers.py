@@ -40,5 +40,7 @@ def imap(fn, items, workers: int = 1):
         try:
             yield from pool.map(fn, items)
         except BrokenProcessPool as e:
-            raise WorkerDied(f"a worker process of {getattr(fn, '__qualname__', fn)} died without a result "
-                             "(killed, out of memory, or a crash in native code); rerun with workers=1 to see it") from e
+            raise WorkerDied(
+                f"a worker process of {getattr(fn, '__qualname__', fn)} died without a result "
+                "(killed, out of memory, or a crash in native code); rerun with workers=1 to see it"
+            ) from e

@@ -20,7 +20,6 @@ from aoc_core.pipeline import Context, run_pipeline
 from bench.common import ROOT, config, record
 from stages import classifier as classifier_stage
 
-
 WARM_UP = 5  # steps run before the timed ones, by each classifier
 REPEATS = 3  # turns of every run through the frames
 
@@ -36,39 +35,79 @@ def main():
     args = ap.parse_args()
     render.choose_gl_platform("auto")
     cfg = config(f"group={args.group}", f"preset={args.preset}", f"artifacts_dir={args.artifacts}", *args.overrides)
-    out = {o.stage: o for o in run_pipeline(cfg, ROOT / "pipeline.yaml", target="active", progress=True, trainer=dict(cfg.trainer))}
+    out = {
+        o.stage: o
+        for o in run_pipeline(cfg, ROOT / "pipeline.yaml", target="active", progress=True, trainer=dict(cfg.trainer))
+    }
 
     # classifier training images/s: a short real training on the split's views
     c = cfg.classifier
     listing = json.loads((out["split"].path / "objects.json").read_text())
     settings = render.settings_of(out["render"].path)
     with tempfile.TemporaryDirectory() as tmp:
-        ctx = Context("classifier", args.group, cfg, {k: out[k].path for k in ("cleanup", "render", "split")}, Path(tmp), progress=False)
+        ctx = Context(
+            "classifier",
+            args.group,
+            cfg,
+            {k: out[k].path for k in ("cleanup", "render", "split")},
+            Path(tmp),
+            progress=False,
+        )
         rgb, mask, labels, _ = classifier_stage.training_views(ctx, c, settings, listing)
         bank = backgrounds.background_bank(c.backgrounds, settings.size, cfg.seed, c.get("background_folder"))
-        module = classifier.ClassifierModule(len(listing), lr=c.lr, weights_path=c.weights, augment=dict(c.augment), backgrounds=bank,
-                                             size=settings.size, arch=c.arch, mobilenet=dict(c.mobilenet))
-        stats = classifier.train(module, classifier.LabelledViews(rgb, mask, labels), Path(tmp) / "work", Path(tmp), args.steps,
-                                 c.batch_size, cfg.seed, 10**9, dict(cfg.trainer), progress=False)
+        module = classifier.ClassifierModule(
+            len(listing),
+            lr=c.lr,
+            weights_path=c.weights,
+            augment=dict(c.augment),
+            backgrounds=bank,
+            size=settings.size,
+            arch=c.arch,
+            mobilenet=dict(c.mobilenet),
+        )
+        stats = classifier.train(
+            module,
+            classifier.LabelledViews(rgb, mask, labels),
+            Path(tmp) / "work",
+            Path(tmp),
+            args.steps,
+            c.batch_size,
+            cfg.seed,
+            10**9,
+            dict(cfg.trainer),
+            progress=False,
+        )
 
     # inference step latency on recorded active frames, per policy: the whole step, and its parts
     paths = {k: out[k].path for k in ("cleanup", "render", "encoder", "codebook", "rank", "classifier")}
     sc = bop.scenes(out["record"].path / "bop" / "test_active")[0]
     cands = nbv.Candidates.from_scene(sc)
-    frames = [sc.frame(i) for i in sc.im_ids[:args.frames]]
+    frames = [sc.frame(i) for i in sc.im_ids[: args.frames]]
     a = cfg.active
-    runs = {"paper, one thread (the default)": ("paper", 1), "belief, threads=None: torch on every core": ("belief", None),
-            "belief, one thread (the default)": ("belief", 1)}
+    runs = {
+        "paper, one thread (the default)": ("paper", 1),
+        "belief, threads=None: torch on every core": ("belief", None),
+        "belief, one thread (the default)": ("belief", 1),
+    }
     clfs, first = {}, {}
     for name, (pol, threads) in runs.items():
-        clf = clfs[name] = inference.ActiveClassifier.from_artifacts(paths, top_k=a.top_k, policy=pol, threshold=a.threshold,
-                                                                     confidence=a.confidence, min_gain=a.min_gain,
-                                                                     max_moves=a.max_moves, threads=threads)
+        clf = clfs[name] = inference.ActiveClassifier.from_artifacts(
+            paths,
+            top_k=a.top_k,
+            policy=pol,
+            threshold=a.threshold,
+            confidence=a.confidence,
+            min_gain=a.min_gain,
+            max_moves=a.max_moves,
+            threads=threads,
+        )
         for i, f in enumerate(frames[:WARM_UP]):  # warm-up, not in the medians: a robot's loop runs for many steps
             t0 = time.perf_counter()
             clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), cands)
             if i == 0:
-                first[name] = time.perf_counter() - t0  # the first call: TorchScript's optimising runs, the codebooks paged in
+                first[name] = (
+                    time.perf_counter() - t0
+                )  # the first call: TorchScript's optimising runs, the codebooks paged in
         clf.reset()
     # each run steps through the frames alone, as a robot's loop would (its codebooks warm in the
     # caches), and the runs take turns REPEATS times, so that the machine's changes of speed hit them alike
@@ -88,8 +127,15 @@ def main():
                 observe[name].append(t1 - t0)
                 decide[name].append(t2 - t1)
     median = lambda x: 1000 * float(np.median(x))  # noqa: E731
-    latency = {name: {"step_ms": median(times[name]), "observe_ms": median(observe[name]), "decide_ms": median(decide[name]),
-                      "first_step_ms": 1000 * first[name]} for name in runs}
+    latency = {
+        name: {
+            "step_ms": median(times[name]),
+            "observe_ms": median(observe[name]),
+            "decide_ms": median(decide[name]),
+            "first_step_ms": 1000 * first[name],
+        }
+        for name in runs
+    }
     clf = clfs["belief, one thread (the default)"]
     # where observe spends it (the last classifier: belief, one thread): the crops' encodes and the
     # classifier, as the step runs them (its own compiled copies of the encoder and the head)
@@ -99,10 +145,16 @@ def main():
     parts = {}
     enc, net = clf.step_encoder, clf.step_net
     trunk = enc.trunk_map(crop[None]) if clf.shared else None
-    for label, fn in (("crop (incl. the first crop's rough orientation)", lambda: clf.crop(f.rgb, f.K, t_obj)),
-                      ("encode one crop", lambda: enc.encode(crop[None])),
-                      ("classifier forward" + (" (head on the shared trunk)" if clf.shared else ""),
-                       (lambda: classifier.predict_trunk(net, trunk)) if clf.shared else (lambda: classifier.predict(net, crop[None])))):
+    for label, fn in (
+        ("crop (incl. the first crop's rough orientation)", lambda: clf.crop(f.rgb, f.K, t_obj)),
+        ("encode one crop", lambda: enc.encode(crop[None])),
+        (
+            "classifier forward" + (" (head on the shared trunk)" if clf.shared else ""),
+            (lambda: classifier.predict_trunk(net, trunk))
+            if clf.shared
+            else (lambda: classifier.predict(net, crop[None])),
+        ),
+    ):
         ts = []
         for _ in range(10):
             t0 = time.perf_counter()
@@ -118,22 +170,35 @@ def main():
         x += i
     loop_s = time.perf_counter() - t0
     print(f"active benchmark: group {args.group}, preset {args.preset}")
-    print(f"classifier training: {stats['images_per_s']:.1f} images/s ({args.steps} steps of {c.batch_size}, classifier.arch={c.arch}, "
-          f"crops of {settings.size} px)")
+    print(
+        f"classifier training: {stats['images_per_s']:.1f} images/s "
+        f"({args.steps} steps of {c.batch_size}, classifier.arch={c.arch}, "
+        f"crops of {settings.size} px)"
+    )
     print(f"machine speed: a pure-Python loop of 10^7 additions took {loop_s:.2f} s")
     for name, lat in latency.items():
-        print(f"step ({name}): {lat['step_ms']:.1f} ms median over {len(frames)} recorded frames x {REPEATS} ({len(cands)} candidates, "
-              f"top-{a.top_k}): observe {lat['observe_ms']:.1f} ms, decide {lat['decide_ms']:.1f} ms; "
-              f"the first step after loading {lat['first_step_ms']:.0f} ms")
+        print(
+            f"step ({name}): {lat['step_ms']:.1f} ms median over {len(frames)} recorded frames x {REPEATS} "
+            f"({len(cands)} candidates, "
+            f"top-{a.top_k}): observe {lat['observe_ms']:.1f} ms, decide {lat['decide_ms']:.1f} ms; "
+            f"the first step after loading {lat['first_step_ms']:.0f} ms"
+        )
     for label, ms in parts.items():
         print(f"  {label}: {ms:.1f} ms")
     print(f"{'stage':<14}{'wall s':>9}")
     for name, w in walls.items():
         print(f"{name:<14}{w:>9.1f}")
     print(f"{'total':<14}{sum(walls.values()):>9.1f}")
-    record({"classifier_arch": c.arch, "classifier_train_img_per_s": round(stats["images_per_s"], 1), "inference_step_ms": {n: {k: round(v, 1) for k, v in lat.items()} for n, lat in latency.items()},
-            "observe_parts_ms": {k: round(v, 1) for k, v in parts.items()}, "python_loop_1e7_s": round(loop_s, 2),
-            "stage_wall_s": {k: round(v, 1) for k, v in walls.items()}})
+    record(
+        {
+            "classifier_arch": c.arch,
+            "classifier_train_img_per_s": round(stats["images_per_s"], 1),
+            "inference_step_ms": {n: {k: round(v, 1) for k, v in lat.items()} for n, lat in latency.items()},
+            "observe_parts_ms": {k: round(v, 1) for k, v in parts.items()},
+            "python_loop_1e7_s": round(loop_s, 2),
+            "stage_wall_s": {k: round(v, 1) for k, v in walls.items()},
+        }
+    )
 
 
 if __name__ == "__main__":

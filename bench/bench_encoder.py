@@ -25,14 +25,27 @@ from aoc_core import aae, backgrounds, encoders, geometry, render, store
 from aoc_core.pipeline import run_pipeline
 from bench.common import ROOT, config, record
 
-AUGMENT = dict(shift=0.0, scale=[1.0, 1.0], brightness=0.3, contrast=0.4, saturation=0.3, hue=0.03, blur_sigma=1.2,
-               noise_std=0.03, invert_p=0.0, erase_area=[0.05, 0.15], erase_count=0)
+AUGMENT = dict(
+    shift=0.0,
+    scale=[1.0, 1.0],
+    brightness=0.3,
+    contrast=0.4,
+    saturation=0.3,
+    hue=0.03,
+    blur_sigma=1.2,
+    noise_std=0.03,
+    invert_p=0.0,
+    erase_area=[0.05, 0.15],
+    erase_count=0,
+)
 
 
 def views_of(group: str, preset: str, artifacts: str, n: int = 200):
     cfg = config(f"group={group}", f"preset={preset}", f"artifacts_dir={artifacts}", "progress=false")
-    out = {o.stage: o for o in run_pipeline(cfg, ROOT / "pipeline.yaml", target="cleanup", progress=False,
-                                            echo=lambda line: None)}
+    out = {
+        o.stage: o
+        for o in run_pipeline(cfg, ROOT / "pipeline.yaml", target="cleanup", progress=False, echo=lambda line: None)
+    }
     clean = out["cleanup"].path
     names = [o["name"] for o in json.loads((clean / "objects.json").read_text())][:2]
     s = render.settings_from(dict(cfg.render))
@@ -46,8 +59,13 @@ def views_of(group: str, preset: str, artifacts: str, n: int = 200):
 
 def built(group: str, preset: str, artifacts: str, encoder: str) -> dict:
     """The complete ``encoder`` and ``codebook`` artifact folders of one encoder for a group (None where absent)."""
-    out = run_pipeline(config(f"group={group}", f"preset={preset}", f"artifacts_dir={artifacts}", f"encoder={encoder}"),
-                       ROOT / "pipeline.yaml", target="codebook", dry_run=True, echo=lambda line: None)
+    out = run_pipeline(
+        config(f"group={group}", f"preset={preset}", f"artifacts_dir={artifacts}", f"encoder={encoder}"),
+        ROOT / "pipeline.yaml",
+        target="codebook",
+        dry_run=True,
+        echo=lambda line: None,
+    )
     return {o.stage: (o.path if o.status == "skipped" else None) for o in out}
 
 
@@ -79,12 +97,16 @@ def measure(enc, a: dict, b: dict, size: int) -> dict:
     q = enc.encode(shown)
     t1 = time.perf_counter()
     for i in range(5):
-        enc.encode(shown[i:i + 1])
+        enc.encode(shown[i : i + 1])
     one = (time.perf_counter() - t1) / 5
-    return {"gap": float(same[~shows].mean() - same[shows].mean()) if shows.any() and (~shows).any() else float("nan"),
-            "margin_kept": float(np.mean((np.sum(q * ta, 1) > np.sum(q * tb, 1))[shows])) if shows.any() else float("nan"),
-            "views_showing_difference": int(shows.sum()), "encode_ms_per_view": round(per_view * 1000, 2),
-            "encode_ms_one_crop": round(one * 1000, 2), "dim": int(ta.shape[1])}
+    return {
+        "gap": float(same[~shows].mean() - same[shows].mean()) if shows.any() and (~shows).any() else float("nan"),
+        "margin_kept": float(np.mean((np.sum(q * ta, 1) > np.sum(q * tb, 1))[shows])) if shows.any() else float("nan"),
+        "views_showing_difference": int(shows.sum()),
+        "encode_ms_per_view": round(per_view * 1000, 2),
+        "encode_ms_one_crop": round(one * 1000, 2),
+        "dim": int(ta.shape[1]),
+    }
 
 
 def main():
@@ -98,23 +120,35 @@ def main():
     rows = {}
     for group in args.groups.split(","):
         names, views, size, aae_dir = views_of(group, args.preset, args.artifacts)
-        candidates = {"mobilenet": encoders.FeatureMapEncoder(encoders.resolve_mobilenet_weights(None), cfg.encoder.input_px,
-                                                              cfg.encoder.blocks, cfg.encoder.pool)}
+        candidates = {
+            "mobilenet": encoders.FeatureMapEncoder(
+                encoders.resolve_mobilenet_weights(None), cfg.encoder.input_px, cfg.encoder.blocks, cfg.encoder.pool
+            )
+        }
         if aae_dir is not None:
             candidates["aae"] = encoders.load(aae_dir)
         for label, enc in candidates.items():
-            rows[f"{group}/{label}"] = measure(enc, views[names[0]], views[names[1]], size) | costs(built(group, args.preset, args.artifacts, label))
+            rows[f"{group}/{label}"] = measure(enc, views[names[0]], views[names[1]], size) | costs(
+                built(group, args.preset, args.artifacts, label)
+            )
         if aae_dir is None:
-            rows[f"{group}/aae"] = {"note": f"no trained AAE for {group} at preset {args.preset}: make train_aae GROUP={group}"}
+            rows[f"{group}/aae"] = {
+                "note": f"no trained AAE for {group} at preset {args.preset}: make train_aae GROUP={group}"
+            }
     print(f"encoder benchmark, preset {args.preset}, 200 rotations per group, torch threads {torch.get_num_threads()}")
-    print(f"{'group/encoder':<24}{'gap':>8}{'margin kept':>13}{'ms/view':>9}{'ms one':>8}{'dim':>7}{'train s':>9}{'codebook views/s':>18}")
+    print(
+        f"{'group/encoder':<24}{'gap':>8}{'margin kept':>13}{'ms/view':>9}{'ms one':>8}{'dim':>7}{'train s':>9}"
+        f"{'codebook views/s':>18}"
+    )
     show = lambda v: "-" if v is None else f"{v:g}"  # noqa: E731  (no artifact of that stage yet)
     for k, r in rows.items():
         if "note" in r:
             print(f"{k:<24}  {r['note']}")
             continue
-        print(f"{k:<24}{r['gap']:>8.4f}{r['margin_kept']:>13.3f}{r['encode_ms_per_view']:>9.2f}{r['encode_ms_one_crop']:>8.2f}{r['dim']:>7}"
-              f"{show(r['train_s']):>9}{show(r['codebook_views_per_s']):>18}")
+        print(
+            f"{k:<24}{r['gap']:>8.4f}{r['margin_kept']:>13.3f}{r['encode_ms_per_view']:>9.2f}{r['encode_ms_one_crop']:>8.2f}{r['dim']:>7}"
+            f"{show(r['train_s']):>9}{show(r['codebook_views_per_s']):>18}"
+        )
     record({"encoders": rows})
 
 

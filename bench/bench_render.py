@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.common import ROOT, config, record
 from aoc_core import geometry, render
 from aoc_core.pipeline import run_pipeline
+from bench.common import ROOT, config, record
 
 
 def raw_loop(mesh: Path, R: np.ndarray, s: render.RenderSettings) -> float:
@@ -47,8 +47,15 @@ def main():
         n_views = cfg.render.n_directions * cfg.render.n_inplane
         stage = {}
         for label, workers in (("1 cold", 1), ("1", 1), ("2", 2)):  # "cold": pays imports and GL set-up
-            out = run_pipeline(cfg, ROOT / "pipeline.yaml", target="render", force="render", workers=workers,
-                               progress=False, echo=lambda line: None)
+            out = run_pipeline(
+                cfg,
+                ROOT / "pipeline.yaml",
+                target="render",
+                force="render",
+                workers=workers,
+                progress=False,
+                echo=lambda line: None,
+            )
             n_objects = len(json.loads((out[1].path / "objects.json").read_text()))
             stage[label] = n_objects * n_views / out[-1].wall_s
         cleaned = out[1].path
@@ -62,9 +69,13 @@ def main():
     for w, v in stage.items():
         print(f"{f'render stage, {w} worker(s)':<32}{v:>10.1f}{v / raw:>10.2f}")
     print("stage figures: views / stage wall time from the manifest (mesh loading, zarr writes, sheet included)")
-    record({"render_views_per_s": {str(w): round(v, 1) for w, v in stage.items()},
+    record(
+        {
+            "render_views_per_s": {str(w): round(v, 1) for w, v in stage.items()},
             "render_raw_views_per_s": round(raw, 1),
-            "render_stage_vs_raw": {str(w): round(v / raw, 3) for w, v in stage.items()}})
+            "render_stage_vs_raw": {str(w): round(v / raw, 3) for w, v in stage.items()},
+        }
+    )
 
 
 if __name__ == "__main__":

@@ -24,8 +24,9 @@ the same renderer (``record.renderer``: the rasteriser, or the path tracer of th
 same pose gives the same picture under every policy: a static scene, seeded noise), up to
 ``active.max_moves`` moves. Policies: paper, belief, a random next view with
 ``active.policy``'s stop rule, and (``active.online.detected``) ``active.policy`` with the object's
-position unknown, found in each view's depth image (:mod:`aoc_core.tabletop`); "no move" is the first view's classifier answer, "fused" the
-paper path's posteriors weighted by (1 - ambiguity). Each trial also logs the true ambiguity of
+position unknown, found in each view's depth image (:mod:`aoc_core.tabletop`); "no move" is the
+first view's classifier answer, "fused" the paper path's posteriors weighted by (1 - ambiguity).
+Each trial also logs the true ambiguity of
 every view visited (its true object and placement, no estimate) and of the best reachable
 candidate: ``online_reachable_unambiguous`` is the share of trials where some reachable pose shows
 a view below the threshold at all, a ceiling on what any next-view policy can reach.
@@ -49,25 +50,55 @@ from stages.record import camera_from, source_model
 
 NAME = "active"
 VERSION = 2
-PARAMS = ["active", "record.camera", "record.noise_std", "record.blur_sigma", "record.light_intensity", "record.ambient",
-          "record.table_texture", "record.mesh", "record.distractors", "record.offset_m", "record.renderer", "record.mitsuba", "split.threshold", "seed"]
-OUTPUTS = ["metrics.json", "trials.csv", "offline.csv", "offline.png", "moves.png"]  # what the runner checks before it publishes
+PARAMS = [
+    "active",
+    "record.camera",
+    "record.noise_std",
+    "record.blur_sigma",
+    "record.light_intensity",
+    "record.ambient",
+    "record.table_texture",
+    "record.mesh",
+    "record.distractors",
+    "record.offset_m",
+    "record.renderer",
+    "record.mitsuba",
+    "split.threshold",
+    "seed",
+]
+OUTPUTS = [
+    "metrics.json",
+    "trials.csv",
+    "offline.csv",
+    "offline.png",
+    "moves.png",
+]  # what the runner checks before it publishes
 
 
 def policy_options(cfg) -> dict:
     """The options of every policy, from the ``active`` config and the classifier's training
     threshold (``split.threshold``: up to which ambiguity the belief trusts a view)."""
     a = cfg.active
-    return {"threshold": a.threshold, "trusted_below": cfg.split.threshold, "aggregate": a.aggregate, "confidence": a.confidence, "min_gain": a.min_gain,
-            "classifier_weight": a.classifier_weight, "max_moves": a.max_moves, "motion_cost": a.motion_cost,
-            "evidence": a.evidence, "plan": a.plan}
+    return {
+        "threshold": a.threshold,
+        "trusted_below": cfg.split.threshold,
+        "aggregate": a.aggregate,
+        "confidence": a.confidence,
+        "min_gain": a.min_gain,
+        "classifier_weight": a.classifier_weight,
+        "max_moves": a.max_moves,
+        "motion_cost": a.motion_cost,
+        "evidence": a.evidence,
+        "plan": a.plan,
+    }
 
 
 def make_classifier(ctx, name: str | None = None) -> inference.ActiveClassifier:
     """The ActiveClassifier a robot program gets for this config (``name``: another policy)."""
     a = ctx.cfg.active
-    return inference.ActiveClassifier.from_artifacts(ctx.inputs, top_k=a.top_k, memory=a.memory, policy=name or a.policy,
-                                                     **policy_options(ctx.cfg))
+    return inference.ActiveClassifier.from_artifacts(
+        ctx.inputs, top_k=a.top_k, memory=a.memory, policy=name or a.policy, **policy_options(ctx.cfg)
+    )
 
 
 def run_loop(clf: inference.ActiveClassifier, pol, start: int, see, candidates: nbv.Candidates, target: np.ndarray):
@@ -103,11 +134,17 @@ def run(ctx) -> dict:
     k = list(a.offline.thresholds).index(a.threshold) if a.threshold in a.offline.thresholds else None
     chosen = off["policies"][a.policy]
     metrics = {
-        "policy": a.policy, "threshold": a.threshold, "n_trials": on["n_trials"],
-        "offline_nbv_success": chosen["nbv"], "offline_random_success": chosen["random"], "offline_best_view_success": chosen["best_view"],
-        "offline_reachable": {k: chosen[k + "_reachable"] for k in ("nbv", "random", "best_view")} | {"starts": off["starts_reachable"]},
+        "policy": a.policy,
+        "threshold": a.threshold,
+        "n_trials": on["n_trials"],
+        "offline_nbv_success": chosen["nbv"],
+        "offline_random_success": chosen["random"],
+        "offline_best_view_success": chosen["best_view"],
+        "offline_reachable": {k: chosen[k + "_reachable"] for k in ("nbv", "random", "best_view")}
+        | {"starts": off["starts_reachable"]},
         "offline_fused_success": off["paper_fused"][k] if k is not None else None,
-        "offline": off, **on,
+        "offline": off,
+        **on,
     }
     store.write_json(ctx.out / "metrics.json", metrics)
     for name, table in (("trials.csv", rows), ("offline.csv", off_rows)):
@@ -118,7 +155,9 @@ def run(ctx) -> dict:
     report.offline_figure(off, a.threshold, ctx.out / "offline.png")
     report.moves_figure(on["policies"], ctx.out / "moves.png")
     if shown:
-        report.contact_sheet([s[1] for s in shown], [s[0] for s in shown], [s[2] for s in shown], scale_to=96).save(ctx.out / "trial.png")
+        report.contact_sheet([s[1] for s in shown], [s[0] for s in shown], [s[2] for s in shown], scale_to=96).save(
+            ctx.out / "trial.png"
+        )
     return {k: metrics[k] for k in metrics if k not in ("offline", "policies")}
 
 
@@ -131,8 +170,11 @@ def offline(ctx, clf, pols) -> tuple[dict, list[dict]]:
     reach = {(int(s), int(i)): bool(r) for s, i, r in zip(reach["scene"][:], reach["im_id"][:], reach["reachable"][:])}
     thresholds, budgets = list(a.offline.thresholds), list(range(a.max_moves + 1))
     paper_t = {t: policy.with_limits(pols["paper"], threshold=t) for t in thresholds}
-    wins = {"paper": np.zeros((len(thresholds), len(budgets))), "paper_random": np.zeros((len(thresholds), len(budgets))),
-            "paper_fused": np.zeros(len(thresholds))}
+    wins = {
+        "paper": np.zeros((len(thresholds), len(budgets))),
+        "paper_random": np.zeros((len(thresholds), len(budgets))),
+        "paper_fused": np.zeros(len(thresholds)),
+    }
     kinds = ("nbv", "random", "best_view")
     per = {n: {k + part: np.zeros(len(budgets)) for k in kinds for part in ("", "_reachable")} for n in pols}
     n_starts, n_random, n_reach, rows = 0, 0, 0, []
@@ -167,7 +209,11 @@ def offline(ctx, clf, pols) -> tuple[dict, list[dict]]:
 
             for name in pols:
                 given = policy.GivenNextView(pols[name], best_first)
-                count(name, "best_view", np.array(answers_by_budget(run_loop(clf, given, start, see, cands, position)[1], budgets)) == truth)
+                count(
+                    name,
+                    "best_view",
+                    np.array(answers_by_budget(run_loop(clf, given, start, see, cands, position)[1], budgets)) == truth,
+                )
             for ti, t in enumerate(thresholds):
                 path, dec = run_loop(clf, paper_t[t], start, see, cands, position)
                 right = np.array(answers_by_budget(dec, budgets)) == truth
@@ -197,23 +243,44 @@ def offline(ctx, clf, pols) -> tuple[dict, list[dict]]:
     if not n_starts:
         raise ValueError("no recorded active scene has two or more reachable poses: check active.robot")
     clf.policy = pols[a.policy]
-    return ({"thresholds": thresholds, "extra_moves": budgets, "starts": n_starts, "random_runs": n_random,
-             "nbv": (wins["paper"] / n_starts).tolist(), "random": (wins["paper_random"] / max(n_random, 1)).tolist(),
-             "paper_fused": (wins["paper_fused"] / n_starts).tolist(),
-             "starts_reachable": n_reach, "policies": {n: _rates(v, n_starts, n_reach, a.offline.random_runs) for n, v in per.items()}}, rows)
+    return (
+        {
+            "thresholds": thresholds,
+            "extra_moves": budgets,
+            "starts": n_starts,
+            "random_runs": n_random,
+            "nbv": (wins["paper"] / n_starts).tolist(),
+            "random": (wins["paper_random"] / max(n_random, 1)).tolist(),
+            "paper_fused": (wins["paper_fused"] / n_starts).tolist(),
+            "starts_reachable": n_reach,
+            "policies": {n: _rates(v, n_starts, n_reach, a.offline.random_runs) for n, v in per.items()},
+        },
+        rows,
+    )
 
 
 def _rates(v: dict, n_starts: int, n_reach: int, runs: int) -> dict:
     """Counts of right answers by budget -> success rates: over every start (``runs`` random runs
     each) or, for ``*_reachable``, over the starts from which some other pose is truly below the threshold."""
-    return {k: (c / max((n_reach if k.endswith("_reachable") else n_starts) * (runs if k.startswith("random") else 1), 1)).tolist()
-            for k, c in v.items()}
+    return {
+        k: (
+            c / max((n_reach if k.endswith("_reachable") else n_starts) * (runs if k.startswith("random") else 1), 1)
+        ).tolist()
+        for k, c in v.items()
+    }
 
 
 def _offline_row(sid, ids, start, name, path, decisions, names, truth) -> dict:
-    return {"scene": int(sid), "start_im_id": ids[start], "policy": name, "path_im_ids": " ".join(str(ids[i]) for i in path),
-            "moves": len(path) - 1, "predicted": names[int(np.argmax(decisions[-1].probs))], "truth": names[truth],
-            "confidence": round(float(decisions[-1].confidence), 6)}
+    return {
+        "scene": int(sid),
+        "start_im_id": ids[start],
+        "policy": name,
+        "path_im_ids": " ".join(str(ids[i]) for i in path),
+        "moves": len(path) - 1,
+        "predicted": names[int(np.argmax(decisions[-1].probs))],
+        "truth": names[truth],
+        "confidence": round(float(decisions[-1].confidence), 6),
+    }
 
 
 # ---------------------------------------------------------------------------- online
@@ -222,8 +289,12 @@ def online(ctx, clf, pols):
     names = clf.names
     cam = camera_from(rec.camera)
     reach = {n: store.open_zarr(ctx.inputs["reachability"] / n / "reach.zarr") for n in names}
-    reach = {n: nbv.Candidates(g["R_w2c"][:], g["t_w2c"][:], g["elevation_deg"][:], g["azimuth_deg"][:]).subset(g["reachable"][:])
-             for n, g in reach.items()}
+    reach = {
+        n: nbv.Candidates(g["R_w2c"][:], g["t_w2c"][:], g["elevation_deg"][:], g["azimuth_deg"][:]).subset(
+            g["reachable"][:]
+        )
+        for n, g in reach.items()
+    }
     rng = np.random.default_rng([ctx.cfg.seed, 7])
     budgets = list(range(a.max_moves + 1))
     runs = {**pols, "random": None, **({"detected": None} if a.online.detected else {})}
@@ -234,15 +305,29 @@ def online(ctx, clf, pols):
         j = int(rng.integers(len(names)))
         yaw, offset = rng.uniform(0, 2 * np.pi), rng.uniform(-rec.offset_m, rec.offset_m, 2)
         seed = int(rng.integers(1 << 31))
-        tab = scene.TableScene(_model(ctx, names[j]), cam, yaw, offset, seed, light_intensity=tuple(rec.light_intensity),
-                               ambient=tuple(rec.ambient), distractors=rec.distractors, table_texture=rec.table_texture)
-        camera = tab  # what takes the pictures: the rasteriser, or with record.renderer=mitsuba the path tracer of the same scene
+        tab = scene.TableScene(
+            _model(ctx, names[j]),
+            cam,
+            yaw,
+            offset,
+            seed,
+            light_intensity=tuple(rec.light_intensity),
+            ambient=tuple(rec.ambient),
+            distractors=rec.distractors,
+            table_texture=rec.table_texture,
+        )
+        # what takes the pictures: the rasteriser, or with record.renderer=mitsuba the path tracer of the same scene
+        camera = tab
         if rec.renderer == "mitsuba":
             m = rec.mitsuba
-            camera = pathtrace.PathTracedScene(tab, np.random.default_rng([seed, 2]), spp=m.spp, max_depth=m.max_depth, variant=m.variant)
+            camera = pathtrace.PathTracedScene(
+                tab, np.random.default_rng([seed, 2]), spp=m.spp, max_depth=m.max_depth, variant=m.variant
+            )
         c = reach[names[j]]
         shift = np.array([offset[0], offset[1], 0.0])
-        cands = nbv.Candidates(c.R_w2c, c.t_w2c - np.einsum("nij,j->ni", c.R_w2c, shift), c.elevation_deg, c.azimuth_deg)
+        cands = nbv.Candidates(
+            c.R_w2c, c.t_w2c - np.einsum("nij,j->ni", c.R_w2c, shift), c.elevation_deg, c.azimuth_deg
+        )
         start = int(rng.integers(len(cands)))
         true_amb = nbv.expected_ambiguity(np.array([j]), tab.R_w2o[None], cands.centres, tab.center, clf.labels)
         reachable_ok.append(bool(true_amb.min() < a.threshold))
@@ -250,25 +335,56 @@ def online(ctx, clf, pols):
 
         def see(i, tab=tab, camera=camera, cands=cands, seed=seed, seen=seen):
             if i not in seen or clf.memory:  # with memory, observe depends on the views before
-                shot = camera.capture(cands.R_w2c[i], cands.t_w2c[i], np.random.default_rng([seed, i]), rec.noise_std,
-                                   rec.blur_sigma, masks=False)
+                shot = camera.capture(
+                    cands.R_w2c[i],
+                    cands.t_w2c[i],
+                    np.random.default_rng([seed, i]),
+                    rec.noise_std,
+                    rec.blur_sigma,
+                    masks=False,
+                )
                 seen[i] = clf.observe(shot["rgb"], cam.K, cands.R_w2c[i], cands.t_w2c[i], tab.center)
             return seen[i]
 
-        def see_depth(i, camera=camera, cands=cands, seed=seed):  # the same picture, the object found in its depth image
-            shot = camera.capture(cands.R_w2c[i], cands.t_w2c[i], np.random.default_rng([seed, i]), rec.noise_std, rec.blur_sigma)
+        def see_depth(
+            i, camera=camera, cands=cands, seed=seed
+        ):  # the same picture, the object found in its depth image
+            shot = camera.capture(
+                cands.R_w2c[i], cands.t_w2c[i], np.random.default_rng([seed, i]), rec.noise_std, rec.blur_sigma
+            )
             return clf.observe(shot["rgb"], cam.K, cands.R_w2c[i], cands.t_w2c[i], None, depth=shot["depth"] / 1000.0)
 
         for name, pol in runs.items():
-            pol = policy.RandomPolicy(pols[a.policy], [seed, 1]) if name == "random" else pols[a.policy] if name == "detected" else pol
+            pol = (
+                policy.RandomPolicy(pols[a.policy], [seed, 1])
+                if name == "random"
+                else pols[a.policy]
+                if name == "detected"
+                else pol
+            )
             try:
-                path, dec = run_loop(clf, pol, start, see_depth if name == "detected" else see, cands,
-                                     None if name == "detected" else tab.center)
+                path, dec = run_loop(
+                    clf,
+                    pol,
+                    start,
+                    see_depth if name == "detected" else see,
+                    cands,
+                    None if name == "detected" else tab.center,
+                )
             except NoObjectFound:  # nothing found on the table: the trial fails
-                path, dec = [start], [inference.Decision("classify", 1.0, np.full(len(names), 1.0 / len(names)), label="", confidence=0.0)]
+                path, dec = (
+                    [start],
+                    [
+                        inference.Decision(
+                            "classify", 1.0, np.full(len(names), 1.0 / len(names)), label="", confidence=0.0
+                        )
+                    ],
+                )
                 dec[0].probs[j] = 0.0
             pred = int(np.argmax(dec[-1].probs))
-            length = float(np.sum(np.linalg.norm(np.diff(cands.centres[path], axis=0), axis=1))) if len(path) > 1 else 0.0
+            length = (
+                float(np.sum(np.linalg.norm(np.diff(cands.centres[path], axis=0), axis=1))) if len(path) > 1 else 0.0
+            )
             st = stats[name]
             st["correct"].append(pred == j)
             st["conf"].append(float(dec[-1].probs[pred]))
@@ -281,15 +397,34 @@ def online(ctx, clf, pols):
                 stats["nomove"]["conf"].append(float(first.max()))
                 fused_ok.append(int(np.argmax(policy.fused_evidence([seen[i] for i in path]))) == j)
             if name == a.policy and len(shown) < 4 and len(path) > 1:
-                shown.append((f"trial {trial} ({names[j]}, {name})", [seen[i]["crop"] for i in path],
-                              [f"amb {seen[i]['ambiguity']:.2f} p {d.confidence:.2f} {d.label[:6]}" for i, d in zip(path, dec)]))
-            rows.append({"trial": trial, "policy": name, "object": names[j], "yaw_deg": round(float(np.degrees(yaw)), 2),
-                         "start": start, "path": " ".join(map(str, path)), "moves": len(path) - 1,
-                         "path_length_m": round(length, 4), "predicted": names[pred], "correct": pred == j,
-                         "confidence": round(float(dec[-1].probs[pred]), 6),
-                         "ambiguities": " ".join(f"{d.ambiguity:.3f}" for d in dec),
-                         "true_ambiguities": " ".join(f"{true_amb[i]:.3f}" for i in path),
-                         "best_reachable_true_ambiguity": round(float(true_amb.min()), 6)})
+                shown.append(
+                    (
+                        f"trial {trial} ({names[j]}, {name})",
+                        [seen[i]["crop"] for i in path],
+                        [
+                            f"amb {seen[i]['ambiguity']:.2f} p {d.confidence:.2f} {d.label[:6]}"
+                            for i, d in zip(path, dec)
+                        ],
+                    )
+                )
+            rows.append(
+                {
+                    "trial": trial,
+                    "policy": name,
+                    "object": names[j],
+                    "yaw_deg": round(float(np.degrees(yaw)), 2),
+                    "start": start,
+                    "path": " ".join(map(str, path)),
+                    "moves": len(path) - 1,
+                    "path_length_m": round(length, 4),
+                    "predicted": names[pred],
+                    "correct": pred == j,
+                    "confidence": round(float(dec[-1].probs[pred]), 6),
+                    "ambiguities": " ".join(f"{d.ambiguity:.3f}" for d in dec),
+                    "true_ambiguities": " ".join(f"{true_amb[i]:.3f}" for i in path),
+                    "best_reachable_true_ambiguity": round(float(true_amb.min()), 6),
+                }
+            )
         camera.close()
         bar.update(1)
     bar.close()
@@ -298,18 +433,33 @@ def online(ctx, clf, pols):
     per = {}
     for name, st in stats.items():
         curve = np.mean(st["by_budget"], 0).tolist() if st["by_budget"] else [mean(st["correct"])] * len(budgets)
-        per[name] = {"online_accuracy": mean(st["correct"]), "mean_moves": mean(st["moves"]) if st["moves"] else 0.0,
-                     "mean_path_length_m": mean(st["length"]) if st["length"] else 0.0, **policy.calibration(st["conf"], st["correct"]),
-                     "accuracy_vs_moves": curve}
+        per[name] = {
+            "online_accuracy": mean(st["correct"]),
+            "mean_moves": mean(st["moves"]) if st["moves"] else 0.0,
+            "mean_path_length_m": mean(st["length"]) if st["length"] else 0.0,
+            **policy.calibration(st["conf"], st["correct"]),
+            "accuracy_vs_moves": curve,
+        }
     chosen = per[a.policy]
     ok = stats[a.policy]["correct"]
-    return ({"n_trials": a.online.trials, "online_accuracy": chosen["online_accuracy"], "online_mean_moves": chosen["mean_moves"],
-             "online_mean_path_length_m": chosen["mean_path_length_m"],
-             "online_random_accuracy": per["random"]["online_accuracy"], "online_random_mean_moves": per["random"]["mean_moves"],
-             "online_nomove_accuracy": per["nomove"]["online_accuracy"], "online_fused_accuracy": mean(fused_ok),
-             "online_reachable_unambiguous": mean(reachable_ok),
-             "online_accuracy_reachable": mean([o for o, r in zip(ok, reachable_ok) if r]),
-             "online_detected_accuracy": per["detected"]["online_accuracy"] if "detected" in per else None, "policies": per}, rows, shown)
+    return (
+        {
+            "n_trials": a.online.trials,
+            "online_accuracy": chosen["online_accuracy"],
+            "online_mean_moves": chosen["mean_moves"],
+            "online_mean_path_length_m": chosen["mean_path_length_m"],
+            "online_random_accuracy": per["random"]["online_accuracy"],
+            "online_random_mean_moves": per["random"]["mean_moves"],
+            "online_nomove_accuracy": per["nomove"]["online_accuracy"],
+            "online_fused_accuracy": mean(fused_ok),
+            "online_reachable_unambiguous": mean(reachable_ok),
+            "online_accuracy_reachable": mean([o for o, r in zip(ok, reachable_ok) if r]),
+            "online_detected_accuracy": per["detected"]["online_accuracy"] if "detected" in per else None,
+            "policies": per,
+        },
+        rows,
+        shown,
+    )
 
 
 _MODELS: dict = {}

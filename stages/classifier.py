@@ -9,7 +9,6 @@ accuracy. Writes ``classifier.pt`` (ResNet state dict, ``weights_only`` safe), `
 training inputs with their labels).
 """
 
-
 import numpy as np
 import torch
 
@@ -29,11 +28,22 @@ def training_views(ctx, c, settings, listing):
         views = store.open_zarr(ctx.inputs["render"] / obj["name"] / "views.zarr")
         index = store.open_zarr(ctx.inputs["split"] / obj["name"] / "split.zarr")["index"][:]
         R = views["R"][:][index]
-        rgb, mask = [views["rgb"].get_orthogonal_selection((index,))], [views["mask"].get_orthogonal_selection((index,))]
+        rgb, mask = (
+            [views["rgb"].get_orthogonal_selection((index,))],
+            [views["mask"].get_orthogonal_selection((index,))],
+        )
         for v in range(c.light_variants):
-            lights = render.random_lights(len(R), seed=ctx.cfg.seed * 1000 + k * 100 + v + 50,
-                                          intensity=tuple(c.light_intensity), max_tilt_deg=c.light_max_tilt_deg)
-            parts = list(render.render_views(ctx.inputs["cleanup"] / obj["name"] / "mesh.obj", None, settings, R, ctx.workers, 256, lights))
+            lights = render.random_lights(
+                len(R),
+                seed=ctx.cfg.seed * 1000 + k * 100 + v + 50,
+                intensity=tuple(c.light_intensity),
+                max_tilt_deg=c.light_max_tilt_deg,
+            )
+            parts = list(
+                render.render_views(
+                    ctx.inputs["cleanup"] / obj["name"] / "mesh.obj", None, settings, R, ctx.workers, 256, lights
+                )
+            )
             rgb.append(np.concatenate([p["rgb"] for p in parts]))
             mask.append(np.concatenate([p["mask"] for p in parts]))
         rgbs.append(np.stack(rgb, 1))
@@ -55,19 +65,40 @@ def run(ctx) -> dict:
     rgb, mask, labels, held = training_views(ctx, c, settings, listing)
     bank = backgrounds.background_bank(c.backgrounds, settings.size, ctx.cfg.seed, c.get("background_folder"))
     torch.manual_seed(ctx.cfg.seed)
-    module = classifier.ClassifierModule(len(names), lr=c.lr, weight_decay=c.weight_decay, weights_path=c.weights,
-                                         augment=dict(c.augment), backgrounds=bank, size=settings.size, arch=c.arch,
-                                         mobilenet=dict(c.mobilenet))
+    module = classifier.ClassifierModule(
+        len(names),
+        lr=c.lr,
+        weight_decay=c.weight_decay,
+        weights_path=c.weights,
+        augment=dict(c.augment),
+        backgrounds=bank,
+        size=settings.size,
+        arch=c.arch,
+        mobilenet=dict(c.mobilenet),
+    )
     train = classifier.LabelledViews(rgb[~held], mask[~held], labels[~held])
-    stats = classifier.train(module, train, ctx.work, ctx.out, c.max_steps, c.batch_size, ctx.cfg.seed, c.checkpoint_every,
-                             dict(ctx.trainer) if ctx.trainer else None, ctx.progress)
+    stats = classifier.train(
+        module,
+        train,
+        ctx.work,
+        ctx.out,
+        c.max_steps,
+        c.batch_size,
+        ctx.cfg.seed,
+        c.checkpoint_every,
+        dict(ctx.trainer) if ctx.trainer else None,
+        ctx.progress,
+    )
     module.trainer.save_checkpoint(str(ctx.out / "classifier.ckpt"))
     classifier.save(module, ctx.out, names, settings.size)
     store.write_json(ctx.out / "objects.json", listing)
     val = validation(module, rgb[held], mask[held], labels[held], names, ctx.cfg.seed)
     _inputs_sheet(module, train, names, ctx.out / "inputs.png", ctx.cfg.seed)
     return {k: (round(v, 5) if isinstance(v, float) else v) for k, v in stats.items()} | {
-        "train_views": int((~held).sum()), "val_views": int(held.sum()), "val": val}
+        "train_views": int((~held).sum()),
+        "val_views": int(held.sum()),
+        "val": val,
+    }
 
 
 @torch.no_grad()
@@ -89,7 +120,7 @@ def _inputs_sheet(module, data, names, path, seed: int, n: int = 8) -> None:
     idx = np.random.default_rng(seed).choice(len(data), size=min(2 * n, len(data)), replace=False)
     batch = torch.utils.data.default_collate([data[int(i)] for i in idx])
     x = (module.make_input(batch).clamp(0, 1).permute(0, 2, 3, 1).numpy() * 255).astype(np.uint8)
-    rows = [list(x[:n]), list(x[n:2 * n])]
+    rows = [list(x[:n]), list(x[n : 2 * n])]
     caps = [[names[int(batch["label"][i])] for i in range(r * n, min((r + 1) * n, len(x)))] for r in range(2)]
     rows = [r for r in rows if r]
-    report.contact_sheet(rows, ["inputs", ""][:len(rows)], caps[:len(rows)], scale_to=96).save(path)
+    report.contact_sheet(rows, ["inputs", ""][: len(rows)], caps[: len(rows)], scale_to=96).save(path)

@@ -16,10 +16,14 @@ def run(ctx) -> dict:
     counts = {}
     for obj in listing:
         name = obj["name"]
-        counts[name] = meshes.clean_mesh(src / name / "mesh.obj", ctx.out / name, units=obj["units"],
-                                         merge_fraction=ctx.cfg.cleanup.merge_fraction,
-                                         min_component_fraction=ctx.cfg.cleanup.min_component_fraction,
-                                         max_faces=ctx.cfg.cleanup.max_faces)
+        counts[name] = meshes.clean_mesh(
+            src / name / "mesh.obj",
+            ctx.out / name,
+            units=obj["units"],
+            merge_fraction=ctx.cfg.cleanup.merge_fraction,
+            min_component_fraction=ctx.cfg.cleanup.min_component_fraction,
+            max_faces=ctx.cfg.cleanup.max_faces,
+        )
         if obj["diff_mask"]:
             shutil.copyfile(src / name / "diff_mask.png", ctx.out / name / "diff_mask.png")
     store.write_json(ctx.out / "objects.json", listing)

@@ -17,7 +17,12 @@ from aoc_core.codebook import Codebook, fit_temperature
 NAME = "codebook"
 VERSION = 1
 PARAMS = ["codebook", "aae.augment", "seed"]
-OUTPUTS = ["objects.json", artifacts.HELDOUT, artifacts.CALIBRATION, "*/codebook.zarr"]  # what the runner checks before it publishes
+OUTPUTS = [
+    "objects.json",
+    artifacts.HELDOUT,
+    artifacts.CALIBRATION,
+    "*/codebook.zarr",
+]  # what the runner checks before it publishes
 
 
 def _grids(ctx):
@@ -36,11 +41,20 @@ def units(ctx) -> list[dict]:
     for obj in listing:
         for kind, rots in (("grid", R), ("heldout", held)):
             for start in range(0, len(rots), c.chunk):
-                out.append({"object": obj["name"], "kind": kind, "start": start, "R": rots[start:start + c.chunk],
-                            "mesh": ctx.inputs["cleanup"] / obj["name"] / "mesh.obj", "settings": settings,
-                            "encoder": ctx.inputs["encoder"], "gl_platform": ctx.gl_platform,
-                            "augment": store.plain(ctx.cfg.aae.augment) if kind == "heldout" else None,
-                            "seed": [ctx.cfg.seed, listing.index(obj), start]})
+                out.append(
+                    {
+                        "object": obj["name"],
+                        "kind": kind,
+                        "start": start,
+                        "R": rots[start : start + c.chunk],
+                        "mesh": ctx.inputs["cleanup"] / obj["name"] / "mesh.obj",
+                        "settings": settings,
+                        "encoder": ctx.inputs["encoder"],
+                        "gl_platform": ctx.gl_platform,
+                        "augment": store.plain(ctx.cfg.aae.augment) if kind == "heldout" else None,
+                        "seed": [ctx.cfg.seed, listing.index(obj), start],
+                    }
+                )
     return out
 
 
@@ -54,7 +68,10 @@ def compute(unit: dict) -> dict:
     with encoders.one_thread():  # the same bits for any number of workers or shards
         if unit["kind"] == "grid":
             return out | {"z": enc.encode(views["rgb"], views["mask"])}
-        return out | {"z": enc.encode(views["rgb"]), "z_aug": enc.encode(augmented(views, unit["augment"], unit["seed"]))}
+        return out | {
+            "z": enc.encode(views["rgb"]),
+            "z_aug": enc.encode(augmented(views, unit["augment"], unit["seed"])),
+        }
 
 
 def augmented(views: dict, p: dict, seed) -> np.ndarray:
@@ -103,8 +120,12 @@ def assemble(ctx, results) -> dict:
         book = Codebook(groups[obj["name"]][:], R)
         est, _, _ = book.topk(heldout_z[obj["name"]], k=1)
         err = geometry.rotation_angle_deg(est[:, 0], held)
-        summary[obj["name"]] = {"entries": len(R), "heldout_median_error_deg": float(np.median(err)),
-                                "heldout_mean_error_deg": float(err.mean()), "heldout_views": len(held)}
+        summary[obj["name"]] = {
+            "entries": len(R),
+            "heldout_median_error_deg": float(np.median(err)),
+            "heldout_mean_error_deg": float(err.mean()),
+            "heldout_views": len(held),
+        }
     books = [Codebook(groups[o["name"]][:], R) for o in listing]
     sims = np.concatenate([np.stack([(aug_z[o["name"]] @ b.embeddings.T).max(1) for b in books], 1) for o in listing])
     truth = np.repeat(np.arange(len(listing)), len(held))

@@ -8,7 +8,6 @@ similarities with those at the default light) and ``compare.png`` (each scaled m
 pairs sorted by ambiguity, the paper's 2 x 2 figure).
 """
 
-
 import numpy as np
 
 from aoc_core import artifacts, encoders, render, report, similarity, store
@@ -35,16 +34,29 @@ def run(ctx) -> dict:
         rgb, R, Rm, om = g["rgb"][:], g["R"][:], g["matched_R"][:], g["matched_object"][:]
         amb, diff, enc_sim = g["ambiguity"][:], g["diff_fraction"][:], g["raw_similarity"][:]
         match = np.stack([render.cached_renderer(mesh[names[o]], None, base).render(r).rgb for o, r in zip(om, Rm)])
-        scores = {"encoder": enc_sim, "mse": np.array([similarity.mse_similarity(x, y) for x, y in zip(rgb, match)]),
-                  "sift": np.array([similarity.sift_similarity(x, y) for x, y in zip(rgb, match)])}
+        scores = {
+            "encoder": enc_sim,
+            "mse": np.array([similarity.mse_similarity(x, y) for x, y in zip(rgb, match)]),
+            "sift": np.array([similarity.sift_similarity(x, y) for x, y in zip(rgb, match)]),
+        }
         if cnn is not None:
             scores["cnn"] = np.einsum("nd,nd->n", cnn.embed(rgb), cnn.embed(match))
-        metrics[a] = {m: {"spearman_vs_ambiguity": similarity.spearman(s, amb),
-                          "spearman_vs_ground_truth": similarity.spearman(s, -diff)} for m, s in scores.items()}
+        metrics[a] = {
+            m: {
+                "spearman_vs_ambiguity": similarity.spearman(s, amb),
+                "spearman_vs_ground_truth": similarity.spearman(s, -diff),
+            }
+            for m, s in scores.items()
+        }
         light = {}
         for power in c.light_intensities:  # the same pairs re-rendered under another light
-            za = encoder.encode(np.stack([render.cached_renderer(mesh[a], None, base).render(r, light_intensity=power).rgb for r in R]))
-            vb = [render.cached_renderer(mesh[names[o]], None, base).render(r, light_intensity=power) for o, r in zip(om, Rm)]
+            za = encoder.encode(
+                np.stack([render.cached_renderer(mesh[a], None, base).render(r, light_intensity=power).rgb for r in R])
+            )
+            vb = [
+                render.cached_renderer(mesh[names[o]], None, base).render(r, light_intensity=power)
+                for o, r in zip(om, Rm)
+            ]
             zb = encoder.encode(np.stack([v.rgb for v in vb]), np.stack([v.mask for v in vb]))
             light[str(power)] = similarity.spearman(np.einsum("nd,nd->n", za, zb), enc_sim)
         metrics[a]["light_stability_spearman"] = light

@@ -65,9 +65,15 @@ def train_aae(ctx) -> dict:
         R = g["R"][:]
         variants_rgb, variants_mask = [], []
         for v in range(c.light_variants):
-            lights = render.random_lights(len(R), seed=ctx.cfg.seed * 1000 + k * 100 + v,
-                                          intensity=tuple(c.light_intensity), max_tilt_deg=c.light_max_tilt_deg)
-            parts = list(render.render_views(mesh_dir / obj["name"] / "mesh.obj", None, settings, R, ctx.workers, 256, lights))
+            lights = render.random_lights(
+                len(R),
+                seed=ctx.cfg.seed * 1000 + k * 100 + v,
+                intensity=tuple(c.light_intensity),
+                max_tilt_deg=c.light_max_tilt_deg,
+            )
+            parts = list(
+                render.render_views(mesh_dir / obj["name"] / "mesh.obj", None, settings, R, ctx.workers, 256, lights)
+            )
             variants_rgb.append(np.concatenate([p["rgb"] for p in parts]))
             variants_mask.append(np.concatenate([p["mask"] for p in parts]))
         inputs.append(np.stack(variants_rgb, 1))
@@ -76,11 +82,29 @@ def train_aae(ctx) -> dict:
     data = aae.ViewPairs(np.concatenate(inputs), np.concatenate(masks), np.concatenate(targets))
     bank = backgrounds.background_bank(c.backgrounds, settings.size, ctx.cfg.seed, c.get("background_folder"))
     torch.manual_seed(ctx.cfg.seed)
-    module = aae.AAEModule(settings.size, list(c.filters), c.latent, lr=c.lr, bootstrap_ratio=c.bootstrap_ratio,
-                           bootstrap_per_image=c.bootstrap_per_image, augment=dict(c.augment), backgrounds=bank)
+    module = aae.AAEModule(
+        settings.size,
+        list(c.filters),
+        c.latent,
+        lr=c.lr,
+        bootstrap_ratio=c.bootstrap_ratio,
+        bootstrap_per_image=c.bootstrap_per_image,
+        augment=dict(c.augment),
+        backgrounds=bank,
+    )
     trainer_kwargs = dict(ctx.trainer) if ctx.trainer else {}
-    stats = aae.train(module, data, ctx.work, ctx.out, c.max_steps, c.batch_size, ctx.cfg.seed, c.checkpoint_every,
-                      trainer_kwargs, ctx.progress)
+    stats = aae.train(
+        module,
+        data,
+        ctx.work,
+        ctx.out,
+        c.max_steps,
+        c.batch_size,
+        ctx.cfg.seed,
+        c.checkpoint_every,
+        trainer_kwargs,
+        ctx.progress,
+    )
     aae.save_weights(module, ctx.out / "aae.pt")
     reconstruction_sheet(module, data, ctx.out / "reconstructions.png", ctx.cfg.seed)
     store.write_json(ctx.out / "objects.json", listing)

@@ -44,9 +44,11 @@ def difference_mask(path: Path, name: str, texture_size: tuple[int, int]) -> Ima
     except OSError as e:
         raise ValueError(f"{path}: difference mask of object {name!r} is not a readable image ({e})") from e
     if image.size != texture_size:
-        raise ValueError(f"{path}: difference mask of object {name!r} is {image.size[0]}x{image.size[1]} px, its "
-                         f"texture {texture_size[0]}x{texture_size[1]}: the mask is drawn over the texture, so the "
-                         "sizes must match")
+        raise ValueError(
+            f"{path}: difference mask of object {name!r} is {image.size[0]}x{image.size[1]} px, its "
+            f"texture {texture_size[0]}x{texture_size[1]}: the mask is drawn over the texture, so the "
+            "sizes must match"
+        )
     return image.convert("L")
 
 
@@ -56,7 +58,9 @@ def run(ctx) -> dict:
     if group.source == "procedural":
         variants = list(group.variants)
         extra = dict(group.get("params") or {})
-        made, masks = objects.make_group(group.generator, variants, seed=ctx.cfg.seed, tex_px=ctx.cfg.objects.tex_px, **extra)
+        made, masks = objects.make_group(
+            group.generator, variants, seed=ctx.cfg.seed, tex_px=ctx.cfg.objects.tex_px, **extra
+        )
         for name, mesh, mask in zip(variants, made, masks):
             objects.write_obj(mesh, ctx.out / name)
             Image.fromarray(mask).save(ctx.out / name / "diff_mask.png")
@@ -69,7 +73,9 @@ def run(ctx) -> dict:
             if obj.get("diff_mask"):
                 texture_size = mesh.visual.material.image.size
                 difference_mask(Path(obj.diff_mask), obj.name, texture_size).save(ctx.out / obj.name / "diff_mask.png")
-            listing.append({"name": obj.name, "units": obj.get("units", "auto"), "diff_mask": bool(obj.get("diff_mask"))})
+            listing.append(
+                {"name": obj.name, "units": obj.get("units", "auto"), "diff_mask": bool(obj.get("diff_mask"))}
+            )
     else:
         raise ValueError(f"group {group.name!r}: source must be 'procedural' or 'files', got {group.source!r}")
     if len({o["name"] for o in listing}) != len(listing) or len(listing) < 2:

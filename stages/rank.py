@@ -21,8 +21,15 @@ OUTPUTS = ["metrics.json", "*/rank.zarr", "pairs_*.png", "ambiguity.png"]  # wha
 
 
 def schedule_from(c) -> ambiguity.Schedule:
-    return ambiguity.Schedule(steps=c.steps, points=c.points, radius=c.radius, shrink=c.shrink, starts=c.starts,
-                              early_stop=c.early_stop, same_pose=bool(c.same_pose_start))
+    return ambiguity.Schedule(
+        steps=c.steps,
+        points=c.points,
+        radius=c.radius,
+        shrink=c.shrink,
+        starts=c.starts,
+        early_stop=c.early_stop,
+        same_pose=bool(c.same_pose_start),
+    )
 
 
 def _queries(encoder, rgb):
@@ -46,7 +53,11 @@ def _setup(ctx):
     for o in listing:
         dm = ctx.inputs["cleanup"] / o["name"] / "diff_mask.png" if o["diff_mask"] else None
         part = render.render_range(mesh[o["name"]], dm, settings, R)
-        label[o["name"]] = {"rgb": part["rgb"], "diff_fraction": part["diff_fraction"], "z": _queries(encoder, part["rgb"])}
+        label[o["name"]] = {
+            "rgb": part["rgb"],
+            "diff_fraction": part["diff_fraction"],
+            "z": _queries(encoder, part["rgb"]),
+        }
     return names, settings, directions, R, mesh, label
 
 
@@ -54,10 +65,24 @@ def units(ctx) -> list[dict]:
     """One unit: ``rank.chunk`` label views of object A searched in object B."""
     c = ctx.cfg.rank
     names, settings, _, R, mesh, label = _setup(ctx)
-    return [{"mesh": mesh[b], "settings": settings, "encoder": ctx.inputs["encoder"],
-             "codebook": ctx.inputs["codebook"] / b / "codebook.zarr", "schedule": schedule_from(c),
-             "z": label[a]["z"][s:s + c.chunk], "R": R[s:s + c.chunk], "start": s, "pair": (a, b), "gl_platform": ctx.gl_platform}
-            for a in names for b in names if b != a for s in range(0, len(R), c.chunk)]
+    return [
+        {
+            "mesh": mesh[b],
+            "settings": settings,
+            "encoder": ctx.inputs["encoder"],
+            "codebook": ctx.inputs["codebook"] / b / "codebook.zarr",
+            "schedule": schedule_from(c),
+            "z": label[a]["z"][s : s + c.chunk],
+            "R": R[s : s + c.chunk],
+            "start": s,
+            "pair": (a, b),
+            "gl_platform": ctx.gl_platform,
+        }
+        for a in names
+        for b in names
+        if b != a
+        for s in range(0, len(R), c.chunk)
+    ]
 
 
 def compute(unit: dict) -> dict:
@@ -81,14 +106,20 @@ def assemble(ctx, results) -> dict:
     results = {}
     for a in names:
         others = [b for b in names if b != a]
-        per_other = {b: {k: np.concatenate([p[k] for p in found[(a, b)]]) for k in ("sim", "R", "renders", "history")}
-                     for b in others}
+        per_other = {
+            b: {k: np.concatenate([p[k] for p in found[(a, b)]]) for k in ("sim", "R", "renders", "history")}
+            for b in others
+        }
         sims = np.stack([per_other[b]["sim"] for b in others])  # (B, N): the max over the other objects
         best = sims.argmax(0)
-        pick = lambda key: np.stack([per_other[others[j]][key][i] for i, j in enumerate(best)])
-        results[a] = {"raw_similarity": sims.max(0), "matched_R": pick("R"), "history": pick("history"),
-                      "matched_object": np.array([names.index(others[j]) for j in best]),
-                      "renders": sum(per_other[b]["renders"] for b in others)}
+        pick = lambda key: np.stack([per_other[others[j]][key][i] for i, j in enumerate(best)])  # noqa: B023
+        results[a] = {
+            "raw_similarity": sims.max(0),
+            "matched_R": pick("R"),
+            "history": pick("history"),
+            "matched_object": np.array([names.index(others[j]) for j in best]),
+            "renders": sum(per_other[b]["renders"] for b in others),
+        }
         results[a]["ambiguity"] = ambiguity.normalize(results[a]["raw_similarity"], c.normalize, directions, c.smooth_k)
     return write_outputs(ctx, names, R, directions, label, results, mesh, settings, c)
 
@@ -99,7 +130,13 @@ def write_outputs(ctx, names, R, directions, label, results, mesh, settings, c) 
     for a in names:
         res = results[a]
         g = store.open_zarr(ctx.out / a / "rank.zarr", mode="w")
-        arrays = {"rgb": label[a]["rgb"], "R": R, "direction": directions, "diff_fraction": label[a]["diff_fraction"], **res}
+        arrays = {
+            "rgb": label[a]["rgb"],
+            "R": R,
+            "direction": directions,
+            "diff_fraction": label[a]["diff_fraction"],
+            **res,
+        }
         for key, value in arrays.items():
             g.create_array(key, data=np.asarray(value), chunks=(min(256, len(R)), *np.shape(value)[1:]))
         g.attrs.update({"normalize": c.normalize, "smooth_k": c.smooth_k, "objects": names})
@@ -109,14 +146,27 @@ def write_outputs(ctx, names, R, directions, label, results, mesh, settings, c) 
         metrics[a]["mean_raw_similarity"] = float(res["raw_similarity"].mean())
         # the pairs of the paper's Fig. "tops": a view of A above its best imitation by another object
         order = np.argsort(-res["ambiguity"], kind="stable")
-        picks = np.concatenate([order[:6], order[max(0, len(order) // 2 - 3):len(order) // 2 + 3], order[-6:]])
+        picks = np.concatenate([order[:6], order[max(0, len(order) // 2 - 3) : len(order) // 2 + 3], order[-6:]])
         picks = np.array(list(dict.fromkeys(picks.tolist())))  # few label views: show each once
-        matches = [render.cached_renderer(mesh[names[res["matched_object"][i]]], None, settings).render(res["matched_R"][i]).rgb for i in picks]
-        captions = [[f"amb {res['ambiguity'][i]:.2f} d={label[a]['diff_fraction'][i]:.2f}" for i in picks],
-                    [f"{names[res['matched_object'][i]]} s={res['raw_similarity'][i]:.3f}" for i in picks]]
-        report.contact_sheet([[label[a]["rgb"][i] for i in picks], matches], [a, "best match"], captions,
-                             scale_to=112).save(ctx.out / f"pairs_{a}.png")
-    keys = ("spearman_gt", "mean_ambiguity_nondiscriminative", "mean_ambiguity_discriminative", "orientation_median_error_deg")
+        matches = [
+            render.cached_renderer(mesh[names[res["matched_object"][i]]], None, settings)
+            .render(res["matched_R"][i])
+            .rgb
+            for i in picks
+        ]
+        captions = [
+            [f"amb {res['ambiguity'][i]:.2f} d={label[a]['diff_fraction'][i]:.2f}" for i in picks],
+            [f"{names[res['matched_object'][i]]} s={res['raw_similarity'][i]:.3f}" for i in picks],
+        ]
+        report.contact_sheet(
+            [[label[a]["rgb"][i] for i in picks], matches], [a, "best match"], captions, scale_to=112
+        ).save(ctx.out / f"pairs_{a}.png")
+    keys = (
+        "spearman_gt",
+        "mean_ambiguity_nondiscriminative",
+        "mean_ambiguity_discriminative",
+        "orientation_median_error_deg",
+    )
     finite = lambda k: [metrics[a][k] for a in names if np.isfinite(metrics[a][k])]
     metrics["group_mean"] = {k: float(np.mean(finite(k))) if finite(k) else float("nan") for k in keys}
     store.write_json(ctx.out / "metrics.json", metrics)

@@ -36,19 +36,36 @@ def checker(robot, box, seed: int, rolls: int = 1):
     optical axis by up to ``rolls`` angles, and the roll of each in degrees), and a function
     releasing the robot model. ``box``: (centre, half extents) of the object in the world."""
     if robot.kind == "panda":
-        panda = reachability.Panda(tuple(robot.base_xyz), robot.base_yaw_deg, tuple(robot.camera_xyz), tuple(robot.camera_rpy_deg),
-                                   object_box=box,
-                                   pos_tol_m=robot.pos_tol_m, rot_tol_deg=robot.rot_tol_deg, restarts=robot.restarts, seed=seed)
+        panda = reachability.Panda(
+            tuple(robot.base_xyz),
+            robot.base_yaw_deg,
+            tuple(robot.camera_xyz),
+            tuple(robot.camera_rpy_deg),
+            object_box=box,
+            pos_tol_m=robot.pos_tol_m,
+            rot_tol_deg=robot.rot_tol_deg,
+            restarts=robot.restarts,
+            seed=seed,
+        )
 
         def check(c):
             res = [panda.reach_any_roll(R, t, rolls) for R, t in zip(c.R_w2c, c.t_w2c)]
-            turned = nbv.Candidates(np.stack([r[1] for r in res]), np.stack([r[2] for r in res]), c.elevation_deg, c.azimuth_deg)
+            turned = nbv.Candidates(
+                np.stack([r[1] for r in res]), np.stack([r[2] for r in res]), c.elevation_deg, c.azimuth_deg
+            )
             return [r[0] for r in res], turned, np.array([r[3] for r in res])
+
         return check, panda.close
     if robot.kind == "workspace":
+
         def check(c):
             ok = nbv.geometric_workspace(c, tuple(robot.elevation_deg), tuple(robot.azimuth_deg))
-            return [reachability.Reach(bool(o), np.zeros(7), 0.0, 0.0, "ok" if o else "workspace") for o in ok], c, np.zeros(len(c))
+            return (
+                [reachability.Reach(bool(o), np.zeros(7), 0.0, 0.0, "ok" if o else "workspace") for o in ok],
+                c,
+                np.zeros(len(c)),
+            )
+
         return check, lambda: None
     raise ValueError(f"active.robot.kind must be 'panda' or 'workspace', got {robot.kind!r}")
 
@@ -63,15 +80,25 @@ def run(ctx) -> dict:
         res, cand, roll = check(nbv.sphere_candidates(centre, c.radius_m, list(c.elevations_deg), c.azimuths))
         close()
         g = store.open_zarr(ctx.out / obj["name"] / "reach.zarr", mode="w")
-        for key, value in {"R_w2c": cand.R_w2c, "t_w2c": cand.t_w2c, "roll_deg": roll, "elevation_deg": cand.elevation_deg,
-                           "azimuth_deg": cand.azimuth_deg, "reachable": np.array([r.ok for r in res]),
-                           "q": np.stack([r.q for r in res])}.items():
+        for key, value in {
+            "R_w2c": cand.R_w2c,
+            "t_w2c": cand.t_w2c,
+            "roll_deg": roll,
+            "elevation_deg": cand.elevation_deg,
+            "azimuth_deg": cand.azimuth_deg,
+            "reachable": np.array([r.ok for r in res]),
+            "q": np.stack([r.q for r in res]),
+        }.items():
             g.create_array(key, data=value)
         reasons = {}
         for r in res:
             reasons[r.reason] = reasons.get(r.reason, 0) + 1
-        summary[obj["name"]] = {"candidates": len(cand), "reachable": int(sum(r.ok for r in res)),
-                                "reachable_unturned": int(sum(r.ok for r, t in zip(res, roll) if t == 0)), "reasons": reasons}
+        summary[obj["name"]] = {
+            "candidates": len(cand),
+            "reachable": int(sum(r.ok for r in res)),
+            "reachable_unturned": int(sum(r.ok for r, t in zip(res, roll) if t == 0)),
+            "reasons": reasons,
+        }
     summary["recorded"] = recorded(ctx, listing, robot)
     reach = {}
     for o in listing:

@@ -25,7 +25,12 @@ from aoc_core import artifacts, bop, pathtrace, render, report, scene, shards, s
 NAME = "record"
 VERSION = 1
 PARAMS = ["record", "seed"]
-OUTPUTS = ["bop/camera.json", "bop/scenes.json", "bop/models/models_info.json", "frames.png"]  # what the runner checks before it publishes
+OUTPUTS = [
+    "bop/camera.json",
+    "bop/scenes.json",
+    "bop/models/models_info.json",
+    "frames.png",
+]  # what the runner checks before it publishes
 
 
 def camera_from(c) -> scene.CameraModel:
@@ -55,20 +60,47 @@ def record_scene(job: dict) -> dict:
     model = source_model(job["objects_dir"], job["cleanup_dir"], job["name"], c["mesh"])
     rng = np.random.default_rng(job["seed"])
     offset = rng.uniform(-c["offset_m"], c["offset_m"], 2)
-    tab = scene.TableScene(model, cam, np.radians(job["yaw_deg"]), offset, job["seed"], light_intensity=c["light_intensity"],
-                           ambient=c["ambient"], distractors=c["distractors"], table_texture=c["table_texture"])
+    tab = scene.TableScene(
+        model,
+        cam,
+        np.radians(job["yaw_deg"]),
+        offset,
+        job["seed"],
+        light_intensity=c["light_intensity"],
+        ambient=c["ambient"],
+        distractors=c["distractors"],
+        table_texture=c["table_texture"],
+    )
     camera = tab  # what takes the pictures: the rasteriser, or the path tracer of the same scene
     if c["renderer"] == "mitsuba":
         m = c["mitsuba"]
-        camera = pathtrace.PathTracedScene(tab, np.random.default_rng([*job["seed"], 1]), spp=m["spp"], max_depth=m["max_depth"],
-                                            variant=m["variant"], threads=job["threads"])
+        camera = pathtrace.PathTracedScene(
+            tab,
+            np.random.default_rng([*job["seed"], 1]),
+            spp=m["spp"],
+            max_depth=m["max_depth"],
+            variant=m["variant"],
+            threads=job["threads"],
+        )
     traj = c["trajectories"][job["trajectory"]]
-    R_w2c, t_w2c, els, azs = scene.circle_poses(tab.center, traj["radius_m"], traj["elevations_deg"], traj["azimuths"],
-                                                azimuth0_deg=float(rng.uniform(0, 360.0 / traj["azimuths"])))
+    R_w2c, t_w2c, els, azs = scene.circle_poses(
+        tab.center,
+        traj["radius_m"],
+        traj["elevations_deg"],
+        traj["azimuths"],
+        azimuth0_deg=float(rng.uniform(0, 360.0 / traj["azimuths"])),
+    )
     folder = job["folder"]
     cams, gts, infos, rows, pairs = {}, {}, {}, [], []
     for i in range(len(R_w2c)):
-        shot = camera.capture(R_w2c[i], t_w2c[i], np.random.default_rng([job["seed"], i]), c["noise_std"], c["blur_sigma"], c["depth_noise"])
+        shot = camera.capture(
+            R_w2c[i],
+            t_w2c[i],
+            np.random.default_rng([job["seed"], i]),
+            c["noise_std"],
+            c["blur_sigma"],
+            c["depth_noise"],
+        )
         bop.write_frame(folder, i, shot["rgb"], shot["depth"], {k: [shot[k]] for k in ("mask", "mask_visib")})
         if i in job["pairs"] and "rgb_raster" in shot:  # both renderers' pictures of this pose, for renderers.png
             pairs.append([_thumb(shot["rgb_raster"]), _thumb(shot["rgb"])])
@@ -76,12 +108,19 @@ def record_scene(job: dict) -> dict:
         cams[i] = bop.camera_entry(cam.K, R_w2c[i], t_w2c[i])
         gts[i] = [bop.gt_entry(job["obj_id"], R_m2c, t_m2c)]
         infos[i] = [_gt_info(shot["mask"], shot["mask_visib"])]
-        rows.append({"scene_id": job["scene_id"], "im_id": i, "elevation_deg": float(els[i]), "azimuth_deg": float(azs[i])})
+        rows.append(
+            {"scene_id": job["scene_id"], "im_id": i, "elevation_deg": float(els[i]), "azimuth_deg": float(azs[i])}
+        )
     camera.close()
     bop.write_json(folder / "scene_camera.json", cams)
     bop.write_json(folder / "scene_gt.json", gts)
     bop.write_json(folder / "scene_gt_info.json", infos)
-    return {"scene_id": job["scene_id"], "rows": rows, "visib_fract": [x[0]["visib_fract"] for x in infos.values()], "pairs": pairs}
+    return {
+        "scene_id": job["scene_id"],
+        "rows": rows,
+        "visib_fract": [x[0]["visib_fract"] for x in infos.values()],
+        "pairs": pairs,
+    }
 
 
 def _thumb(rgb: np.ndarray) -> np.ndarray:
@@ -104,11 +143,20 @@ def _pair_frames(trajectory: dict) -> list[int]:
 def _gt_info(mask, visib) -> dict:
     def bbox(m):
         ys, xs = np.nonzero(m)
-        return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)] if len(xs) else [-1, -1, -1, -1]
+        return (
+            [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)]
+            if len(xs)
+            else [-1, -1, -1, -1]
+        )
 
     n_all, n_vis = int(mask.sum()), int(visib.sum())
-    return {"bbox_obj": bbox(mask), "bbox_visib": bbox(visib), "px_count_all": n_all, "px_count_visib": n_vis,
-            "visib_fract": n_vis / n_all if n_all else 0.0}
+    return {
+        "bbox_obj": bbox(mask),
+        "bbox_visib": bbox(visib),
+        "px_count_all": n_all,
+        "px_count_visib": n_vis,
+        "visib_fract": n_vis / n_all if n_all else 0.0,
+    }
 
 
 def write_models(cleanup_dir, names, folder) -> None:
@@ -124,8 +172,15 @@ def write_models(cleanup_dir, names, folder) -> None:
         hull = m.convex_hull.vertices
         lo, hi = m.vertices.min(0), m.vertices.max(0)
         d = np.sqrt(((hull[:, None] - hull[None]) ** 2).sum(-1)).max()
-        info[k] = {"diameter": float(d), "min_x": lo[0], "min_y": lo[1], "min_z": lo[2],
-                   "size_x": hi[0] - lo[0], "size_y": hi[1] - lo[1], "size_z": hi[2] - lo[2]}
+        info[k] = {
+            "diameter": float(d),
+            "min_x": lo[0],
+            "min_y": lo[1],
+            "min_z": lo[2],
+            "size_x": hi[0] - lo[0],
+            "size_y": hi[1] - lo[1],
+            "size_z": hi[2] - lo[2],
+        }
     bop.write_json(folder / "models_info.json", {k: {a: float(b) for a, b in v.items()} for k, v in info.items()})
 
 
@@ -141,8 +196,20 @@ def run(ctx) -> dict:
     cam = camera_from(ctx.cfg.record.camera)
     root = ctx.out / "bop"
     write_models(ctx.inputs["cleanup"], names, root / "models")
-    (root / "camera.json").write_text(json.dumps({"cx": cam.cx, "cy": cam.cy, "fx": cam.fx, "fy": cam.fy,
-                                                  "width": cam.width, "height": cam.height, "depth_scale": 1.0}, indent=1))
+    (root / "camera.json").write_text(
+        json.dumps(
+            {
+                "cx": cam.cx,
+                "cy": cam.cy,
+                "fx": cam.fx,
+                "fy": cam.fy,
+                "width": cam.width,
+                "height": cam.height,
+                "depth_scale": 1.0,
+            },
+            indent=1,
+        )
+    )
     jobs = []
     first = next(iter(c["trajectories"]))
     for trajectory in c["trajectories"]:
@@ -151,19 +218,40 @@ def run(ctx) -> dict:
             for p in range(c["placements"]):
                 scene_id += 1
                 yaw = 360.0 * p / c["placements"] + float(np.random.default_rng([ctx.cfg.seed, k, p]).uniform(-10, 10))
-                jobs.append({"name": name, "obj_id": k + 1, "yaw_deg": yaw, "placement": p, "trajectory": trajectory,
-                             "scene_id": scene_id, "seed": [int(ctx.cfg.seed), k, p, len(jobs)], "cfg": c, "camera": cam,
-                             "folder": bop.scene_folder(root, f"test_{trajectory}", scene_id), "gl_platform": ctx.gl_platform,
-                             "threads": 1 if ctx.workers > 1 else None,
-                             "pairs": _pair_frames(c["trajectories"][trajectory]) if trajectory == first and p == 0 else [], "objects_dir": ctx.inputs["objects"], "cleanup_dir": ctx.inputs["cleanup"]})
-    n_frames = sum(len(t["elevations_deg"]) * t["azimuths"] for t in c["trajectories"].values()) * c["placements"] * len(names)
+                jobs.append(
+                    {
+                        "name": name,
+                        "obj_id": k + 1,
+                        "yaw_deg": yaw,
+                        "placement": p,
+                        "trajectory": trajectory,
+                        "scene_id": scene_id,
+                        "seed": [int(ctx.cfg.seed), k, p, len(jobs)],
+                        "cfg": c,
+                        "camera": cam,
+                        "folder": bop.scene_folder(root, f"test_{trajectory}", scene_id),
+                        "gl_platform": ctx.gl_platform,
+                        "threads": 1 if ctx.workers > 1 else None,
+                        "pairs": _pair_frames(c["trajectories"][trajectory]) if trajectory == first and p == 0 else [],
+                        "objects_dir": ctx.inputs["objects"],
+                        "cleanup_dir": ctx.inputs["cleanup"],
+                    }
+                )
+    n_frames = (
+        sum(len(t["elevations_deg"]) * t["azimuths"] for t in c["trajectories"].values()) * c["placements"] * len(names)
+    )
     bar = tqdm(total=n_frames, desc="record", unit="frame", disable=not ctx.progress)
     index, visib, pairs = {t: {} for t in c["trajectories"]}, [], {}
     for job, res in zip(jobs, shards.map_units(record_scene, jobs, ctx.workers)):
         if res["pairs"]:
             pairs[job["name"]] = [tile for pair in res["pairs"] for tile in pair]
-        index[job["trajectory"]][job["scene_id"]] = {"object": job["name"], "obj_id": job["obj_id"], "placement": job["placement"],
-                                                     "yaw_deg": job["yaw_deg"], "images": res["rows"]}
+        index[job["trajectory"]][job["scene_id"]] = {
+            "object": job["name"],
+            "obj_id": job["obj_id"],
+            "placement": job["placement"],
+            "yaw_deg": job["yaw_deg"],
+            "images": res["rows"],
+        }
         visib += res["visib_fract"]
         bar.update(len(res["rows"]))
     bar.close()
@@ -171,10 +259,20 @@ def run(ctx) -> dict:
     store.write_json(root / "objects.json", [{"obj_id": k + 1, "name": n} for k, n in enumerate(names)])
     _sheet(root, c, names, ctx.out / "frames.png")
     if pairs:  # the same poses rasterised and path-traced, side by side
-        report.contact_sheet(list(pairs.values()), list(pairs), [["raster", "path-traced"] * (len(t) // 2) for t in pairs.values()],
-                             scale_to=160).save(ctx.out / "renderers.png")
-    return {"frames": n_frames, "scenes": len(jobs), "renderer": c["renderer"], "splits": [f"test_{t}" for t in c["trajectories"]],
-            "mean_visib_fract": float(np.mean(visib)), "min_visib_fract": float(np.min(visib))}
+        report.contact_sheet(
+            list(pairs.values()),
+            list(pairs),
+            [["raster", "path-traced"] * (len(t) // 2) for t in pairs.values()],
+            scale_to=160,
+        ).save(ctx.out / "renderers.png")
+    return {
+        "frames": n_frames,
+        "scenes": len(jobs),
+        "renderer": c["renderer"],
+        "splits": [f"test_{t}" for t in c["trajectories"]],
+        "mean_visib_fract": float(np.mean(visib)),
+        "min_visib_fract": float(np.min(visib)),
+    }
 
 
 def _sheet(root, c, names, path) -> None:
@@ -184,7 +282,7 @@ def _sheet(root, c, names, path) -> None:
     first = next(iter(c["trajectories"]))
     rows, labels = [], []
     for k, name in enumerate(names):
-        sc = bop.BopScene(bop.scene_folder(root, f"test_{first}", k * c['placements'] + 1))
+        sc = bop.BopScene(bop.scene_folder(root, f"test_{first}", k * c["placements"] + 1))
         picks = np.linspace(0, len(sc.im_ids) - 1, 6).astype(int)
         frames = [np.asarray(Image.open(sc.image_path(sc.im_ids[i])).convert("RGB").resize((160, 120))) for i in picks]
         rows.append([np.pad(f, ((20, 20), (0, 0), (0, 0))) for f in frames])  # letterboxed to square tiles

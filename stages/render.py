@@ -25,14 +25,25 @@ def units(ctx) -> list[dict]:
     for obj in artifacts.objects(src):
         diff_mask = src / obj["name"] / "diff_mask.png" if obj["diff_mask"] else None
         for start in range(0, len(R), ctx.cfg.render.chunk):
-            out.append({"object": obj["name"], "mesh": src / obj["name"] / "mesh.obj", "diff_mask": diff_mask, "settings": s,
-                        "R": R[start:start + ctx.cfg.render.chunk], "start": start, "gl_platform": ctx.gl_platform})
+            out.append(
+                {
+                    "object": obj["name"],
+                    "mesh": src / obj["name"] / "mesh.obj",
+                    "diff_mask": diff_mask,
+                    "settings": s,
+                    "R": R[start : start + ctx.cfg.render.chunk],
+                    "start": start,
+                    "gl_platform": ctx.gl_platform,
+                }
+            )
     return out
 
 
 def compute(unit: dict) -> dict:
     render.choose_gl_platform(unit["gl_platform"])
-    return {"object": unit["object"]} | render.render_range(unit["mesh"], unit["diff_mask"], unit["settings"], unit["R"], unit["start"])
+    return {"object": unit["object"]} | render.render_range(
+        unit["mesh"], unit["diff_mask"], unit["settings"], unit["R"], unit["start"]
+    )
 
 
 def run(ctx) -> dict:
@@ -48,8 +59,19 @@ def assemble(ctx, results) -> dict:
     arrays, last = {}, {}
     for obj in listing:
         g = store.open_zarr(ctx.out / obj["name"] / "views.zarr", mode="w")
-        arrays[obj["name"]] = (g, store.create_arrays(g, {"rgb": ((n, S, S, 3), "uint8"), "mask": ((n, S, S), "bool"),
-                                                          "diff_fraction": ((n,), "float32"), "K": ((n, 3, 3), "float64")}, chunk))
+        arrays[obj["name"]] = (
+            g,
+            store.create_arrays(
+                g,
+                {
+                    "rgb": ((n, S, S, 3), "uint8"),
+                    "mask": ((n, S, S), "bool"),
+                    "diff_fraction": ((n,), "float32"),
+                    "K": ((n, 3, 3), "float64"),
+                },
+                chunk,
+            ),
+        )
         for key, value in {"R": R, "direction_index": di, "inplane_index": ki}.items():
             g.create_array(key, data=value, chunks=(min(chunk, n), *value.shape[1:]))
     for part in results:
@@ -63,15 +85,28 @@ def assemble(ctx, results) -> dict:
     for obj in listing:
         name = obj["name"]
         g, arr = arrays[name]
-        g.attrs.update({"object": name, "distance_m": last[name]["distance"], "K_full": last[name]["K_full"].tolist(),
-                        "rotation_convention": "object-to-camera, OpenCV axes (BOP cam_R_m2c)",
-                        "light_intensity": s.light_intensity, "ambient": s.ambient, "crop_scale": s.crop_scale,
-                        "n_directions": ctx.cfg.render.n_directions, "n_inplane": ctx.cfg.render.n_inplane,
-                        "has_diff_mask": obj["diff_mask"]})
+        g.attrs.update(
+            {
+                "object": name,
+                "distance_m": last[name]["distance"],
+                "K_full": last[name]["K_full"].tolist(),
+                "rotation_convention": "object-to-camera, OpenCV axes (BOP cam_R_m2c)",
+                "light_intensity": s.light_intensity,
+                "ambient": s.ambient,
+                "crop_scale": s.crop_scale,
+                "n_directions": ctx.cfg.render.n_directions,
+                "n_inplane": ctx.cfg.render.n_inplane,
+                "has_diff_mask": obj["diff_mask"],
+            }
+        )
         rows.append(list(arr["rgb"].get_orthogonal_selection((sample,))))
         df = arr["diff_fraction"][:]
         captions.append([f"d={df[i]:.2f}" for i in sample])
-        summary[name] = {"views": n, "mean_diff_fraction": float(df.mean()), "views_showing_difference": int((df > 0).sum())}
+        summary[name] = {
+            "views": n,
+            "mean_diff_fraction": float(df.mean()),
+            "views_showing_difference": int((df > 0).sum()),
+        }
     report.contact_sheet(rows, [o["name"] for o in listing], captions).save(ctx.out / "sheet.png")
     store.write_json(ctx.out / "objects.json", listing)
     return summary

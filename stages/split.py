@@ -10,7 +10,6 @@ and ambiguities are normalised per object so that its least ambiguous label view
 never none, and 1 keeps every view.
 """
 
-
 import numpy as np
 
 from aoc_core import artifacts, geometry, nbv, store

@@ -24,7 +24,12 @@ from aoc_core import artifacts, bop, classifier, render, report, store, tabletop
 NAME = "validate"
 VERSION = 1
 PARAMS = ["validate"]
-OUTPUTS = ["metrics.json", "predictions.csv", "confusion.png", "crops.png"]  # what the runner checks before it publishes
+OUTPUTS = [
+    "metrics.json",
+    "predictions.csv",
+    "confusion.png",
+    "crops.png",
+]  # what the runner checks before it publishes
 
 
 def key_material(params: dict) -> dict:
@@ -49,8 +54,14 @@ def bucket_metrics(truth, pred, amb, edges, n_classes) -> list[dict]:
     for name, sel in zip(bucket_names(edges), [amb < e for e in edges] + [np.ones(len(truth), bool)]):
         cm = np.zeros((n_classes, n_classes), int)
         np.add.at(cm, (truth[sel], pred[sel]), 1)
-        rows.append({"bucket": name, "n": int(sel.sum()), "accuracy": float((truth[sel] == pred[sel]).mean()) if sel.any() else None,
-                     "confusion": cm.tolist()})
+        rows.append(
+            {
+                "bucket": name,
+                "n": int(sel.sum()),
+                "accuracy": float((truth[sel] == pred[sel]).mean()) if sel.any() else None,
+                "confusion": cm.tolist(),
+            }
+        )
     return rows
 
 
@@ -68,8 +79,10 @@ def run(ctx) -> dict:
     unknown = sorted(set(obj_ids.values()) - set(names))
     if unknown:
         raise ValueError(f"validate.obj_ids names objects {unknown} that the group does not have ({names})")
-    hulls = {i: np.asarray(trimesh.load(ctx.inputs["cleanup"] / n / "mesh.obj", force="mesh").convex_hull.vertices)
-             for i, n in obj_ids.items()}
+    hulls = {
+        i: np.asarray(trimesh.load(ctx.inputs["cleanup"] / n / "mesh.obj", force="mesh").convex_hull.vertices)
+        for i, n in obj_ids.items()
+    }
     detect = bop.known_pose_detector(hulls, settings.crop_scale)
     rank = {n: store.open_zarr(ctx.inputs["rank"] / n / "rank.zarr") for n in names}
     rank = {n: (g["direction"][:], g["ambiguity"][:]) for n, g in rank.items()}
@@ -78,8 +91,10 @@ def run(ctx) -> dict:
     ignored = {int(i) for i in (c.get("ignore_obj_ids") or [])}
     unmapped = sorted({a.obj_id for sc in scenes for anns in sc.gt.values() for a in anns} - set(obj_ids) - ignored)
     if unmapped:
-        raise ValueError(f"{split}: frames annotate obj_id {unmapped}, which validate.obj_ids ({obj_ids}) does not "
-                         "map to an object; map them, or list them in validate.ignore_obj_ids to leave them out")
+        raise ValueError(
+            f"{split}: frames annotate obj_id {unmapped}, which validate.obj_ids ({obj_ids}) does not "
+            "map to an object; map them, or list them in validate.ignore_obj_ids to leave them out"
+        )
     bar = tqdm(total=sum(len(s.im_ids) for s in scenes), desc="validate", unit="frame", disable=not ctx.progress)
     for sc in scenes:
         check = bool(c.detector) and (sc.folder / "depth").is_dir() and (sc.folder / "mask_visib").is_dir()
@@ -110,11 +125,20 @@ def run(ctx) -> dict:
     pred = probs.argmax(1)
     buckets = bucket_metrics(truth, pred, amb, list(c.buckets), len(names))
     share = np.bincount(pred, minlength=len(names)) / len(pred)
-    metrics = {"classes": names, "buckets": buckets, "accuracy": {b["bucket"]: b["accuracy"] for b in buckets},
-               "n": {b["bucket"]: b["n"] for b in buckets}, "one_class_fraction": float(share.max()),
-               "prediction_share": dict(zip(names, share.tolist())), "split": str(split), "crop": c.crop,
-               "per_class_accuracy": {n: float((pred[truth == k] == k).mean()) if (truth == k).any() else None for k, n in enumerate(names)},
-               "detector": detector_metrics(found)}
+    metrics = {
+        "classes": names,
+        "buckets": buckets,
+        "accuracy": {b["bucket"]: b["accuracy"] for b in buckets},
+        "n": {b["bucket"]: b["n"] for b in buckets},
+        "one_class_fraction": float(share.max()),
+        "prediction_share": dict(zip(names, share.tolist())),
+        "split": str(split),
+        "crop": c.crop,
+        "per_class_accuracy": {
+            n: float((pred[truth == k] == k).mean()) if (truth == k).any() else None for k, n in enumerate(names)
+        },
+        "detector": detector_metrics(found),
+    }
     store.write_json(ctx.out / "metrics.json", metrics)
     with open(ctx.out / "predictions.csv", "w", newline="") as f:
         w = csv.writer(f)
@@ -133,7 +157,9 @@ def detector_check(sc: bop.BopScene, frame) -> tuple[float, float]:
     from PIL import Image
 
     ann = frame.gt[0]
-    f = tabletop.detect(frame.depth, frame.K, up=frame.R_w2c @ np.array([0.0, 0.0, 1.0]) if frame.R_w2c is not None else None)
+    f = tabletop.detect(
+        frame.depth, frame.K, up=frame.R_w2c @ np.array([0.0, 0.0, 1.0]) if frame.R_w2c is not None else None
+    )
     visible = np.asarray(Image.open(sc.mask_path(frame.im_id, 0))) > 0
     if f is None or not visible.any():
         return 0.0, float("inf")
@@ -149,9 +175,15 @@ def detector_metrics(found: list[tuple[float, float]]) -> dict | None:
     if not found:
         return None
     iou, err = np.array(found).T
-    return {"n": len(found), "iou_ge_0.7": float(np.mean(iou >= 0.7)), "median_iou": float(np.median(iou)),
-            "min_iou": float(iou.min()), "missed": int(np.sum(np.isinf(err))),
-            "median_position_error_m": float(np.median(err)), "p90_position_error_m": float(np.percentile(err, 90))}
+    return {
+        "n": len(found),
+        "iou_ge_0.7": float(np.mean(iou >= 0.7)),
+        "median_iou": float(np.median(iou)),
+        "min_iou": float(iou.min()),
+        "missed": int(np.sum(np.isinf(err))),
+        "median_position_error_m": float(np.median(err)),
+        "p90_position_error_m": float(np.percentile(err, 90)),
+    }
 
 
 def _mask(sc, im_id, j):
@@ -162,15 +194,22 @@ def _mask(sc, im_id, j):
 
 def crops_sheet(crops, truth, pred, probs, amb, names, path, n: int = 10) -> None:
     """Rows: correct crops of low ambiguity, correct of high ambiguity, mistakes (most confident first)."""
-    groups = [("right, amb<0.5", (pred == truth) & (amb < 0.5)), ("right, amb>=0.5", (pred == truth) & (amb >= 0.5)),
-              ("wrong", pred != truth)]
+    groups = [
+        ("right, amb<0.5", (pred == truth) & (amb < 0.5)),
+        ("right, amb>=0.5", (pred == truth) & (amb >= 0.5)),
+        ("wrong", pred != truth),
+    ]
     rows, labels, caps = [], [], []
     rng = np.random.default_rng(0)
     for label, sel in groups:
         idx = np.nonzero(sel)[0]
         if not len(idx):
             continue
-        idx = idx[np.argsort(-probs[idx, pred[idx]])][:n] if label == "wrong" else rng.choice(idx, min(n, len(idx)), replace=False)
+        idx = (
+            idx[np.argsort(-probs[idx, pred[idx]])][:n]
+            if label == "wrong"
+            else rng.choice(idx, min(n, len(idx)), replace=False)
+        )
         rows.append([crops[i] for i in idx])
         labels.append(label)
         caps.append([f"{names[pred[i]][:7]} {amb[i]:.2f}" for i in idx])

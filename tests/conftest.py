@@ -13,8 +13,8 @@ if os.environ.get("PYTEST_XDIST_WORKER"):  # several test processes share the co
 import pytest
 from hydra.core.global_hydra import GlobalHydra
 
-from aoc_core.pipeline import run_pipeline
 from aoc.app import ROOT, compose
+from aoc_core.pipeline import run_pipeline
 
 
 def make_cfg(artifacts: Path, *overrides: str, group: str = "foodboxes", preset: str = "tiny"):
@@ -28,8 +28,17 @@ class Runner:
         self.artifacts, self.lock = artifacts, lock
         self.lines: list[str] = []
 
-    def __call__(self, target: str, *overrides: str, group: str = "foodboxes", dry_run=False, force=None, workers=1,
-                 group_cfg: dict | None = None, shard: tuple[int, int] | None = None):
+    def __call__(
+        self,
+        target: str,
+        *overrides: str,
+        group: str = "foodboxes",
+        dry_run=False,
+        force=None,
+        workers=1,
+        group_cfg: dict | None = None,
+        shard: tuple[int, int] | None = None,
+    ):
         cfg = make_cfg(self.artifacts, *overrides, group=group)
         if group_cfg is not None:  # a group written by the test, as a user's conf/group/<name>.yaml
             cfg.group = group_cfg
@@ -37,8 +46,18 @@ class Runner:
         from filelock import FileLock
 
         with FileLock(str(self.lock)) if self.lock else contextlib.nullcontext():
-            return run_pipeline(cfg, ROOT / "pipeline.yaml", target=target, dry_run=dry_run, force=force,
-                                workers=workers, progress=False, trainer=dict(cfg.trainer), shard=shard, echo=self.lines.append)
+            return run_pipeline(
+                cfg,
+                ROOT / "pipeline.yaml",
+                target=target,
+                dry_run=dry_run,
+                force=force,
+                workers=workers,
+                progress=False,
+                trainer=dict(cfg.trainer),
+                shard=shard,
+                echo=self.lines.append,
+            )
 
 
 @pytest.fixture

@@ -7,11 +7,21 @@ import numpy as np
 from aoc_core import objects
 
 FACE_COLOURS = {  # saturated, so lighting changes brightness but never which one is closest
-    "front": (255, 0, 0), "right": (0, 255, 0), "back": (0, 0, 255),
-    "left": (255, 255, 0), "top": (255, 0, 255), "bottom": (0, 255, 255),
+    "front": (255, 0, 0),
+    "right": (0, 255, 0),
+    "back": (0, 0, 255),
+    "left": (255, 255, 0),
+    "top": (255, 0, 255),
+    "bottom": (0, 255, 255),
 }
-FACE_DIRECTIONS = {"front": (0, -1, 0), "right": (1, 0, 0), "back": (0, 1, 0), "left": (-1, 0, 0),
-                   "top": (0, 0, 1), "bottom": (0, 0, -1)}
+FACE_DIRECTIONS = {
+    "front": (0, -1, 0),
+    "right": (1, 0, 0),
+    "back": (0, 1, 0),
+    "left": (-1, 0, 0),
+    "top": (0, 0, 1),
+    "bottom": (0, 0, -1),
+}
 
 
 def colour_box(size=(0.2, 0.12, 0.16), tex_px=128) -> objects.TexturedMesh:
@@ -20,7 +30,7 @@ def colour_box(size=(0.2, 0.12, 0.16), tex_px=128) -> objects.TexturedMesh:
     v, f, uv = objects._box_mesh(size, layout, tex_px)
     tex = np.full((tex_px, tex_px, 3), 128, np.uint8)
     for name, (x0, y0, w, h) in layout.items():
-        tex[y0:y0 + h, x0:x0 + w] = FACE_COLOURS[name]
+        tex[y0 : y0 + h, x0 : x0 + w] = FACE_COLOURS[name]
     return objects.TexturedMesh(v, f, uv, tex)
 
 
@@ -43,7 +53,11 @@ def write_dirty_obj(folder: Path, scale: float = 1000.0) -> Path:
     verts.append(np.array([5.0, 5.0, 5.0]) * scale)  # unreferenced
     uv.append(uv[0])
     base = len(verts)  # a floating speck 2 mm across, 0.4 m away
-    verts += [np.array([0.4, 0.0, 0.0]) * scale, np.array([0.402, 0.0, 0.0]) * scale, np.array([0.4, 0.002, 0.0]) * scale]
+    verts += [
+        np.array([0.4, 0.0, 0.0]) * scale,
+        np.array([0.402, 0.0, 0.0]) * scale,
+        np.array([0.4, 0.002, 0.0]) * scale,
+    ]
     uv += [uv[0]] * 3
     faces.append((base, base + 1, base + 2))
     mesh = objects.TexturedMesh(np.array(verts), np.array(faces), np.array(uv), box.texture)

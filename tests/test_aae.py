@@ -37,8 +37,19 @@ def _data(n=16, size=32, seed=0):
     return aae.ViewPairs(rgb, mask, rgb[:, 0])
 
 
-AUG = {"shift": 0.05, "scale": [1.0, 1.2], "brightness": 0.3, "contrast": 0.4, "saturation": 0.3, "hue": 0.03,
-       "blur_sigma": 1.2, "noise_std": 0.03, "invert_p": 0.0, "erase_area": [0.05, 0.15], "erase_count": 3}
+AUG = {
+    "shift": 0.05,
+    "scale": [1.0, 1.2],
+    "brightness": 0.3,
+    "contrast": 0.4,
+    "saturation": 0.3,
+    "hue": 0.03,
+    "blur_sigma": 1.2,
+    "noise_std": 0.03,
+    "invert_p": 0.0,
+    "erase_area": [0.05, 0.15],
+    "erase_count": 3,
+}
 
 
 def test_augmentation_changes_inputs_and_keeps_the_object():
@@ -62,15 +73,35 @@ def test_real_training_writes_weights_and_resumes(tmp_path):
         torch.manual_seed(0)
         return aae.AAEModule(32, [8, 16, 16, 32], 12, augment=AUG, backgrounds=np.zeros((2, 32, 32, 3), np.uint8))
 
-    first = aae.train(module(), data, tmp_path / "work", tmp_path / "out", max_steps=4, batch_size=4, seed=0,
-                      checkpoint_every=2, trainer_kwargs={"accelerator": "cpu"}, progress=False)
+    first = aae.train(
+        module(),
+        data,
+        tmp_path / "work",
+        tmp_path / "out",
+        max_steps=4,
+        batch_size=4,
+        seed=0,
+        checkpoint_every=2,
+        trainer_kwargs={"accelerator": "cpu"},
+        progress=False,
+    )
     assert first["steps"] == 4 and first["resumed_from_step"] == 0 and np.isfinite(first["final_loss"])
     assert (tmp_path / "work" / "checkpoints" / "last.ckpt").is_file()
     assert list((tmp_path / "out" / "logs").rglob("metrics.csv"))
     # a later run with more steps finds the checkpoint and carries on from step 4
     m = module()
-    second = aae.train(m, data, tmp_path / "work", tmp_path / "out2", max_steps=6, batch_size=4, seed=0,
-                       checkpoint_every=2, trainer_kwargs={"accelerator": "cpu"}, progress=False)
+    second = aae.train(
+        m,
+        data,
+        tmp_path / "work",
+        tmp_path / "out2",
+        max_steps=6,
+        batch_size=4,
+        seed=0,
+        checkpoint_every=2,
+        trainer_kwargs={"accelerator": "cpu"},
+        progress=False,
+    )
     assert second["resumed_from_step"] == 4 and second["steps"] == 6
     aae.save_weights(m, tmp_path / "aae.pt")
     state = torch.load(tmp_path / "aae.pt", weights_only=True)
@@ -85,7 +116,9 @@ def test_real_training_writes_weights_and_resumes(tmp_path):
 def test_ddp_training_on_two_cpu_processes(runner):
     """Lightning's trainer settings come from config: DDP over 2 CPU processes (gloo) trains the
     same stage and writes the same kind of artifact."""
-    out = runner("encoder", "encoder=aae", "trainer.accelerator=cpu", "trainer.devices=2", "trainer.strategy=ddp_spawn")[-1]
+    out = runner(
+        "encoder", "encoder=aae", "trainer.accelerator=cpu", "trainer.devices=2", "trainer.strategy=ddp_spawn"
+    )[-1]
     manifest = store.read_manifest(out.path)
     assert out.status == "ran"
     logged = [l.split(",") for l in (out.path / "logs" / "version_0" / "metrics.csv").read_text().splitlines()[1:]]
@@ -95,4 +128,6 @@ def test_ddp_training_on_two_cpu_processes(runner):
     torch.manual_seed(0)  # the stage's initial weights (seed 0, tiny sizes)
     init = aae.AAEModule(32, [8, 16, 16, 32], 16).state_dict()
     assert not torch.equal(trained["encoder.fc.weight"], init["encoder.fc.weight"])  # the workers' training came back
-    assert runner("encoder", "encoder=aae", dry_run=True)[-1].key == out.key  # where and how it trains is not part of the key
+    assert (
+        runner("encoder", "encoder=aae", dry_run=True)[-1].key == out.key
+    )  # where and how it trains is not part of the key

@@ -7,9 +7,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from aoc_core import geometry, inference, nbv, reachability
 from aoc import app, groups
-from aoc_core import policy
+from aoc_core import geometry, inference, nbv, policy, reachability
 from tests.conftest import Runner
 
 
@@ -40,8 +39,12 @@ def test_next_best_view_picks_the_front_of_the_mustard_from_its_back(tmp_path):
     runner = Runner(tmp_path / "artifacts")
     cleanup = runner("cleanup", group="mustard_ideal")[-1].path
     dirs = geometry.fibonacci_directions(60)
-    part = render.render_range(cleanup / "classic" / "mesh.obj", cleanup / "classic" / "diff_mask.png",
-                               render.RenderSettings(size=48), geometry.look_at_rotation(dirs))
+    part = render.render_range(
+        cleanup / "classic" / "mesh.obj",
+        cleanup / "classic" / "diff_mask.png",
+        render.RenderSettings(size=48),
+        geometry.look_at_rotation(dirs),
+    )
     amb = 1.0 - part["diff_fraction"] / part["diff_fraction"].max()
     front = dirs[np.argmin(amb)]  # where the label is, in the object's frame
     assert front[1] < -0.5  # the generated label faces -Y
@@ -74,7 +77,10 @@ class Toy:
         self.names = ["a", "b"]
         self.labels = [(dirs, np.where(dirs[:, 1] > 0.9, 0.0, 1.0))] * 2
         R = geometry.look_at_rotation(dirs)
-        self.codebooks = [Codebook(np.eye(len(R), 8, dtype=np.float32), R), Codebook(np.eye(len(R), 8, dtype=np.float32), R)]
+        self.codebooks = [
+            Codebook(np.eye(len(R), 8, dtype=np.float32), R),
+            Codebook(np.eye(len(R), 8, dtype=np.float32), R),
+        ]
         self.temperature = 0.05
 
     def world_hypotheses(self, hyps, R_c2w):
@@ -87,9 +93,17 @@ class Toy:
     def view(self, cands, i, probs, amb):
         R_w2c = cands.R_w2c[i]
         R_m2c = R_w2c  # the hypothesis: the object unrotated in the world
-        return {"hypotheses": [("a", R_m2c, 0.9), ("b", R_m2c, 0.9)], "ambiguity": amb, "probs": np.asarray(probs, float),
-                "R_c2w": R_w2c.T, "R_w2c": R_w2c, "centre": cands.centres[i], "target": np.zeros(3), "fix": np.eye(3),
-                "z": np.zeros(8, np.float32)}
+        return {
+            "hypotheses": [("a", R_m2c, 0.9), ("b", R_m2c, 0.9)],
+            "ambiguity": amb,
+            "probs": np.asarray(probs, float),
+            "R_c2w": R_w2c.T,
+            "R_w2c": R_w2c,
+            "centre": cands.centres[i],
+            "target": np.zeros(3),
+            "fix": np.eye(3),
+            "z": np.zeros(8, np.float32),
+        }
 
 
 def test_paper_policy_stops_when_unambiguous_or_out_of_moves_and_never_revisits():
@@ -149,7 +163,9 @@ def test_belief_policy_fuses_views_and_moves_to_where_the_label_shows():
         visited.append(c.next_index)
     assert len(set(visited)) == len(visited)
     # given next views: the first unvisited of the order, the base's stop rule
-    given = policy.GivenNextView(policy.BeliefPolicy(confidence=0.999, max_moves=7, min_gain=0.0), np.array([0, 5, 3, 1, 2, 4, 6, 7]))
+    given = policy.GivenNextView(
+        policy.BeliefPolicy(confidence=0.999, max_moves=7, min_gain=0.0), np.array([0, 5, 3, 1, 2, 4, 6, 7])
+    )
     given.reset()
     visited = [0]
     for _ in range(3):
@@ -163,8 +179,18 @@ def test_panda_reaches_in_front_of_it_not_behind_its_base_or_under_the_table():
 
     panda = reachability.Panda(object_box=([0, 0, 0.13], [0.1, 0.1, 0.13]))  # base at x = -0.6, the object at 0
     target = np.array([0.0, 0.0, 0.13])
-    front = look_at_w2c(target + 0.4 * np.array([np.cos(np.radians(40)) * np.cos(np.radians(225)),
-                                                  np.cos(np.radians(40)) * np.sin(np.radians(225)), np.sin(np.radians(40))]), target)
+    front = look_at_w2c(
+        target
+        + 0.4
+        * np.array(
+            [
+                np.cos(np.radians(40)) * np.cos(np.radians(225)),
+                np.cos(np.radians(40)) * np.sin(np.radians(225)),
+                np.sin(np.radians(40)),
+            ]
+        ),
+        target,
+    )
     assert panda.reach(*front).ok  # between the robot and the object, 40 deg above the table
     behind = panda.reach(*look_at_w2c(np.array([-1.6, 0.0, 0.3]), target))  # a metre behind the base
     assert not behind.ok and behind.reason == "ik"
@@ -241,8 +267,14 @@ def test_active_classifier_classifies_or_asks_to_move(tiny_active):
 def test_active_stage_writes_the_metrics_and_trial_log(tiny_active):
     runner, out = tiny_active
     m = json.loads((out["active"].path / "metrics.json").read_text())
-    for key in ("online_accuracy", "online_mean_moves", "online_random_accuracy", "online_nomove_accuracy", "online_fused_accuracy",
-                "online_reachable_unambiguous"):
+    for key in (
+        "online_accuracy",
+        "online_mean_moves",
+        "online_random_accuracy",
+        "online_nomove_accuracy",
+        "online_fused_accuracy",
+        "online_reachable_unambiguous",
+    ):
         assert 0.0 <= m[key] <= (3 if "moves" in key else 1)
     for key in ("offline_nbv_success", "offline_random_success", "offline_best_view_success"):
         assert len(m[key]) == 4 and all(0.0 <= v <= 1.0 for v in m[key])
@@ -250,7 +282,10 @@ def test_active_stage_writes_the_metrics_and_trial_log(tiny_active):
         assert curves["best_view"][0] == curves["nbv"][0], name
         for k in ("nbv", "random", "best_view"):
             assert len(curves[k + "_reachable"]) == 4 and all(0.0 <= v <= 1.0 for v in curves[k + "_reachable"])
-    assert set(m["offline_reachable"]) == {"nbv", "random", "best_view", "starts"} and 0 <= m["offline_reachable"]["starts"] <= m["offline"]["starts"]
+    assert (
+        set(m["offline_reachable"]) == {"nbv", "random", "best_view", "starts"}
+        and 0 <= m["offline_reachable"]["starts"] <= m["offline"]["starts"]
+    )
     assert m["n_trials"] == 4
     rows = list(csv.DictReader(open(out["active"].path / "trials.csv")))
     assert len(rows) == 16 and {r["policy"] for r in rows} == {"paper", "belief", "random", "detected"}
@@ -263,7 +298,9 @@ def test_active_stage_writes_the_metrics_and_trial_log(tiny_active):
             assert all(a >= 0.4 for a in amb[:-1])  # it moved only away from ambiguous views
         true = [float(x) for x in r["true_ambiguities"].split()]
         best = float(r["best_reachable_true_ambiguity"])
-        assert len(true) == len(path) and 0.0 <= best <= min(true) + 1e-3 <= 1.001  # the best reachable one is a ceiling
+        assert (
+            len(true) == len(path) and 0.0 <= best <= min(true) + 1e-3 <= 1.001
+        )  # the best reachable one is a ceiling
     trials = [r for r in rows if r["policy"] == m["policy"]]
     reached = [float(r["best_reachable_true_ambiguity"]) < 0.4 for r in trials]
     assert m["online_reachable_unambiguous"] == np.mean(reached)
@@ -272,9 +309,13 @@ def test_active_stage_writes_the_metrics_and_trial_log(tiny_active):
     for t in range(4):  # every policy starts from the same pose and sees the same first picture
         same = [r for r in rows if int(r["trial"]) == t]
         assert len({r["start"] for r in same}) == 1
-        assert len({r["ambiguities"].split()[0] for r in same if r["policy"] != "detected"}) == 1  # detected: its own crop
+        assert (
+            len({r["ambiguities"].split()[0] for r in same if r["policy"] != "detected"}) == 1
+        )  # detected: its own crop
     for name, per in m["policies"].items():  # accuracy after b moves; its last value is the final one
-        assert len(per["accuracy_vs_moves"]) == 4 and per["accuracy_vs_moves"][-1] == pytest.approx(per["online_accuracy"])
+        assert len(per["accuracy_vs_moves"]) == 4 and per["accuracy_vs_moves"][-1] == pytest.approx(
+            per["online_accuracy"]
+        )
         assert 0.0 <= per["ece"] <= 1.0 and per["nll"] >= 0.0
         if name != "nomove":
             mine = [r for r in rows if r["policy"] == name]
@@ -283,7 +324,9 @@ def test_active_stage_writes_the_metrics_and_trial_log(tiny_active):
     assert m["online_accuracy"] == m["policies"][m["policy"]]["online_accuracy"]
     reach = json.loads((out["reachability"].path / "manifest.json").read_text())["summary"]
     assert 0 < reach["strawberry"]["reachable"] < reach["strawberry"]["candidates"] == 12
-    assert (out["active"].path / "offline.png").stat().st_size > 0 and (out["reachability"].path / "reach.png").is_file()
+    assert (out["active"].path / "offline.png").stat().st_size > 0 and (
+        out["reachability"].path / "reach.png"
+    ).is_file()
 
 
 def test_the_tabletop_detector_finds_the_object_in_the_depth_image(tiny_active):
@@ -335,18 +378,20 @@ def test_the_tabletop_detector_survives_holes_and_finds_nothing_on_an_empty_tabl
     whole = tabletop.detect(f.depth, f.K, up=up)
     holed = f.depth.copy()
     for y, x in np.random.default_rng(0).integers(0, holed.shape, (20, 2)):
-        holed[y:y + 8, x:x + 8] = 0.0  # blocks anywhere, the object included
+        holed[y : y + 8, x : x + 8] = 0.0  # blocks anywhere, the object included
     assert (holed[whole.mask] == 0).any() and (holed[~whole.mask] == 0).any()
     iou = lambda m: (m & whole.mask).sum() / (m | whole.mask).sum()  # noqa: E731
     found = tabletop.detect(holed, f.K, up=up)
     assert found is not None and iou(found.mask) > 0.6
-    speckled = np.where(np.random.default_rng(1).random(f.depth.shape) < 0.2, 0.0, f.depth)  # a fifth of the pixels, one by one
+    speckled = np.where(
+        np.random.default_rng(1).random(f.depth.shape) < 0.2, 0.0, f.depth
+    )  # a fifth of the pixels, one by one
     found = tabletop.detect(speckled, f.K, up=up)
     assert found is not None and iou(found.mask) > 0.8
     rows = np.flatnonzero(whole.mask.any(1))
     banded = f.depth.copy()
     middle = (rows[0] + rows[-1]) // 2
-    banded[middle - 5:middle + 5] = 0.0  # a band across the whole image, through the object's middle
+    banded[middle - 5 : middle + 5] = 0.0  # a band across the whole image, through the object's middle
     found = tabletop.detect(banded, f.K, up=up)
     assert found is not None and iou(found.mask) > 0.8  # one region, not the half nearer the image centre
     assert np.linalg.norm(found.position_cam - whole.position_cam) < 0.02
@@ -372,10 +417,20 @@ def test_the_stage_decides_as_a_loop_of_step_calls_does(tiny_active, name):
     rows = [r for r in csv.DictReader(open(folder / "offline.csv")) if r["policy"] == name]
     assert rows
     a = json.loads((folder / "manifest.json").read_text())["params"]["active"]
-    clf = app.active_classifier("foodboxes", preset="tiny", overrides=(f"artifacts_dir={runner.artifacts}",), policy=name,
-                                top_k=a["top_k"], threshold=a["threshold"], confidence=a["confidence"], min_gain=a["min_gain"],
-                                classifier_weight=a["classifier_weight"], max_moves=a["max_moves"], motion_cost=a["motion_cost"],
-                                trusted_below=json.loads((folder / "manifest.json").read_text())["params"]["split"]["threshold"])
+    clf = app.active_classifier(
+        "foodboxes",
+        preset="tiny",
+        overrides=(f"artifacts_dir={runner.artifacts}",),
+        policy=name,
+        top_k=a["top_k"],
+        threshold=a["threshold"],
+        confidence=a["confidence"],
+        min_gain=a["min_gain"],
+        classifier_weight=a["classifier_weight"],
+        max_moves=a["max_moves"],
+        motion_cost=a["motion_cost"],
+        trusted_below=json.loads((folder / "manifest.json").read_text())["params"]["split"]["threshold"],
+    )
     reach = store.open_zarr(out["reachability"].path / "recorded.zarr")
     ok = {(int(s), int(i)) for s, i, r in zip(reach["scene"][:], reach["im_id"][:], reach["reachable"][:]) if r}
     for r in rows:
@@ -401,7 +456,10 @@ def test_from_config_finds_the_artifacts_by_their_keys(tiny_active):
     clf = app.active_classifier("foodboxes", preset="tiny", overrides=overrides, threshold=0.3)
     assert clf.names == ["strawberry", "blueberry"] and clf.policy.threshold == 0.3
     split = app.compose("foodboxes", "tiny", list(overrides)).split.threshold
-    assert app.active_classifier("foodboxes", preset="tiny", overrides=overrides, policy="belief").policy.trusted_below == split
+    assert (
+        app.active_classifier("foodboxes", preset="tiny", overrides=overrides, policy="belief").policy.trusted_below
+        == split
+    )
     with pytest.raises(FileNotFoundError, match="run `make classifier GROUP=foodboxes PRESET=tiny` first"):
         app.active_classifier("foodboxes", preset="tiny", overrides=(*overrides, "classifier.lr=0.5"))
 
@@ -413,13 +471,24 @@ def test_where_prints_the_pictures_of_the_current_config(tiny_active):
     from tests.conftest import ROOT
 
     runner, out = tiny_active
-    res = subprocess.run([sys.executable, "-m", "aoc.where", str(runner.artifacts), "foodboxes", "tiny"], cwd=ROOT,
-                         capture_output=True, text=True)
+    res = subprocess.run(
+        [sys.executable, "-m", "aoc.where", str(runner.artifacts), "foodboxes", "tiny"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    )
     assert res.returncode == 0, res.stderr[-2000:]
-    assert str(out["active"].path / "offline.png") in res.stdout and str(out["classifier"].path / "inputs.png") in res.stdout
+    assert (
+        str(out["active"].path / "offline.png") in res.stdout
+        and str(out["classifier"].path / "inputs.png") in res.stdout
+    )
     assert str(runner("validate")[-1].path / "crops.png") in res.stdout
-    empty = subprocess.run([sys.executable, "-m", "aoc.where", str(runner.artifacts / "none"), "foodboxes", "tiny"],
-                           cwd=ROOT, capture_output=True, text=True)
+    empty = subprocess.run(
+        [sys.executable, "-m", "aoc.where", str(runner.artifacts / "none"), "foodboxes", "tiny"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    )
     assert empty.returncode == 0 and "validate: not run yet" in empty.stdout and "active: not run yet" in empty.stdout
 
 
@@ -436,7 +505,9 @@ def test_faster_rcnn_detector_loads_a_weights_file_and_feeds_the_crop(tiny_activ
     sc = bop.scenes(out["record"].path / "bop" / "test_active")[0]
     f = sc.frame(sc.im_ids[0])
     torch.manual_seed(0)
-    net = torchvision.models.detection.fasterrcnn_mobilenet_v3_large_fpn(weights=None, weights_backbone=None, num_classes=3)
+    net = torchvision.models.detection.fasterrcnn_mobilenet_v3_large_fpn(
+        weights=None, weights_backbone=None, num_classes=3
+    )
     torch.save(net.state_dict(), tmp_path / "det.pt")
     with pytest.raises(FileNotFoundError, match="detector weights not found"):
         detection.faster_rcnn(tmp_path / "nope.pt", "mobilenet_v3_large_fpn")
@@ -480,8 +551,12 @@ def test_grouped_active_classifier_picks_a_group_from_the_evidence_of_every_view
     runner("classifier", group="bottles")
     with pytest.raises(FileNotFoundError, match="run `make groups GROUPS=foodboxes,bottles PRESET=tiny` first"):
         groups.grouped_active_classifier(["foodboxes", "bottles"], preset="tiny", overrides=overrides)
-    res = subprocess.run([sys.executable, "-m", "aoc.groups", "preset=tiny", *overrides, "progress=false",
-                          "groups=[foodboxes,bottles]"], cwd=ROOT, capture_output=True, text=True)
+    res = subprocess.run(
+        [sys.executable, "-m", "aoc.groups", "preset=tiny", *overrides, "progress=false", "groups=[foodboxes,bottles]"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    )
     assert res.returncode == 0, res.stderr[-2000:]
     clf = groups.grouped_active_classifier(["foodboxes", "bottles"], preset="tiny", overrides=overrides, threshold=0.0)
     assert clf.groups == ["foodboxes", "bottles"] and clf.members["bottles"].names == ["lemon", "strawberry"]
@@ -504,8 +579,9 @@ def test_grouped_active_classifier_picks_a_group_from_the_evidence_of_every_view
 
     mask = np.asarray(Image.open(sc.mask_path(frames[0].im_id, 0))) > 0
     mask_box = bop.box_from_mask(mask, 1.0)
-    shared = groups.grouped_active_classifier(["foodboxes", "bottles"], preset="tiny", overrides=overrides,
-                                                           detector=lambda rgb: calls.append(1) or mask_box)
+    shared = groups.grouped_active_classifier(
+        ["foodboxes", "bottles"], preset="tiny", overrides=overrides, detector=lambda rgb: calls.append(1) or mask_box
+    )
     d = shared.step(frames[0].rgb, frames[0].K, frames[0].R_w2c, frames[0].t_w2c, frames[0].object_position(), cands)
     assert len(calls) == 1 and d.group in shared.groups  # one detector pass serves every group and the step
 
@@ -520,7 +596,9 @@ def test_memory_keeps_the_hypothesis_that_explains_every_view():
     E = np.eye(8, dtype=np.float32)
     E[4] = E[0]  # the front and the back look alike
     book = Codebook(E, R)
-    clf = inference.ActiveClassifier(["a"], None, [book], [None], None, [np.ones((1, 3))], 32, 1.2, top_k=1, memory=True)
+    clf = inference.ActiveClassifier(
+        ["a"], None, [book], [None], None, [np.ones((1, 3))], 32, 1.2, top_k=1, memory=True
+    )
     clf._views = [(E[0], np.eye(3), np.eye(3))]
     clf._pool = [("a", R[0]), ("a", R[4])]
     first = clf.verified_hypotheses(np.eye(3))
@@ -588,8 +666,14 @@ def test_codebook_search_is_the_brute_force_answer_near_its_best(tiny_active):
     assert clf.shared and clf.step_encoder.net is not clf.encoder.net
     trunk = enc.trunk_map(crop[None])
     assert np.allclose(enc.query_rows(trunk), z, atol=1e-4)
-    assert np.allclose(classifier.predict_trunk(net, trunk), classifier.predict_trunk(clf.step_net, clf.step_encoder.trunk_map(crop[None])), atol=1e-4)
-    again = inference.ActiveClassifier(clf.names, clf.encoder, clf.codebooks, clf.labels, clf.net, clf.hulls, clf.size, clf.crop_scale)
+    assert np.allclose(
+        classifier.predict_trunk(net, trunk),
+        classifier.predict_trunk(clf.step_net, clf.step_encoder.trunk_map(crop[None])),
+        atol=1e-4,
+    )
+    again = inference.ActiveClassifier(
+        clf.names, clf.encoder, clf.codebooks, clf.labels, clf.net, clf.hulls, clf.size, clf.crop_scale
+    )
     assert again.shared  # what a classifier was given can build another
 
 
@@ -597,8 +681,8 @@ def test_hypotheses_command_measures_the_codebooks_on_the_recorded_frames(tiny_a
     import subprocess
     import sys
 
-    from aoc_core import bop
     from aoc.hypotheses import measure
+    from aoc_core import bop
     from tests.conftest import ROOT
 
     runner, out = tiny_active
@@ -606,18 +690,33 @@ def test_hypotheses_command_measures_the_codebooks_on_the_recorded_frames(tiny_a
     root = out["record"].path / "bop"
     res = measure(inference.ActiveClassifier.from_artifacts(paths), root, ks=(1, 2), every=2)
     assert res["views"] == len(res["per_view"]) == sum(len(sc.im_ids[::2]) for sc in bop.scenes(root / "test_active"))
-    for d in res["objects"].values():  # the best of more hypotheses is never worse; an axis turns by at most the rotation
-        assert d["median_best_of_1_deg"] == d["median_total_deg"] and d["median_best_of_2_deg"] <= d["median_best_of_1_deg"]
+    for d in res[
+        "objects"
+    ].values():  # the best of more hypotheses is never worse; an axis turns by at most the rotation
+        assert (
+            d["median_best_of_1_deg"] == d["median_total_deg"]
+            and d["median_best_of_2_deg"] <= d["median_best_of_1_deg"]
+        )
         assert 0.0 <= d["median_axis_deg"] <= d["median_total_deg"] + 1e-6
     v = res["per_view"][-1]
     f = bop.BopScene(bop.scene_folder(root, "test_active", v["scene"])).frame(v["im_id"])
     for k in (1, 2):  # the estimate from k per object is what an ActiveClassifier with top_k=k says of that frame
-        obs = inference.ActiveClassifier.from_artifacts(paths, top_k=k).observe(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position())
+        obs = inference.ActiveClassifier.from_artifacts(paths, top_k=k).observe(
+            f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position()
+        )
         assert v["estimated"][k] == pytest.approx(obs["ambiguity"])
     labels = inference.ActiveClassifier.from_artifacts(paths).labels[["strawberry", "blueberry"].index(v["object"])]
     assert v["true"] == pytest.approx(nbv.view_ambiguity(*labels, bop.view_direction(f.gt[0].R_m2c, f.gt[0].t_m2c)))
-    cmd = [sys.executable, "-m", "aoc.hypotheses", "group=foodboxes", "preset=tiny", f"artifacts_dir={runner.artifacts}",
-           "progress=false", "hypotheses.ks=[1,2]"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "aoc.hypotheses",
+        "group=foodboxes",
+        "preset=tiny",
+        f"artifacts_dir={runner.artifacts}",
+        "progress=false",
+        "hypotheses.ks=[1,2]",
+    ]
     res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     assert res.returncode == 0, res.stderr[-2000:]
     assert "recorded views" in res.stdout and "\nstrawberry |" in res.stdout and "\n2 |" in res.stdout
@@ -632,8 +731,13 @@ def test_belief_evidence_classifier_leaves_the_objects_to_the_classifier():
 
     toy, cands = Toy(), nbv.sphere_candidates([0, 0, 0], 0.5, [0.0], 8)
     R = toy.codebooks[0].R
-    toy.codebooks = [Codebook(np.ones((len(R), 8), np.float32) / np.sqrt(8), R), Codebook(np.zeros((len(R), 8), np.float32), R)]
-    view = toy.view(cands, 0, [0.5, 0.5], 0.9) | {"z": np.ones(8, np.float32) / np.sqrt(8)}  # a's codebook matches, b's does not
+    toy.codebooks = [
+        Codebook(np.ones((len(R), 8), np.float32) / np.sqrt(8), R),
+        Codebook(np.zeros((len(R), 8), np.float32), R),
+    ]
+    view = toy.view(cands, 0, [0.5, 0.5], 0.9) | {
+        "z": np.ones(8, np.float32) / np.sqrt(8)
+    }  # a's codebook matches, b's does not
     probs = {}
     for evidence in ("joint", "classifier"):
         pol = policy.BeliefPolicy(evidence=evidence)
@@ -667,9 +771,9 @@ def test_belief_trusts_the_classifier_only_on_views_like_its_training_views():
         pol.update(toy, toy.view(cands, 0, [0.1, 0.9], 0.7))  # azimuth 0: ambiguity 0.7
         probs[trusted] = pol.probs_of(toy)
     assert np.allclose(probs[0.5], [0.5, 0.5])  # past the threshold: the codebooks' (even) word alone
-    assert probs[1.0][1] / probs[1.0][0] == pytest.approx(9.0 ** 0.3, rel=1e-6)  # weighted by 1 - 0.7
+    assert probs[1.0][1] / probs[1.0][0] == pytest.approx(9.0**0.3, rel=1e-6)  # weighted by 1 - 0.7
     pol.update(toy, toy.view(cands, 2, [0.1, 0.9], 0.0))  # the label side: fully trusted
-    assert pol.probs_of(toy)[1] / pol.probs_of(toy)[0] == pytest.approx(9.0 ** 1.3, rel=1e-6)
+    assert pol.probs_of(toy)[1] / pol.probs_of(toy)[0] == pytest.approx(9.0**1.3, rel=1e-6)
 
 
 def test_calibration_is_zero_when_confidence_is_accuracy_and_grows_when_overconfident():

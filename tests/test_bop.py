@@ -24,7 +24,12 @@ def write_scene(folder, n_images=2, depth=True):
             d = np.zeros((480, 640), np.uint16)
             d[200:280, 280:360] = 4000  # 0.4 m at depth_scale 0.1
             Image.fromarray(d).save(folder / "depth" / f"{i:06d}.png")
-        cams[str(i)] = {"cam_K": K, "depth_scale": 0.1, "cam_R_w2c": np.eye(3).ravel().tolist(), "cam_t_w2c": [0, 0, 500.0 + i]}
+        cams[str(i)] = {
+            "cam_K": K,
+            "depth_scale": 0.1,
+            "cam_R_w2c": np.eye(3).ravel().tolist(),
+            "cam_t_w2c": [0, 0, 500.0 + i],
+        }
         gts[str(i)] = [{"obj_id": 3, "cam_R_m2c": R_M2C.ravel().tolist(), "cam_t_m2c": [0.0, 0.0, 400.0]}]
     (folder / "scene_camera.json").write_text(json.dumps(cams))
     (folder / "scene_gt.json").write_text(json.dumps(gts))
@@ -66,15 +71,26 @@ def test_crop_from_the_known_pose_frames_the_object(tmp_path):
         bop.known_pose_detector({1: points}, 1.0)(frame, ann)
 
 
-@pytest.mark.parametrize("break_it, message", [
-    (lambda d: (d / "scene_gt.json").unlink(), "scene_gt.json: missing"),
-    (lambda d: (d / "scene_camera.json").write_text("{not json"), "not valid JSON"),
-    (lambda d: _edit(d / "scene_camera.json", lambda c: c["0"].update(cam_K=[1, 2, 3, 4, 5, 6, 7, 8])),
-     r"cam_K: expected 9 numbers"),
-    (lambda d: _edit(d / "scene_gt.json", lambda g: g["1"][0].pop("obj_id")), r"\[1\]\[0\]: no obj_id"),
-    (lambda d: _edit(d / "scene_gt.json", lambda g: g["0"][0].update(cam_t_m2c=[1, 2])), "cam_t_m2c: expected 3 numbers"),
-    (lambda d: _edit(d / "scene_camera.json", lambda c: c.pop("1")), r"images \[1\] have ground truth but no entry"),
-])
+@pytest.mark.parametrize(
+    "break_it, message",
+    [
+        (lambda d: (d / "scene_gt.json").unlink(), "scene_gt.json: missing"),
+        (lambda d: (d / "scene_camera.json").write_text("{not json"), "not valid JSON"),
+        (
+            lambda d: _edit(d / "scene_camera.json", lambda c: c["0"].update(cam_K=[1, 2, 3, 4, 5, 6, 7, 8])),
+            r"cam_K: expected 9 numbers",
+        ),
+        (lambda d: _edit(d / "scene_gt.json", lambda g: g["1"][0].pop("obj_id")), r"\[1\]\[0\]: no obj_id"),
+        (
+            lambda d: _edit(d / "scene_gt.json", lambda g: g["0"][0].update(cam_t_m2c=[1, 2])),
+            "cam_t_m2c: expected 3 numbers",
+        ),
+        (
+            lambda d: _edit(d / "scene_camera.json", lambda c: c.pop("1")),
+            r"images \[1\] have ground truth but no entry",
+        ),
+    ],
+)
 def test_malformed_scene_gives_a_clear_error(tmp_path, break_it, message):
     folder = write_scene(tmp_path / "000001", depth=False)
     break_it(folder)

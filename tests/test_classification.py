@@ -25,7 +25,10 @@ def tiny(shared):
 def test_record_writes_a_bop_dataset_that_reads_back(tiny):
     runner, out = tiny
     root = out["record"].path / "bop"
-    assert json.loads((root / "objects.json").read_text()) == [{"obj_id": 1, "name": "strawberry"}, {"obj_id": 2, "name": "blueberry"}]
+    assert json.loads((root / "objects.json").read_text()) == [
+        {"obj_id": 1, "name": "strawberry"},
+        {"obj_id": 2, "name": "blueberry"},
+    ]
     assert (root / "models" / "obj_000002.ply").is_file()
     info = json.loads((root / "models" / "models_info.json").read_text())
     assert info["1"]["size_z"] == pytest.approx(260.0, rel=1e-3)  # the foodbox is 0.26 m tall, in mm
@@ -62,7 +65,9 @@ def test_split_keeps_views_at_or_below_the_threshold(tiny):
         assert len(amb) == 24 and np.array_equal(index, np.nonzero(amb <= 0.5 + 1e-9)[0])
         assert summary["views"][name]["kept"] == len(index) > 0
         rank = store.open_zarr(out["rank"].path / name / "rank.zarr")
-        assert (np.abs(amb[:, None] - rank["ambiguity"][:][None]).min(1) < 1e-6).all()  # each view takes a label view's value
+        assert (
+            np.abs(amb[:, None] - rank["ambiguity"][:][None]).min(1) < 1e-6
+        ).all()  # each view takes a label view's value
 
 
 def test_split_that_leaves_an_object_without_views_is_an_error(tiny, tmp_path):
@@ -72,9 +77,16 @@ def test_split_that_leaves_an_object_without_views_is_an_error(tiny, tmp_path):
         src = store.open_zarr(out["rank"].path / name / "rank.zarr")
         g = store.open_zarr(rank / name / "rank.zarr", mode="w")
         g.create_array("direction", data=src["direction"][:])
-        g.create_array("ambiguity", data=np.full(src["ambiguity"].shape[0], 0.9 if name == "blueberry" else 0.1, np.float32))
-    ctx = Context("split", "foodboxes", OmegaConf.create({"split": {"threshold": 0.5}}),
-                  {"render": out["render"].path, "rank": rank}, tmp_path / "out")
+        g.create_array(
+            "ambiguity", data=np.full(src["ambiguity"].shape[0], 0.9 if name == "blueberry" else 0.1, np.float32)
+        )
+    ctx = Context(
+        "split",
+        "foodboxes",
+        OmegaConf.create({"split": {"threshold": 0.5}}),
+        {"render": out["render"].path, "rank": rank},
+        tmp_path / "out",
+    )
     with pytest.raises(ValueError, match=r"leaves no training views for: blueberry \(least ambiguous view: 0.900\)"):
         split_stage.run(ctx)
     ctx.cfg.split.threshold = 1.5
@@ -88,9 +100,16 @@ def test_classifier_writes_weights_that_load_and_is_seeded(tiny):
     model = json.loads((folder / "model.json").read_text())
     assert model["classes"] == ["strawberry", "blueberry"] and model["size"] == 32
     state = torch.load(folder / "classifier.pt", weights_only=True)
-    assert model["arch"] == "mobilenet" and state["fc.1.weight"].shape == (2, 1280)  # the default: the encoder's trunk, a new head
+    assert model["arch"] == "mobilenet" and state["fc.1.weight"].shape == (
+        2,
+        1280,
+    )  # the default: the encoder's trunk, a new head
     summary = store.read_manifest(folder)["summary"]
-    assert summary["steps"] == 3 and summary["images_per_s"] > 0 and set(summary["val"]["per_class"]) == set(model["classes"])
+    assert (
+        summary["steps"] == 3
+        and summary["images_per_s"] > 0
+        and set(summary["val"]["per_class"]) == set(model["classes"])
+    )
     assert (folder / "inputs.png").is_file() and list((folder / "logs").rglob("metrics.csv"))
     again = runner("classifier", force="classifier")[-1]
     assert again.status == "ran" and again.key == out["classifier"].key
@@ -159,7 +178,8 @@ def test_sweep_runs_every_threshold_shares_upstream_and_summarises(tmp_path):
     summary = json.loads(folder.read_text())
     assert summary["best_threshold"] in (0.5, 1.0)
     assert {(r["threshold"], r["bucket"]) for r in summary["rows"]} == {
-        (t, b) for t in (0.5, 1.0) for b in ("lt_0.25", "lt_0.5", "lt_0.75", "all")}
+        (t, b) for t in (0.5, 1.0) for b in ("lt_0.25", "lt_0.5", "lt_0.75", "all")
+    }
     assert all(set(r) == {"threshold", "bucket", "accuracy", "n"} for r in summary["rows"])
     assert (folder.parent / "accuracy.png").stat().st_size > 0 and "| 0.5 |" in (folder.parent / "table.md").read_text()
     missing = run("aoc.summary", "sweep.thresholds=[0.5,0.7]", *common)
@@ -170,8 +190,12 @@ def test_group_classifier_over_two_groups(tmp_path):
     art = tmp_path / "artifacts"
     runner = Runner(art)
     runner("render", group="foodboxes")
-    run = lambda *a: subprocess.run([sys.executable, "-m", "aoc.groups", "preset=tiny", f"artifacts_dir={art}",
-                                     "progress=false", *a], cwd=ROOT, capture_output=True, text=True)
+    run = lambda *a: subprocess.run(
+        [sys.executable, "-m", "aoc.groups", "preset=tiny", f"artifacts_dir={art}", "progress=false", *a],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    )
     missing = run("groups=[foodboxes,bottles]")
     assert missing.returncode == 1 and "group 'bottles' has no render artifact" in missing.stderr
     runner("render", group="bottles")

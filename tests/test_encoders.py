@@ -21,7 +21,7 @@ def views(tmp_path_factory):
     b = colour_box(tex_px=64)
     layout = objects._box_layout((0.2, 0.12, 0.16), 64)
     x0, y0, w, h = layout["front"]
-    b.texture[y0:y0 + h, x0:x0 + w] = (255, 255, 255)  # B's front is white, A's red
+    b.texture[y0 : y0 + h, x0 : x0 + w] = (255, 255, 255)  # B's front is white, A's red
     out = {}
     for name, mesh in (("a", a), ("b", b)):
         path = objects.write_obj(mesh, folder / name)
@@ -108,11 +108,15 @@ def test_the_mobilenet_classifier_learns_on_the_encoders_frozen_trunk_and_shares
     mask = np.concatenate([views["a"]["mask"], views["b"]["mask"]])
     labels = np.repeat([0, 1], len(views["a"]["rgb"]))
     torch.manual_seed(0)
-    module = classifier.ClassifierModule(2, lr=3e-3, size=64, arch="mobilenet", mobilenet={"frozen": 7, "input_px": 128})
+    module = classifier.ClassifierModule(
+        2, lr=3e-3, size=64, arch="mobilenet", mobilenet={"frozen": 7, "input_px": 128}
+    )
     trunk0 = {k: v.clone() for k, v in module.model.trunk.state_dict().items()}
     head0 = {k: v.clone() for k, v in module.model.head.state_dict().items()}
     data = classifier.LabelledViews(rgb[:, None], mask[:, None], labels)
-    classifier.train(module, data, tmp_path / "work", tmp_path, 40, 16, 0, 10**6, {"accelerator": "cpu"}, progress=False)
+    classifier.train(
+        module, data, tmp_path / "work", tmp_path, 40, 16, 0, 10**6, {"accelerator": "cpu"}, progress=False
+    )
     assert all(torch.equal(trunk0[k], v) for k, v in module.model.trunk.state_dict().items())  # frozen, statistics too
     assert any(not torch.equal(head0[k], v) for k, v in module.model.head.state_dict().items())  # the head learned
     classifier.save(module, tmp_path, ["a", "b"], 64)

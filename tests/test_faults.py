@@ -14,16 +14,21 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from aoc.app import split_overrides
 from aoc_core import meshes, schema, shards, store
 from aoc_core.pipeline import StageFailed
-from aoc.app import split_overrides
 from tests.conftest import ROOT, Runner
 from tests.helpers import colour_box
 
 
 def _cli(*args, env=None):
-    return subprocess.run([sys.executable, "-m", "aoc.run", *args], cwd=ROOT, capture_output=True, text=True,
-                          env={**os.environ, **(env or {})})
+    return subprocess.run(
+        [sys.executable, "-m", "aoc.run", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env={**os.environ, **(env or {})},
+    )
 
 
 def _leftovers(root: Path) -> list[Path]:
@@ -32,15 +37,27 @@ def _leftovers(root: Path) -> list[Path]:
 
 # 1. kill -9 during training, then a rerun resumes from the last checkpoint --------------------------------------
 
+
 @pytest.mark.parametrize("stage,steps,total", [("encoder", "aae", 360), ("classifier", "classifier", 60)])
 def test_training_killed_with_sigkill_resumes_from_its_checkpoint(tmp_path, stage, steps, total):
     art = tmp_path / "a"
     upstream = {"encoder": "render", "classifier": "split"}[stage]
     Runner(art)(upstream)
-    args = [f"target={stage}", "preset=tiny", f"artifacts_dir={art}", "progress=false",
-            f"{steps}.max_steps={total}", f"{steps}.checkpoint_every=10"] + (["encoder=aae"] if stage == "encoder" else [])
-    proc = subprocess.Popen([sys.executable, "-m", "aoc.run", *args], cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, start_new_session=True)
+    args = [
+        f"target={stage}",
+        "preset=tiny",
+        f"artifacts_dir={art}",
+        "progress=false",
+        f"{steps}.max_steps={total}",
+        f"{steps}.checkpoint_every=10",
+    ] + (["encoder=aae"] if stage == "encoder" else [])
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "aoc.run", *args],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
+    )
     folder = art / "foodboxes" / stage
     deadline = time.time() + 240
     while time.time() < deadline and proc.poll() is None:
@@ -64,6 +81,7 @@ def test_training_killed_with_sigkill_resumes_from_its_checkpoint(tmp_path, stag
 
 
 # 2. a failing stage, a full disk: nothing half-written stays --------------------------------------------------
+
 
 def test_full_disk_ends_in_one_line_and_leaves_no_temporary_folder(tmp_path):
     """A real full disk: ARTIFACTS on a tmpfs too small for the render stage, then made larger."""
@@ -108,6 +126,7 @@ def test_a_dead_processes_temporary_folder_is_removed_by_the_next_run(tmp_path):
 
 # 3. a truncated copy is not complete -------------------------------------------------------------------------
 
+
 def test_truncated_artifact_is_not_taken_as_complete(tmp_path):
     r = Runner(tmp_path / "a")
     first = r("render")
@@ -135,6 +154,7 @@ def test_manifest_lists_every_output_with_its_hash(tmp_path):
 
 # 4. FORCE replaces the artifact ------------------------------------------------------------------------------
 
+
 def test_force_replaces_the_published_artifact(tmp_path):
     r = Runner(tmp_path / "a")
     folder = r("objects")[0].path
@@ -149,6 +169,7 @@ def test_force_replaces_the_published_artifact(tmp_path):
 
 
 # 5. validate follows the content of the user's recordings ---------------------------------------------------
+
 
 def test_validate_reruns_when_the_recorded_images_change(tmp_path, shared):
     import shutil
@@ -172,13 +193,22 @@ def test_validate_reruns_when_the_recorded_images_change(tmp_path, shared):
 
 # 6. PLY textures: checked and keyed ------------------------------------------------------------------------
 
+
 def write_ply(folder: Path, texture: str | None = "tex.png") -> Path:
     box = colour_box(tex_px=32)
     folder.mkdir(parents=True, exist_ok=True)
     head = ["ply", "format ascii 1.0"] + ([f"comment TextureFile {texture}"] if texture else [])
-    head += [f"element vertex {len(box.vertices)}", "property float x", "property float y", "property float z",
-             "property float s", "property float t", f"element face {len(box.faces)}",
-             "property list uchar int vertex_indices", "end_header"]
+    head += [
+        f"element vertex {len(box.vertices)}",
+        "property float x",
+        "property float y",
+        "property float z",
+        "property float s",
+        "property float t",
+        f"element face {len(box.faces)}",
+        "property list uchar int vertex_indices",
+        "end_header",
+    ]
     rows = [f"{x} {y} {z} {u} {v}" for (x, y, z), (u, v) in zip(box.vertices, box.uv)]
     rows += [f"3 {a} {b} {c}" for a, b, c in box.faces]
     (folder / "mesh.ply").write_text("\n".join(head + rows) + "\n")
@@ -202,8 +232,11 @@ def test_ply_texture_missing_outside_or_absent_is_refused(tmp_path):
 
 def test_changing_a_ply_texture_reruns_objects(tmp_path):
     a, b = write_ply(tmp_path / "a"), write_ply(tmp_path / "b")
-    group = {"name": "plys", "source": "files", "objects": [{"name": "a", "mesh": str(a), "units": "m"},
-                                                            {"name": "b", "mesh": str(b), "units": "m"}]}
+    group = {
+        "name": "plys",
+        "source": "files",
+        "objects": [{"name": "a", "mesh": str(a), "units": "m"}, {"name": "b", "mesh": str(b), "units": "m"}],
+    }
     r = Runner(tmp_path / "art")
     first = r("objects", group_cfg=group)[0]
     assert first.status == "ran"
@@ -215,20 +248,29 @@ def test_changing_a_ply_texture_reruns_objects(tmp_path):
 
 # 7. obj_ids and difference masks are not dropped or resized silently ----------------------------------------
 
+
 def test_frames_of_unmapped_obj_ids_are_an_error_not_dropped(tmp_path, shared):
     r = shared
     record = r("record")[-1].path
     split = record / "bop" / "test_classification"
     with pytest.raises(StageFailed, match=r"frames annotate obj_id \[2\], which validate.obj_ids .* does not map"):
         r("validate", f"validate.bop_split={split}", "+validate.obj_ids={1: strawberry}")
-    out = {o.stage: o for o in r("validate", f"validate.bop_split={split}", "+validate.obj_ids={1: strawberry}",
-                                 "validate.ignore_obj_ids=[2]")}["validate"]
+    out = {
+        o.stage: o
+        for o in r(
+            "validate",
+            f"validate.bop_split={split}",
+            "+validate.obj_ids={1: strawberry}",
+            "validate.ignore_obj_ids=[2]",
+        )
+    }["validate"]
     metrics = json.loads((out.path / "metrics.json").read_text())
     assert metrics["per_class_accuracy"]["blueberry"] is None and metrics["n"]["all"] > 0
 
 
-@pytest.mark.parametrize("content,message", [("wrong size", "is 16x16 px, its texture 512x512"),
-                                             ("not an image", "is not a readable image")])
+@pytest.mark.parametrize(
+    "content,message", [("wrong size", "is 16x16 px, its texture 512x512"), ("not an image", "is not a readable image")]
+)
 def test_bad_difference_mask_is_refused_with_the_object_named(tmp_path, content, message):
     src = ROOT / "examples" / "mesh_group"
     bad = tmp_path / "bad_mask.png"
@@ -236,9 +278,19 @@ def test_bad_difference_mask_is_refused_with_the_object_named(tmp_path, content,
         Image.new("L", (16, 16)).save(bad)
     else:
         bad.write_text("this is text")
-    group = {"name": "juices", "source": "files", "objects": [
-        {"name": "juice_lemon", "mesh": str(src / "juice_lemon" / "mesh.obj"), "units": "mm", "diff_mask": str(bad)},
-        {"name": "juice_strawberry", "mesh": str(src / "juice_strawberry" / "mesh.obj"), "units": "mm"}]}
+    group = {
+        "name": "juices",
+        "source": "files",
+        "objects": [
+            {
+                "name": "juice_lemon",
+                "mesh": str(src / "juice_lemon" / "mesh.obj"),
+                "units": "mm",
+                "diff_mask": str(bad),
+            },
+            {"name": "juice_strawberry", "mesh": str(src / "juice_strawberry" / "mesh.obj"), "units": "mm"},
+        ],
+    }
     with pytest.raises(StageFailed, match=f"difference mask of object 'juice_lemon' {message}"):
         Runner(tmp_path / "a")("objects", group_cfg=group)
     assert not _leftovers(tmp_path / "a")
@@ -246,13 +298,18 @@ def test_bad_difference_mask_is_refused_with_the_object_named(tmp_path, content,
 
 # 8. names never become paths outside ARTIFACTS ------------------------------------------------------------
 
+
 @pytest.mark.parametrize("name", ["../../../x", "a/b", "..", ".hidden", "", "a b"])
 def test_object_names_must_be_safe_identifiers(tmp_path, name):
     group = {"name": "g", "source": "procedural", "generator": "foodbox", "variants": [name, "blueberry"]}
     with pytest.raises(schema.ConfigError, match=r"group.variants\[0\]: object name must be a name of letters"):
         Runner(tmp_path / "a")("objects", group_cfg=group)
     assert not (tmp_path / "a").exists() and not (tmp_path / "x").exists()
-    files = {"name": "g", "source": "files", "objects": [{"name": name, "mesh": "m.obj"}, {"name": "b", "mesh": "m.obj"}]}
+    files = {
+        "name": "g",
+        "source": "files",
+        "objects": [{"name": name, "mesh": "m.obj"}, {"name": "b", "mesh": "m.obj"}],
+    }
     with pytest.raises(schema.ConfigError, match=r"group.objects\[0\]"):
         Runner(tmp_path / "a")("objects", group_cfg=files)
     with pytest.raises(schema.ConfigError, match="group.name"):
@@ -261,14 +318,17 @@ def test_object_names_must_be_safe_identifiers(tmp_path, name):
 
 # 9. a planted shard part is refused, never executed -------------------------------------------------------
 
+
 def test_planted_pickle_in_a_shared_parts_folder_never_runs(tmp_path):
     r = Runner(tmp_path / "a")
     r("cleanup")
     parts = [r("render", shard=(i, 2))[-1].path for i in range(2)]
     marker = tmp_path / "pwned"
-    payload = (f"import os\nclass P:\n    def __reduce__(self):\n        return (os.system, ('touch {marker}',))\n"
-               "import numpy as np\n"
-               "np.savez(os.path.join('{folder}', 'arrays.npz'), **{'0/rgb': np.array([P()], dtype=object)})\n")
+    payload = (
+        f"import os\nclass P:\n    def __reduce__(self):\n        return (os.system, ('touch {marker}',))\n"
+        "import numpy as np\n"
+        "np.savez(os.path.join('{folder}', 'arrays.npz'), **{'0/rgb': np.array([P()], dtype=object)})\n"
+    )
     folder = parts[0]
     (folder / "arrays.npz").unlink()
     subprocess.run([sys.executable, "-c", payload.replace("{folder}", str(folder))], check=True)
@@ -288,35 +348,60 @@ def test_planted_pickle_in_a_shared_parts_folder_never_runs(tmp_path):
 
 # 10. ARGS through make: dicts with blanks and braces arrive as one override ------------------------------
 
+
 def test_split_overrides_keeps_dicts_lists_and_quotes_whole():
     assert split_overrides("a=1  +v.obj_ids={1: a, 2: b} l=[1, 2] q='p q'") == [
-        "a=1", "+v.obj_ids={1: a, 2: b}", "l=[1, 2]", "q='p q'"]
+        "a=1",
+        "+v.obj_ids={1: a, 2: b}",
+        "l=[1, 2]",
+        "q='p q'",
+    ]
     with pytest.raises(ValueError, match="unclosed bracket"):
         split_overrides("a={1: b")
 
 
 def test_make_passes_a_dict_in_args_unsplit(tmp_path):
     env = {k: v for k, v in os.environ.items() if not k.startswith("MAKE")}
-    r = subprocess.run(["make", "--no-print-directory", "dry-run", "PRESET=tiny", f"ARTIFACTS={tmp_path}",
-                        "ARGS=+validate.obj_ids={1: strawberry, 2: blueberry} validate.crop=mask"],
-                       cwd=ROOT, capture_output=True, text=True, env=env)
+    r = subprocess.run(
+        [
+            "make",
+            "--no-print-directory",
+            "dry-run",
+            "PRESET=tiny",
+            f"ARTIFACTS={tmp_path}",
+            "ARGS=+validate.obj_ids={1: strawberry, 2: blueberry} validate.crop=mask",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env=env,
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     assert "[validate" in r.stdout and "would run" in r.stdout
-    bad = subprocess.run(["make", "--no-print-directory", "dry-run", "PRESET=tiny", f"ARTIFACTS={tmp_path}",
-                          "ARGS=validate.crop=nope"], cwd=ROOT, capture_output=True, text=True, env=env)
+    bad = subprocess.run(
+        ["make", "--no-print-directory", "dry-run", "PRESET=tiny", f"ARTIFACTS={tmp_path}", "ARGS=validate.crop=nope"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env=env,
+    )
     assert bad.returncode != 0 and "validate.crop: must be one of pose, mask, got 'nope'" in bad.stderr
 
 
 # 11. one line naming the key, never a traceback ----------------------------------------------------------
 
-@pytest.mark.parametrize("override,message", [
-    ("render.size=abc", "render.size: must be an integer >= 16 and <= 1024, got 'abc'"),
-    ("render.size=0", "render.size: must be an integer >= 16 and <= 1024, got 0"),
-    ("render.size=-1", "render.size: must be an integer >= 16 and <= 1024, got -1"),
-    ("aae.max_steps=2.5", "aae.max_steps: must be an integer >= 1, got 2.5"),
-    ("split.threshold=1.5", "split.threshold: must be a number >= 0 and <= 1, got 1.5"),
-    ("active.aggregate=median", "active.aggregate: must be one of mean, max, got 'median'"),
-])
+
+@pytest.mark.parametrize(
+    "override,message",
+    [
+        ("render.size=abc", "render.size: must be an integer >= 16 and <= 1024, got 'abc'"),
+        ("render.size=0", "render.size: must be an integer >= 16 and <= 1024, got 0"),
+        ("render.size=-1", "render.size: must be an integer >= 16 and <= 1024, got -1"),
+        ("aae.max_steps=2.5", "aae.max_steps: must be an integer >= 1, got 2.5"),
+        ("split.threshold=1.5", "split.threshold: must be a number >= 0 and <= 1, got 1.5"),
+        ("active.aggregate=median", "active.aggregate: must be one of mean, max, got 'median'"),
+    ],
+)
 def test_bad_config_values_are_one_line_naming_the_key(tmp_path, override, message):
     r = _cli("target=render", "preset=tiny", f"artifacts_dir={tmp_path}", override)
     assert r.returncode == 1
@@ -370,6 +455,7 @@ def test_read_only_artifacts_folder_is_one_line(tmp_path):
 
 
 # 12. split.threshold=0 keeps the least ambiguous views, never none -----------------------------------------
+
 
 def test_split_threshold_zero_keeps_the_least_ambiguous_views(tmp_path, shared):
     r = shared

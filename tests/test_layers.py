@@ -59,7 +59,7 @@ def test_no_import_cycle_among_project_modules():
 
     def visit(m, trail):
         if state.get(m) == 1:
-            raise AssertionError("import cycle: " + " -> ".join([*trail[trail.index(m):], m]))
+            raise AssertionError("import cycle: " + " -> ".join([*trail[trail.index(m) :], m]))
         if state.get(m) == 2:
             return
         state[m] = 1
@@ -86,8 +86,12 @@ def test_code_dependencies_are_derived_from_imports():
 
 
 def _keys(tree: Path, artifacts: Path) -> dict[str, str]:
-    r = subprocess.run([sys.executable, "-m", "aoc.run", "target=all", "dry_run=true", "preset=tiny",
-                        f"artifacts_dir={artifacts}"], cwd=tree, capture_output=True, text=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "aoc.run", "target=all", "dry_run=true", "preset=tiny", f"artifacts_dir={artifacts}"],
+        cwd=tree,
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     found = dict(re.findall(r"^\[(\w+)\s*\].*/([0-9a-f]{16})$", r.stdout, re.M))
     assert len(found) == 13, r.stdout
@@ -98,16 +102,22 @@ def test_editing_a_module_changes_the_keys_of_the_stages_that_use_it_and_no_othe
     tree = tmp_path / "tree"
     for part in ("aoc_core", "stages", "aoc", "conf", "pipeline.yaml"):
         src = ROOT / part
-        (shutil.copytree(src, tree / part, ignore=shutil.ignore_patterns("__pycache__")) if src.is_dir()
-         else shutil.copy(src, tree / part))
+        (
+            shutil.copytree(src, tree / part, ignore=shutil.ignore_patterns("__pycache__"))
+            if src.is_dir()
+            else shutil.copy(src, tree / part)
+        )
     before = _keys(tree, tmp_path / "a")
     with open(tree / "aoc_core" / "similarity.py", "a") as f:
-        f.write("\n# an edit\n")
+        f.write("\n# a comment and a blank line change no key\n\n")
+    assert _keys(tree, tmp_path / "a") == before
+    with open(tree / "aoc_core" / "similarity.py", "a") as f:
+        f.write("\n_AN_EDIT = 1\n")
     after = _keys(tree, tmp_path / "a")
     changed = sorted(s for s in before if before[s] != after[s])
     assert changed == ["compare"]
     with open(tree / "aoc_core" / "bop.py", "a") as f:
-        f.write("\n# an edit\n")
+        f.write("\n_AN_EDIT = 1\n")
     again = _keys(tree, tmp_path / "a")
     changed = {s for s in after if after[s] != again[s]}
     users = {s for s in again if "aoc_core.bop" in code_files(f"stages.{s}")}

@@ -5,8 +5,8 @@ import pytest
 import trimesh
 
 from aoc_core import meshes
-from tests.helpers import colour_box, write_dirty_obj
 from aoc_core.objects import write_obj
+from tests.helpers import colour_box, write_dirty_obj
 
 
 def test_cleanup_removes_defects_converts_units_and_centres(tmp_path):

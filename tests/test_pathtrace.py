@@ -13,7 +13,9 @@ def _table(cx: float, cy: float) -> scene.TableScene:
     box = colour_box()
     rgba = np.concatenate([box.texture, np.full(box.texture.shape[:2] + (1,), 255, np.uint8)], 2)
     model = (box.vertices.astype(np.float32), box.faces.astype(np.uint32), None, box.uv.astype(np.float32), rgba)
-    return scene.TableScene(model, scene.CameraModel(200, 150, 190.0, 190.0, cx, cy), 0.4, (0.01, -0.02), 3, distractors=1)
+    return scene.TableScene(
+        model, scene.CameraModel(200, 150, 190.0, 190.0, cx, cy), 0.4, (0.01, -0.02), 3, distractors=1
+    )
 
 
 @pytest.mark.parametrize("cx, cy", [(99.5, 74.5), (84.0, 80.0)])  # centred, and a principal point off the centre
@@ -73,7 +75,9 @@ def test_record_with_the_path_tracer_writes_the_same_scenes_as_bop(shared):
     from PIL import Image
 
     raster = next(o for o in shared("record") if o.stage == "record").path
-    traced = next(o for o in shared("record", "record.renderer=mitsuba", "record.mitsuba.spp=2") if o.stage == "record").path
+    traced = next(
+        o for o in shared("record", "record.renderer=mitsuba", "record.mitsuba.spp=2") if o.stage == "record"
+    ).path
     assert traced != raster
     splits = sorted(p.name for p in (raster / "bop").glob("test_*"))
     assert splits == sorted(p.name for p in (traced / "bop").glob("test_*")) and splits
@@ -108,7 +112,9 @@ def test_active_runs_its_online_trials_on_the_path_tracer_too(shared):
     import csv
 
     raster = next(o for o in shared("active") if o.stage == "active").path
-    traced = next(o for o in shared("active", "record.renderer=mitsuba", "record.mitsuba.spp=2") if o.stage == "active").path
+    traced = next(
+        o for o in shared("active", "record.renderer=mitsuba", "record.mitsuba.spp=2") if o.stage == "active"
+    ).path
     assert traced != raster
 
     def trials(folder):
@@ -116,6 +122,8 @@ def test_active_runs_its_online_trials_on_the_path_tracer_too(shared):
             return list(csv.DictReader(f))
 
     a, b = trials(raster), trials(traced)
-    assert [(r["trial"], r["policy"], r["object"], r["start"]) for r in a] == [(r["trial"], r["policy"], r["object"], r["start"]) for r in b]
+    assert [(r["trial"], r["policy"], r["object"], r["start"]) for r in a] == [
+        (r["trial"], r["policy"], r["object"], r["start"]) for r in b
+    ]
     first = lambda rows: [r["ambiguities"].split()[0] for r in rows]  # noqa: E731  the start view's ambiguity: another picture
     assert first(a) != first(b)

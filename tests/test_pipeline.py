@@ -81,8 +81,11 @@ def test_seeded_runs_give_identical_arrays_for_any_number_of_workers(tmp_path):
 
 def _files_group(tmp_path, mesh: Path) -> dict:
     good = write_dirty_obj(tmp_path / "good")
-    return {"name": "mine", "source": "files", "objects": [
-        {"name": "a", "mesh": str(mesh), "units": "auto"}, {"name": "b", "mesh": str(good), "units": "mm"}]}
+    return {
+        "name": "mine",
+        "source": "files",
+        "objects": [{"name": "a", "mesh": str(mesh), "units": "auto"}, {"name": "b", "mesh": str(good), "units": "mm"}],
+    }
 
 
 def _no_leftovers(artifacts: Path):
@@ -91,13 +94,16 @@ def _no_leftovers(artifacts: Path):
     return leftovers, complete
 
 
-@pytest.mark.parametrize("problem, message", [
-    ("missing", "mesh file not found"),
-    ("empty", "mesh file is empty"),
-    ("nofaces", "mesh has no faces"),
-    ("nouv", "mesh has no UV coordinates"),
-    ("external", "outside the mesh's folder"),
-])
+@pytest.mark.parametrize(
+    "problem, message",
+    [
+        ("missing", "mesh file not found"),
+        ("empty", "mesh file is empty"),
+        ("nofaces", "mesh has no faces"),
+        ("nouv", "mesh has no UV coordinates"),
+        ("external", "outside the mesh's folder"),
+    ],
+)
 def test_bad_input_gives_a_clear_error_and_no_artifact(runner, tmp_path, problem, message):
     bad = tmp_path / "bad" / "mesh.obj"
     bad.parent.mkdir()
@@ -151,7 +157,9 @@ def test_a_stage_that_does_not_write_a_declared_output_publishes_nothing(runner,
 
     runner("cleanup")
     monkeypatch.setattr(render_stage, "OUTPUTS", [*render_stage.OUTPUTS, "*/never.zarr"])
-    with pytest.raises(StageFailed, match=r"stage 'render' failed: it did not write its declared outputs \['\*/never.zarr'\]"):
+    with pytest.raises(
+        StageFailed, match=r"stage 'render' failed: it did not write its declared outputs \['\*/never.zarr'\]"
+    ):
         runner("render")
     folder = runner.artifacts / "foodboxes" / "render"
     assert not folder.exists() or not any(folder.iterdir())  # no artifact, no temporary folder

@@ -29,7 +29,9 @@ def test_schedule_and_normalisation():
     assert ref.max_renders == 1080 and len(ref.offsets(0)) == 216
     assert np.isclose(np.abs(ref.offsets(2)).max(), 0.4 / 1.5**2)
     odd = ambiguity.Schedule(steps=8, points=3, radius=0.18, same_pose=True)
-    assert len(odd.offsets(0)) == 26 and np.all(np.any(odd.offsets(3) != 0, axis=1))  # the current pose is not re-rendered
+    assert len(odd.offsets(0)) == 26 and np.all(
+        np.any(odd.offsets(3) != 0, axis=1)
+    )  # the current pose is not re-rendered
     assert odd.max_renders == 8 * 26 + 1 <= ref.max_renders / 5
     s = np.array([0.2, 0.5, 0.9, 0.7])
     np.testing.assert_allclose(ambiguity.normalize(s, "linear"), [0, 3 / 7, 1, 5 / 7])
@@ -53,8 +55,12 @@ def test_rank_stage_outputs(ranked):
     folder = out[-1].path
     metrics = json.loads((folder / "metrics.json").read_text())
     for name in ("strawberry", "blueberry", "group_mean"):
-        for key in ("spearman_gt", "mean_ambiguity_nondiscriminative", "mean_ambiguity_discriminative",
-                    "orientation_median_error_deg"):
+        for key in (
+            "spearman_gt",
+            "mean_ambiguity_nondiscriminative",
+            "mean_ambiguity_discriminative",
+            "orientation_median_error_deg",
+        ):
             assert key in metrics[name]
     g = store.open_zarr(folder / "strawberry" / "rank.zarr")
     n = 8
@@ -84,8 +90,10 @@ def test_the_reported_best_match_is_real(ranked):
         g = store.open_zarr(o["rank"] / name / "rank.zarr")
         other = [names[k] for k in g["matched_object"][:]]
         assert set(other) == {n for n in names if n != name}
-        match = [render.cached_renderer(o["cleanup"] / other[i] / "mesh.obj", None, settings).render(R)
-                 for i, R in enumerate(g["matched_R"][:])]
+        match = [
+            render.cached_renderer(o["cleanup"] / other[i] / "mesh.obj", None, settings).render(R)
+            for i, R in enumerate(g["matched_R"][:])
+        ]
         templates = encoder.encode(np.stack([v.rgb for v in match]), np.stack([v.mask for v in match]))
         sim = np.sum(encoder.encode(g["rgb"][:]) * templates, axis=1)
         np.testing.assert_allclose(sim, g["raw_similarity"][:], atol=2e-4)
@@ -105,8 +113,11 @@ def test_same_result_for_one_and_two_workers(ranked, tmp_path):
 
 def test_identical_objects_are_fully_ambiguous(tmp_path):
     mesh = str(ROOT / "examples" / "mesh_group" / "juice_lemon" / "mesh.obj")
-    twins = {"name": "twins", "source": "files",
-             "objects": [{"name": "left", "mesh": mesh, "units": "mm"}, {"name": "right", "mesh": mesh, "units": "mm"}]}
+    twins = {
+        "name": "twins",
+        "source": "files",
+        "objects": [{"name": "left", "mesh": mesh, "units": "mm"}, {"name": "right", "mesh": mesh, "units": "mm"}],
+    }
     runner = Runner(tmp_path / "artifacts")
     args = ("rank.steps=6", "rank.points=3", "rank.n_directions=6", "codebook.n_directions=60", "codebook.n_inplane=8")
     # the search alone, on the AAE's smooth similarity (the feature encoder's is peaked: a search

@@ -31,8 +31,12 @@ one_writer = pytest.mark.xdist_group("report_page")
 @one_writer
 def test_report_page_has_every_section_and_its_images(shared):
     runner = shared
-    res = subprocess.run([sys.executable, "-m", "aoc.report", "preset=tiny", f"artifacts_dir={runner.artifacts}"],
-                         cwd=ROOT, capture_output=True, text=True)
+    res = subprocess.run(
+        [sys.executable, "-m", "aoc.report", "preset=tiny", f"artifacts_dir={runner.artifacts}"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    )
     assert res.returncode == 0, res.stderr[-2000:]
     page_path = runner.artifacts / "foodboxes" / "report" / "index.html"
     assert str(page_path) in res.stdout
@@ -40,7 +44,9 @@ def test_report_page_has_every_section_and_its_images(shared):
     page = Page()
     page.feed(text)
     assert page.sections == [s[0] for s in SECTIONS]
-    assert len(page.images) >= 8 and not any(src.startswith(("http", "/")) for src in page.images)  # no network, relative
+    assert len(page.images) >= 8 and not any(
+        src.startswith(("http", "/")) for src in page.images
+    )  # no network, relative
     for src in page.images:
         with Image.open(page_path.parent / src) as im:
             im.load()
@@ -87,14 +93,30 @@ def test_report_opens_in_headless_chromium_with_every_image_loaded(shared, tmp_p
     if browser is None:
         pytest.skip("chromium is not installed (make test installs Debian's chromium when apt-get can)")
     runner = shared
-    subprocess.run([sys.executable, "-m", "aoc.report", "preset=tiny", f"artifacts_dir={runner.artifacts}"], cwd=ROOT, check=True,
-                   capture_output=True)
+    subprocess.run(
+        [sys.executable, "-m", "aoc.report", "preset=tiny", f"artifacts_dir={runner.artifacts}"],
+        cwd=ROOT,
+        check=True,
+        capture_output=True,
+    )
     page = tmp_path / "report" / "index.html"  # a copy: the shared page stays whole for the other tests
     shutil.copytree(runner.artifacts / "foodboxes" / "report", page.parent)
 
     def loaded():
-        dom = subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu", "--virtual-time-budget=5000", "--dump-dom",
-                              page.as_uri()], capture_output=True, text=True, timeout=120).stdout
+        dom = subprocess.run(
+            [
+                browser,
+                "--headless",
+                "--no-sandbox",
+                "--disable-gpu",
+                "--virtual-time-budget=5000",
+                "--dump-dom",
+                page.as_uri(),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        ).stdout
         return re.search(r'data-images-loaded="(\d+)/(\d+)"', dom).groups(), re.findall(r'<section id="([^"]+)"', dom)
 
     (ok, total), sections = loaded()
@@ -111,18 +133,32 @@ def test_results_tables_are_the_metrics_files_of_the_current_config(shared, tmp_
 
     docs = tmp_path / "docs"
     env = dict(os.environ, AOC_RESULTS_DIR=str(docs))
-    cmd = [sys.executable, "-m", "aoc.results", "preset=tiny", f"artifacts_dir={shared.artifacts}", "groups=[foodboxes,three_boxes]"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "aoc.results",
+        "preset=tiny",
+        f"artifacts_dir={shared.artifacts}",
+        "groups=[foodboxes,three_boxes]",
+    ]
     res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, env=env)
     assert res.returncode == 0, res.stderr[-2000:]
     rows = json.loads((docs / "results.json").read_text())
-    assert {r["stage"] for r in rows} == {"rank", "validate", "active", "compare"}  # three_boxes has no artifacts: no row
+    assert {r["stage"] for r in rows} == {
+        "rank",
+        "validate",
+        "active",
+        "compare",
+    }  # three_boxes has no artifacts: no row
     assert {r["group"] for r in rows} == {"foodboxes"}
     rank = next(r for r in rows if r["stage"] == "rank")
     folder = next((shared.artifacts / "foodboxes" / "rank").glob(f"{rank['key']}/metrics.json"))
     gt = json.loads(folder.read_text())["group_mean"]["spearman_gt"]
     assert rank["values"]["spearman_gt"] == gt and rank["encoder"] == "mobilenet" and rank["overrides"] == []
     text = (docs / "results.md").read_text()
-    assert f"| `foodboxes` | tiny | (default) | mobilenet | {math.floor(gt * 1000 + 1e-9) / 1000:.3f} |" in text  # cut, not rounded
+    assert (
+        f"| `foodboxes` | tiny | (default) | mobilenet | {math.floor(gt * 1000 + 1e-9) / 1000:.3f} |" in text
+    )  # cut, not rounded
     active = next(r for r in rows if r["stage"] == "active")
     m = json.loads((shared.artifacts / "foodboxes" / "active" / active["key"] / "metrics.json").read_text())
     off = m["offline"]["policies"]
@@ -140,16 +176,29 @@ def test_renderer_gap_pairs_each_config_with_its_path_traced_twin():
     from aoc import results
 
     def row(stage, over, **values):
-        return {"group": "g", "stage": stage, "preset": "cpu", "overrides": over, "values": values, "source": "abcdef0123"}
+        return {
+            "group": "g",
+            "stage": stage,
+            "preset": "cpu",
+            "overrides": over,
+            "values": values,
+            "source": "abcdef0123",
+        }
 
-    rows = [row("validate", [], **{"< 0.5": 1.0, "all": 0.75}), row("validate", ["record.renderer=mitsuba"], **{"< 0.5": 0.9, "all": 0.7}),
-            row("active", ["x=1"], online=0.95), row("active", ["x=1", "record.renderer=mitsuba"], online=0.9),
-            row("active", ["y=2", "record.renderer=mitsuba"], online=0.5)]  # no rasterised twin: no line
+    rows = [
+        row("validate", [], **{"< 0.5": 1.0, "all": 0.75}),
+        row("validate", ["record.renderer=mitsuba"], **{"< 0.5": 0.9, "all": 0.7}),
+        row("active", ["x=1"], online=0.95),
+        row("active", ["x=1", "record.renderer=mitsuba"], online=0.9),
+        row("active", ["y=2", "record.renderer=mitsuba"], online=0.5),
+    ]  # no rasterised twin: no line
     table = results.renderer_gap(rows)
     lines = table.splitlines()[2:]
-    assert lines == ["| `g` | cpu | `x=1` | active: online | 0.950 | 0.900 | -0.050 | abcdef0 / abcdef0 |",
-                     "| `g` | cpu | (default) | validate: < 0.5 | 1.000 | 0.900 | -0.100 | abcdef0 / abcdef0 |",
-                     "| `g` | cpu | (default) | validate: all | 0.750 | 0.700 | -0.050 | abcdef0 / abcdef0 |"]
+    assert lines == [
+        "| `g` | cpu | `x=1` | active: online | 0.950 | 0.900 | -0.050 | abcdef0 / abcdef0 |",
+        "| `g` | cpu | (default) | validate: < 0.5 | 1.000 | 0.900 | -0.100 | abcdef0 / abcdef0 |",
+        "| `g` | cpu | (default) | validate: all | 0.750 | 0.700 | -0.050 | abcdef0 / abcdef0 |",
+    ]
     assert results.renderer_gap(rows[:1]) == ""
     start, end = results.README_BLOCK
     text = f"intro\n{start}\nold table\n{end}\nrest\n"
@@ -161,19 +210,37 @@ def test_encoder_table_lists_each_encoders_ranking_without_the_same_pose_start()
     from aoc import results
 
     def row(group, encoder, over, rho, stage="rank"):
-        return {"group": group, "stage": stage, "preset": "cpu", "overrides": over, "encoder": encoder, "source": "abcdef0123",
-                "values": {"spearman_gt": rho, "codebook median error (deg)": 7.25}}
+        return {
+            "group": group,
+            "stage": stage,
+            "preset": "cpu",
+            "overrides": over,
+            "encoder": encoder,
+            "source": "abcdef0123",
+            "values": {"spearman_gt": rho, "codebook median error (deg)": 7.25},
+        }
 
-    rows = [row("g", "mobilenet", ["rank.same_pose_start=false"], 0.9), row("g", "aae", ["encoder=aae", "rank.same_pose_start=false"], 0.55),
-            row("g", "mobilenet", [], 0.95),  # with the same-pose start: not this table's
-            row("g", "mobilenet", ["rank.same_pose_start=false", "rank.steps=3"], 0.1),  # another override: not an encoder's row
-            row("g", "mobilenet", ["rank.same_pose_start=false"], 0.2, stage="validate")]
+    rows = [
+        row("g", "mobilenet", ["rank.same_pose_start=false"], 0.9),
+        row("g", "aae", ["encoder=aae", "rank.same_pose_start=false"], 0.55),
+        row("g", "mobilenet", [], 0.95),  # with the same-pose start: not this table's
+        row(
+            "g", "mobilenet", ["rank.same_pose_start=false", "rank.steps=3"], 0.1
+        ),  # another override: not an encoder's row
+        row("g", "mobilenet", ["rank.same_pose_start=false"], 0.2, stage="validate"),
+    ]
     lines = results.encoder_table(rows).splitlines()
-    assert lines[2:] == ["| `g` | cpu | aae | 0.550 | - | - | 7.250 | abcdef0 |", "| `g` | cpu | mobilenet | 0.900 | - | - | 7.250 | abcdef0 |"]
+    assert lines[2:] == [
+        "| `g` | cpu | aae | 0.550 | - | - | 7.250 | abcdef0 |",
+        "| `g` | cpu | mobilenet | 0.900 | - | - | 7.250 | abcdef0 |",
+    ]
     assert results.encoder_table(rows[2:]) == ""
     start, end = results.README_BLOCKS["encoders"]
     text = f"{start}\nold\n{end}\n{results.README_BLOCK[0]}\ngap\n{results.README_BLOCK[1]}\n"
-    assert results.with_block(text, "new", "encoders") == f"{start}\nnew\n{end}\n{results.README_BLOCK[0]}\ngap\n{results.README_BLOCK[1]}\n"
+    assert (
+        results.with_block(text, "new", "encoders")
+        == f"{start}\nnew\n{end}\n{results.README_BLOCK[0]}\ngap\n{results.README_BLOCK[1]}\n"
+    )
 
 
 def test_configs_that_share_an_artifact_share_its_line():
@@ -182,10 +249,21 @@ def test_configs_that_share_an_artifact_share_its_line():
     from aoc import results
 
     def row(over, key, rho):
-        return {"group": "g", "stage": "rank", "preset": "cpu", "overrides": over, "encoder": "mobilenet", "key": key,
-                "source": "abcdef0", "created": "2026-01-01", "values": {"spearman_gt": rho}}
+        return {
+            "group": "g",
+            "stage": "rank",
+            "preset": "cpu",
+            "overrides": over,
+            "encoder": "mobilenet",
+            "key": key,
+            "source": "abcdef0",
+            "created": "2026-01-01",
+            "values": {"spearman_gt": rho},
+        }
 
-    text = results.markdown([row([], "k1", 0.9), row(["active.policy=paper"], "k1", 0.9), row(["encoder=aae"], "k2", 0.5)])
+    text = results.markdown(
+        [row([], "k1", 0.9), row(["active.policy=paper"], "k1", 0.9), row(["encoder=aae"], "k2", 0.5)]
+    )
     lines = [line for line in text.splitlines() if line.startswith("| `g`")]
     assert len(lines) == 2
     assert lines[0].startswith("| `g` | cpu | (default) / `active.policy=paper` | mobilenet | 0.900 |")
@@ -197,8 +275,20 @@ def test_the_same_overrides_in_another_order_replace_a_configs_row():
     from aoc import results
 
     def row(over, rho):
-        return {"group": "g", "stage": "rank", "preset": "cpu", "overrides": over, "encoder": "mobilenet", "key": "k",
-                "source": "abcdef0", "created": "2026-01-01", "values": {"spearman_gt": rho}}
+        return {
+            "group": "g",
+            "stage": "rank",
+            "preset": "cpu",
+            "overrides": over,
+            "encoder": "mobilenet",
+            "key": "k",
+            "source": "abcdef0",
+            "created": "2026-01-01",
+            "values": {"spearman_gt": rho},
+        }
 
     merged = results.merge([row(["rank.b=2", "rank.a=1"], 0.1), row([], 0.3)], [row(["rank.a=1", "rank.b=2"], 0.2)])
-    assert [(r["overrides"], r["values"]["spearman_gt"]) for r in merged] == [([], 0.3), (["rank.a=1", "rank.b=2"], 0.2)]
+    assert [(r["overrides"], r["values"]["spearman_gt"]) for r in merged] == [
+        ([], 0.3),
+        (["rank.a=1", "rank.b=2"], 0.2),
+    ]

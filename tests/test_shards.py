@@ -56,8 +56,22 @@ def test_rank_shards_through_submitit_local_executor(tmp_path):
     r = Runner(art)
     r("codebook")
     common = ["preset=tiny", f"artifacts_dir={art}", "progress=false"]
-    jobs = subprocess.run([sys.executable, "-m", "aoc.run", "-m", "target=rank", "shard.count=2", "shard.index=0,1",
-                           "hydra/launcher=submitit_local", *common], cwd=ROOT, capture_output=True, text=True)
+    jobs = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "aoc.run",
+            "-m",
+            "target=rank",
+            "shard.count=2",
+            "shard.index=0,1",
+            "hydra/launcher=submitit_local",
+            *common,
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    )
     assert jobs.returncode == 0, jobs.stderr[-2000:]
     assembled = r("rank")[-1]
     assert "assembled from 2 shards" in assembled.reason
