@@ -21,7 +21,7 @@ RUN_ARGS = $(CONF) workers=$(WORKERS) $(if $(FORCE),force=$(FORCE))
 export AOC_ARGS = $(ARGS)
 RUN = $(PY) -m aoc.run $(RUN_ARGS)
 
-.PHONY: help setup demo test test-fast lint format reference all dry-run sweep summary groups report results hypotheses train_aae bench bench-render bench-rank bench-encoder bench-active clean $(STAGES)
+.PHONY: help setup demo test test-fast lint format docs picture reference all dry-run sweep summary groups report results hypotheses train_aae bench bench-render bench-rank bench-encoder bench-active clean $(STAGES)
 
 help:  ## list the targets
 	@echo "make setup                 create .venv and install the project (idempotent)"
@@ -29,6 +29,8 @@ help:  ## list the targets
 	@echo "make test                  set up, lint, run the test suite, then diff the tiny pipeline's figures against docs/reference-tiny.json"
 	@echo "make test-fast             the fast layer: the library's logic without building a pipeline (< 1 min)"
 	@echo "make lint / make format    ruff: check, or rewrite the code in the project's style"
+	@echo "make docs                  build the docs site (docs/*.md) strictly under .cache/site"
+	@echo "make picture               the README's picture from the current config's rank stage"
 	@echo "make reference             rewrite docs/reference-tiny.json from the tiny pipeline's figures (after a change meant to move them)"
 	@echo "make all                   every stage of the DAG for GROUP/PRESET"
 	@echo "make <stage>               one stage and everything upstream of it; stages: $(STAGES)"
@@ -103,16 +105,18 @@ demo: setup
 	@$(PY) -m aoc.report $(CONF)
 
 # the tests' own folder: the tiny pipelines they build are the guard's artifacts afterwards
-TEST_TMP := .cache/pytest
+TEST_TMP := $(abspath .cache/pytest)
 
-test: setup lint
+test: setup lint docs
 	@command -v chromium >/dev/null || timeout 120 apt-get install -y --no-install-recommends chromium >/dev/null 2>&1 \
 	  || echo "chromium could not be installed: the browser test of the report page will be skipped"
+	@mkdir -p $(dir $(TEST_TMP))
 	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup --basetemp=$(TEST_TMP)
 	$(PY) -m aoc.reference --artifacts $(TEST_TMP)/shared/artifacts
 
 test-fast: setup  ## the library's logic alone, no pipeline built (under a minute)
-	$(PY) -m pytest -q -n $(TEST_WORKERS) -m "not slow" --basetemp=.cache/pytest-fast
+	@mkdir -p .cache
+	$(PY) -m pytest -q -n $(TEST_WORKERS) -m "not slow" --basetemp=$(abspath .cache/pytest-fast)
 
 lint: setup
 	$(PY) -m ruff check .
@@ -121,6 +125,12 @@ lint: setup
 format: setup
 	$(PY) -m ruff format .
 	$(PY) -m ruff check --fix .
+
+docs: setup  ## the docs site under .cache/site; strict: a broken link or a missing page fails
+	$(PY) -m mkdocs build --strict --quiet
+
+picture: setup  ## docs/images/<GROUP>_pairs.png, the README's picture, from the rank stage of the current config
+	$(PY) -m aoc.picture $(abspath $(ARTIFACTS)) $(GROUP) $(PRESET)
 
 reference: setup  ## rewrite docs/reference-tiny.json from the tiny pipeline's figures now (on purpose)
 	$(PY) -m aoc.reference --write

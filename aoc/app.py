@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import functools
 import os
+import signal
 import sys
+import threading
 from pathlib import Path
 
 import hydra
@@ -19,6 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PIPELINE = ROOT / "pipeline.yaml"
 OmegaConf.register_new_resolver("aoc_root", lambda: str(ROOT), replace=True)
 
+_COMPOSE = threading.Lock()
 ARGS_ENV = "AOC_ARGS"  # make passes ARGS here, so that bash neither splits nor brace-expands it
 
 
@@ -29,12 +32,13 @@ def compose(group: str | None = None, preset: str | None = None, overrides: list
     from hydra.core.global_hydra import GlobalHydra
 
     head = ([f"group={group}"] if group else []) + ([f"preset={preset}"] if preset else [])
-    GlobalHydra.instance().clear()
-    try:
-        with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-            return hydra_compose("config", overrides=[*head, *overrides])
-    finally:
+    with _COMPOSE:  # Hydra's global state takes one composition at a time
         GlobalHydra.instance().clear()
+        try:
+            with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+                return hydra_compose("config", overrides=[*head, *overrides])
+        finally:
+            GlobalHydra.instance().clear()
 
 
 def locate(cfg: DictConfig, target: str = "all") -> dict[str, tuple[Path, bool]]:
@@ -90,6 +94,7 @@ def cli(fn):
 
     @functools.wraps(fn)
     def run():
+        signal.signal(signal.SIGTERM, _on_sigterm)  # scancel, docker stop: end as Ctrl-C does, cleaned up
         extra = os.environ.pop(ARGS_ENV, "")
         try:
             sys.argv += split_overrides(extra)
@@ -101,6 +106,14 @@ def cli(fn):
     return run
 
 
+class Terminated(SystemExit):
+    """SIGTERM arrived: raised in the main thread, so that every ``finally`` runs on the way out."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated(143)
+
+
 def _guarded(fn, errors):
     @functools.wraps(fn)
     def wrapped(cfg: DictConfig):
@@ -108,6 +121,12 @@ def _guarded(fn, errors):
             return fn(cfg)
         except errors as e:
             _fail(e)
+        except KeyboardInterrupt:
+            print("interrupted: what was half-written is removed; rerun to go on", file=sys.stderr)
+            sys.exit(130)
+        except Terminated:
+            print("terminated (SIGTERM): what was half-written is removed; rerun to go on", file=sys.stderr)
+            sys.exit(143)
 
     return wrapped
 

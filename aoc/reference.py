@@ -56,7 +56,7 @@ def figures(artifacts: Path, groups, preset: str = "tiny") -> dict[str, object]:
         cfg = compose(group, preset, [f"artifacts_dir={artifacts}"])
         for stage, (folder, done) in locate(cfg, "all").items():
             if stage in STAGES and done:
-                metrics = json.loads((folder / "metrics.json").read_text())
+                metrics = store.read_verified_json(folder, "metrics.json")
                 out |= {f"{group}/{stage}/{k}": v for k, v in flatten(metrics).items() if k != "split"}
     return out
 

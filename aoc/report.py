@@ -12,11 +12,13 @@ import shutil
 import sys
 import tempfile
 from pathlib import Path
+from urllib.parse import quote
 
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from aoc.app import artifact_paths, cli
+from aoc.app import cli, locate
+from aoc_core import store
 
 SECTIONS = [  # (id, title, stage, pictures, what to run)
     ("objects", "Objects and sample views", "render", ["sheet.png"], "render"),
@@ -47,7 +49,7 @@ def section_body(sid, folder, out: Path, cfg) -> str:
     """The HTML of one section whose stage has run (pictures copied next to the page)."""
     parts = []
     if sid == "ground-truth":
-        m = json.loads((folder / "metrics.json").read_text())
+        m = store.read_verified_json(folder, "metrics.json")
         keys = [
             "spearman_gt",
             "mean_ambiguity_nondiscriminative",
@@ -56,7 +58,7 @@ def section_body(sid, folder, out: Path, cfg) -> str:
         ]
         parts.append(_table([[o] + [m[o].get(k) for k in keys] for o in m], ["object"] + keys))
     if sid == "comparison":
-        m = json.loads((folder / "metrics.json").read_text())
+        m = store.read_verified_json(folder, "metrics.json")
         rows = [
             [o, k, v["spearman_vs_ambiguity"], v["spearman_vs_ground_truth"]]
             for o in m
@@ -66,12 +68,12 @@ def section_body(sid, folder, out: Path, cfg) -> str:
         ]
         parts.append(_table(rows, ["object", "metric", "Spearman vs ambiguity", "Spearman vs ground truth"]))
     if sid == "validation":
-        m = json.loads((folder / "metrics.json").read_text())
+        m = store.read_verified_json(folder, "metrics.json")
         parts.append(
             _table([[b["bucket"], b["accuracy"], b["n"]] for b in m["buckets"]], ["test views", "accuracy", "n"])
         )
     if sid == "active":
-        m = json.loads((folder / "metrics.json").read_text())
+        m = store.read_verified_json(folder, "metrics.json")
         keys = [k for k in m if k.startswith("online") or k in ("n_trials", "policy")]
         parts.append(_table([[k, m[k]] for k in keys], ["online", "value"]))
         per = m.get("policies", {})
@@ -120,7 +122,7 @@ def _swap_in(tmp: Path, out: Path) -> None:
 
 def build(cfg: DictConfig, preset: str) -> Path:
     group = cfg.group.name
-    paths = artifact_paths(group, preset, "all", [f"artifacts_dir={cfg.artifacts_dir}"])
+    paths = locate(cfg, "all")  # the artifacts of this config, ARGS included
     out = Path(cfg.artifacts_dir) / group / "report"
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".report.", dir=out.parent))  # one per build: two builds at once do not mix
@@ -180,7 +182,8 @@ def build(cfg: DictConfig, preset: str) -> Path:
     groups = sorted(p.parent.parent.name for p in Path(cfg.artifacts_dir).glob("*/report/index.html"))
     (Path(cfg.artifacts_dir) / "index.html").write_text(
         "<!doctype html><html><head><meta charset='utf-8'><title>groups</title></head><body><h1>Groups</h1><ul>"
-        + "".join(f'<li><a href="{g}/report/index.html">{html.escape(g)}</a></li>' for g in groups)
+        # a folder name on a shared ARTIFACTS is anyone's text: quoted in the link, escaped in the page
+        + "".join(f'<li><a href="{html.escape(quote(g))}/report/index.html">{html.escape(g)}</a></li>' for g in groups)
         + "</ul></body></html>"
     )
     return out / "index.html"

@@ -8,8 +8,9 @@ Each row names the config (preset and overrides), the encoder, the source revisi
 was computed from and when. Rows are kept in ``docs/results.json`` (one per group, stage and
 config, replaced when measured again) and written out as ``docs/results.md``, so every figure
 in it can be traced to an artifact and remade by the command in its row. Two tables are also
-written into the README, between their markers (:data:`README_BLOCKS`): the gap between the
-rasterised and the path-traced recordings of the same config, and the ranking by each encoder.
+written into docs pages, between their markers (:data:`BLOCKS`, :data:`BLOCK_PAGES`): the
+gap between the rasterised and the path-traced recordings of the same config
+(``docs/recordings.md``), and the ranking by each encoder (``docs/encoder.md``).
 """
 
 from __future__ import annotations
@@ -157,10 +158,11 @@ ENCODER_FIGURES = [
     "ambiguity, discriminative views",
     "codebook median error (deg)",
 ]
-README_BLOCKS = {
+BLOCKS = {
     name: (f"<!-- {name}: written by make results -->", f"<!-- /{name} -->") for name in ("renderer-gap", "encoders")
 }
-README_BLOCK = README_BLOCKS["renderer-gap"]
+BLOCK = BLOCKS["renderer-gap"]
+BLOCK_PAGES = {"renderer-gap": "recordings.md", "encoders": "encoder.md"}  # the docs page each block is in
 
 
 def _get(d, path):
@@ -194,7 +196,7 @@ def collect(cfg: DictConfig, groups: list[str], preset: str, overrides: list[str
             if stage not in TABLES or not done or not (folder / "metrics.json").is_file():
                 continue
             manifest = store.read_manifest(folder)
-            metrics = json.loads((folder / "metrics.json").read_text())
+            metrics = store.read_verified_json(folder, "metrics.json")
             rows.append(
                 {
                     "group": group,
@@ -268,9 +270,9 @@ def encoder_table(rows: list[dict]) -> str:
 
 
 def with_block(text: str, table: str, name: str = "renderer-gap") -> str:
-    """``text`` with what stands between the markers of block ``name`` (:data:`README_BLOCKS`)
+    """``text`` with what stands between the markers of block ``name`` (:data:`BLOCKS`)
     replaced by ``table``."""
-    start, end = README_BLOCKS[name]
+    start, end = BLOCKS[name]
     if start not in text or end not in text:
         return text
     head, rest = text.split(start, 1)
@@ -321,9 +323,9 @@ def markdown(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def write(rows: list[dict], docs: Path = DOCS, readme: Path | None = None) -> Path:
+def write(rows: list[dict], docs: Path = DOCS) -> Path:
     """Merge ``rows`` into ``docs/results.json``, write ``docs/results.md``, and the renderer gap
-    and the encoder table into ``readme``'s blocks (:data:`README_BLOCKS`) when given."""
+    and the encoder table into their pages' blocks (:data:`BLOCK_PAGES`) where those pages exist."""
     docs.mkdir(parents=True, exist_ok=True)
     table = docs / "results.json"
     old = json.loads(table.read_text()) if table.is_file() else []
@@ -331,12 +333,17 @@ def write(rows: list[dict], docs: Path = DOCS, readme: Path | None = None) -> Pa
     store.write_json(table, merged)
     out = docs / "results.md"
     out.write_text(markdown(merged) + "\n")
-    if readme is not None and readme.is_file():
-        text = readme.read_text()
-        new = with_block(text, renderer_gap(merged) or "(no config measured on both recordings yet)")
-        new = with_block(new, encoder_table(merged) or "(no ranking without the same-pose start yet)", "encoders")
-        if new != text:
-            readme.write_text(new)
+    blocks = {
+        "renderer-gap": renderer_gap(merged) or "(no config measured on both recordings yet)",
+        "encoders": encoder_table(merged) or "(no ranking without the same-pose start yet)",
+    }
+    for name, page in BLOCK_PAGES.items():
+        path = docs / page
+        if path.is_file():
+            text = path.read_text()
+            new = with_block(text, blocks[name], name)
+            if new != text:
+                path.write_text(new)
     return out
 
 
@@ -349,7 +356,7 @@ def main(cfg: DictConfig) -> None:
     overrides = [a for a in hc.overrides.task if a.split("=", 1)[0].lstrip("+~") not in NOT_CONFIG]
     rows = collect(cfg, groups, hc.runtime.choices["preset"], overrides)
     docs = os.environ.get(DOCS_ENV)
-    out = write(rows, Path(docs) if docs else DOCS, None if docs else ROOT / "README.md")
+    out = write(rows, Path(docs) if docs else DOCS)
     print(
         f"{len(rows)} rows measured ({', '.join(sorted({r['group'] + ':' + r['stage'] for r in rows})) or 'none'}); "
         f"wrote {out}"

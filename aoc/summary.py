@@ -10,7 +10,6 @@ on all views). Written to ``<artifacts>/<group>/summary/<key>/`` by the runner o
 this code.
 """
 
-import json
 import sys
 from pathlib import Path
 
@@ -59,7 +58,7 @@ def collect(inputs: dict[str, Path], thresholds: list[float]) -> tuple[list[dict
     rows, found = [], {}
     for t in thresholds:
         validate = inputs[f"validate@{t:g}"]
-        metrics = json.loads((validate / "metrics.json").read_text())
+        metrics = store.read_verified_json(validate, "metrics.json")
         found[t] = {
             "validate": validate.name,
             "path": str(validate),

@@ -113,6 +113,25 @@ def normalize(
     raise ValueError(f"unknown normalisation {method!r}; use 'linear' or 'rank'")
 
 
+# below this spread of the raw similarity over every view, no view tells an object from its best
+# imitation: real look-alikes spread by 0.18 to 0.21 at the tiny preset, two copies of one mesh by 2e-7
+SPREAD_FLOOR = 1e-3
+
+
+def look_alike(names: list[str], raw: dict[str, np.ndarray], matched: dict[str, np.ndarray]) -> list[str]:
+    """The objects of ``raw`` (their raw similarity; ``matched``: the index in ``names`` of the
+    object that imitates each view best) that some other object imitates from every view alike, each with the object
+    that does: ``"a and b (spread 1.8e-07)"``. Min-max normalising their similarity would only
+    stretch rounding noise into ambiguities from 0 to 1."""
+    out = []
+    for a in raw:
+        spread = float(np.ptp(raw[a]))
+        if spread < SPREAD_FLOOR:
+            other = names[int(np.bincount(matched[a]).argmax())]
+            out.append(f"{a} and {other} (spread {spread:.2g})")
+    return out
+
+
 def ground_truth_metrics(ambiguity: np.ndarray, diff_fraction: np.ndarray) -> dict:
     """How the ranking agrees with the difference masks: Spearman(ambiguity, -diff_fraction) and the
     mean ambiguity of views that show no difference and of views where > 20% of the object differs."""

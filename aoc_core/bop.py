@@ -107,10 +107,27 @@ def _load_json(path: Path) -> dict:
 
 
 def _matrix(value, shape: tuple, where: str) -> np.ndarray:
-    a = np.asarray(value, dtype=np.float64)
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise BopError(f"{where}: expected {int(np.prod(shape))} numbers, got {value!r}") from None
     if a.size != int(np.prod(shape)):
         raise BopError(f"{where}: expected {int(np.prod(shape))} numbers for a {shape} array, got shape {a.shape}")
+    if not np.isfinite(a).all():
+        raise BopError(f"{where}: expected finite numbers, got {a.ravel().tolist()}")
     return a.reshape(shape)
+
+
+def _read_image(path: Path):
+    """The image at ``path``, loaded whole, or a :class:`BopError` naming the file (empty, cut short)."""
+    from PIL import Image
+
+    try:
+        im = Image.open(path)
+        im.load()
+        return im
+    except (OSError, SyntaxError, ValueError) as e:
+        raise BopError(f"{path}: not a readable image ({e})") from e
 
 
 class BopScene:
@@ -127,8 +144,11 @@ class BopScene:
             where = f"{self.folder / 'scene_camera.json'}[{key}]"
             if "cam_K" not in cam:
                 raise BopError(f"{where}: no cam_K")
+            K = _matrix(cam["cam_K"], (3, 3), where + ".cam_K")
+            if K[0, 0] <= 0 or K[1, 1] <= 0:
+                raise BopError(f"{where}.cam_K: fx and fy must be > 0, got {K.ravel().tolist()}")
             entry = {
-                "K": _matrix(cam["cam_K"], (3, 3), where + ".cam_K"),
+                "K": K,
                 "depth_scale": float(cam.get("depth_scale", 1.0)),
             }
             if "cam_R_w2c" in cam:
@@ -141,16 +161,17 @@ class BopScene:
                 raise BopError(f"{where}: expected a list of annotations")
             out = []
             for j, a in enumerate(anns):
+                if not isinstance(a, dict):
+                    raise BopError(f"{where}[{j}]: expected an object with obj_id, cam_R_m2c, cam_t_m2c, got {a!r}")
                 for k in ("obj_id", "cam_R_m2c", "cam_t_m2c"):
                     if k not in a:
                         raise BopError(f"{where}[{j}]: no {k}")
-                out.append(
-                    Annotation(
-                        int(a["obj_id"]),
-                        _matrix(a["cam_R_m2c"], (3, 3), f"{where}[{j}].cam_R_m2c"),
-                        _matrix(a["cam_t_m2c"], (3,), f"{where}[{j}].cam_t_m2c") / 1000.0,
-                    )
-                )
+                if isinstance(a["obj_id"], bool) or not str(a["obj_id"]).lstrip("-").isdigit():
+                    raise BopError(f"{where}[{j}].obj_id: expected an integer, got {a['obj_id']!r}")
+                t = _matrix(a["cam_t_m2c"], (3,), f"{where}[{j}].cam_t_m2c") / 1000.0
+                if t[2] <= 0:  # it would be cropped from a mirrored projection and counted
+                    raise BopError(f"{where}[{j}].cam_t_m2c: the object is behind the camera (z = {t[2]:.3f} m)")
+                out.append(Annotation(int(a["obj_id"]), _matrix(a["cam_R_m2c"], (3, 3), f"{where}[{j}].cam_R_m2c"), t))
             self.gt[int(key)] = out
         missing = sorted(set(self.gt) - set(self.camera))
         if missing:
@@ -168,13 +189,12 @@ class BopScene:
         return self.folder / kind / image_name(im_id, gt)
 
     def frame(self, im_id: int, depth: bool = False) -> Frame:
-        from PIL import Image
 
         cam = self.camera[im_id]
-        rgb = np.asarray(Image.open(self.image_path(im_id)).convert("RGB"))
+        rgb = np.asarray(_read_image(self.image_path(im_id)).convert("RGB"))
         d = None
         if depth:
-            d = np.asarray(Image.open(self.image_path(im_id, "depth")), dtype=np.float32) * cam["depth_scale"] / 1000.0
+            d = np.asarray(_read_image(self.image_path(im_id, "depth")), dtype=np.float32) * cam["depth_scale"] / 1000.0
             if d.shape != rgb.shape[:2]:
                 raise BopError(f"{self.folder}: depth {im_id:06d} is {d.shape}, rgb is {rgb.shape[:2]}")
         return Frame(self.folder, im_id, rgb, cam["K"], cam.get("R_w2c"), cam.get("t_w2c"), self.gt.get(im_id, []), d)
@@ -252,6 +272,10 @@ def crop_square(rgb: np.ndarray, box: np.ndarray, size: int, fill: int = 0) -> n
 
     x0, y0, x1, y1 = (int(round(v)) for v in box)
     h, w = rgb.shape[:2]
+    if x1 <= x0 or y1 <= y0:
+        raise ValueError(f"crop box {[x0, y0, x1, y1]} is empty")
+    if max(x1 - x0, y1 - y0) > CANVAS_LIMIT * max(h, w, size):
+        return _crop_far_outside(rgb, (x0, y0, x1, y1), size, fill)
     canvas = np.full((y1 - y0, x1 - x0, 3), fill, np.uint8)
     sx0, sy0, sx1, sy1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
     if sx1 > sx0 and sy1 > sy0:
@@ -259,6 +283,28 @@ def crop_square(rgb: np.ndarray, box: np.ndarray, size: int, fill: int = 0) -> n
     return np.array(
         Image.fromarray(canvas).resize((size, size), Image.BOX if canvas.shape[0] > size else Image.BILINEAR)
     )
+
+
+CANVAS_LIMIT = 4  # a box side up to this many frames is cropped exactly; a larger one scaled first
+
+
+def _crop_far_outside(rgb: np.ndarray, box: tuple, size: int, fill: int) -> np.ndarray:
+    """:func:`crop_square` of a box far larger than the frame, in memory of the frame's size: the
+    visible part of the frame shrunk to where it lands in the ``size`` crop, the rest ``fill``."""
+    from PIL import Image
+
+    x0, y0, x1, y1 = box
+    h, w = rgb.shape[:2]
+    out = np.full((size, size, 3), fill, np.uint8)
+    sx0, sy0, sx1, sy1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+    if sx1 <= sx0 or sy1 <= sy0:
+        return out
+    fx, fy = size / (x1 - x0), size / (y1 - y0)
+    ox0, oy0 = int(np.floor((sx0 - x0) * fx)), int(np.floor((sy0 - y0) * fy))
+    ox1, oy1 = max(int(np.ceil((sx1 - x0) * fx)), ox0 + 1), max(int(np.ceil((sy1 - y0) * fy)), oy0 + 1)
+    part = Image.fromarray(np.ascontiguousarray(rgb[sy0:sy1, sx0:sx1])).resize((ox1 - ox0, oy1 - oy0), Image.BOX)
+    out[oy0:oy1, ox0:ox1] = np.asarray(part)
+    return out
 
 
 # A detector takes a frame and an annotation (which object to look for, where it is known to be)

@@ -3,6 +3,7 @@ belongs to, and that group's :class:`~aoc_core.inference.ActiveClassifier` does 
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +32,7 @@ class GroupedActiveClassifier:
 
     def reset(self) -> None:
         self._log_evidence = np.zeros(len(self.groups))
+        self._seen: set[bytes] = set()  # the pictures whose group evidence is counted
         for m in self.members.values():
             m.reset()
 
@@ -64,8 +66,11 @@ class GroupedActiveClassifier:
         candidates: nbv.Candidates | None = None,
     ) -> Decision:
         boxes = self.detections(rgb)
-        p = self.group_probs(rgb, K, R_w2c @ object_position + t_w2c, boxes)
-        self._log_evidence += np.log(np.clip(p, 1e-6, 1.0))
+        digest = hashlib.blake2b(np.ascontiguousarray(rgb).data, digest_size=16).digest()
+        if digest not in self._seen:  # the same picture again is no new evidence of the group either
+            self._seen.add(digest)
+            p = self.group_probs(rgb, K, R_w2c @ object_position + t_w2c, boxes)
+            self._log_evidence += np.log(np.clip(p, 1e-6, 1.0))
         q = np.exp(self._log_evidence - self._log_evidence.max())
         k = int(np.argmax(q))
         d = self.members[self.groups[k]].step(rgb, K, R_w2c, t_w2c, object_position, candidates, boxes[self.groups[k]])

@@ -29,12 +29,14 @@ ActiveClassifier do the rest.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import hashlib
+import threading
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from aoc_core import artifacts, bop, classifier, encoders, nbv, render, store, tabletop
+from aoc_core import artifacts, bop, checks, classifier, encoders, nbv, render, store, tabletop
 from aoc_core import policy as policy_module
 from aoc_core.codebook import Codebook
 from aoc_core.detection import Detector, NoObjectFound
@@ -55,6 +57,11 @@ class Decision:
     expected_gain: np.ndarray | None = None  # per candidate (belief policy)
     group: str | None = None  # with GroupedActiveClassifier: the group the object was taken for
     group_confidence: float | None = None
+    repeated: bool = False  # step() got a view it had already seen: this is the last answer again
+
+
+# a view within this of one seen since reset() adds nothing: a robot whose move failed sends it again
+SAME_POSE_M, SAME_POSE_DEG = 0.005, 1.0
 
 
 def axis_correction(t: np.ndarray) -> np.ndarray:
@@ -84,7 +91,15 @@ def _top(x: np.ndarray, k: int) -> np.ndarray:
     return part[np.lexsort((part, -x[part]))]
 
 
+_TRACE = threading.Lock()  # TorchScript's tracer keeps global state: one trace at a time
+
+
 def _compiled(encoder, net):
+    with _TRACE:
+        return _compile(encoder, net)
+
+
+def _compile(encoder, net):
     """Copies of a feature-map encoder and of the classifier head on its trunk, each traced and
     frozen by TorchScript: every batch norm folded into its convolution, the weights constants,
     and the trunk's convolutions on oneDNN (``optimize_for_inference``; it does not pay on the head's
@@ -140,6 +155,10 @@ class ActiveClassifier:
     ):
         import torch
 
+        checks.number(top_k, "top_k", lo=1, integer=True)
+        if threads is not None:
+            checks.number(threads, "threads", lo=1, integer=True)
+        checks.number(temperature, "temperature", lo=0, open_lo=True)
         self.names, self.encoder, self.codebooks, self.labels, self.net = names, encoder, codebooks, labels, net
         self.hulls, self.size, self.crop_scale, self.detector = hulls, size, crop_scale, detector
         self.top_k, self.memory, self.temperature, self.threads = top_k, memory, temperature, threads
@@ -171,10 +190,16 @@ class ActiveClassifier:
         self.reset()
 
     @classmethod
-    def from_artifacts(cls, paths: dict[str, Path], **options) -> ActiveClassifier:
+    def from_artifacts(cls, paths: dict[str, Path], verify: bool = True, **options) -> ActiveClassifier:
         """From the artifact folders of one group: ``cleanup``, ``render``, ``encoder``,
-        ``codebook``, ``rank`` and ``classifier``."""
+        ``codebook``, ``rank`` and ``classifier``. ``verify``: first check every file of them
+        against its manifest's sha256 (:class:`~aoc_core.store.ArtifactError` naming a damaged one),
+        so that damaged weights are never loaded onto a robot."""
         import trimesh
+
+        if verify:
+            for stage in ("cleanup", "render", "encoder", "codebook", "rank", "classifier"):
+                store.check_intact(Path(paths[stage]))
 
         names, net = classifier.load_model(paths["classifier"])
         encoder = encoders.load(paths["encoder"])
@@ -210,6 +235,7 @@ class ActiveClassifier:
         """Forget the views of the previous object."""
         self.policy.reset()
         self._views, self._pool = [], []  # (z, R_w2c, axis correction) per view; (object, R_wo) hypotheses
+        self._seen, self._last = [], None  # what step() was given since: (R_w2c, camera centre, picture digest)
 
     # ------------------------------------------------------------------ pieces of a step
     def detect(self, rgb: np.ndarray) -> np.ndarray:
@@ -384,9 +410,38 @@ class ActiveClassifier:
         """One observation: ``rgb (H, W, 3)``, intrinsics, world-to-camera pose (m), the object's
         centre in the world (m; None: found in ``depth``, the depth image in metres), and the
         reachable candidate poses for the next view; ``box``: the detector's box in this image if
-        it already ran (it is not run again)."""
+        it already ran (it is not run again).
+
+        Every argument is checked first (:mod:`aoc_core.checks`: one line naming what is wrong). A
+        view already seen since :meth:`reset` (the same picture, or a pose within 5 mm and 1 degree
+        of one) adds no evidence: the last decision comes back again, with ``repeated=True``."""
+        rgb = checks.image(rgb)
+        K = checks.intrinsics(K)
+        R_w2c = checks.rotation(R_w2c)
+        t_w2c = checks.finite(t_w2c, (3,), "t_w2c", "a 3-vector (metres)")
+        if object_position is not None:
+            object_position = checks.finite(object_position, (3,), "object_position", "a 3-vector (world, metres)")
+            checks.object_in_view(R_w2c @ object_position + t_w2c, K, rgb.shape[:2], self.radius)
+        depth = checks.depth_image(depth, rgb)
+        if object_position is None and depth is None:
+            raise ValueError(
+                "object_position: give the object's position (world, metres) or a depth image to find it in"
+            )
+        box = checks.box(box, rgb.shape[:2])
+        centre, digest = -R_w2c.T @ t_w2c, hashlib.blake2b(np.ascontiguousarray(rgb).data, digest_size=16).digest()
+        if self._last is not None and any(self._same_view(R_w2c, centre, digest, *seen) for seen in self._seen):
+            return replace(self._last, repeated=True)
         obs = self.observe(rgb, K, R_w2c, t_w2c, object_position, box, depth)
-        return self.decide(obs, candidates, obs["target"])
+        self._last = self.decide(obs, candidates, obs["target"])
+        self._seen.append((R_w2c, centre, digest))
+        return self._last
+
+    @staticmethod
+    def _same_view(R, centre, digest, R0, centre0, digest0) -> bool:
+        if digest == digest0:
+            return True
+        angle = np.degrees(np.arccos(np.clip((np.trace(R0.T @ R) - 1) / 2, -1.0, 1.0)))
+        return bool(np.linalg.norm(centre - centre0) <= SAME_POSE_M and angle <= SAME_POSE_DEG)
 
     def decide(self, obs: dict, candidates: nbv.Candidates | None, object_position: np.ndarray) -> Decision:
         """The second half of :meth:`step`: the policy takes in what :meth:`observe` said about the

@@ -16,6 +16,9 @@ import numpy as np
 
 MESH_SUFFIXES = (".obj", ".ply", ".glb", ".gltf")
 UNIT_SCALE = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+# what a household object measures along its longest side; outside it the units are wrong (and a
+# 100 m box would make every crop of it gigabytes)
+EXTENT_M = (0.005, 3.0)
 
 
 class MeshError(ValueError):
@@ -82,6 +85,9 @@ def check_mesh_file(path: Path, allow_external_textures: bool = False):
         raise MeshError(f"{path}: cannot be read as a mesh ({type(e).__name__}: {e})") from e
     if len(getattr(mesh, "faces", [])) == 0:
         raise MeshError(f"{path}: mesh has no faces (a point cloud cannot be rendered)")
+    bad = int((~np.isfinite(np.asarray(mesh.vertices, float))).any(axis=1).sum())
+    if bad:  # the cleanup would drop the faces that use them without a word: refuse the file instead
+        raise MeshError(f"{path}: {bad} vertices have coordinates that are not a number (nan or inf); fix the file")
     uv = getattr(mesh.visual, "uv", None)
     image = getattr(getattr(mesh.visual, "material", None), "image", None)
     if uv is None or len(uv) != len(mesh.vertices):
@@ -175,6 +181,12 @@ def clean_mesh(
     ms.compute_matrix_from_translation(traslmethod="Center on Layer BBox", freeze=True)
     after = _counts(ms)
     bbox = ms.current_mesh().bounding_box()
+    extent_m = np.asarray(bbox.max()) - np.asarray(bbox.min())
+    if not EXTENT_M[0] <= extent_m.max() <= EXTENT_M[1]:
+        raise MeshError(
+            f"{src}: the object measures {' x '.join(f'{x:.4g}' for x in extent_m)} m with units {units!r}; "
+            f"a household object measures {EXTENT_M[0]} to {EXTENT_M[1]} m along its longest side: check `units`"
+        )
     dst_folder.mkdir(parents=True, exist_ok=True)
     texture_names = list(ms.current_mesh().textures().keys())
     ms.save_current_mesh(

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import errno
 import importlib
+import os
 import platform
 import shutil
 import time
@@ -120,6 +121,9 @@ def run_pipeline(
     upstream artifacts must be complete. The next ordinary run assembles a complete set of shards.
     """
     schema.check(OmegaConf.to_container(cfg, resolve=True))
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if workers > cores:  # each worker holds its own renderer and encoder (about 0.9 GB at the cpu preset)
+        raise schema.ConfigError(f"workers: must be at most the {cores} cores this process may use, got {workers}")
     stages = load_pipeline(pipeline_file)
     order = execution_order(stages, target)
     if trainer and "spawn" in str(trainer.get("strategy", "")):
@@ -133,6 +137,7 @@ def run_pipeline(
     group = cfg.group.name
     root = Path(cfg.artifacts_dir) / group
     keys, paths, outcomes = {}, {}, []
+    intact: set[Path] = set()  # the artifacts this run wrote or checked: hashed once
     width = max(len(n) for n in order)
     for name in order:
         module = importlib.import_module(stages[name].module)
@@ -166,7 +171,10 @@ def run_pipeline(
                 progress=progress,
                 gl_platform=gl_platform,
                 trainer=trainer,
+                intact=intact,
             )
+        if outcome.status == "ran":
+            intact.add(outcome.path)
         outcomes.append(outcome)
         echo(_line(outcome, width))
     return outcomes
@@ -225,16 +233,26 @@ def _step(
     group: str,
     force: bool,
     dry_run: bool,
+    intact: set[Path] | None = None,
     **context,
 ) -> Outcome:
     """One keyed stage, in the DAG or outside it: skip it when complete (unless forced), say why it
-    would run on a dry run, else run and publish it."""
+    would run on a dry run, else check its inputs' bytes and run and publish it. ``intact``: the
+    artifacts already checked or written by this run (each is hashed once)."""
     complete = store.is_complete(final)
     if complete and not force:
         return Outcome(material["stage"], "skipped", "up to date", final.name, final)
     reason = "forced" if complete else why_changed(material, final.parent)
     if dry_run:
         return Outcome(material["stage"], "would run", reason, final.name, final)
+    intact = set() if intact is None else intact
+    for folder in inputs.values():  # a flipped byte upstream would be trained on without a word
+        if folder not in intact:
+            try:
+                store.check_intact(folder)
+            except store.ArtifactError as e:
+                raise StageFailed(f"stage {material['stage']!r} cannot run: {e}") from e
+            intact.add(folder)
     ctx = Context(material["stage"], group, OmegaConf.create(params), inputs, final, **context)
     return _run_stage(module, params, material, ctx, reason, replace=force)
 

@@ -35,7 +35,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from aoc_core import nbv
+from aoc_core import checks, nbv
 
 
 @dataclass
@@ -311,10 +311,36 @@ class GivenNextView(_OtherNextView):
 POLICIES = {"paper": PaperPolicy, "belief": BeliefPolicy}
 
 
+# the rule of every option a policy takes: (lowest, highest, integer, allowed words)
+OPTION_RULES = {
+    "threshold": (0.0, 1.0, False, None), "trusted_below": (0.0, 1.0, False, None),
+    "confidence": (0.0, 1.0, False, None), "min_gain": (None, None, False, None),
+    "classifier_weight": (0.0, None, False, None), "max_moves": (0, None, True, None),
+    "motion_cost": (0.0, None, False, None), "temperature": (0.0, None, False, None),
+    "aggregate": (None, None, False, ("mean", "max")), "plan": (None, None, False, ("posterior", "top_k")),
+    "evidence": (None, None, False, ("joint", "classifier", "weighted")), "fuse": (None, None, False, (True, False)),
+}  # fmt: skip
+
+
+def check_options(options: dict) -> None:
+    """One line naming an option that no policy takes, or a value out of its range."""
+    known = {k for cls in POLICIES.values() for k in cls.__dataclass_fields__ if not k.startswith("_")}
+    for k, v in options.items():
+        if k not in known:
+            raise ValueError(f"unknown option {k!r}; the policies take {sorted(known)}")
+        lo, hi, integer, words = OPTION_RULES.get(k, (None, None, False, None))
+        if words is not None:
+            checks.choice(v, k, words)
+        elif not (k == "temperature" and v is None):
+            checks.number(v, k, lo, hi, integer=integer, open_lo=k in ("confidence", "temperature"))
+
+
 def make(name: str, **options) -> PaperPolicy | BeliefPolicy:
-    """The policy called ``name`` with the options it takes (others are ignored)."""
+    """The policy called ``name`` with the options it takes (those of the other policy are ignored,
+    so one set of options serves both; a name neither takes is an error)."""
     if name not in POLICIES:
-        raise ValueError(f"active.policy must be one of {sorted(POLICIES)}, got {name!r}")
+        raise ValueError(f"policy: must be one of {sorted(POLICIES)}, got {name!r}")
+    check_options(options)
     cls = POLICIES[name]
     return cls(**{k: v for k, v in options.items() if k in cls.__dataclass_fields__ and not k.startswith("_")})
 

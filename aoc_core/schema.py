@@ -71,6 +71,20 @@ class Range:
 
 
 @dataclass(frozen=True)
+class Numbers:
+    """A non-empty list of numbers within ``[min, max]``."""
+
+    min: float | None = None
+    max: float | None = None
+
+    def allowed(self) -> str:
+        return f"a non-empty list of numbers in [{self.min}, {self.max}]"
+
+    def ok(self, v) -> bool:
+        return isinstance(v, list) and len(v) > 0 and all(map(Number(float, self.min, self.max).ok, v))
+
+
+@dataclass(frozen=True)
 class Name:
     """A safe identifier: it becomes a folder name."""
 
@@ -85,7 +99,7 @@ POS_INT, NONNEG_INT, POS = Number(int, 1), Number(int, 0), Number(float, 1e-12)
 FRACTION = Number(float, 0.0, 1.0)
 
 RULES: dict[str, object] = {
-    "seed": NONNEG_INT,
+    "seed": Number(int, 0, 2**32 - 1),  # what numpy's and torch's generators take
     "workers": POS_INT,
     "group.name": Name(),
     "group.source": OneOf(("procedural", "files")),
@@ -152,10 +166,17 @@ RULES: dict[str, object] = {
     "active.max_moves": NONNEG_INT,
     "active.candidates.radius_m": POS,
     "active.candidates.azimuths": POS_INT,
+    "active.candidates.elevations_deg": Numbers(-90.0, 90.0),
+    "record.trajectories.classification.azimuths": POS_INT,
+    "record.trajectories.classification.elevations_deg": Numbers(-90.0, 90.0),
+    "record.trajectories.classification.radius_m": POS,
+    "record.trajectories.active.azimuths": POS_INT,
+    "record.trajectories.active.elevations_deg": Numbers(-90.0, 90.0),
+    "record.trajectories.active.radius_m": POS,
     "active.robot.kind": OneOf(("panda", "workspace")),
     "active.robot.restarts": POS_INT,
     "active.robot.rolls": POS_INT,
-    "active.online.trials": NONNEG_INT,
+    "active.online.trials": POS_INT,
     "active.offline.random_runs": NONNEG_INT,
     "record.placements": POS_INT,
     "record.offset_m": Number(float, 0.0),

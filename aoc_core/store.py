@@ -124,18 +124,52 @@ def is_complete(folder: Path) -> bool:
     return True
 
 
-def verify(folder: Path) -> list[str]:
-    """The files of a complete-looking artifact whose content differs from its manifest."""
+def verify(folder: Path, names: list[str] | None = None) -> list[str]:
+    """The files of a complete-looking artifact (``names`` of them, or all) whose bytes differ from
+    the sha256 its manifest recorded: damage of the same size, which :func:`is_complete` cannot see."""
     files = read_manifest(folder).get("files", {})
-    return [rel for rel, e in files.items() if not (folder / rel).is_file() or file_digest(folder / rel) != e["sha256"]]
+    rels = [n for n in files if names is None or n in names]
+    return [r for r in rels if not (folder / r).is_file() or file_digest(folder / r) != files[r]["sha256"]]
 
 
 def read_manifest(folder: Path) -> dict:
     return json.loads((folder / MANIFEST).read_text())
 
 
+def _finite(obj):
+    """``obj`` with NaN and infinities as None: strict JSON, which every reader parses."""
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    if isinstance(obj, Mapping):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, (np.generic, np.ndarray)):
+        return _finite(obj.tolist())
+    return obj
+
+
 def write_json(path: Path, obj) -> None:
-    path.write_text(json.dumps(obj, indent=2, sort_keys=True, default=_json_default) + "\n")
+    text = json.dumps(_finite(obj), indent=2, sort_keys=True, default=_json_default, allow_nan=False)
+    path.write_text(text + "\n")
+
+
+def check_intact(folder: Path, names: list[str] | None = None) -> None:
+    """Raise :class:`ArtifactError` naming the damaged files of ``folder`` (see :func:`verify`)."""
+    bad = verify(Path(folder), names)
+    if bad:
+        shown = ", ".join(bad[:5]) + (f" and {len(bad) - 5} more" if len(bad) > 5 else "")
+        stage_key = "/".join(Path(folder).parts[-2:])
+        raise ArtifactError(
+            f"artifact {stage_key} is damaged: {shown} differ from its manifest ({folder}); "
+            f"delete that folder (or run with FORCE={Path(folder).parent.name}) and rerun"
+        )
+
+
+def read_verified_json(folder: Path, name: str):
+    """A JSON file of a complete artifact, after checking its bytes against the manifest."""
+    check_intact(folder, [name])
+    return json.loads((Path(folder) / name).read_text())
 
 
 _TMP = ".tmp-"

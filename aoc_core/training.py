@@ -63,6 +63,7 @@ def fit(
     from pytorch_lightning.loggers import CSVLogger
 
     last = Path(work_dir) / "checkpoints" / "last.ckpt"
+    set_aside_if_unreadable(last)
     first = _FirstStep()
     kwargs = {"max_epochs": -1, "log_every_n_steps": max(1, min(50, max_steps // 20)), **(trainer_kwargs or {})}
     trainer = pl.Trainer(
@@ -83,3 +84,25 @@ def fit(
         "steps": trainer.global_step,
         "final_loss": float(trainer.callback_metrics.get("train/loss", float("nan"))),
     }
+
+
+def set_aside_if_unreadable(ckpt: Path) -> Path | None:
+    """Move a checkpoint that does not load (a 0-byte file from a full disk, a cut copy, a planted
+    pickle, which loading weights only refuses) to ``<name>.unreadable-<time>`` and say so, so that
+    training starts over instead of failing on it at every run; return where it went."""
+    import sys
+
+    if not ckpt.is_file():
+        return None
+    try:
+        torch.load(ckpt, map_location="cpu", weights_only=True)
+        return None
+    except Exception as e:  # noqa: BLE001 - whatever makes it unreadable, the answer is the same
+        why = f"{type(e).__name__}: {e}".strip().rstrip(":")
+    aside = ckpt.with_name(f"{ckpt.name}.unreadable-{time.strftime('%Y%m%d-%H%M%S')}")
+    ckpt.replace(aside)
+    print(
+        f"warning: checkpoint {ckpt} does not load ({why[:200]}); set aside as {aside.name}, training starts over",
+        file=sys.stderr,
+    )
+    return aside

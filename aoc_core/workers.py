@@ -19,6 +19,25 @@ def in_worker() -> bool:
 
 def _mark_worker() -> None:
     os.environ[WORKER_ENV] = "1"
+    _die_with_parent()
+
+
+def _die_with_parent() -> None:
+    """Ask Linux to kill this process when its parent dies (``kill -9``, the OOM killer), so that no
+    worker is left computing for nobody; elsewhere a no-op."""
+    import ctypes
+    import signal
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() == 1:  # the parent died before the request was made
+        os._exit(1)
 
 
 class WorkerDied(RuntimeError):
@@ -36,11 +55,19 @@ def imap(fn, items, workers: int = 1):
     from concurrent.futures import ProcessPoolExecutor
     from concurrent.futures.process import BrokenProcessPool
 
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_mark_worker) as pool:
-        try:
-            yield from pool.map(fn, items)
-        except BrokenProcessPool as e:
-            raise WorkerDied(
-                f"a worker process of {getattr(fn, '__qualname__', fn)} died without a result "
-                "(killed, out of memory, or a crash in native code); rerun with workers=1 to see it"
-            ) from e
+    pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_mark_worker)
+    done = False
+    try:
+        yield from pool.map(fn, items)
+        done = True
+    except BrokenProcessPool as e:
+        raise WorkerDied(
+            f"a worker process of {getattr(fn, '__qualname__', fn)} died without a result "
+            "(killed, out of memory, or a crash in native code); rerun with workers=1 to see it"
+        ) from e
+    finally:  # an error, a signal or a caller that stopped early: the pool ends with its caller, now
+        if not done:
+            for p in list((pool._processes or {}).values()):
+                if p.is_alive():
+                    p.terminate()
+        pool.shutdown(wait=True, cancel_futures=True)

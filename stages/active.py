@@ -97,7 +97,12 @@ def make_classifier(ctx, name: str | None = None) -> inference.ActiveClassifier:
     """The ActiveClassifier a robot program gets for this config (``name``: another policy)."""
     a = ctx.cfg.active
     return inference.ActiveClassifier.from_artifacts(
-        ctx.inputs, top_k=a.top_k, memory=a.memory, policy=name or a.policy, **policy_options(ctx.cfg)
+        ctx.inputs,
+        verify=False,  # the runner checked every input before the stage began
+        top_k=a.top_k,
+        memory=a.memory,
+        policy=name or a.policy,
+        **policy_options(ctx.cfg),
     )
 
 

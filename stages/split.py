@@ -12,7 +12,7 @@ never none, and 1 keeps every view.
 
 import numpy as np
 
-from aoc_core import artifacts, geometry, nbv, store
+from aoc_core import ambiguity, artifacts, geometry, nbv, store
 
 NAME = "split"
 VERSION = 1
@@ -34,6 +34,17 @@ def run(ctx) -> dict:
     if not 0.0 <= t <= 1.0:
         raise ValueError(f"split.threshold must be in [0, 1] (1 keeps every view), got {t}")
     listing = artifacts.objects(ctx.inputs["render"])
+    names = [o["name"] for o in listing]
+    ranks = {n: store.open_zarr(ctx.inputs["rank"] / n / "rank.zarr") for n in names}
+    searched = {n: g for n, g in ranks.items() if "raw_similarity" in g}  # a ranking of the user's own has none
+    raw = {n: g["raw_similarity"][:] for n, g in searched.items()}
+    same = ambiguity.look_alike(names, raw, {n: g["matched_object"][:] for n, g in searched.items()})
+    if same:
+        raise ValueError(
+            f"objects {'; '.join(same)} look the same from every view (raw similarity spread below "
+            f"{ambiguity.SPREAD_FLOOR:g}): no view tells them apart, so no classifier can; "
+            "check their meshes and textures"
+        )
     counts, empty = {}, []
     for obj in listing:
         amb = view_ambiguity(ctx.inputs["render"], ctx.inputs["rank"], obj["name"])

@@ -84,3 +84,13 @@ def _clear_hydra():
     GlobalHydra.instance().clear()
     yield
     GlobalHydra.instance().clear()
+
+
+# what builds a pipeline or runs a stage: the fast layer (make test-fast) leaves it out
+PIPELINE_FIXTURES = {"shared", "runner", "tiny_active", "robot"}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if PIPELINE_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)

@@ -31,6 +31,7 @@ def test_next_best_view_goes_where_the_hypothesis_says_the_label_is():
         nbv.expected_ambiguity(*both, cands.centres, np.zeros(3), [(dirs, amb)], "median")
 
 
+@pytest.mark.slow
 def test_next_best_view_picks_the_front_of_the_mustard_from_its_back(tmp_path):
     """Real renders of mustard_ideal: label-view ambiguity from the difference mask (the ground
     truth), the true pose as the one hypothesis; from behind, NBV goes to the label."""
@@ -222,13 +223,15 @@ def test_a_camera_turned_about_its_optical_axis_reaches_more_along_the_same_line
         results[rolls] = [panda.reach_any_roll(R, t, rolls) for R, t in zip(c.R_w2c, c.t_w2c)]
         for (r, R2, t2, roll), R, t in zip(results[rolls], c.R_w2c, c.t_w2c):
             assert np.allclose(-R2.T @ t2, -R.T @ t) and np.allclose(R2[2], R[2])  # same centre, same optical axis
-            assert roll == 0.0 or r.ok  # turned only where the turned pose is reached
+            if rolls > 1:  # turned only where the turned pose is reached
+                assert roll == 0.0 or r.ok
             if r.ok:  # the arm's joints really put the camera at that pose
                 T = panda.camera_pose(r.q)
                 assert np.linalg.norm(T[:3, 3] - (-R2.T @ t2)) < 0.01
                 assert np.degrees(Rotation.from_matrix(T[:3, :3].T @ R2.T).magnitude()) < 3.0
         panda.close()
     assert all(roll == 0.0 for *_, roll in results[1])  # one angle: upright only
+    assert any(roll != 0.0 for *_, roll in results[8])  # and with eight, some poses are reached turned
     assert sum(r[0].ok for r in results[8]) > sum(r[0].ok for r in results[1]) > 0
 
 
@@ -264,18 +267,22 @@ def test_active_classifier_classifies_or_asks_to_move(tiny_active):
         assert np.linalg.norm(cands.centres[d.expected_ambiguity.argmin()] - centre) < 1e-3
 
 
+def test_calibration_error_and_likelihood_of_known_answers():
+    assert policy.calibration([0.8] * 10, [True] * 8 + [False] * 2)["ece"] == pytest.approx(0.0)
+    sure = policy.calibration([1.0] * 4, [True, False, True, False])
+    assert sure["ece"] == pytest.approx(0.5) and sure["nll"] == pytest.approx(-np.log(1e-6) / 2)
+    mixed = policy.calibration([0.9, 0.6], [True, False])  # bins 9 and 6, one view each
+    assert mixed["ece"] == pytest.approx((0.1 + 0.6) / 2) and mixed["nll"] == pytest.approx(
+        -(np.log(0.9) + np.log(0.4)) / 2
+    )
+
+
 def test_active_stage_writes_the_metrics_and_trial_log(tiny_active):
     runner, out = tiny_active
     m = json.loads((out["active"].path / "metrics.json").read_text())
-    for key in (
-        "online_accuracy",
-        "online_mean_moves",
-        "online_random_accuracy",
-        "online_nomove_accuracy",
-        "online_fused_accuracy",
-        "online_reachable_unambiguous",
-    ):
-        assert 0.0 <= m[key] <= (3 if "moves" in key else 1)
+    for key in ("online_nomove_accuracy", "online_fused_accuracy"):  # a share of the 4 trials
+        assert m[key] * m["n_trials"] == pytest.approx(round(m[key] * m["n_trials"]))
+    assert m["online_nomove_accuracy"] == m["policies"]["nomove"]["online_accuracy"]
     for key in ("offline_nbv_success", "offline_random_success", "offline_best_view_success"):
         assert len(m[key]) == 4 and all(0.0 <= v <= 1.0 for v in m[key])
     for name, curves in m["offline"]["policies"].items():  # before any move the best view's answer is the policy's own
@@ -302,6 +309,9 @@ def test_active_stage_writes_the_metrics_and_trial_log(tiny_active):
             len(true) == len(path) and 0.0 <= best <= min(true) + 1e-3 <= 1.001
         )  # the best reachable one is a ceiling
     trials = [r for r in rows if r["policy"] == m["policy"]]
+    assert m["online_mean_moves"] == pytest.approx(np.mean([int(r["moves"]) for r in trials]))
+    randoms = [r["correct"] == "True" for r in rows if r["policy"] == "random"]
+    assert m["online_random_accuracy"] == pytest.approx(np.mean(randoms))
     reached = [float(r["best_reachable_true_ambiguity"]) < 0.4 for r in trials]
     assert m["online_reachable_unambiguous"] == np.mean(reached)
     right = [r["correct"] == "True" for r, ok in zip(trials, reached) if ok]
@@ -316,9 +326,12 @@ def test_active_stage_writes_the_metrics_and_trial_log(tiny_active):
         assert len(per["accuracy_vs_moves"]) == 4 and per["accuracy_vs_moves"][-1] == pytest.approx(
             per["online_accuracy"]
         )
-        assert 0.0 <= per["ece"] <= 1.0 and per["nll"] >= 0.0
         if name != "nomove":
             mine = [r for r in rows if r["policy"] == name]
+            logged = policy.calibration([float(r["confidence"]) for r in mine], [r["correct"] == "True" for r in mine])
+            assert per["ece"] == pytest.approx(logged["ece"], abs=1e-5) and per["nll"] == pytest.approx(
+                logged["nll"], abs=1e-5
+            )
             assert per["online_accuracy"] == pytest.approx(np.mean([r["correct"] == "True" for r in mine]))
             assert per["mean_moves"] == pytest.approx(np.mean([int(r["moves"]) for r in mine]))
     assert m["online_accuracy"] == m["policies"][m["policy"]]["online_accuracy"]
@@ -355,6 +368,7 @@ def test_the_tabletop_detector_finds_the_object_in_the_depth_image(tiny_active):
     assert d.kind in ("classify", "move") and d.probs.sum() == pytest.approx(1.0)
     with pytest.raises(ValueError, match="or a depth image"):
         clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, None)
+    clf.reset()  # the same pose again would be a repeat, answered without a look at the depth
     with pytest.raises(inference.NoObjectFound):
         clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, None, depth=np.zeros_like(f.depth))  # no measurement at all
     m = json.loads((out["active"].path / "metrics.json").read_text())

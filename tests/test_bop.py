@@ -89,6 +89,14 @@ def test_crop_from_the_known_pose_frames_the_object(tmp_path):
             lambda d: _edit(d / "scene_camera.json", lambda c: c.pop("1")),
             r"images \[1\] have ground truth but no entry",
         ),
+        (lambda d: _edit(d / "scene_camera.json", lambda c: c["0"].update(cam_K=[0] * 9)), r"\[0\].cam_K: fx and fy"),
+        (lambda d: _edit(d / "scene_gt.json", lambda g: g.update({"0": [5]})), r"\[0\]\[0\]: expected an object"),
+        (
+            lambda d: _edit(d / "scene_gt.json", lambda g: g["0"][0].update(obj_id="abc")),
+            r"obj_id: expected an integer",
+        ),
+        (lambda d: _edit(d / "scene_gt.json", lambda g: g["0"][0].update(cam_t_m2c=[0, 0, float("nan")])), "finite"),
+        (lambda d: _edit(d / "scene_gt.json", lambda g: g["0"][0].update(cam_t_m2c=[0, 0, -500])), "behind the camera"),
     ],
 )
 def test_malformed_scene_gives_a_clear_error(tmp_path, break_it, message):
@@ -96,6 +104,15 @@ def test_malformed_scene_gives_a_clear_error(tmp_path, break_it, message):
     break_it(folder)
     with pytest.raises(bop.BopError, match=message):
         bop.BopScene(folder)
+
+
+@pytest.mark.parametrize("cut", [0, 100], ids=["empty", "truncated"])
+def test_an_empty_or_cut_image_is_named(tmp_path, cut):
+    folder = write_scene(tmp_path / "000001", depth=False)
+    png = folder / "rgb" / "000000.png"
+    png.write_bytes(png.read_bytes()[:cut])
+    with pytest.raises(bop.BopError, match=f"{png}: not a readable image"):
+        bop.BopScene(folder).frame(0)
 
 
 def test_missing_image_and_depth_are_named(tmp_path):

@@ -162,6 +162,7 @@ def test_validate_reads_the_users_own_recordings(tiny, tmp_path):
         runner("validate", f"validate.bop_split={mine}", "+validate.obj_ids={7: cornflakes}")
 
 
+@pytest.mark.slow
 def test_sweep_runs_every_threshold_shares_upstream_and_summarises(tmp_path):
     art = tmp_path / "artifacts"
     common = ["preset=tiny", f"artifacts_dir={art}", "progress=false"]
@@ -186,6 +187,7 @@ def test_sweep_runs_every_threshold_shares_upstream_and_summarises(tmp_path):
     assert missing.returncode == 1 and "no validate result for split.threshold=[0.7]" in missing.stderr
 
 
+@pytest.mark.slow
 def test_group_classifier_over_two_groups(tmp_path):
     art = tmp_path / "artifacts"
     runner = Runner(art)

@@ -47,6 +47,7 @@ def test_identical_crops_score_one(views, encoder):
     assert q.shape == t.shape == (len(v["rgb"]), encoder.dim) and q.dtype == np.float32
 
 
+@pytest.mark.slow
 def test_the_feature_encoder_ignores_background_and_light_but_sees_the_front(views):
     enc = encoders.FeatureMapEncoder(encoders.resolve_mobilenet_weights(None))
     a, b = views["a"], views["b"]
@@ -98,6 +99,7 @@ def test_encoder_stage_refuses_a_missing_weights_file(runner, tmp_path):
         runner("encoder", f"encoder.weights={tmp_path / 'missing.pt'}")
 
 
+@pytest.mark.slow
 def test_the_mobilenet_classifier_learns_on_the_encoders_frozen_trunk_and_shares_its_pass(views, tmp_path):
     """classifier.arch=mobilenet: the frozen trunk is the encoder's own (one pass per view serves
     both); training moves the head only; the shared pass gives the classifier's own posteriors."""

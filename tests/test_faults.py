@@ -39,6 +39,7 @@ def _leftovers(root: Path) -> list[Path]:
 
 
 @pytest.mark.parametrize("stage,steps,total", [("encoder", "aae", 360), ("classifier", "classifier", 60)])
+@pytest.mark.slow
 def test_training_killed_with_sigkill_resumes_from_its_checkpoint(tmp_path, stage, steps, total):
     art = tmp_path / "a"
     upstream = {"encoder": "render", "classifier": "split"}[stage]
@@ -83,6 +84,7 @@ def test_training_killed_with_sigkill_resumes_from_its_checkpoint(tmp_path, stag
 # 2. a failing stage, a full disk: nothing half-written stays --------------------------------------------------
 
 
+@pytest.mark.slow
 def test_full_disk_ends_in_one_line_and_leaves_no_temporary_folder(tmp_path):
     """A real full disk: ARTIFACTS on a tmpfs too small for the render stage, then made larger."""
     disk = tmp_path / "disk"
@@ -103,6 +105,7 @@ def test_full_disk_ends_in_one_line_and_leaves_no_temporary_folder(tmp_path):
         subprocess.run(["umount", str(disk)])
 
 
+@pytest.mark.slow
 def test_a_dead_processes_temporary_folder_is_removed_by_the_next_run(tmp_path):
     r = Runner(tmp_path / "a")
     objects = r("objects")[0].path
@@ -127,6 +130,7 @@ def test_a_dead_processes_temporary_folder_is_removed_by_the_next_run(tmp_path):
 # 3. a truncated copy is not complete -------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_truncated_artifact_is_not_taken_as_complete(tmp_path):
     r = Runner(tmp_path / "a")
     first = r("render")
@@ -155,6 +159,7 @@ def test_manifest_lists_every_output_with_its_hash(tmp_path):
 # 4. FORCE replaces the artifact ------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_force_replaces_the_published_artifact(tmp_path):
     r = Runner(tmp_path / "a")
     folder = r("objects")[0].path
@@ -300,6 +305,7 @@ def test_bad_difference_mask_is_refused_with_the_object_named(tmp_path, content,
 
 
 @pytest.mark.parametrize("name", ["../../../x", "a/b", "..", ".hidden", "", "a b"])
+@pytest.mark.slow
 def test_object_names_must_be_safe_identifiers(tmp_path, name):
     group = {"name": "g", "source": "procedural", "generator": "foodbox", "variants": [name, "blueberry"]}
     with pytest.raises(schema.ConfigError, match=r"group.variants\[0\]: object name must be a name of letters"):
@@ -319,6 +325,7 @@ def test_object_names_must_be_safe_identifiers(tmp_path, name):
 # 9. a planted shard part is refused, never executed -------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_planted_pickle_in_a_shared_parts_folder_never_runs(tmp_path):
     r = Runner(tmp_path / "a")
     r("cleanup")
@@ -360,6 +367,7 @@ def test_split_overrides_keeps_dicts_lists_and_quotes_whole():
         split_overrides("a={1: b")
 
 
+@pytest.mark.slow
 def test_make_passes_a_dict_in_args_unsplit(tmp_path):
     env = {k: v for k, v in os.environ.items() if not k.startswith("MAKE")}
     r = subprocess.run(
@@ -402,6 +410,7 @@ def test_make_passes_a_dict_in_args_unsplit(tmp_path):
         ("active.aggregate=median", "active.aggregate: must be one of mean, max, got 'median'"),
     ],
 )
+@pytest.mark.slow
 def test_bad_config_values_are_one_line_naming_the_key(tmp_path, override, message):
     r = _cli("target=render", "preset=tiny", f"artifacts_dir={tmp_path}", override)
     assert r.returncode == 1
@@ -409,6 +418,7 @@ def test_bad_config_values_are_one_line_naming_the_key(tmp_path, override, messa
     assert not list(tmp_path.rglob("*.tmp-*")) and not (tmp_path / "foodboxes").exists()
 
 
+@pytest.mark.slow
 def test_every_shipped_group_and_preset_passes_the_schema():
     from omegaconf import OmegaConf
 

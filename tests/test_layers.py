@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from aoc_core.cachekey import code_files
 from tests.conftest import ROOT
 
@@ -71,6 +73,7 @@ def test_no_import_cycle_among_project_modules():
         visit(m, [])
 
 
+@pytest.mark.slow
 def test_every_module_imports_alone_in_a_fresh_process():
     names = [n for n in project_modules() if not n.startswith("tests")]
     code = "import importlib, sys\nfor n in sys.argv[1:]:\n    importlib.import_module(n)\n"
@@ -98,6 +101,7 @@ def _keys(tree: Path, artifacts: Path) -> dict[str, str]:
     return found
 
 
+@pytest.mark.slow
 def test_editing_a_module_changes_the_keys_of_the_stages_that_use_it_and_no_other(tmp_path):
     tree = tmp_path / "tree"
     for part in ("aoc_core", "stages", "aoc", "conf", "pipeline.yaml"):

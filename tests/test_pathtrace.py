@@ -48,6 +48,7 @@ def test_capture_is_a_complete_frame_unlike_the_rasteriser():
     pt.close()
 
 
+@pytest.mark.slow
 def test_the_frame_is_the_same_for_any_number_of_render_threads():
     """Threads add samples into the film in the order they finish; the picture must not depend on
     it (a sharded record stage gives the same frames for any number of workers). 12 samples a pixel

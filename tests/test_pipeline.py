@@ -66,6 +66,7 @@ def test_cache_skips_and_reruns_only_what_changed(runner):
     assert "forced" in runner.lines[1]
 
 
+@pytest.mark.slow
 def test_seeded_runs_give_identical_arrays_for_any_number_of_workers(tmp_path):
     from tests.conftest import Runner
 
@@ -134,6 +135,7 @@ def _cli(*args):
     return subprocess.run([sys.executable, "-m", "aoc.run", *args], cwd=ROOT, capture_output=True, text=True)
 
 
+@pytest.mark.slow
 def test_cli_unknown_group_or_preset_fails_clearly(tmp_path):
     r = _cli("group=nope", f"artifacts_dir={tmp_path}")
     assert r.returncode != 0 and "Could not find 'group/nope'" in r.stderr
@@ -144,6 +146,7 @@ def test_cli_unknown_group_or_preset_fails_clearly(tmp_path):
     assert not any(tmp_path.iterdir())
 
 
+@pytest.mark.slow
 def test_cli_prints_one_status_line_per_stage(tmp_path):
     args = ("target=cleanup", "preset=tiny", "group=bottles", f"artifacts_dir={tmp_path}", "progress=false")
     first, second = _cli(*args), _cli(*args)

@@ -111,6 +111,7 @@ def test_same_result_for_one_and_two_workers(ranked, tmp_path):
             np.testing.assert_array_equal(a[key][:], b[key][:])
 
 
+@pytest.mark.slow
 def test_identical_objects_are_fully_ambiguous(tmp_path):
     mesh = str(ROOT / "examples" / "mesh_group" / "juice_lemon" / "mesh.obj")
     twins = {

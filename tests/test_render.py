@@ -70,6 +70,7 @@ def test_diff_fraction_zero_from_the_back_positive_from_the_front(mustard_render
             assert mustard_renderer.render(geometry.look_at_rotation(front)).diff_fraction > 0.03
 
 
+@pytest.mark.slow
 def test_one_and_two_workers_give_identical_arrays(tmp_path):
     path = objects.write_obj(colour_box(), tmp_path)
     R, _, _ = geometry.view_grid(6, 2)

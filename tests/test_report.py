@@ -161,15 +161,27 @@ def test_results_tables_are_the_metrics_files_of_the_current_config(shared, tmp_
     )  # cut, not rounded
     active = next(r for r in rows if r["stage"] == "active")
     m = json.loads((shared.artifacts / "foodboxes" / "active" / active["key"] / "metrics.json").read_text())
-    off = m["offline"]["policies"]
+    from aoc import results  # the row's figures are this artifact's (the formulas: the test below)
+
     gap = active["values"]["offline, 1 move, chosen minus random next view: paper / belief"]
-    assert gap == [off[n]["nbv"][1] - off[n]["random"][1] for n in ("paper", "belief")]
-    ceiling = m["offline_reachable"]["starts"] / m["offline"]["starts"] * (1 - m["offline_reachable"]["random"][1])
-    assert active["values"]["its ceiling"] == ceiling
+    assert gap == [results._gap_at_one_move(m, n) for n in ("paper", "belief")] and gap[0] is not None
+    assert active["values"]["its ceiling"] == results._gap_ceiling(m) is not None
     # a second config adds its own rows and keeps the first's
     res = subprocess.run([*cmd, "rank.normalize=rank"], cwd=ROOT, capture_output=True, text=True, env=env)
     assert res.returncode == 0 and "0 rows measured" in res.stdout  # not computed: nothing is run
     assert json.loads((docs / "results.json").read_text()) == rows
+
+
+def test_the_gap_over_a_random_next_view_and_its_ceiling_on_known_numbers():
+    from aoc import results
+
+    m = {
+        "offline": {"starts": 100, "policies": {"belief": {"nbv": [0.5, 0.9], "random": [0.5, 0.7]}}},
+        "offline_reachable": {"starts": 60, "random": [0.5, 0.75]},
+    }
+    assert results._gap_at_one_move(m, "belief") == pytest.approx(0.2)
+    assert results._gap_at_one_move(m, "paper") is None
+    assert results._gap_ceiling(m) == pytest.approx(0.6 * 0.25)  # 60 of 100 starts, a quarter wrong there
 
 
 def test_renderer_gap_pairs_each_config_with_its_path_traced_twin():
@@ -200,7 +212,7 @@ def test_renderer_gap_pairs_each_config_with_its_path_traced_twin():
         "| `g` | cpu | (default) | validate: all | 0.750 | 0.700 | -0.050 | abcdef0 / abcdef0 |",
     ]
     assert results.renderer_gap(rows[:1]) == ""
-    start, end = results.README_BLOCK
+    start, end = results.BLOCK
     text = f"intro\n{start}\nold table\n{end}\nrest\n"
     assert results.with_block(text, table) == f"intro\n{start}\n{table}\n{end}\nrest\n"
     assert results.with_block("no markers", table) == "no markers"
@@ -235,11 +247,11 @@ def test_encoder_table_lists_each_encoders_ranking_without_the_same_pose_start()
         "| `g` | cpu | mobilenet | 0.900 | - | - | 7.250 | abcdef0 |",
     ]
     assert results.encoder_table(rows[2:]) == ""
-    start, end = results.README_BLOCKS["encoders"]
-    text = f"{start}\nold\n{end}\n{results.README_BLOCK[0]}\ngap\n{results.README_BLOCK[1]}\n"
+    start, end = results.BLOCKS["encoders"]
+    text = f"{start}\nold\n{end}\n{results.BLOCK[0]}\ngap\n{results.BLOCK[1]}\n"
     assert (
         results.with_block(text, "new", "encoders")
-        == f"{start}\nnew\n{end}\n{results.README_BLOCK[0]}\ngap\n{results.README_BLOCK[1]}\n"
+        == f"{start}\nnew\n{end}\n{results.BLOCK[0]}\ngap\n{results.BLOCK[1]}\n"
     )
 
 

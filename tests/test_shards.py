@@ -21,6 +21,7 @@ def same(a, b):
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
+@pytest.mark.slow
 def test_shards_in_process_assemble_to_the_single_run(tmp_path):
     one, sharded = Runner(tmp_path / "one"), Runner(tmp_path / "sharded")
     ref = {o.stage: o for o in one("codebook")}
@@ -40,6 +41,7 @@ def test_shards_in_process_assemble_to_the_single_run(tmp_path):
     assert store.read_manifest(done.path)["summary"] == store.read_manifest(ref["codebook"].path)["summary"]
 
 
+@pytest.mark.slow
 def test_shard_needs_complete_upstream_and_a_shardable_stage(tmp_path):
     r = Runner(tmp_path / "a")
     with pytest.raises(ValueError, match=r"stage 'objects' is not complete; .* run `make objects` first"):
@@ -51,6 +53,7 @@ def test_shard_needs_complete_upstream_and_a_shardable_stage(tmp_path):
         r("render", shard=(2, 2))
 
 
+@pytest.mark.slow
 def test_rank_shards_through_submitit_local_executor(tmp_path):
     art = tmp_path / "artifacts"
     r = Runner(art)
