@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 MIN_SIDE = 16  # pixels: a smaller image holds no crop the encoder can read
+MIN_OBJECT_PX = 4  # an object fewer pixels across holds nothing to classify
 ROTATION_TOLERANCE = 1e-3  # max |R R^T - I|: a pose from a robot's forward kinematics is far closer
 
 
@@ -88,6 +89,12 @@ def object_in_view(t_obj_cam: np.ndarray, K: np.ndarray, shape: tuple, radius: f
         raise ValueError(
             f"object_position: must be more than {radius:.3f} m in front of the camera, "
             f"got {z:.4f} m ({where}); check the pose and the position's frame"
+        )
+    across = 2 * K[0, 0] * radius / z
+    if across < MIN_OBJECT_PX:
+        raise ValueError(
+            f"object_position: must be near enough to be seen, got {z:.1f} m away, where the object "
+            f"would be {across:.2g} px across (at least {MIN_OBJECT_PX}); check the position's units"
         )
     u, v = (K[:2, :2] @ t_obj_cam[:2]) / z + K[:2, 2]
     h, w = shape

@@ -126,3 +126,39 @@ def test_editing_a_module_changes_the_keys_of_the_stages_that_use_it_and_no_othe
     changed = {s for s in after if after[s] != again[s]}
     users = {s for s in again if "aoc_core.bop" in code_files(f"stages.{s}")}
     assert changed >= users and {"validate", "record", "active"} <= changed and "render" not in changed
+
+
+def _joined_file_names(path: Path) -> list[tuple[int, str]]:
+    """Where ``path`` joins an artifact's file name onto a path (``folder / "views.zarr"``)."""
+    from aoc_core.artifacts import FILE_NAMES
+
+    found = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.BinOp) and isinstance(node.op, ast.Div):
+            right = node.right
+            if isinstance(right, ast.Constant) and right.value in FILE_NAMES:
+                found.append((node.lineno, right.value))
+    return found
+
+
+def test_only_the_artifact_readers_know_where_an_artifacts_files_lie(tmp_path):
+    """Stages, tools, benchmarks and the robot API ask :mod:`aoc_core.artifacts`; none joins a file
+    name of another stage's artifact itself."""
+    mods = project_modules()
+    offenders = {
+        name: hits
+        for name, path in mods.items()
+        if not name.startswith("tests") and name != "aoc_core.artifacts" and (hits := _joined_file_names(path))
+    }
+    assert not offenders, offenders
+    planted = tmp_path / "planted.py"  # the rule sees a join when there is one
+    planted.write_text('from pathlib import Path\nx = Path("a") / "b" / "views.zarr"\n')
+    assert _joined_file_names(planted) == [(2, "views.zarr")]
+
+
+def test_no_stage_tool_or_benchmark_imports_a_stage():
+    mods = project_modules()
+    for name, path in mods.items():
+        if name.startswith(("stages.", "aoc.", "bench.")):
+            bad = sorted(n for n in imports(path) if n.split(".")[0] == "stages" and n != name)
+            assert not bad, f"{name} imports {bad}"

@@ -4,6 +4,7 @@ a wedged checkpoint, two threads, bad arguments to ``step``."""
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -82,6 +83,7 @@ BAD_STEPS = [
         "in front of the camera",
     ),
     ("object_position", lambda f: dict(object_position=f.object_position() + 30 * f.R_w2c[0]), "project into"),
+    ("object_position", lambda f: dict(object_position=f.object_position() + 1e4 * f.R_w2c[2]), "near enough"),
     ("depth", lambda f: dict(object_position=None, depth=np.zeros((10, 10), np.float32)), "like rgb"),
 ]
 
@@ -183,7 +185,7 @@ def _alive(pid: int) -> bool:
 
 
 @slow
-@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM], ids=["kill-9", "sigterm"])
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM, signal.SIGINT], ids=["kill-9", "sigterm", "ctrl-c"])
 def test_no_process_of_a_killed_runner_outlives_it(tmp_path, sig):
     artifacts = tmp_path / "artifacts"
     env = os.environ | {"PYOPENGL_PLATFORM": "egl"}
@@ -224,8 +226,9 @@ def test_no_process_of_a_killed_runner_outlives_it(tmp_path, sig):
     for p in left:
         os.kill(p, signal.SIGKILL)
     assert not left, f"{len(left)} of {len(seen)} processes outlived the runner"
-    if sig == signal.SIGTERM:  # it cleaned up after itself and said so
-        assert proc.returncode != 0 and "terminated" in err
+    if sig != signal.SIGKILL:  # it cleaned up after itself and said so in one line
+        said = {signal.SIGTERM: "terminated (SIGTERM)", signal.SIGINT: "interrupted"}[sig]
+        assert proc.returncode in (130, 143) and said in err and "Traceback" not in err, err[-2000:]
         assert not list(artifacts.glob("*/render/*.tmp-*")), "the temporary folder was left behind"
 
 
@@ -315,18 +318,31 @@ def test_an_edited_metrics_file_is_not_shown_as_a_result(runner, tmp_path):
         store.read_verified_json(out["rank"].path, "metrics.json")
 
 
+class _Planted:
+    def __reduce__(self):
+        return (os.system, (f"touch {PLANTED_MARK}",))
+
+
+PLANTED_MARK = Path("/tmp/aoc-planted-checkpoint-ran")
+
+
 @slow
-def test_an_empty_checkpoint_is_set_aside_and_training_starts_over(runner, capfd):
-    """A full disk leaves a 0-byte last.ckpt; the classifier used to fail on it on every run."""
-    paths = runner.dry = {o.stage: o for o in runner("classifier", dry_run=True)}
+@pytest.mark.parametrize("content", ["empty", "planted pickle"])
+def test_an_unreadable_checkpoint_is_set_aside_and_training_starts_over(runner, capfd, content):
+    """A full disk leaves a 0-byte last.ckpt; the classifier used to fail on it on every run (and
+    on a planted pickle with a raw UnpicklingError). Neither runs; both are set aside."""
+    import pickle
+
+    paths = {o.stage: o for o in runner("classifier", dry_run=True)}
     runner("split")
     work = paths["classifier"].path.with_name(paths["classifier"].path.name + ".work")
     (work / "checkpoints").mkdir(parents=True)
-    (work / "checkpoints" / "last.ckpt").write_bytes(b"")
+    PLANTED_MARK.unlink(missing_ok=True)
+    (work / "checkpoints" / "last.ckpt").write_bytes(b"" if content == "empty" else pickle.dumps(_Planted()))
     out = runner("classifier")[-1]
     assert out.status == "ran" and store.is_complete(out.path)
     assert "set aside" in capfd.readouterr().err
-    assert not work.exists()
+    assert not work.exists() and not PLANTED_MARK.exists()
 
 
 # ------------------------------------------------------------------ what a file or value may hold
@@ -340,3 +356,67 @@ def test_number_rule_names_the_argument():
     for bad in (0, 1.5, float("nan"), "3", True):
         with pytest.raises(ValueError, match="^top_k: must be an integer >= 1"):
             checks.number(bad, "top_k", lo=1, integer=True)
+
+
+@pytest.mark.parametrize(
+    "override,message",
+    [
+        ("active.online.trials=0", "active.online.trials: must be an integer >= 1, got 0"),
+        ("record.trajectories.active.azimuths=0", "record.trajectories.active.azimuths: must be an integer >= 1"),
+        ("seed=1e20", "seed: must be an integer >= 0 and <= 4.29497e+09, got 1e+20"),
+        ("active.candidates.elevations_deg=[]", "active.candidates.elevations_deg: must be a non-empty list"),
+    ],
+)
+def test_values_the_schema_used_to_let_through_are_one_line_naming_the_key(override, message):
+    from omegaconf import OmegaConf
+
+    from aoc.app import compose
+    from aoc_core import schema
+
+    with pytest.raises(schema.ConfigError, match=re.escape(message)):
+        schema.check(OmegaConf.to_container(compose("foodboxes", "tiny", [override]), resolve=True))
+
+
+def test_more_workers_than_cores_is_refused(tmp_path):
+    from aoc.app import PIPELINE, compose
+    from aoc_core import schema
+    from aoc_core.pipeline import run_pipeline
+
+    cfg = compose("foodboxes", "tiny", [f"artifacts_dir={tmp_path}"])
+    with pytest.raises(schema.ConfigError, match="workers: must be at most the .* cores"):
+        run_pipeline(cfg, PIPELINE, target="render", workers=4096, dry_run=True, echo=lambda *a: None)
+
+
+def test_the_groups_index_escapes_a_hostile_folder_name(tmp_path):
+    from html.parser import HTMLParser
+
+    from aoc import report
+    from aoc.app import compose
+
+    hostile = tmp_path / 'x" onmouseover="alert(1)" y="'
+    (hostile / "report").mkdir(parents=True)
+    (hostile / "report" / "index.html").write_text("<html></html>")
+    report.build(compose("foodboxes", "tiny", [f"artifacts_dir={tmp_path}"]), "tiny")
+    links = []
+
+    class Links(HTMLParser):
+        def handle_starttag(self, tag, attrs):
+            if tag == "a":
+                links.append(dict(attrs))
+
+    Links().feed((tmp_path / "index.html").read_text())
+    assert links and all(set(a) == {"href"} for a in links), links
+    assert any("onmouseover" in a["href"] for a in links)  # the folder is listed, as text in its link
+
+
+@slow
+def test_the_report_shows_the_artifacts_of_the_config_it_is_given(shared):
+    """``make report ARGS=seed=1`` used to show the seed-0 page; now seed 1's stages are not run."""
+    from aoc import report
+    from aoc.app import compose
+
+    shared("rank")
+    page = report.build(compose("foodboxes", "tiny", [f"artifacts_dir={shared.artifacts}", "seed=1"]), "tiny")
+    assert "not run yet: <code>make rank" in page.read_text()
+    page = report.build(compose("foodboxes", "tiny", [f"artifacts_dir={shared.artifacts}"]), "tiny")
+    assert "not run yet: <code>make rank" not in page.read_text()
