@@ -19,9 +19,8 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from aoc.app import active_classifier, artifact_paths, cli, compose
-from aoc_core import artifacts, backgrounds, classifier, render, store
+from aoc_core import artifacts, backgrounds, classifier, render
 from aoc_core.pipeline import run_keyed
-from stages import classifier as classifier_stage
 
 NAME = "groups"
 VERSION = 1
@@ -67,7 +66,7 @@ def group_views(paths: dict[str, Path]):
     rgbs, masks, labels, size = [], [], [], None
     for k, (name, path) in enumerate(paths.items()):
         for obj in artifacts.objects(path):
-            g = store.open_zarr(path / obj["name"] / "views.zarr")
+            g = artifacts.views(path, obj["name"])
             rgbs.append(g["rgb"][:][:, None])
             masks.append(g["mask"][:][:, None])
             labels.append(np.full(len(rgbs[-1]), k))
@@ -123,7 +122,7 @@ def run(ctx) -> dict:
         ctx.trainer or {},
         ctx.progress,
     )
-    val = classifier_stage.validation(module, rgb[held], mask[held], labels[held], names, seed)["per_class"]
+    val = classifier.validation(module, rgb[held], mask[held], labels[held], names, seed)["per_class"]
     classifier.save(module, ctx.out, names, size)
     print(f"[groups] validation accuracy per group {val}")
     return {k: (round(v, 5) if isinstance(v, float) else v) for k, v in stats.items()} | {

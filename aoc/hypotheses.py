@@ -15,13 +15,14 @@ follows its true one (the ambiguity of the true view; Spearman) and how often ea
 
 import json
 import sys
+from pathlib import Path
 
 import numpy as np
 from omegaconf import DictConfig
 from tqdm import tqdm
 
 from aoc.app import ROOT, cli
-from aoc_core import bop, geometry, inference, nbv, render
+from aoc_core import artifacts, bop, geometry, inference, nbv, render
 
 
 def measure(
@@ -39,7 +40,7 @@ def measure(
 
     ks = sorted(int(k) for k in ks)
     clf.top_k, clf.memory = ks[-1], False
-    scenes = json.loads((bop_root / "scenes.json").read_text())["active"]
+    scenes = json.loads((Path(bop_root) / artifacts.SCENES).read_text())["active"]
     per_obj = {n: {"total": [], "axis": [], **{f"best_of_{k}": [] for k in ks}} for n in clf.names}
     views = []
     for sid, info in tqdm(list(scenes.items()), desc="hypotheses", unit="scene", disable=not progress):

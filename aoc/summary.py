@@ -49,7 +49,7 @@ def kept_fractions(split: Path) -> dict[str, float]:
     """The share of each object's rendered views a split artifact keeps for training."""
     out = {}
     for o in artifacts.objects(split):
-        g = store.open_zarr(split / o["name"] / "split.zarr")
+        g = artifacts.split(split, o["name"])
         out[o["name"]] = g["index"].shape[0] / max(g["ambiguity"].shape[0], 1)
     return out
 

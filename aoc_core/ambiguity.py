@@ -55,6 +55,19 @@ class Schedule:
 REFERENCE_SCHEDULE = Schedule(steps=5, points=6, radius=0.4, shrink=1.5, starts=1)
 
 
+def schedule_from(c) -> Schedule:
+    """The descent search's schedule from the ``rank`` config."""
+    return Schedule(
+        steps=c.steps,
+        points=c.points,
+        radius=c.radius,
+        shrink=c.shrink,
+        starts=c.starts,
+        early_stop=c.early_stop,
+        same_pose=bool(c.same_pose_start),
+    )
+
+
 def perturb(R: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     """``E(offset) @ R`` for every offset: rotations ``(M, 3, 3)`` around ``R (3, 3)`` in camera axes."""
     return Rotation.from_euler("xyz", offsets).as_matrix() @ R

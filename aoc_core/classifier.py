@@ -21,7 +21,7 @@ import pytorch_lightning as pl
 import torch
 import torch.nn.functional as F
 
-from aoc_core import encoders, store, training
+from aoc_core import artifacts, encoders, render, store, training
 from aoc_core.aae import Augment
 from aoc_core.training import CountsImages, prepare_fit
 
@@ -252,7 +252,7 @@ def save(module: ClassifierModule, folder, names: list[str], size: int) -> None:
     hp = module.hparams
     save_weights(module, Path(folder) / "classifier.pt")
     store.write_json(
-        Path(folder) / "model.json",
+        Path(folder) / artifacts.MODEL,
         {"classes": list(names), "size": int(size), "arch": hp.arch}
         | ({"mobilenet": dict(hp.mobilenet)} if hp.arch == "mobilenet" else {}),
     )
@@ -271,7 +271,58 @@ def load_model(folder) -> tuple[list[str], torch.nn.Module]:
     ``classifier.pt``)."""
     import json
 
-    spec = json.loads((Path(folder) / "model.json").read_text())
+    spec = json.loads((Path(folder) / artifacts.MODEL).read_text())
     return spec["classes"], load(
         Path(folder) / "classifier.pt", len(spec["classes"]), spec.get("arch", "resnet18"), **spec.get("mobilenet", {})
     )
+
+
+def training_views(render_dir, split_dir, cleanup_dir, listing, c, settings, seed: int, workers: int = 1):
+    """The classifier's training set, the one recipe of the classifier stage, the group classifier
+    and the benchmark: rgb ``(N, 1 + light_variants, S, S, 3)`` of the views the split keeps (the
+    clean render and ``c.light_variants`` re-renders under random lights), masks, labels and
+    seeded held-out flags (``c.val_fraction``)."""
+    rgbs, masks, labels, held = [], [], [], []
+    rng = np.random.default_rng(seed)
+    for k, obj in enumerate(listing):
+        views = artifacts.views(render_dir, obj["name"])
+        index = artifacts.split(split_dir, obj["name"])["index"][:]
+        R = views["R"][:][index]
+        rgb, mask = (
+            [views["rgb"].get_orthogonal_selection((index,))],
+            [views["mask"].get_orthogonal_selection((index,))],
+        )
+        for v in range(c.light_variants):
+            lights = render.random_lights(
+                len(R),
+                seed=seed * 1000 + k * 100 + v + 50,
+                intensity=tuple(c.light_intensity),
+                max_tilt_deg=c.light_max_tilt_deg,
+            )
+            parts = list(
+                render.render_views(
+                    artifacts.mesh_file(cleanup_dir, obj["name"]), None, settings, R, workers, 256, lights
+                )
+            )
+            rgb.append(np.concatenate([p["rgb"] for p in parts]))
+            mask.append(np.concatenate([p["mask"] for p in parts]))
+        rgbs.append(np.stack(rgb, 1))
+        masks.append(np.stack(mask, 1))
+        labels.append(np.full(len(R), k))
+        n_val = int(round(c.val_fraction * len(R))) if len(R) > 1 else 0
+        flag = np.zeros(len(R), bool)
+        flag[rng.choice(len(R), size=n_val, replace=False)] = True
+        held.append(flag)
+    return np.concatenate(rgbs), np.concatenate(masks), np.concatenate(labels), np.concatenate(held)
+
+
+def validation(module, rgb, mask, labels, names, seed: int) -> dict:
+    """Per-class accuracy on the held-out views, each augmented once (seeded)."""
+    if len(labels) == 0:
+        return {"accuracy": None, "per_class": {}}
+    torch.manual_seed(seed + 1)
+    x = torch.from_numpy(rgb[:, 0]).permute(0, 3, 1, 2).float() / 255.0
+    aug = (module.augment(x, torch.from_numpy(mask[:, 0])) * 255).round().byte().permute(0, 2, 3, 1).numpy()
+    pred = predict(module.model, aug).argmax(1)
+    per = {n: float((pred[labels == k] == k).mean()) if (labels == k).any() else None for k, n in enumerate(names)}
+    return {"accuracy": float((pred == labels).mean()), "per_class": per}

@@ -195,7 +195,6 @@ class ActiveClassifier:
         ``codebook``, ``rank`` and ``classifier``. ``verify``: first check every file of them
         against its manifest's sha256 (:class:`~aoc_core.store.ArtifactError` naming a damaged one),
         so that damaged weights are never loaded onto a robot."""
-        import trimesh
 
         if verify:
             for stage in ("cleanup", "render", "encoder", "codebook", "rank", "classifier"):
@@ -207,13 +206,12 @@ class ActiveClassifier:
         books, labels, hulls = [], [], []
         coarse = []
         for n in names:
-            g = store.open_zarr(Path(paths["codebook"]) / n / "codebook.zarr")
+            g = artifacts.codebook(Path(paths["codebook"]), n)
             books.append(Codebook(g["embeddings"][:], g["R"][:]))
             coarse.append(np.flatnonzero(g["direction_index"][:] % COARSE_STEP == 0))
-            r = store.open_zarr(Path(paths["rank"]) / n / "rank.zarr")
+            r = artifacts.rank(Path(paths["rank"]), n)
             labels.append((r["direction"][:], r["ambiguity"][:]))
-            mesh = trimesh.load(Path(paths["cleanup"]) / n / "mesh.obj", force="mesh")
-            hulls.append(np.asarray(mesh.convex_hull.vertices))
+            hulls.append(artifacts.hull(Path(paths["cleanup"]), n))
         found = {
             "temperature": artifacts.temperature(paths["codebook"]),
             "trusted_below": _training_threshold(paths["classifier"]),

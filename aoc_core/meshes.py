@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from aoc_core import artifacts
+
 MESH_SUFFIXES = (".obj", ".ply", ".glb", ".gltf")
 UNIT_SCALE = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 # what a household object measures along its longest side; outside it the units are wrong (and a
@@ -190,7 +192,7 @@ def clean_mesh(
     dst_folder.mkdir(parents=True, exist_ok=True)
     texture_names = list(ms.current_mesh().textures().keys())
     ms.save_current_mesh(
-        str(dst_folder / "mesh.obj"),
+        str(dst_folder / artifacts.MESH),
         save_vertex_color=False,
         save_vertex_normal=False,
         save_textures=False,

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from aoc_core import backgrounds, geometry, render
+from aoc_core import artifacts, backgrounds, geometry, render
 
 
 @dataclass(frozen=True)
@@ -210,3 +210,23 @@ class TableScene:
 
     def close(self) -> None:
         self.scene.clear()
+
+
+def camera_from(c) -> CameraModel:
+    """The recording camera of the ``record.camera`` config."""
+    return CameraModel(c.width, c.height, c.fx, c.fy, c.cx, c.cy)
+
+
+def source_model(objects_dir, cleanup_dir, name: str, use: str):
+    """The mesh recorded, by the ``record`` stage and by the ``active`` stage's online trials: the
+    source file (``use=source``) or the cleaned one, in the cleaned model's frame (metres, centred
+    on the bbox)."""
+    if use == "clean":
+        return render.load_textured(artifacts.mesh_file(cleanup_dir, name))
+    if use != "source":
+        raise ValueError(f"record.mesh must be 'source' or 'clean', got {use!r}")
+    scale = artifacts.meshes(cleanup_dir)[name]["scale_to_m"]
+    v, f, n, uv, rgba = render.load_textured(artifacts.mesh_file(objects_dir, name))
+    v = v * np.float32(scale)
+    v -= (v.min(0) + v.max(0)) / 2
+    return v, f, n, uv, rgba

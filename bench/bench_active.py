@@ -8,17 +8,15 @@ wall time from its manifest. Prints figures; asserts nothing.
 """
 
 import argparse
-import json
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-from aoc_core import backgrounds, bop, classifier, encoders, inference, nbv, render, store
-from aoc_core.pipeline import Context, run_pipeline
+from aoc_core import artifacts, backgrounds, bop, classifier, encoders, inference, nbv, render, store
+from aoc_core.pipeline import run_pipeline
 from bench.common import ROOT, config, record
-from stages import classifier as classifier_stage
 
 WARM_UP = 5  # steps run before the timed ones, by each classifier
 REPEATS = 3  # turns of every run through the frames
@@ -42,18 +40,12 @@ def main():
 
     # classifier training images/s: a short real training on the split's views
     c = cfg.classifier
-    listing = json.loads((out["split"].path / "objects.json").read_text())
+    listing = artifacts.objects(out["split"].path)
     settings = render.settings_of(out["render"].path)
     with tempfile.TemporaryDirectory() as tmp:
-        ctx = Context(
-            "classifier",
-            args.group,
-            cfg,
-            {k: out[k].path for k in ("cleanup", "render", "split")},
-            Path(tmp),
-            progress=False,
+        rgb, mask, labels, _ = classifier.training_views(
+            out["render"].path, out["split"].path, out["cleanup"].path, listing, c, settings, cfg.seed
         )
-        rgb, mask, labels, _ = classifier_stage.training_views(ctx, c, settings, listing)
         bank = backgrounds.background_bank(c.backgrounds, settings.size, cfg.seed, c.get("background_folder"))
         module = classifier.ClassifierModule(
             len(listing),

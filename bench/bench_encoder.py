@@ -15,7 +15,6 @@ Prints a table and writes it to bench.json; asserts nothing.
 """
 
 import argparse
-import json
 import time
 
 import numpy as np
@@ -47,13 +46,13 @@ def views_of(group: str, preset: str, artifacts: str, n: int = 200):
         for o in run_pipeline(cfg, ROOT / "pipeline.yaml", target="cleanup", progress=False, echo=lambda line: None)
     }
     clean = out["cleanup"].path
-    names = [o["name"] for o in json.loads((clean / "objects.json").read_text())][:2]
+    names = [o["name"] for o in artifacts.objects(clean)][:2]
     s = render.settings_from(dict(cfg.render))
     R = geometry.look_at_rotation(geometry.fibonacci_directions(n))
     views = {}
     for name in names:
-        dm = clean / name / "diff_mask.png"
-        views[name] = render.render_range(clean / name / "mesh.obj", dm if dm.is_file() else None, s, R)
+        dm = artifacts.diff_mask_file(clean, name)
+        views[name] = render.render_range(artifacts.mesh_file(clean, name), dm if dm.is_file() else None, s, R)
     return names, views, s.size, built(group, preset, artifacts, "aae")["encoder"]
 
 

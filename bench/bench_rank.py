@@ -9,15 +9,13 @@ manifests. Prints figures; asserts nothing.
 
 import argparse
 import dataclasses
-import json
 import time
 
 import numpy as np
 
-from aoc_core import ambiguity, encoders, geometry, render, store
+from aoc_core import ambiguity, artifacts, encoders, geometry, render, store
 from aoc_core.pipeline import run_pipeline
 from bench.common import ROOT, config, record
-from stages.rank import schedule_from
 
 
 def main():
@@ -33,25 +31,25 @@ def main():
         o.stage: o
         for o in run_pipeline(cfg, ROOT / "pipeline.yaml", target="codebook", progress=True, trainer=dict(cfg.trainer))
     }
-    listing = json.loads((out["render"].path / "objects.json").read_text())
+    listing = artifacts.objects(out["render"].path)
     a, b = listing[0]["name"], listing[1]["name"]
     settings = render.settings_of(out["render"].path)
     encoder = encoders.load(out["encoder"].path)
     dirs = geometry.fibonacci_directions(cfg.rank.n_directions)
     pick = np.linspace(0, len(dirs) - 1, args.views).round().astype(int)
     R = geometry.look_at_rotation(dirs[pick])
-    z = encoder.encode(render.render_range(out["cleanup"].path / a / "mesh.obj", None, settings, R)["rgb"])
+    z = encoder.encode(render.render_range(artifacts.mesh_file(out["cleanup"].path, a), None, settings, R)["rgb"])
     job = {
-        "mesh": out["cleanup"].path / b / "mesh.obj",
+        "mesh": artifacts.mesh_file(out["cleanup"].path, b),
         "settings": settings,
         "encoder": out["encoder"].path,
-        "codebook": out["codebook"].path / b / "codebook.zarr",
+        "codebook": artifacts.codebook_path(out["codebook"].path, b),
         "z": z,
         "R": R,
         "start": 0,
     }
     rows = {}
-    default = schedule_from(cfg.rank)
+    default = ambiguity.schedule_from(cfg.rank)
     schedules = {"reference": ambiguity.REFERENCE_SCHEDULE, "default": default}
     if default.same_pose:
         schedules["no same-pose"] = dataclasses.replace(default, same_pose=False)

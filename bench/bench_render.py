@@ -8,14 +8,13 @@ Prints figures; asserts nothing.
 """
 
 import argparse
-import json
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-from aoc_core import geometry, render
+from aoc_core import artifacts, geometry, render
 from aoc_core.pipeline import run_pipeline
 from bench.common import ROOT, config, record
 
@@ -56,13 +55,13 @@ def main():
                 progress=False,
                 echo=lambda line: None,
             )
-            n_objects = len(json.loads((out[1].path / "objects.json").read_text()))
+            n_objects = len(artifacts.objects(out[1].path))
             stage[label] = n_objects * n_views / out[-1].wall_s
         cleaned = out[1].path
-        names = [o["name"] for o in json.loads((cleaned / "objects.json").read_text())]
+        names = [o["name"] for o in artifacts.objects(cleaned)]
         s = render.RenderSettings(size=cfg.render.size, light_intensity=cfg.render.light_intensity)
         R, _, _ = geometry.view_grid(cfg.render.n_directions, cfg.render.n_inplane)
-        raw = float(np.mean([raw_loop(cleaned / n / "mesh.obj", R, s) for n in names]))
+        raw = float(np.mean([raw_loop(artifacts.mesh_file(cleaned, n), R, s) for n in names]))
     print(f"render benchmark: group {args.group}, preset {args.preset}, {n_views} views/object at {cfg.render.size} px")
     print(f"{'what':<32}{'views/s':>10}{'vs raw':>10}")
     print(f"{'raw pyrender loop':<32}{raw:>10.1f}{1.0:>10.2f}")

@@ -39,14 +39,12 @@ threshold), ``moves.png`` (online accuracy vs number of moves per policy) and ``
 """
 
 import csv
-import json
 
 import numpy as np
 from tqdm import tqdm
 
-from aoc_core import bop, inference, nbv, pathtrace, policy, render, report, scene, store
+from aoc_core import artifacts, bop, inference, nbv, pathtrace, policy, render, report, scene, store
 from aoc_core.detection import NoObjectFound
-from stages.record import camera_from, source_model
 
 NAME = "active"
 VERSION = 2
@@ -169,9 +167,9 @@ def run(ctx) -> dict:
 # ---------------------------------------------------------------------------- offline
 def offline(ctx, clf, pols) -> tuple[dict, list[dict]]:
     a = ctx.cfg.active
-    root = ctx.inputs["record"] / "bop"
-    scenes = json.loads((root / "scenes.json").read_text())["active"]
-    reach = store.open_zarr(ctx.inputs["reachability"] / "recorded.zarr")
+    root = artifacts.bop_root(ctx.inputs["record"])
+    scenes = artifacts.recorded_scenes(ctx.inputs["record"])
+    reach = artifacts.recorded_reach(ctx.inputs["reachability"])
     reach = {(int(s), int(i)): bool(r) for s, i, r in zip(reach["scene"][:], reach["im_id"][:], reach["reachable"][:])}
     thresholds, budgets = list(a.offline.thresholds), list(range(a.max_moves + 1))
     paper_t = {t: policy.with_limits(pols["paper"], threshold=t) for t in thresholds}
@@ -292,8 +290,8 @@ def _offline_row(sid, ids, start, name, path, decisions, names, truth) -> dict:
 def online(ctx, clf, pols):
     a, rec = ctx.cfg.active, ctx.cfg.record
     names = clf.names
-    cam = camera_from(rec.camera)
-    reach = {n: store.open_zarr(ctx.inputs["reachability"] / n / "reach.zarr") for n in names}
+    cam = scene.camera_from(rec.camera)
+    reach = {n: artifacts.reach(ctx.inputs["reachability"], n) for n in names}
     reach = {
         n: nbv.Candidates(g["R_w2c"][:], g["t_w2c"][:], g["elevation_deg"][:], g["azimuth_deg"][:]).subset(
             g["reachable"][:]
@@ -467,10 +465,11 @@ def online(ctx, clf, pols):
     )
 
 
-_MODELS: dict = {}
+_MODELS: dict = {}  # loaded once per process; two groups may both have an object called "strawberry"
 
 
 def _model(ctx, name):
-    if name not in _MODELS:
-        _MODELS[name] = source_model(ctx.inputs["objects"], ctx.inputs["cleanup"], name, ctx.cfg.record.mesh)
-    return _MODELS[name]
+    key = (str(ctx.inputs["objects"]), str(ctx.inputs["cleanup"]), name, ctx.cfg.record.mesh)
+    if key not in _MODELS:
+        _MODELS[key] = scene.source_model(ctx.inputs["objects"], ctx.inputs["cleanup"], name, ctx.cfg.record.mesh)
+    return _MODELS[key]

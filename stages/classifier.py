@@ -12,48 +12,12 @@ training inputs with their labels).
 import numpy as np
 import torch
 
-from aoc_core import artifacts, backgrounds, classifier, render, report, store
+from aoc_core import artifacts, backgrounds, classifier, render, report
 
 NAME = "classifier"
 VERSION = 1
 PARAMS = ["classifier", "seed"]
 OUTPUTS = ["objects.json", "classifier.pt", "model.json", "inputs.png"]  # what the runner checks before it publishes
-
-
-def training_views(ctx, c, settings, listing):
-    """rgb ``(N, 1 + light_variants, S, S, 3)``, masks, labels and held-out flags of the kept views."""
-    rgbs, masks, labels, held = [], [], [], []
-    rng = np.random.default_rng(ctx.cfg.seed)
-    for k, obj in enumerate(listing):
-        views = store.open_zarr(ctx.inputs["render"] / obj["name"] / "views.zarr")
-        index = store.open_zarr(ctx.inputs["split"] / obj["name"] / "split.zarr")["index"][:]
-        R = views["R"][:][index]
-        rgb, mask = (
-            [views["rgb"].get_orthogonal_selection((index,))],
-            [views["mask"].get_orthogonal_selection((index,))],
-        )
-        for v in range(c.light_variants):
-            lights = render.random_lights(
-                len(R),
-                seed=ctx.cfg.seed * 1000 + k * 100 + v + 50,
-                intensity=tuple(c.light_intensity),
-                max_tilt_deg=c.light_max_tilt_deg,
-            )
-            parts = list(
-                render.render_views(
-                    ctx.inputs["cleanup"] / obj["name"] / "mesh.obj", None, settings, R, ctx.workers, 256, lights
-                )
-            )
-            rgb.append(np.concatenate([p["rgb"] for p in parts]))
-            mask.append(np.concatenate([p["mask"] for p in parts]))
-        rgbs.append(np.stack(rgb, 1))
-        masks.append(np.stack(mask, 1))
-        labels.append(np.full(len(R), k))
-        n_val = int(round(c.val_fraction * len(R))) if len(R) > 1 else 0
-        flag = np.zeros(len(R), bool)
-        flag[rng.choice(len(R), size=n_val, replace=False)] = True
-        held.append(flag)
-    return np.concatenate(rgbs), np.concatenate(masks), np.concatenate(labels), np.concatenate(held)
 
 
 def run(ctx) -> dict:
@@ -62,7 +26,16 @@ def run(ctx) -> dict:
     listing = artifacts.objects(ctx.inputs["split"])
     names = [o["name"] for o in listing]
     settings = render.settings_of(ctx.inputs["render"])
-    rgb, mask, labels, held = training_views(ctx, c, settings, listing)
+    rgb, mask, labels, held = classifier.training_views(
+        ctx.inputs["render"],
+        ctx.inputs["split"],
+        ctx.inputs["cleanup"],
+        listing,
+        c,
+        settings,
+        ctx.cfg.seed,
+        ctx.workers,
+    )
     bank = backgrounds.background_bank(c.backgrounds, settings.size, ctx.cfg.seed, c.get("background_folder"))
     torch.manual_seed(ctx.cfg.seed)
     module = classifier.ClassifierModule(
@@ -91,8 +64,8 @@ def run(ctx) -> dict:
     )
     module.trainer.save_checkpoint(str(ctx.out / "classifier.ckpt"))
     classifier.save(module, ctx.out, names, settings.size)
-    store.write_json(ctx.out / "objects.json", listing)
-    val = validation(module, rgb[held], mask[held], labels[held], names, ctx.cfg.seed)
+    artifacts.write_objects(ctx.out, listing)
+    val = classifier.validation(module, rgb[held], mask[held], labels[held], names, ctx.cfg.seed)
     _inputs_sheet(module, train, names, ctx.out / "inputs.png", ctx.cfg.seed)
     return {k: (round(v, 5) if isinstance(v, float) else v) for k, v in stats.items()} | {
         "train_views": int((~held).sum()),
@@ -102,18 +75,6 @@ def run(ctx) -> dict:
 
 
 @torch.no_grad()
-def validation(module, rgb, mask, labels, names, seed: int) -> dict:
-    """Per-class accuracy on the held-out views, each augmented once (seeded)."""
-    if len(labels) == 0:
-        return {"accuracy": None, "per_class": {}}
-    torch.manual_seed(seed + 1)
-    x = torch.from_numpy(rgb[:, 0]).permute(0, 3, 1, 2).float() / 255.0
-    aug = (module.augment(x, torch.from_numpy(mask[:, 0])) * 255).round().byte().permute(0, 2, 3, 1).numpy()
-    pred = classifier.predict(module.model, aug).argmax(1)
-    per = {n: float((pred[labels == k] == k).mean()) if (labels == k).any() else None for k, n in enumerate(names)}
-    return {"accuracy": float((pred == labels).mean()), "per_class": per}
-
-
 @torch.no_grad()
 def _inputs_sheet(module, data, names, path, seed: int, n: int = 8) -> None:
     torch.manual_seed(seed)

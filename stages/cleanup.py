@@ -2,7 +2,7 @@
 
 import shutil
 
-from aoc_core import artifacts, meshes, store
+from aoc_core import artifacts, meshes
 
 NAME = "cleanup"
 VERSION = 1
@@ -17,7 +17,7 @@ def run(ctx) -> dict:
     for obj in listing:
         name = obj["name"]
         counts[name] = meshes.clean_mesh(
-            src / name / "mesh.obj",
+            artifacts.mesh_file(src, name),
             ctx.out / name,
             units=obj["units"],
             merge_fraction=ctx.cfg.cleanup.merge_fraction,
@@ -25,7 +25,7 @@ def run(ctx) -> dict:
             max_faces=ctx.cfg.cleanup.max_faces,
         )
         if obj["diff_mask"]:
-            shutil.copyfile(src / name / "diff_mask.png", ctx.out / name / "diff_mask.png")
-    store.write_json(ctx.out / "objects.json", listing)
+            shutil.copyfile(artifacts.diff_mask_file(src, name), artifacts.diff_mask_file(ctx.out, name))
+    artifacts.write_objects(ctx.out, listing)
     artifacts.write(ctx.out, artifacts.MESHES, counts)
     return {"meshes": counts}

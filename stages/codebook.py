@@ -47,7 +47,7 @@ def units(ctx) -> list[dict]:
                         "kind": kind,
                         "start": start,
                         "R": rots[start : start + c.chunk],
-                        "mesh": ctx.inputs["cleanup"] / obj["name"] / "mesh.obj",
+                        "mesh": artifacts.mesh_file(ctx.inputs["cleanup"], obj["name"]),
                         "settings": settings,
                         "encoder": ctx.inputs["encoder"],
                         "gl_platform": ctx.gl_platform,
@@ -102,7 +102,7 @@ def assemble(ctx, results) -> dict:
     groups, heldout_z = {}, {o["name"]: np.zeros((len(held), latent), np.float32) for o in listing}
     aug_z = {o["name"]: np.zeros((len(held), latent), np.float32) for o in listing}
     for obj in listing:
-        g = store.open_zarr(ctx.out / obj["name"] / "codebook.zarr", mode="w")
+        g = artifacts.codebook(ctx.out, obj["name"], "w")
         emb = g.create_array("embeddings", shape=(len(R), latent), chunks=(c.chunk, latent), dtype="float32")
         for key, value in {"R": R, "direction_index": di, "inplane_index": ki}.items():
             g.create_array(key, data=value, chunks=(min(c.chunk, len(R)), *value.shape[1:]))
@@ -130,7 +130,7 @@ def assemble(ctx, results) -> dict:
     sims = np.concatenate([np.stack([(aug_z[o["name"]] @ b.embeddings.T).max(1) for b in books], 1) for o in listing])
     truth = np.repeat(np.arange(len(listing)), len(held))
     calib = fit_temperature(sims, truth) if len(held) else {"temperature": None}
-    store.write_json(ctx.out / "objects.json", listing)
+    artifacts.write_objects(ctx.out, listing)
     artifacts.write(ctx.out, artifacts.HELDOUT, summary)
     artifacts.write(ctx.out, artifacts.CALIBRATION, calib)
     return summary

@@ -27,10 +27,10 @@ def run(ctx) -> dict:
     encoder = encoders.cached(ctx.inputs["encoder"])
     weights = c.cnn_weights or similarity.packaged_mobilenet_weights()
     cnn = similarity.CnnEmbedder(weights) if weights else None
-    mesh = {n: ctx.inputs["cleanup"] / n / "mesh.obj" for n in names}
+    mesh = {n: artifacts.mesh_file(ctx.inputs["cleanup"], n) for n in names}
     metrics, curves = {"cnn_weights": str(weights) if weights else None}, {}
     for a in names:
-        g = store.open_zarr(ctx.inputs["rank"] / a / "rank.zarr")
+        g = artifacts.rank(ctx.inputs["rank"], a)
         rgb, R, Rm, om = g["rgb"][:], g["R"][:], g["matched_R"][:], g["matched_object"][:]
         amb, diff, enc_sim = g["ambiguity"][:], g["diff_fraction"][:], g["raw_similarity"][:]
         match = np.stack([render.cached_renderer(mesh[names[o]], None, base).render(r).rgb for o, r in zip(om, Rm)])

@@ -35,7 +35,7 @@ def key_material(params: dict) -> dict:
 def load_views(render_dir):
     listing = artifacts.objects(render_dir)
     settings = render.settings_of(render_dir)
-    stores = [store.open_zarr(render_dir / o["name"] / "views.zarr") for o in listing]
+    stores = [artifacts.views(render_dir, o["name"]) for o in listing]
     return listing, settings, stores
 
 
@@ -51,7 +51,7 @@ def run(ctx) -> dict:
     store.write_json(ctx.out / encoders.SPEC, spec)
     enc = encoders.load(ctx.out)  # fails here, with the file named, if the weights do not fit
     listing = artifacts.objects(ctx.inputs["render"])
-    store.write_json(ctx.out / "objects.json", listing)
+    artifacts.write_objects(ctx.out, listing)
     return spec | {"dim": enc.dim, "weights": str(weights)}
 
 
@@ -72,7 +72,9 @@ def train_aae(ctx) -> dict:
                 max_tilt_deg=c.light_max_tilt_deg,
             )
             parts = list(
-                render.render_views(mesh_dir / obj["name"] / "mesh.obj", None, settings, R, ctx.workers, 256, lights)
+                render.render_views(
+                    artifacts.mesh_file(mesh_dir, obj["name"]), None, settings, R, ctx.workers, 256, lights
+                )
             )
             variants_rgb.append(np.concatenate([p["rgb"] for p in parts]))
             variants_mask.append(np.concatenate([p["mask"] for p in parts]))
@@ -107,9 +109,9 @@ def train_aae(ctx) -> dict:
     )
     aae.save_weights(module, ctx.out / "aae.pt")
     reconstruction_sheet(module, data, ctx.out / "reconstructions.png", ctx.cfg.seed)
-    store.write_json(ctx.out / "objects.json", listing)
+    artifacts.write_objects(ctx.out, listing)
     arch = {"size": settings.size, "filters": list(c.filters), "latent": c.latent}
-    store.write_json(ctx.out / "model.json", arch)
+    store.write_json(ctx.out / artifacts.MODEL, arch)
     store.write_json(ctx.out / encoders.SPEC, {"kind": "aae"} | arch)
     return {k: (round(v, 5) if isinstance(v, float) else v) for k, v in stats.items()} | {"train_views": len(data)}
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from PIL import Image
 
-from aoc_core import meshes, objects, store
+from aoc_core import artifacts, meshes, objects, store
 
 NAME = "objects"
 VERSION = 1
@@ -63,7 +63,7 @@ def run(ctx) -> dict:
         )
         for name, mesh, mask in zip(variants, made, masks):
             objects.write_obj(mesh, ctx.out / name)
-            Image.fromarray(mask).save(ctx.out / name / "diff_mask.png")
+            Image.fromarray(mask).save(artifacts.diff_mask_file(ctx.out, name))
             listing.append({"name": name, "units": "m", "diff_mask": True})
     elif group.source == "files":
         allow = bool(group.get("allow_external_textures", False))
@@ -72,7 +72,9 @@ def run(ctx) -> dict:
             meshes.export_textured(mesh, ctx.out / obj.name)
             if obj.get("diff_mask"):
                 texture_size = mesh.visual.material.image.size
-                difference_mask(Path(obj.diff_mask), obj.name, texture_size).save(ctx.out / obj.name / "diff_mask.png")
+                difference_mask(Path(obj.diff_mask), obj.name, texture_size).save(
+                    artifacts.diff_mask_file(ctx.out, obj.name)
+                )
             listing.append(
                 {"name": obj.name, "units": obj.get("units", "auto"), "diff_mask": bool(obj.get("diff_mask"))}
             )
@@ -80,5 +82,5 @@ def run(ctx) -> dict:
         raise ValueError(f"group {group.name!r}: source must be 'procedural' or 'files', got {group.source!r}")
     if len({o["name"] for o in listing}) != len(listing) or len(listing) < 2:
         raise ValueError(f"group {group.name!r}: needs two or more objects with distinct names")
-    store.write_json(ctx.out / "objects.json", listing)
+    artifacts.write_objects(ctx.out, listing)
     return {"objects": [o["name"] for o in listing]}

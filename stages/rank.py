@@ -20,18 +20,6 @@ PARAMS = ["rank"]
 OUTPUTS = ["metrics.json", "*/rank.zarr", "pairs_*.png", "ambiguity.png"]  # what the runner checks before it publishes
 
 
-def schedule_from(c) -> ambiguity.Schedule:
-    return ambiguity.Schedule(
-        steps=c.steps,
-        points=c.points,
-        radius=c.radius,
-        shrink=c.shrink,
-        starts=c.starts,
-        early_stop=c.early_stop,
-        same_pose=bool(c.same_pose_start),
-    )
-
-
 def _queries(encoder, rgb):
     with encoders.one_thread():  # the same bits in every process (shards run _setup on their own)
         return encoder.encode(rgb)
@@ -48,10 +36,10 @@ def _setup(ctx):
     encoder = encoders.cached(ctx.inputs["encoder"])
     directions = geometry.fibonacci_directions(c.n_directions)
     R = geometry.look_at_rotation(directions)
-    mesh = {n: ctx.inputs["cleanup"] / n / "mesh.obj" for n in names}
+    mesh = {n: artifacts.mesh_file(ctx.inputs["cleanup"], n) for n in names}
     label = {}
     for o in listing:
-        dm = ctx.inputs["cleanup"] / o["name"] / "diff_mask.png" if o["diff_mask"] else None
+        dm = artifacts.diff_mask_file(ctx.inputs["cleanup"], o["name"]) if o["diff_mask"] else None
         part = render.render_range(mesh[o["name"]], dm, settings, R)
         label[o["name"]] = {
             "rgb": part["rgb"],
@@ -70,8 +58,8 @@ def units(ctx) -> list[dict]:
             "mesh": mesh[b],
             "settings": settings,
             "encoder": ctx.inputs["encoder"],
-            "codebook": ctx.inputs["codebook"] / b / "codebook.zarr",
-            "schedule": schedule_from(c),
+            "codebook": artifacts.codebook_path(ctx.inputs["codebook"], b),
+            "schedule": ambiguity.schedule_from(c),
             "z": label[a]["z"][s : s + c.chunk],
             "R": R[s : s + c.chunk],
             "start": s,
@@ -129,7 +117,7 @@ def write_outputs(ctx, names, R, directions, label, results, mesh, settings, c) 
     metrics = {}
     for a in names:
         res = results[a]
-        g = store.open_zarr(ctx.out / a / "rank.zarr", mode="w")
+        g = artifacts.rank(ctx.out, a, "w")
         arrays = {
             "rgb": label[a]["rgb"],
             "R": R,

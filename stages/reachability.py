@@ -12,12 +12,10 @@ but for an in-plane rotation); with ``kind=workspace`` elevation and azimuth lim
 ``reach.png`` (reachable candidates over elevation x azimuth).
 """
 
-import json
-
 import numpy as np
 from tqdm import tqdm
 
-from aoc_core import artifacts, bop, nbv, reachability, report, store
+from aoc_core import artifacts, bop, nbv, reachability, report
 
 NAME = "reachability"
 VERSION = 1
@@ -79,7 +77,7 @@ def run(ctx) -> dict:
         check, close = checker(robot, (centre, half), ctx.cfg.seed, robot.rolls)
         res, cand, roll = check(nbv.sphere_candidates(centre, c.radius_m, list(c.elevations_deg), c.azimuths))
         close()
-        g = store.open_zarr(ctx.out / obj["name"] / "reach.zarr", mode="w")
+        g = artifacts.reach(ctx.out, obj["name"], "w")
         for key, value in {
             "R_w2c": cand.R_w2c,
             "t_w2c": cand.t_w2c,
@@ -102,7 +100,7 @@ def run(ctx) -> dict:
     summary["recorded"] = recorded(ctx, listing, robot)
     reach = {}
     for o in listing:
-        g = store.open_zarr(ctx.out / o["name"] / "reach.zarr")
+        g = artifacts.reach(ctx.out, o["name"])
         reach[o["name"]] = (g["reachable"][:], g["elevation_deg"][:], g["azimuth_deg"][:])
     report.reach_figure(reach, ctx.out / "reach.png")
     return summary
@@ -110,8 +108,8 @@ def run(ctx) -> dict:
 
 def recorded(ctx, listing, robot) -> dict:
     """Reachability of every pose of the recorded active-vision scenes (placed objects, world frame)."""
-    root = ctx.inputs["record"] / "bop"
-    scenes = json.loads((root / "scenes.json").read_text())["active"]
+    root = artifacts.bop_root(ctx.inputs["record"])
+    scenes = artifacts.recorded_scenes(ctx.inputs["record"])
     rows = {"scene": [], "im_id": [], "reachable": [], "q": []}
     bar = tqdm(total=sum(len(s["images"]) for s in scenes.values()), desc="reach (recorded)", disable=not ctx.progress)
     for sid, info in scenes.items():
@@ -132,7 +130,7 @@ def recorded(ctx, listing, robot) -> dict:
         rows["q"] += [r.q for r in res]
         bar.update(len(res))
     bar.close()
-    g = store.open_zarr(ctx.out / "recorded.zarr", mode="w")
+    g = artifacts.recorded_reach(ctx.out, "w")
     for key, value in rows.items():
         g.create_array(key, data=np.asarray(value))
     return {"poses": len(rows["scene"]), "reachable": int(np.sum(rows["reachable"]))}

@@ -33,31 +33,13 @@ OUTPUTS = [
 ]  # what the runner checks before it publishes
 
 
-def camera_from(c) -> scene.CameraModel:
-    return scene.CameraModel(c.width, c.height, c.fx, c.fy, c.cx, c.cy)
-
-
-def source_model(objects_dir, cleanup_dir, name: str, use: str):
-    """The mesh recorded: the source file (``use=source``) or the cleaned one, in the cleaned
-    model's frame (metres, centred on the bbox)."""
-    if use == "clean":
-        return render.load_textured(cleanup_dir / name / "mesh.obj")
-    if use != "source":
-        raise ValueError(f"record.mesh must be 'source' or 'clean', got {use!r}")
-    scale = artifacts.meshes(cleanup_dir)[name]["scale_to_m"]
-    v, f, n, uv, rgba = render.load_textured(objects_dir / name / "mesh.obj")
-    v = v * np.float32(scale)
-    v -= (v.min(0) + v.max(0)) / 2
-    return v, f, n, uv, rgba
-
-
 def record_scene(job: dict) -> dict:
     """Render one scene folder (one object, one placement, one trajectory); return its index rows."""
 
     render.choose_gl_platform(job["gl_platform"])
     c = job["cfg"]
     cam = job["camera"]
-    model = source_model(job["objects_dir"], job["cleanup_dir"], job["name"], c["mesh"])
+    model = scene.source_model(job["objects_dir"], job["cleanup_dir"], job["name"], c["mesh"])
     rng = np.random.default_rng(job["seed"])
     offset = rng.uniform(-c["offset_m"], c["offset_m"], 2)
     tab = scene.TableScene(
@@ -166,7 +148,7 @@ def write_models(cleanup_dir, names, folder) -> None:
     folder.mkdir(parents=True)
     info = {}
     for k, name in enumerate(names, start=1):
-        m = trimesh.load(cleanup_dir / name / "mesh.obj", force="mesh", process=False)
+        m = trimesh.load(artifacts.mesh_file(cleanup_dir, name), force="mesh", process=False)
         m = trimesh.Trimesh(np.asarray(m.vertices) * 1000.0, m.faces, process=False)
         m.export(folder / bop.model_name(k))
         hull = m.convex_hull.vertices
@@ -193,7 +175,7 @@ def run(ctx) -> dict:
         pathtrace.import_mitsuba(c["mitsuba"]["variant"])  # a missing package is an error before any frame
     listing = artifacts.objects(ctx.inputs["cleanup"])
     names = [o["name"] for o in listing]
-    cam = camera_from(ctx.cfg.record.camera)
+    cam = scene.camera_from(ctx.cfg.record.camera)
     root = ctx.out / "bop"
     write_models(ctx.inputs["cleanup"], names, root / "models")
     (root / "camera.json").write_text(
@@ -255,8 +237,8 @@ def run(ctx) -> dict:
         visib += res["visib_fract"]
         bar.update(len(res["rows"]))
     bar.close()
-    store.write_json(root / "scenes.json", index)
-    store.write_json(root / "objects.json", [{"obj_id": k + 1, "name": n} for k, n in enumerate(names)])
+    store.write_json(root / artifacts.SCENES, index)
+    artifacts.write_objects(root, [{"obj_id": k + 1, "name": n} for k, n in enumerate(names)])
     _sheet(root, c, names, ctx.out / "frames.png")
     if pairs:  # the same poses rasterised and path-traced, side by side
         report.contact_sheet(

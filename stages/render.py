@@ -23,12 +23,12 @@ def units(ctx) -> list[dict]:
     R, _, _ = geometry.view_grid(ctx.cfg.render.n_directions, ctx.cfg.render.n_inplane)
     out = []
     for obj in artifacts.objects(src):
-        diff_mask = src / obj["name"] / "diff_mask.png" if obj["diff_mask"] else None
+        diff_mask = artifacts.diff_mask_file(src, obj["name"]) if obj["diff_mask"] else None
         for start in range(0, len(R), ctx.cfg.render.chunk):
             out.append(
                 {
                     "object": obj["name"],
-                    "mesh": src / obj["name"] / "mesh.obj",
+                    "mesh": artifacts.mesh_file(src, obj["name"]),
                     "diff_mask": diff_mask,
                     "settings": s,
                     "R": R[start : start + ctx.cfg.render.chunk],
@@ -58,7 +58,7 @@ def assemble(ctx, results) -> dict:
     n, S, chunk = len(R), s.size, ctx.cfg.render.chunk
     arrays, last = {}, {}
     for obj in listing:
-        g = store.open_zarr(ctx.out / obj["name"] / "views.zarr", mode="w")
+        g = artifacts.views(ctx.out, obj["name"], "w")
         arrays[obj["name"]] = (
             g,
             store.create_arrays(
@@ -108,5 +108,5 @@ def assemble(ctx, results) -> dict:
             "views_showing_difference": int((df > 0).sum()),
         }
     report.contact_sheet(rows, [o["name"] for o in listing], captions).save(ctx.out / "sheet.png")
-    store.write_json(ctx.out / "objects.json", listing)
+    artifacts.write_objects(ctx.out, listing)
     return summary

@@ -12,7 +12,7 @@ never none, and 1 keeps every view.
 
 import numpy as np
 
-from aoc_core import ambiguity, artifacts, geometry, nbv, store
+from aoc_core import ambiguity, artifacts, geometry, nbv
 
 NAME = "split"
 VERSION = 1
@@ -23,8 +23,8 @@ OUTPUTS = ["objects.json", "*/split.zarr"]  # what the runner checks before it p
 def view_ambiguity(render_dir, rank_dir, name: str) -> np.ndarray:
     """The ambiguity of every rendered view of object ``name``, ``(N,)``."""
     n_dir = artifacts.params(render_dir)["render"]["n_directions"]
-    views = store.open_zarr(render_dir / name / "views.zarr")
-    rank = store.open_zarr(rank_dir / name / "rank.zarr")
+    views = artifacts.views(render_dir, name)
+    rank = artifacts.rank(rank_dir, name)
     dirs = geometry.fibonacci_directions(n_dir)[views["direction_index"][:]]
     return nbv.view_ambiguity(rank["direction"][:], rank["ambiguity"][:], dirs)
 
@@ -35,7 +35,7 @@ def run(ctx) -> dict:
         raise ValueError(f"split.threshold must be in [0, 1] (1 keeps every view), got {t}")
     listing = artifacts.objects(ctx.inputs["render"])
     names = [o["name"] for o in listing]
-    ranks = {n: store.open_zarr(ctx.inputs["rank"] / n / "rank.zarr") for n in names}
+    ranks = {n: artifacts.rank(ctx.inputs["rank"], n) for n in names}
     searched = {n: g for n, g in ranks.items() if "raw_similarity" in g}  # a ranking of the user's own has none
     raw = {n: g["raw_similarity"][:] for n, g in searched.items()}
     same = ambiguity.look_alike(names, raw, {n: g["matched_object"][:] for n, g in searched.items()})
@@ -51,12 +51,12 @@ def run(ctx) -> dict:
         keep = np.nonzero(amb <= t + 1e-9)[0]
         if len(keep) == 0:
             empty.append(f"{obj['name']} (least ambiguous view: {amb.min():.3f})")
-        g = store.open_zarr(ctx.out / obj["name"] / "split.zarr", mode="w")
+        g = artifacts.split(ctx.out, obj["name"], "w")
         g.create_array("index", data=keep.astype(np.int64), chunks=(max(1, min(4096, len(keep))),))
         g.create_array("ambiguity", data=amb.astype(np.float32), chunks=(min(4096, len(amb)),))
         g.attrs.update({"threshold": t, "object": obj["name"]})
         counts[obj["name"]] = {"kept": int(len(keep)), "of": int(len(amb)), "fraction": round(len(keep) / len(amb), 4)}
     if empty:
         raise ValueError(f"split.threshold={t} leaves no training views for: {', '.join(empty)}; raise the threshold")
-    store.write_json(ctx.out / "objects.json", listing)
+    artifacts.write_objects(ctx.out, listing)
     return {"threshold": t, "views": counts}

@@ -13,7 +13,6 @@ position error), ``predictions.csv``, ``confusion.png`` and ``crops.png``.
 """
 
 import csv
-import json
 from pathlib import Path
 
 import numpy as np
@@ -66,12 +65,11 @@ def bucket_metrics(truth, pred, amb, edges, n_classes) -> list[dict]:
 
 
 def run(ctx) -> dict:
-    import trimesh
 
     c = ctx.cfg.validate
     listing = artifacts.objects(ctx.inputs["classifier"])
     names = [o["name"] for o in listing]
-    model_info = json.loads((ctx.inputs["classifier"] / "model.json").read_text())
+    model_info = artifacts.model_info(ctx.inputs["classifier"])
     net = classifier.load_model(ctx.inputs["classifier"])[1]
     settings = render.settings_of(ctx.inputs["render"])
     split = Path(c.bop_split) if c.bop_split else ctx.inputs["record"] / "bop" / "test_classification"
@@ -79,12 +77,9 @@ def run(ctx) -> dict:
     unknown = sorted(set(obj_ids.values()) - set(names))
     if unknown:
         raise ValueError(f"validate.obj_ids names objects {unknown} that the group does not have ({names})")
-    hulls = {
-        i: np.asarray(trimesh.load(ctx.inputs["cleanup"] / n / "mesh.obj", force="mesh").convex_hull.vertices)
-        for i, n in obj_ids.items()
-    }
+    hulls = {i: artifacts.hull(ctx.inputs["cleanup"], n) for i, n in obj_ids.items()}
     detect = bop.known_pose_detector(hulls, settings.crop_scale)
-    rank = {n: store.open_zarr(ctx.inputs["rank"] / n / "rank.zarr") for n in names}
+    rank = {n: artifacts.rank(ctx.inputs["rank"], n) for n in names}
     rank = {n: (g["direction"][:], g["ambiguity"][:]) for n, g in rank.items()}
     crops, truth, amb, rows, found = [], [], [], [], []
     scenes = bop.scenes(split)

@@ -84,7 +84,7 @@ def test_every_module_imports_alone_in_a_fresh_process():
 def test_code_dependencies_are_derived_from_imports():
     validate = code_files("stages.validate")
     assert {"aoc_core.render", "aoc_core.bop", "aoc_core.classifier"} <= set(validate)
-    assert "aoc_core.detection" in code_files("stages.active") and "stages.record" in code_files("stages.active")
+    assert "aoc_core.detection" in code_files("stages.active") and "aoc_core.scene" in code_files("stages.active")
     assert "aoc_core.similarity" not in code_files("stages.render")
 
 

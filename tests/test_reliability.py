@@ -420,3 +420,22 @@ def test_the_report_shows_the_artifacts_of_the_config_it_is_given(shared):
     assert "not run yet: <code>make rank" in page.read_text()
     page = report.build(compose("foodboxes", "tiny", [f"artifacts_dir={shared.artifacts}"]), "tiny")
     assert "not run yet: <code>make rank" not in page.read_text()
+
+
+@slow
+def test_two_groups_in_one_process_each_record_their_own_mesh_of_a_shared_name(shared):
+    """foodboxes and bottles both have a "strawberry": the online trials' mesh cache was keyed by
+    the name alone, so a process that ran foodboxes' active stage first (the guard, a tool over
+    several groups) rendered bottles' trials with a box. Found by the guard."""
+    from types import SimpleNamespace
+
+    from stages import active
+
+    cfg = SimpleNamespace(record=SimpleNamespace(mesh="source"))
+    box, bottle = (
+        active._model(
+            SimpleNamespace(inputs={o.stage: o.path for o in shared("cleanup", group=g)}, cfg=cfg), "strawberry"
+        )
+        for g in ("foodboxes", "bottles")
+    )
+    assert box[0].shape != bottle[0].shape or not np.allclose(box[0], bottle[0])
