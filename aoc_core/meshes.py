@@ -81,6 +81,8 @@ def check_mesh_file(path: Path, allow_external_textures: bool = False):
             )
         if not ref.is_file():
             raise MeshError(f"{path}: refers to {ref}, which does not exist")
+        if ref.suffix.lower() != ".mtl":
+            _check_texture_size(path, ref)  # by its header, before anything decodes it
     try:
         mesh = trimesh.load(path, force="mesh", process=False)
     except Exception as e:  # trimesh raises many kinds of errors on bad files
@@ -112,6 +114,30 @@ def check_mesh_file(path: Path, allow_external_textures: bool = False):
     if image is None:
         raise MeshError(f"{path}: mesh has UVs but no texture image")
     return mesh
+
+
+MAX_TEXTURE_PX = 16384  # a side; larger images are refused by PIL as decompression bombs, or fill memory
+
+
+def _check_texture_size(mesh_path: Path, image_path: Path) -> None:
+    """A texture's header says how large it is: refuse a huge one by its size, before it is read."""
+    from PIL import Image
+
+    try:
+        with Image.open(image_path) as im:
+            w, h = im.size
+    except Image.DecompressionBombError as e:
+        raise MeshError(
+            f"{mesh_path}: its texture {image_path} is too large to read ({e}); at most {MAX_TEXTURE_PX} px a "
+            "side is read (resize it)"
+        ) from e
+    except Exception as e:  # noqa: BLE001 - unreadable images are named below, with their own cause
+        raise MeshError(f"{mesh_path}: its texture {image_path} is not a readable image ({e})") from e
+    if max(w, h) > MAX_TEXTURE_PX:
+        raise MeshError(
+            f"{mesh_path}: its texture {image_path} is too large to read ({w} x {h} px); at most "
+            f"{MAX_TEXTURE_PX} px a side is read (resize it)"
+        )
 
 
 def export_textured(mesh, folder: Path, name: str = "mesh") -> Path:

@@ -257,6 +257,14 @@ def _step(
     return _run_stage(module, params, material, ctx, reason, replace=force)
 
 
+def _remove_empty(*folders: Path) -> None:
+    for folder in folders:
+        try:
+            folder.rmdir()  # only when empty
+        except OSError:
+            return
+
+
 def _line(outcome: Outcome, width: int) -> str:
     wall = f" in {outcome.wall_s:.1f}s" if outcome.status == "ran" else ""
     return f"[{outcome.stage:<{width}}] {outcome.status} ({outcome.reason}){wall}  {outcome.path}"
@@ -278,6 +286,7 @@ def _run_stage(module, params: dict, material: dict, ctx: Context, reason: str, 
         summary = (module.assemble(ctx, shards.load_results(parts)) if parts else module.run(ctx)) or {}
     except BaseException as e:
         shutil.rmtree(tmp, ignore_errors=True)
+        _remove_empty(final.parent, final.parent.parent)  # a failed first run leaves no empty folders
         if isinstance(e, (KeyboardInterrupt, SystemExit)):
             raise
         raise StageFailed(f"stage {ctx.stage!r} failed: {_describe(e)}") from e

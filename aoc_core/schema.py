@@ -224,3 +224,8 @@ def check(cfg: dict) -> None:
         if not Name().ok(name):
             where = "group.variants" if group.get("source") == "procedural" else "group.objects"
             raise ConfigError(f"{where}[{i}]: object name must be {Name().allowed()}, got {name!r}")
+    if group.get("source") == "files":
+        units = OneOf(("m", "cm", "mm", "auto"))
+        for i, o in enumerate(group.get("objects") or []):
+            if isinstance(o, dict) and not units.ok(o.get("units", "auto")):
+                raise ConfigError(f"group.objects[{i}].units: must be {units.allowed()}, got {o.get('units')!r}")

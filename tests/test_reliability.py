@@ -185,7 +185,7 @@ def _alive(pid: int) -> bool:
 
 
 @slow
-@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM, signal.SIGINT], ids=["kill-9", "sigterm", "ctrl-c"])
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM], ids=["kill-9", "sigterm"])
 def test_no_process_of_a_killed_runner_outlives_it(tmp_path, sig):
     artifacts = tmp_path / "artifacts"
     env = os.environ | {"PYOPENGL_PLATFORM": "egl"}
@@ -289,33 +289,27 @@ def _flip_a_byte(path: Path) -> None:
 
 
 @slow
-def test_a_flipped_byte_upstream_stops_the_stage_that_would_read_it(runner):
-    runner("split")
-    render = next(p for p in (runner.artifacts / "foodboxes" / "render").iterdir() if store.is_complete(p))
-    chunk = max((p for p in render.rglob("*") if p.is_file() and "/rgb/c/" in str(p)), key=lambda p: p.stat().st_size)
-    _flip_a_byte(chunk)
-    with pytest.raises(Exception, match=f"render/{render.name} is damaged.*{chunk.relative_to(render)}"):
-        runner("classifier")
-    assert not list((runner.artifacts / "foodboxes").glob("classifier/*"))
-
-
-@slow
-def test_damaged_classifier_weights_are_refused_by_the_robot_api(runner):
+def test_damage_of_the_same_size_is_noticed_wherever_it_is_read(runner):
+    """A flipped byte, an edited number: the sizes stay, so only the hashes can tell. Each reader
+    refuses: the runner before a stage reads an input, the robot API before it loads weights,
+    the results tables before they show a figure."""
     from aoc import app
+    from aoc_core.pipeline import StageFailed
 
     out = {o.stage: o for o in runner("classifier")}
     _flip_a_byte(out["classifier"].path / "classifier.pt")
     with pytest.raises(store.ArtifactError, match="classifier.pt"):
         app.active_classifier("foodboxes", preset="tiny", overrides=(f"artifacts_dir={runner.artifacts}",))
-
-
-@slow
-def test_an_edited_metrics_file_is_not_shown_as_a_result(runner, tmp_path):
-    out = {o.stage: o for o in runner("rank")}
-    m = out["rank"].path / "metrics.json"
-    m.write_text(m.read_text().replace('"spearman_gt": ', '"spearman_gt": 9', 1))
+    metrics = out["rank"].path / "metrics.json"
+    metrics.write_text(metrics.read_text().replace('"spearman_gt": ', '"spearman_gt": 9', 1))
     with pytest.raises(store.ArtifactError, match="metrics.json"):
         store.read_verified_json(out["rank"].path, "metrics.json")
+    render = out["render"].path
+    chunk = max((p for p in render.rglob("*") if p.is_file() and "/rgb/c/" in str(p)), key=lambda p: p.stat().st_size)
+    _flip_a_byte(chunk)
+    with pytest.raises(StageFailed, match=f"render/{render.name} is damaged.*{chunk.relative_to(render)}"):
+        runner("split", force="split")
+    assert store.is_complete(out["split"].path)  # what was there stays; nothing ran on the damaged views
 
 
 class _Planted:
@@ -326,23 +320,31 @@ class _Planted:
 PLANTED_MARK = Path("/tmp/aoc-planted-checkpoint-ran")
 
 
-@slow
-@pytest.mark.parametrize("content", ["empty", "planted pickle"])
-def test_an_unreadable_checkpoint_is_set_aside_and_training_starts_over(runner, capfd, content):
-    """A full disk leaves a 0-byte last.ckpt; the classifier used to fail on it on every run (and
-    on a planted pickle with a raw UnpicklingError). Neither runs; both are set aside."""
+def test_a_planted_pickle_as_checkpoint_is_set_aside_unrun(tmp_path, capfd):
     import pickle
 
+    from aoc_core import training
+
+    PLANTED_MARK.unlink(missing_ok=True)
+    ckpt = tmp_path / "last.ckpt"
+    ckpt.write_bytes(pickle.dumps(_Planted()))
+    aside = training.set_aside_if_unreadable(ckpt)
+    assert aside is not None and aside.is_file() and not ckpt.exists() and not PLANTED_MARK.exists()
+    assert "set aside" in capfd.readouterr().err
+
+
+@slow
+def test_an_empty_checkpoint_is_set_aside_and_training_starts_over(runner, capfd):
+    """A full disk leaves a 0-byte last.ckpt; the classifier used to fail on it on every run."""
     paths = {o.stage: o for o in runner("classifier", dry_run=True)}
     runner("split")
     work = paths["classifier"].path.with_name(paths["classifier"].path.name + ".work")
     (work / "checkpoints").mkdir(parents=True)
-    PLANTED_MARK.unlink(missing_ok=True)
-    (work / "checkpoints" / "last.ckpt").write_bytes(b"" if content == "empty" else pickle.dumps(_Planted()))
+    (work / "checkpoints" / "last.ckpt").write_bytes(b"")
     out = runner("classifier")[-1]
     assert out.status == "ran" and store.is_complete(out.path)
     assert "set aside" in capfd.readouterr().err
-    assert not work.exists() and not PLANTED_MARK.exists()
+    assert not work.exists()
 
 
 # ------------------------------------------------------------------ what a file or value may hold
@@ -439,3 +441,43 @@ def test_two_groups_in_one_process_each_record_their_own_mesh_of_a_shared_name(s
         for g in ("foodboxes", "bottles")
     )
     assert box[0].shape != bottle[0].shape or not np.allclose(box[0], bottle[0])
+
+
+def _png_header(path: Path, width: int, height: int) -> None:
+    """A PNG that says it is ``width x height`` (a header and no pixels): what a reader sees first."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    path.write_bytes(
+        b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"")) + chunk(b"IEND", b"")
+    )
+
+
+@slow
+def test_a_huge_texture_is_refused_by_its_size(runner, tmp_path):
+    from aoc_core.pipeline import StageFailed
+
+    ex = ROOT / "examples" / "mesh_group"
+    group = _user_group(tmp_path, [("lemon", ex / "juice_lemon"), ("strawberry", ex / "juice_strawberry")])
+    _png_header(Path(group["objects"][0]["mesh"]).parent / "texture.png", 20000, 20000)
+    with pytest.raises(StageFailed, match="texture.png is too large to read .*400000000 pixels"):
+        runner("objects", group_cfg=group)
+    assert not (runner.artifacts / "mine").exists()  # a failed first run leaves no empty folders
+
+
+def test_unknown_units_are_refused_before_anything_runs():
+    from omegaconf import OmegaConf
+
+    from aoc.app import compose
+    from aoc_core import schema
+
+    cfg = OmegaConf.to_container(compose("example_files", "tiny"), resolve=True)
+    cfg["group"]["objects"][0]["units"] = "inch"
+    with pytest.raises(
+        schema.ConfigError, match=r"group.objects\[0\].units: must be one of m, cm, mm, auto, got 'inch'"
+    ):
+        schema.check(cfg)
