@@ -15,11 +15,10 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import torch
 from omegaconf import DictConfig, OmegaConf
 
 from aoc.app import active_classifier, artifact_paths, cli, compose
-from aoc_core import artifacts, backgrounds, classifier, render
+from aoc_core import artifacts, classifier, render
 from aoc_core.pipeline import run_keyed
 
 NAME = "groups"
@@ -97,19 +96,7 @@ def run(ctx) -> dict:
     rgb, mask, labels, size = group_views(ctx.inputs)
     rng = np.random.default_rng(seed)
     held = rng.random(len(labels)) < c.val_fraction
-    bank = backgrounds.background_bank(c.backgrounds, size, seed, c.get("background_folder"))
-    torch.manual_seed(seed)
-    module = classifier.ClassifierModule(
-        len(names),
-        lr=c.lr,
-        weight_decay=c.weight_decay,
-        weights_path=c.weights,
-        augment=dict(c.augment),
-        backgrounds=bank,
-        size=size,
-        arch=c.arch,
-        mobilenet=dict(c.mobilenet),
-    )
+    module = classifier.module_from_config(c, len(names), size, seed)
     stats = classifier.train(
         module,
         classifier.LabelledViews(rgb[~held], mask[~held], labels[~held]),

@@ -316,6 +316,7 @@ def training_views(render_dir, split_dir, cleanup_dir, listing, c, settings, see
     return np.concatenate(rgbs), np.concatenate(masks), np.concatenate(labels), np.concatenate(held)
 
 
+@torch.no_grad()
 def validation(module, rgb, mask, labels, names, seed: int) -> dict:
     """Per-class accuracy on the held-out views, each augmented once (seeded)."""
     if len(labels) == 0:
@@ -326,3 +327,23 @@ def validation(module, rgb, mask, labels, names, seed: int) -> dict:
     pred = predict(module.model, aug).argmax(1)
     per = {n: float((pred[labels == k] == k).mean()) if (labels == k).any() else None for k, n in enumerate(names)}
     return {"accuracy": float((pred == labels).mean()), "per_class": per}
+
+
+def module_from_config(c, n_classes: int, size: int, seed: int) -> ClassifierModule:
+    """The classifier to train, from the ``classifier`` config: the one recipe of the classifier
+    stage, the group classifier and the benchmark (backgrounds drawn, then torch seeded)."""
+    from aoc_core import backgrounds
+
+    bank = backgrounds.background_bank(c.backgrounds, size, seed, c.get("background_folder"))
+    torch.manual_seed(seed)
+    return ClassifierModule(
+        n_classes,
+        lr=c.lr,
+        weight_decay=c.weight_decay,
+        weights_path=c.weights,
+        augment=dict(c.augment),
+        backgrounds=bank,
+        size=size,
+        arch=c.arch,
+        mobilenet=dict(c.mobilenet),
+    )

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from aoc_core import artifacts, backgrounds, bop, classifier, encoders, inference, nbv, render, store
+from aoc_core import artifacts, bop, classifier, encoders, inference, nbv, render, store
 from aoc_core.pipeline import run_pipeline
 from bench.common import ROOT, config, record
 
@@ -46,17 +46,7 @@ def main():
         rgb, mask, labels, _ = classifier.training_views(
             out["render"].path, out["split"].path, out["cleanup"].path, listing, c, settings, cfg.seed
         )
-        bank = backgrounds.background_bank(c.backgrounds, settings.size, cfg.seed, c.get("background_folder"))
-        module = classifier.ClassifierModule(
-            len(listing),
-            lr=c.lr,
-            weights_path=c.weights,
-            augment=dict(c.augment),
-            backgrounds=bank,
-            size=settings.size,
-            arch=c.arch,
-            mobilenet=dict(c.mobilenet),
-        )
+        module = classifier.module_from_config(c, len(listing), settings.size, cfg.seed)
         stats = classifier.train(
             module,
             classifier.LabelledViews(rgb, mask, labels),

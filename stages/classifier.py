@@ -12,7 +12,7 @@ training inputs with their labels).
 import numpy as np
 import torch
 
-from aoc_core import artifacts, backgrounds, classifier, render, report
+from aoc_core import artifacts, classifier, render, report
 
 NAME = "classifier"
 VERSION = 1
@@ -36,19 +36,7 @@ def run(ctx) -> dict:
         ctx.cfg.seed,
         ctx.workers,
     )
-    bank = backgrounds.background_bank(c.backgrounds, settings.size, ctx.cfg.seed, c.get("background_folder"))
-    torch.manual_seed(ctx.cfg.seed)
-    module = classifier.ClassifierModule(
-        len(names),
-        lr=c.lr,
-        weight_decay=c.weight_decay,
-        weights_path=c.weights,
-        augment=dict(c.augment),
-        backgrounds=bank,
-        size=settings.size,
-        arch=c.arch,
-        mobilenet=dict(c.mobilenet),
-    )
+    module = classifier.module_from_config(c, len(names), settings.size, ctx.cfg.seed)
     train = classifier.LabelledViews(rgb[~held], mask[~held], labels[~held])
     stats = classifier.train(
         module,
@@ -74,7 +62,6 @@ def run(ctx) -> dict:
     }
 
 
-@torch.no_grad()
 @torch.no_grad()
 def _inputs_sheet(module, data, names, path, seed: int, n: int = 8) -> None:
     torch.manual_seed(seed)
