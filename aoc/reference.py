@@ -50,15 +50,19 @@ def flatten(obj, prefix: str = "") -> dict[str, float | int | str | bool | None]
 
 def figures(artifacts: Path, groups, preset: str = "tiny") -> dict[str, object]:
     """``group/stage/path -> value`` of every complete metrics file of each group's current config.
-    Paths (where a split was read from) say where, not what was measured: left out."""
+    Paths (where a split or a weights file was read from) say where, not what was measured: left out."""
     out = {}
     for group in groups:
         cfg = compose(group, preset, [f"artifacts_dir={artifacts}"])
         for stage, (folder, done) in locate(cfg, "all").items():
             if stage in STAGES and done:
                 metrics = store.read_verified_json(folder, "metrics.json")
-                out |= {f"{group}/{stage}/{k}": v for k, v in flatten(metrics).items() if k != "split"}
+                out |= {f"{group}/{stage}/{k}": v for k, v in flatten(metrics).items() if not _is_path(v)}
     return out
+
+
+def _is_path(v) -> bool:
+    return isinstance(v, str) and ("/" in v or "\\" in v)
 
 
 def diff(reference: dict, now: dict, tolerance: float = TOLERANCE) -> list[tuple[str, object, object, str]]:

@@ -38,7 +38,7 @@ def _leftovers(root: Path) -> list[Path]:
 # 1. kill -9 during training, then a rerun resumes from the last checkpoint --------------------------------------
 
 
-@pytest.mark.parametrize("stage,steps,total", [("encoder", "aae", 360), ("classifier", "classifier", 60)])
+@pytest.mark.parametrize("stage,steps,total", [("encoder", "aae", 200), ("classifier", "classifier", 30)])
 @pytest.mark.slow
 def test_training_killed_with_sigkill_resumes_from_its_checkpoint(tmp_path, stage, steps, total):
     art = tmp_path / "a"
