@@ -14,7 +14,11 @@ TEST_WORKERS ?= $(shell nproc 2>/dev/null || echo 1)
 THRESHOLDS ?= 0.15,0.3,0.5,0.7,0.9,1.0
 GROUPS ?= foodboxes,bottles
 STAGES := objects cleanup render encoder codebook rank compare record split classifier validate reachability active
-CONF = group=$(GROUP) preset=$(PRESET) artifacts_dir=$(abspath $(ARTIFACTS))
+# ARTIFACTS reaches the tools through the environment (conf/config.yaml reads it), absolute and whole:
+# a folder with blanks in its name stays one folder
+ART := $(shell realpath -m -- '$(ARTIFACTS)')
+export AOC_ARTIFACTS_DIR := $(ART)
+CONF = group=$(GROUP) preset=$(PRESET)
 RUN_ARGS = $(CONF) workers=$(WORKERS) $(if $(FORCE),force=$(FORCE))
 # ARGS reaches the tools through the environment, untouched by bash (no word splitting, no brace
 # expansion): ARGS='+validate.obj_ids={1: a, 2: b}' works as written
@@ -84,14 +88,14 @@ sweep: setup
 	$(PY) -m aoc.summary $(CONF) 'sweep.thresholds=[$(THRESHOLDS)]'
 
 groups: setup
-	$(PY) -m aoc.groups preset=$(PRESET) artifacts_dir=$(abspath $(ARTIFACTS)) 'groups=[$(GROUPS)]'
+	$(PY) -m aoc.groups preset=$(PRESET) 'groups=[$(GROUPS)]'
 
 report: setup
 	$(PY) -m aoc.report $(CONF)
 
 # every group, or GROUPS=a,b when given
 results: setup
-	$(PY) -m aoc.results preset=$(PRESET) artifacts_dir=$(abspath $(ARTIFACTS)) $(if $(filter command line environment,$(origin GROUPS)),'groups=[$(GROUPS)]')
+	$(PY) -m aoc.results preset=$(PRESET) $(if $(filter command line environment,$(origin GROUPS)),'groups=[$(GROUPS)]')
 
 hypotheses: setup
 	$(PY) -m aoc.hypotheses $(CONF)
@@ -101,7 +105,7 @@ summary: setup
 
 demo: setup
 	$(RUN) target=all
-	@$(PY) -m aoc.where $(abspath $(ARTIFACTS)) $(GROUP) $(PRESET)
+	@$(PY) -m aoc.where "$(ART)" $(GROUP) $(PRESET)
 	@$(PY) -m aoc.report $(CONF)
 
 # the tests' own folder: the tiny pipelines they build are the guard's artifacts afterwards
@@ -130,7 +134,7 @@ docs: setup  ## the docs site under .cache/site; strict: a broken link or a miss
 	$(PY) -m mkdocs build --strict --quiet
 
 picture: setup  ## docs/images/<GROUP>_pairs.png, the README's picture, from the rank stage of the current config
-	$(PY) -m aoc.picture $(abspath $(ARTIFACTS)) $(GROUP) $(PRESET)
+	$(PY) -m aoc.picture "$(ART)" $(GROUP) $(PRESET)
 
 reference: setup  ## rewrite docs/reference-tiny.json from the tiny pipeline's figures now (on purpose)
 	$(PY) -m aoc.reference --write
@@ -139,15 +143,15 @@ bench-render: setup
 	$(PY) -m bench.bench_render --group $(GROUP) --preset $(PRESET)
 
 bench-rank: setup
-	$(PY) -m bench.bench_rank --group $(GROUP) --preset $(PRESET) --artifacts $(abspath $(ARTIFACTS))
+	$(PY) -m bench.bench_rank --group $(GROUP) --preset $(PRESET) --artifacts "$(ART)"
 
 bench-active: setup
-	$(PY) -m bench.bench_active --group $(GROUP) --preset $(PRESET) --artifacts $(abspath $(ARTIFACTS)) $(ARGS)
+	$(PY) -m bench.bench_active --group $(GROUP) --preset $(PRESET) --artifacts "$(ART)" $(ARGS)
 
 bench-encoder: setup
-	$(PY) -m bench.bench_encoder --preset $(PRESET) --artifacts $(abspath $(ARTIFACTS))
+	$(PY) -m bench.bench_encoder --preset $(PRESET) --artifacts "$(ART)"
 
 bench: bench-render bench-rank bench-encoder bench-active
 
 clean:
-	rm -rf $(ARTIFACTS)/*/
+	rm -rf "$(ART)"/*/

@@ -140,8 +140,9 @@ def _check_artifacts_writable(argv: list[str]) -> None:
     """A read-only or unusable ARTIFACTS folder is said before Hydra starts."""
     import tempfile
 
-    given = [a.split("=", 1)[1] for a in argv if a.startswith("artifacts_dir=")]
-    folder = Path(given[-1]) if given else ROOT / "artifacts"
+    given = [a.split("=", 1)[1].strip("'\"") for a in argv if a.startswith("artifacts_dir=")]
+    env = os.environ.get("AOC_ARTIFACTS_DIR")
+    folder = Path(given[-1]) if given else Path(env) if env else ROOT / "artifacts"
     try:
         folder.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryFile(dir=folder):

@@ -18,7 +18,7 @@ shard:                 # run one index range of a shardable target (render, code
 progress: true         # progress bars
 gl_platform: auto      # auto (EGL, else OSMesa), egl or osmesa
 root: ${aoc_root:}     # the project folder; relative paths in configs are resolved against the cwd
-artifacts_dir: ${root}/artifacts
+artifacts_dir: ${oc.env:AOC_ARTIFACTS_DIR,${root}/artifacts}  # make sets AOC_ARTIFACTS_DIR from ARTIFACTS=
 groups: []             # aoc.groups: the groups the group classifier tells apart
 
 # --- what the stages compute (their declared subtrees enter the cache keys) ------------------

@@ -368,6 +368,22 @@ def test_split_overrides_keeps_dicts_lists_and_quotes_whole():
 
 
 @pytest.mark.slow
+def test_make_takes_an_artifacts_folder_with_a_blank_in_its_name(tmp_path):
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("MAKE", "AOC_"))}
+    folder = tmp_path / "my artifacts"
+    r = subprocess.run(
+        ["make", "--no-print-directory", "cleanup", "PRESET=tiny", f"ARTIFACTS={folder}", "WORKERS=1"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env=env,
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert store.is_complete(next((folder / "foodboxes" / "cleanup").iterdir()))
+    assert not (tmp_path / "my").exists()  # one folder, not two words
+
+
+@pytest.mark.slow
 def test_make_passes_a_dict_in_args_unsplit(tmp_path):
     env = {k: v for k, v in os.environ.items() if not k.startswith("MAKE")}
     r = subprocess.run(
