@@ -3,13 +3,12 @@ belongs to, and that group's :class:`~aoc_core.inference.ActiveClassifier` does 
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 
 import numpy as np
 
 from aoc_core import bop, classifier, nbv
-from aoc_core.inference import ActiveClassifier, Decision
+from aoc_core.inference import ActiveClassifier, Decision, picture_digest
 
 
 class GroupedActiveClassifier:
@@ -66,7 +65,7 @@ class GroupedActiveClassifier:
         candidates: nbv.Candidates | None = None,
     ) -> Decision:
         boxes = self.detections(rgb)
-        digest = hashlib.blake2b(np.ascontiguousarray(rgb).data, digest_size=16).digest()
+        digest = picture_digest(rgb)
         if digest not in self._seen:  # the same picture again is no new evidence of the group either
             self._seen.add(digest)
             p = self.group_probs(rgb, K, R_w2c @ object_position + t_w2c, boxes)

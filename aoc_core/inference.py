@@ -64,6 +64,11 @@ class Decision:
 SAME_POSE_M, SAME_POSE_DEG = 0.005, 1.0
 
 
+def picture_digest(rgb: np.ndarray) -> bytes:
+    """What tells one picture from another: a hash of its pixels (about 2 ms for 640 x 480)."""
+    return hashlib.blake2b(np.ascontiguousarray(rgb).data, digest_size=16).digest()
+
+
 def axis_correction(t: np.ndarray) -> np.ndarray:
     """The rotation taking the optical axis to the ray through ``t``: a codebook rotation (object on
     the axis) becomes the object's rotation in the camera when it is off-axis."""
@@ -426,7 +431,7 @@ class ActiveClassifier:
                 "object_position: give the object's position (world, metres) or a depth image to find it in"
             )
         box = checks.box(box, rgb.shape[:2])
-        centre, digest = -R_w2c.T @ t_w2c, hashlib.blake2b(np.ascontiguousarray(rgb).data, digest_size=16).digest()
+        centre, digest = -R_w2c.T @ t_w2c, picture_digest(rgb)
         if self._last is not None and any(self._same_view(R_w2c, centre, digest, *seen) for seen in self._seen):
             return replace(self._last, repeated=True)
         obs = self.observe(rgb, K, R_w2c, t_w2c, object_position, box, depth)
