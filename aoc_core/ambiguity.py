@@ -234,3 +234,35 @@ def search_all(jobs: list[dict], workers: int = 1):
     from aoc_core import workers as pool
 
     yield from pool.imap(search_range, jobs, workers)
+
+
+def max_over_others(names: list, parts, normalize_how: str, directions, smooth_k: int) -> dict:
+    """Each object's label views against the best of the other objects (paper, Eq. 3): the
+    searched ``parts`` (``pair (A, B)``, ``sim``, ``R``, ``renders``, ``history`` of a range of A's
+    views in B) -> per object A its raw similarity, the matched object and rotation, the renders,
+    the search history and the normalised ambiguity."""
+    found = {(a, b): [] for a in names for b in names if b != a}
+    for part in parts:
+        found[tuple(part["pair"])].append(part)
+    results = {}
+    for a in names:
+        others = [b for b in names if b != a]
+        per_other = {
+            b: {k: np.concatenate([p[k] for p in found[(a, b)]]) for k in ("sim", "R", "renders", "history")}
+            for b in others
+        }
+        sims = np.stack([per_other[b]["sim"] for b in others])  # (B, N): the max over the other objects
+        best = sims.argmax(0)
+
+        def pick(key, per_other=per_other, others=others, best=best):
+            return np.stack([per_other[others[j]][key][i] for i, j in enumerate(best)])
+
+        results[a] = {
+            "raw_similarity": sims.max(0),
+            "matched_R": pick("R"),
+            "history": pick("history"),
+            "matched_object": np.array([names.index(others[j]) for j in best]),
+            "renders": sum(per_other[b]["renders"] for b in others),
+        }
+        results[a]["ambiguity"] = normalize(results[a]["raw_similarity"], normalize_how, directions, smooth_k)
+    return results

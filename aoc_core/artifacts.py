@@ -46,9 +46,30 @@ def params(folder: Path) -> dict:
     return store.read_manifest(Path(folder))["params"]
 
 
+def training_threshold(classifier_dir: Path) -> float | None:
+    """The ``split.threshold`` a classifier artifact was trained up to (None: not recorded)."""
+    return params(classifier_dir).get("split", {}).get("threshold")
+
+
 def missing_outputs(module, folder: Path) -> list[str]:
     """The patterns of ``module.OUTPUTS`` that match nothing in ``folder``."""
     return [p for p in getattr(module, "OUTPUTS", []) if not any(Path(folder).glob(p))]
+
+
+def undeclared_outputs(module, folder: Path) -> list[str]:
+    """The files in ``folder`` that neither ``module.OUTPUTS`` nor ``module.OPTIONAL`` (what a
+    stage writes only with some settings) names: a file inside a matched folder (a zarr store, a
+    log folder) counts as named."""
+    from fnmatch import fnmatch
+
+    patterns = [*getattr(module, "OUTPUTS", []), *getattr(module, "OPTIONAL", [])]
+    out = []
+    for f in sorted(p for p in Path(folder).rglob("*") if p.is_file()):
+        rel = f.relative_to(folder)
+        parts = [Path(*rel.parts[: i + 1]).as_posix() for i in range(len(rel.parts))]
+        if not any(fnmatch(part, pat) and part.count("/") == pat.count("/") for part in parts for pat in patterns):
+            out.append(rel.as_posix())
+    return out
 
 
 def write(folder: Path, name: str, data) -> None:

@@ -233,6 +233,45 @@ def gt_entry(obj_id: int, R_m2c, t_m2c_m) -> dict:
     return {"obj_id": int(obj_id), "cam_R_m2c": _flat(R_m2c), "cam_t_m2c": _flat(np.asarray(t_m2c_m) * 1000.0)}
 
 
+def gt_info(mask: np.ndarray, visib: np.ndarray) -> dict:
+    """One object's ``scene_gt_info.json`` entry from its full and its visible mask."""
+
+    def bbox(m):
+        ys, xs = np.nonzero(m)
+        return (
+            [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)]
+            if len(xs)
+            else [-1, -1, -1, -1]
+        )
+
+    n_all, n_vis = int(mask.sum()), int(visib.sum())
+    return {
+        "bbox_obj": bbox(mask),
+        "bbox_visib": bbox(visib),
+        "px_count_all": n_all,
+        "px_count_visib": n_vis,
+        "visib_fract": n_vis / n_all if n_all else 0.0,
+    }
+
+
+def write_camera(root: Path, cam) -> None:
+    """A dataset's ``camera.json`` from a camera model (``fx fy cx cy width height``)."""
+    (root / "camera.json").write_text(
+        json.dumps(
+            {
+                "cx": cam.cx,
+                "cy": cam.cy,
+                "fx": cam.fx,
+                "fy": cam.fy,
+                "width": cam.width,
+                "height": cam.height,
+                "depth_scale": 1.0,
+            },
+            indent=1,
+        )
+    )
+
+
 def write_json(path: Path, obj) -> None:
     Path(path).write_text(json.dumps({str(k): v for k, v in obj.items()}, indent=1) + "\n")
 

@@ -124,16 +124,6 @@ def _compile(encoder, net):
     return enc, head
 
 
-def _training_threshold(classifier_dir: Path) -> float | None:
-    """The ``split.threshold`` a classifier artifact was trained with (from its split input, the
-    sibling stage folder of the same key), or None when that is not on disk."""
-    split = store.read_manifest(Path(classifier_dir)).get("inputs", {}).get("split")
-    folder = Path(classifier_dir).parent.parent / "split" / split["key"] if split else None
-    if folder is None or not (folder / store.MANIFEST).is_file():
-        return None
-    return artifacts.params(folder).get("split", {}).get("threshold")
-
-
 class ActiveClassifier:
     """``policy``: ``"paper"`` (default), ``"belief"``, or a policy object of :mod:`aoc_core.policy`;
     ``threshold``, ``aggregate``, ``fuse``, ``confidence``, ``min_gain``, ``max_moves``,
@@ -219,7 +209,7 @@ class ActiveClassifier:
             hulls.append(artifacts.hull(Path(paths["cleanup"]), n))
         found = {
             "temperature": artifacts.temperature(paths["codebook"]),
-            "trusted_below": _training_threshold(paths["classifier"]),
+            "trusted_below": artifacts.training_threshold(paths["classifier"]),
         }  # the belief trusts the views it was trained on
         options = {k: v for k, v in found.items() if v is not None} | options  # what the caller gives wins
         return cls(

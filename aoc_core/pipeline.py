@@ -295,6 +295,11 @@ def _run_stage(module, params: dict, material: dict, ctx: Context, reason: str, 
     if missing:
         shutil.rmtree(tmp, ignore_errors=True)
         raise StageFailed(f"stage {ctx.stage!r} failed: it did not write its declared outputs {missing}")
+    extra = artifacts.undeclared_outputs(module, tmp)
+    if extra:  # what a stage writes is its contract: a file no one declared is a file no reader knows
+        shutil.rmtree(tmp, ignore_errors=True)
+        shown = ", ".join(extra[:5]) + (f" and {len(extra) - 5} more" if len(extra) > 5 else "")
+        raise StageFailed(f"stage {ctx.stage!r} wrote files its OUTPUTS and OPTIONAL do not name: {shown}")
     manifest = {
         "stage": ctx.stage,
         "group": ctx.group,

@@ -191,3 +191,46 @@ def _save(fig, path) -> None:
     fig.savefig(path, dpi=110)
     fig.clf()
     _pyplot().close(fig)
+
+
+def crops_sheet(crops, truth, pred, probs, amb, names, path, n: int = 10) -> None:
+    """Rows: correct crops of low ambiguity, correct of high ambiguity, mistakes (most confident first)."""
+    groups = [
+        ("right, amb<0.5", (pred == truth) & (amb < 0.5)),
+        ("right, amb>=0.5", (pred == truth) & (amb >= 0.5)),
+        ("wrong", pred != truth),
+    ]
+    rows, labels, caps = [], [], []
+    rng = np.random.default_rng(0)
+    for label, sel in groups:
+        idx = np.nonzero(sel)[0]
+        if not len(idx):
+            continue
+        idx = (
+            idx[np.argsort(-probs[idx, pred[idx]])][:n]
+            if label == "wrong"
+            else rng.choice(idx, min(n, len(idx)), replace=False)
+        )
+        rows.append([crops[i] for i in idx])
+        labels.append(label)
+        caps.append([f"{names[pred[i]][:7]} {amb[i]:.2f}" for i in idx])
+    contact_sheet(rows, labels, caps, scale_to=96).save(path)
+
+
+def rank_pairs(a: str, names: list, res: dict, label: dict, mesh: dict, settings, path) -> None:
+    """The pairs of the paper's Fig. "tops": label views of object ``a`` (the most, middle and
+    least ambiguous) above their best imitation by another object."""
+    from aoc_core import render
+
+    order = np.argsort(-res["ambiguity"], kind="stable")
+    picks = np.concatenate([order[:6], order[max(0, len(order) // 2 - 3) : len(order) // 2 + 3], order[-6:]])
+    picks = np.array(list(dict.fromkeys(picks.tolist())))  # few label views: show each once
+    matches = [
+        render.cached_renderer(mesh[names[res["matched_object"][i]]], None, settings).render(res["matched_R"][i]).rgb
+        for i in picks
+    ]
+    captions = [
+        [f"amb {res['ambiguity'][i]:.2f} d={label['diff_fraction'][i]:.2f}" for i in picks],
+        [f"{names[res['matched_object'][i]]} s={res['raw_similarity'][i]:.3f}" for i in picks],
+    ]
+    contact_sheet([[label["rgb"][i] for i in picks], matches], [a, "best match"], captions, scale_to=112).save(path)

@@ -16,8 +16,9 @@ from aoc_core import artifacts, classifier, render, report
 
 NAME = "classifier"
 VERSION = 1
-PARAMS = ["classifier", "seed"]
+PARAMS = ["classifier", "split.threshold", "seed"]  # the threshold it was trained up to, for its users
 OUTPUTS = ["objects.json", "classifier.pt", "model.json", "inputs.png"]  # what the runner checks before it publishes
+OPTIONAL = ["classifier.ckpt", "logs"]  # the Lightning checkpoint and CSV log of its training
 
 
 def run(ctx) -> dict:

@@ -8,6 +8,7 @@ NAME = "cleanup"
 VERSION = 1
 PARAMS = ["cleanup"]
 OUTPUTS = ["objects.json", artifacts.MESHES, "*/mesh.obj"]  # what the runner checks before it publishes
+OPTIONAL = ["*/*"]  # each object's folder: its mesh and whatever the mesh references (MTL, textures, diff mask)
 
 
 def run(ctx) -> dict:

@@ -14,6 +14,7 @@ NAME = "objects"
 VERSION = 1
 PARAMS = ["group", "objects", "seed"]
 OUTPUTS = ["objects.json", "*/mesh.obj"]  # what the runner checks before it publishes
+OPTIONAL = ["*/*"]  # each object's folder: its mesh and whatever the mesh references (MTL, textures, diff mask)
 
 
 def _files(obj) -> list[Path]:

@@ -88,27 +88,7 @@ def run(ctx) -> dict:
 def assemble(ctx, results) -> dict:
     c = ctx.cfg.rank
     names, settings, directions, R, mesh, label = _setup(ctx)
-    found = {(a, b): [] for a in names for b in names if b != a}
-    for part in results:
-        found[tuple(part["pair"])].append(part)
-    results = {}
-    for a in names:
-        others = [b for b in names if b != a]
-        per_other = {
-            b: {k: np.concatenate([p[k] for p in found[(a, b)]]) for k in ("sim", "R", "renders", "history")}
-            for b in others
-        }
-        sims = np.stack([per_other[b]["sim"] for b in others])  # (B, N): the max over the other objects
-        best = sims.argmax(0)
-        pick = lambda key: np.stack([per_other[others[j]][key][i] for i, j in enumerate(best)])  # noqa: B023
-        results[a] = {
-            "raw_similarity": sims.max(0),
-            "matched_R": pick("R"),
-            "history": pick("history"),
-            "matched_object": np.array([names.index(others[j]) for j in best]),
-            "renders": sum(per_other[b]["renders"] for b in others),
-        }
-        results[a]["ambiguity"] = ambiguity.normalize(results[a]["raw_similarity"], c.normalize, directions, c.smooth_k)
+    results = ambiguity.max_over_others(names, results, c.normalize, directions, c.smooth_k)
     return write_outputs(ctx, names, R, directions, label, results, mesh, settings, c)
 
 
@@ -132,23 +112,7 @@ def write_outputs(ctx, names, R, directions, label, results, mesh, settings, c) 
         metrics[a]["orientation_median_error_deg"] = heldout[a]["heldout_median_error_deg"]
         metrics[a]["mean_renders_per_view"] = float(res["renders"].mean())
         metrics[a]["mean_raw_similarity"] = float(res["raw_similarity"].mean())
-        # the pairs of the paper's Fig. "tops": a view of A above its best imitation by another object
-        order = np.argsort(-res["ambiguity"], kind="stable")
-        picks = np.concatenate([order[:6], order[max(0, len(order) // 2 - 3) : len(order) // 2 + 3], order[-6:]])
-        picks = np.array(list(dict.fromkeys(picks.tolist())))  # few label views: show each once
-        matches = [
-            render.cached_renderer(mesh[names[res["matched_object"][i]]], None, settings)
-            .render(res["matched_R"][i])
-            .rgb
-            for i in picks
-        ]
-        captions = [
-            [f"amb {res['ambiguity'][i]:.2f} d={label[a]['diff_fraction'][i]:.2f}" for i in picks],
-            [f"{names[res['matched_object'][i]]} s={res['raw_similarity'][i]:.3f}" for i in picks],
-        ]
-        report.contact_sheet(
-            [[label[a]["rgb"][i] for i in picks], matches], [a, "best match"], captions, scale_to=112
-        ).save(ctx.out / f"pairs_{a}.png")
+        report.rank_pairs(a, names, res, label[a], mesh, settings, ctx.out / f"pairs_{a}.png")
     keys = (
         "spearman_gt",
         "mean_ambiguity_nondiscriminative",

@@ -162,3 +162,38 @@ def test_no_stage_tool_or_benchmark_imports_a_stage():
         if name.startswith(("stages.", "aoc.", "bench.")):
             bad = sorted(n for n in imports(path) if n.split(".")[0] == "stages" and n != name)
             assert not bad, f"{name} imports {bad}"
+
+
+STAGE_LINES = 150  # a stage is wiring: read its inputs, call the library, write its outputs
+
+
+def test_every_stage_module_is_short_enough_to_read_in_one_sitting():
+    long = {n: len(p.read_text().splitlines()) for n, p in project_modules().items() if n.startswith("stages.")}
+    assert max(long.values()) > 20  # the stages are read at all
+    assert not {n: k for n, k in long.items() if k > STAGE_LINES}, long
+
+
+def _inputs_read(path: Path) -> set[str] | None:
+    """The stages whose artifact a stage module reads (``ctx.inputs["name"]``); None when it hands
+    ``ctx.inputs`` on whole."""
+    names, whole = set(), False
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Subscript) and ast.unparse(node.value) == "ctx.inputs":
+            if isinstance(node.slice, ast.Constant):
+                names.add(node.slice.value)
+        elif isinstance(node, ast.Call):
+            whole |= any(ast.unparse(a) == "ctx.inputs" for a in node.args)
+    return None if whole else names
+
+
+def test_every_stage_reads_exactly_the_artifacts_its_dag_entry_declares():
+    import yaml
+
+    dag = yaml.safe_load((ROOT / "pipeline.yaml").read_text())["stages"]
+    mods = project_modules()
+    for stage, spec in dag.items():
+        read = _inputs_read(mods[spec["module"]])
+        declared = set(spec["deps"])
+        if read is None:  # the whole set goes on (the active stage's classifier): what it reads is a subset
+            continue
+        assert read == declared, f"{stage} reads {sorted(read)} but pipeline.yaml declares {sorted(declared)}"
