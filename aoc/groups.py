@@ -1,29 +1,20 @@
 """The group classifier: ``python -m aoc.groups 'groups=[foodboxes,bottles]' preset=cpu``.
 
-When several object groups are in use, a standard classifier first tells which group a view
-belongs to (the objects of different groups are not ambiguous with each other, so every view is
-used). ResNet-18 as in the ``classifier`` stage, trained on the rendered views of every group
-(their ``render`` artifacts must exist: ``make render GROUP=<name>``), with the same
-augmentation. Written to ``<artifacts>/_groups/<key>/``: ``classifier.pt``, ``model.json``
-(``classes`` = the group names), ``logs/`` and the per-group validation accuracy in the manifest.
-It runs as a stage outside the DAG (:func:`aoc_core.pipeline.run_keyed`): the key covers the
-groups' render keys, the ``classifier`` config, the seed and this code; an interrupted training
-resumes from its last checkpoint.
+Trains (cached) :mod:`aoc_core.groups` on the rendered views of every group named (their
+``render`` artifacts must exist: ``make render GROUP=<name>``) into
+``<artifacts>/_groups/<key>/``, and gives the robot-facing
+:func:`grouped_active_classifier` over them.
 """
 
 import sys
 from pathlib import Path
 
-import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from aoc.app import active_classifier, artifact_paths, cli, compose
-from aoc_core import artifacts, classifier, render
+from aoc_core import groups as group_job
+from aoc_core import render
 from aoc_core.pipeline import run_keyed
-
-NAME = "groups"
-VERSION = 1
-OUTPUTS = ["classifier.pt", "model.json"]  # what the runner checks before it publishes
 
 
 def render_paths(names: list[str], preset: str, overrides: list[str]) -> dict[str, tuple[Path, bool]]:
@@ -31,14 +22,10 @@ def render_paths(names: list[str], preset: str, overrides: list[str]) -> dict[st
     return {n: artifact_paths(n, preset, "render", overrides)["render"] for n in names}
 
 
-def params_of(cfg: DictConfig) -> dict:
-    return {"classifier": OmegaConf.to_container(cfg.classifier, resolve=True), "seed": cfg.seed}
-
-
 def _run(cfg: DictConfig, paths: dict[str, Path], dry_run: bool = False, echo=print):
     return run_keyed(
-        sys.modules[__name__],
-        params_of(cfg),
+        group_job,
+        group_job.params_of(cfg),
         paths,
         Path(cfg.artifacts_dir) / "_groups",
         "+".join(paths),
@@ -60,21 +47,6 @@ def locate(names: list[str], preset: str, overrides: list[str]) -> tuple[Path, b
     return outcome.path, outcome.status == "skipped"
 
 
-def group_views(paths: dict[str, Path]):
-    """rgb ``(N, 1, S, S, 3)``, masks and group labels of every rendered view of every group."""
-    rgbs, masks, labels, size = [], [], [], None
-    for k, (name, path) in enumerate(paths.items()):
-        for obj in artifacts.objects(path):
-            g = artifacts.views(path, obj["name"])
-            rgbs.append(g["rgb"][:][:, None])
-            masks.append(g["mask"][:][:, None])
-            labels.append(np.full(len(rgbs[-1]), k))
-            size = rgbs[-1].shape[2] if size is None else size
-            if rgbs[-1].shape[2] != size:
-                raise ValueError(f"group {name!r} renders {rgbs[-1].shape[2]} px crops, the others {size} px")
-    return np.concatenate(rgbs), np.concatenate(masks), np.concatenate(labels), size
-
-
 def grouped_active_classifier(groups: list[str], preset: str = "cpu", overrides: tuple[str, ...] = (), **options):
     """The :class:`~aoc_core.grouped.GroupedActiveClassifier` of ``make groups GROUPS=<a,b>`` and
     of ``make classifier`` of every group (found by their cache keys; nothing is run)."""
@@ -88,34 +60,6 @@ def grouped_active_classifier(groups: list[str], preset: str = "cpu", overrides:
         )
     members = {g: active_classifier(g, preset, overrides, **options) for g in groups}
     return GroupedActiveClassifier.from_artifacts(path, members)
-
-
-def run(ctx) -> dict:
-    """Train the group classifier on every rendered view of the groups ``ctx.inputs`` (their render folders)."""
-    names, c, seed = list(ctx.inputs), ctx.cfg.classifier, ctx.cfg.seed
-    rgb, mask, labels, size = group_views(ctx.inputs)
-    rng = np.random.default_rng(seed)
-    held = rng.random(len(labels)) < c.val_fraction
-    module = classifier.module_from_config(c, len(names), size, seed)
-    stats = classifier.train(
-        module,
-        classifier.LabelledViews(rgb[~held], mask[~held], labels[~held]),
-        ctx.work,
-        ctx.out,
-        c.max_steps,
-        c.batch_size,
-        seed,
-        c.checkpoint_every,
-        ctx.trainer or {},
-        ctx.progress,
-    )
-    val = classifier.validation(module, rgb[held], mask[held], labels[held], names, seed)["per_class"]
-    classifier.save(module, ctx.out, names, size)
-    print(f"[groups] validation accuracy per group {val}")
-    return {k: (round(v, 5) if isinstance(v, float) else v) for k, v in stats.items()} | {
-        "val_per_group": val,
-        "views": int(len(labels)),
-    }
 
 
 @cli

@@ -21,7 +21,7 @@ NAME = "encoder"
 VERSION = 1
 PARAMS = ["encoder", "aae", "seed"]
 OUTPUTS = ["objects.json", encoders.SPEC]  # what the runner checks before it publishes
-OPTIONAL = [encoders.MOBILENET_FILE, "aae.pt", "reconstructions.png", artifacts.MODEL, "logs"]  # by encoder
+OPTIONAL = [encoders.MOBILENET_FILE, "aae.pt", "aae.ckpt", "reconstructions.png", artifacts.MODEL, "logs"]  # by encoder
 
 
 def key_material(params: dict) -> dict:
