@@ -1,5 +1,5 @@
 # The DAG: stage -> the module that implements it and the stages whose artifacts it reads.
-# Read by aoc_core.pipeline; `make <stage>` runs a stage and everything upstream of it.
+# Read by aoc_core.runner.pipeline; `make <stage>` runs a stage and everything upstream of it.
 stages:
   objects:
     module: stages.objects

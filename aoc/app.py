@@ -44,7 +44,7 @@ def compose(group: str | None = None, preset: str | None = None, overrides: list
 def locate(cfg: DictConfig, target: str = "all") -> dict[str, tuple[Path, bool]]:
     """For ``target`` and its upstream stages under ``cfg``: the artifact folder each would use and
     whether it is complete. Runs nothing."""
-    from aoc_core.pipeline import run_pipeline
+    from aoc_core.runner.pipeline import run_pipeline
 
     outcomes = run_pipeline(cfg, PIPELINE, target=target, dry_run=True, echo=lambda *a: None)
     return {o.stage: (o.path, o.status == "skipped") for o in outcomes}
@@ -88,7 +88,7 @@ def split_overrides(text: str) -> list[str]:
 def cli(fn):
     """A Hydra entry point on ``conf/config.yaml`` that takes ``$AOC_ARGS`` as further overrides
     and ends every error a user can act on in one line on stderr (exit status 1)."""
-    from aoc_core.pipeline import UserError
+    from aoc_core.runner.pipeline import UserError
 
     main = hydra.main(config_path="../conf", config_name="config", version_base="1.3")(_guarded(fn, UserError))
 
@@ -152,10 +152,10 @@ def _check_artifacts_writable(argv: list[str]) -> None:
 
 
 def active_classifier(group: str, preset: str = "cpu", overrides: tuple[str, ...] = (), **options):
-    """The :class:`~aoc_core.inference.ActiveClassifier` of the artifacts that ``make classifier
+    """The :class:`~aoc_core.active.inference.ActiveClassifier` of the artifacts that ``make classifier
     GROUP=<group> PRESET=<preset> ARGS='<overrides>'`` computed (found by their cache keys; nothing
     is run). ``options``: threshold, top_k, ... of the classifier."""
-    from aoc_core.inference import ActiveClassifier
+    from aoc_core.active.inference import ActiveClassifier
 
     paths = artifact_paths(group, preset, "classifier", list(overrides))
     missing = [s for s, (p, done) in paths.items() if not done]

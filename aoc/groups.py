@@ -1,6 +1,6 @@
 """The group classifier: ``python -m aoc.groups 'groups=[foodboxes,bottles]' preset=cpu``.
 
-Trains (cached) :mod:`aoc_core.groups` on the rendered views of every group named (their
+Trains (cached) :mod:`aoc_core.perception.groups` on the rendered views of every group named (their
 ``render`` artifacts must exist: ``make render GROUP=<name>``) into
 ``<artifacts>/_groups/<key>/``, and gives the robot-facing
 :func:`grouped_active_classifier` over them.
@@ -12,9 +12,9 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from aoc.app import active_classifier, artifact_paths, cli, compose
-from aoc_core import groups as group_job
-from aoc_core import render
-from aoc_core.pipeline import run_keyed
+from aoc_core.perception import groups as group_job
+from aoc_core.runner.pipeline import run_keyed
+from aoc_core.sim import render
 
 
 def render_paths(names: list[str], preset: str, overrides: list[str]) -> dict[str, tuple[Path, bool]]:
@@ -48,9 +48,9 @@ def locate(names: list[str], preset: str, overrides: list[str]) -> tuple[Path, b
 
 
 def grouped_active_classifier(groups: list[str], preset: str = "cpu", overrides: tuple[str, ...] = (), **options):
-    """The :class:`~aoc_core.grouped.GroupedActiveClassifier` of ``make groups GROUPS=<a,b>`` and
+    """The :class:`~aoc_core.active.grouped.GroupedActiveClassifier` of ``make groups GROUPS=<a,b>`` and
     of ``make classifier`` of every group (found by their cache keys; nothing is run)."""
-    from aoc_core.grouped import GroupedActiveClassifier
+    from aoc_core.active.grouped import GroupedActiveClassifier
 
     path, done = locate(groups, preset, list(overrides))
     if not done:

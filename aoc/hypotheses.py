@@ -3,7 +3,7 @@ group=<name> [preset=...] [hypotheses.every=3]`` (``make hypotheses GROUP=...``)
 
 On the recorded ``test_active`` frames (every ``hypotheses.every``-th), the artifacts the
 ``active`` stage would use (found by their cache keys; nothing is run) give every frame its
-hypotheses, as in :class:`aoc_core.inference.ActiveClassifier`. Printed per object of the true
+hypotheses, as in :class:`aoc_core.active.inference.ActiveClassifier`. Printed per object of the true
 class: the median angle between the true rotation and the best hypothesis of its own codebook,
 the median of the best of its ``k`` best for each ``hypotheses.ks``, and the median angle of the
 model's z axis under the best hypothesis (the axis of a revolved object such as ``bottles``: a
@@ -22,7 +22,9 @@ from omegaconf import DictConfig
 from tqdm import tqdm
 
 from aoc.app import ROOT, cli
-from aoc_core import artifacts, bop, geometry, inference, nbv, render
+from aoc_core.active import inference, nbv
+from aoc_core.data import artifacts, bop
+from aoc_core.sim import geometry, render
 
 
 def measure(
@@ -120,7 +122,7 @@ def table(res: dict, ks) -> str:
 
 @cli
 def main(cfg: DictConfig) -> None:
-    from aoc_core.pipeline import run_pipeline
+    from aoc_core.runner.pipeline import run_pipeline
 
     ks, every = list(cfg.hypotheses.ks), int(cfg.hypotheses.every)
     out = {

@@ -25,7 +25,7 @@ import sys
 from pathlib import Path
 
 from aoc.app import PIPELINE, ROOT, compose, locate
-from aoc_core import store
+from aoc_core.data import store
 
 REFERENCE = ROOT / "docs" / "reference-tiny.json"
 STAGES = ("rank", "validate", "active", "compare")  # the stages that write metrics.json
@@ -108,7 +108,7 @@ def _show(v) -> str:
 
 def build(artifacts: Path, groups, preset: str = "tiny", echo=print) -> None:
     """Every stage of each group (cached)."""
-    from aoc_core.pipeline import run_pipeline
+    from aoc_core.runner.pipeline import run_pipeline
 
     for group in groups:
         cfg = compose(group, preset, [f"artifacts_dir={artifacts}"])
@@ -124,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-build", action="store_true", help="read the artifacts that exist; run nothing")
     a = p.parse_args(argv)
     groups = [g for g in a.groups.split(",") if g]
-    from aoc_core.pipeline import UserError
+    from aoc_core.runner.pipeline import UserError
 
     try:
         if not a.no_build:

@@ -18,7 +18,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from aoc.app import cli, locate
-from aoc_core import store
+from aoc_core.data import store
 
 SECTIONS = [  # (id, title, stage, pictures, what to run)
     ("objects", "Objects and sample views", "render", ["sheet.png"], "render"),

@@ -23,7 +23,7 @@ from pathlib import Path
 from omegaconf import DictConfig
 
 from aoc.app import ROOT, cli, locate
-from aoc_core import store
+from aoc_core.data import store
 
 DOCS = ROOT / "docs"
 DOCS_ENV = "AOC_RESULTS_DIR"  # where results.json/.md go instead of docs/ (tests)

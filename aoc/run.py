@@ -12,7 +12,7 @@ from aoc.app import PIPELINE, ROOT, cli  # noqa: F401  (ROOT: importing app regi
 
 @cli
 def main(cfg: DictConfig) -> None:
-    from aoc_core.pipeline import run_pipeline
+    from aoc_core.runner.pipeline import run_pipeline
 
     run_pipeline(
         cfg,

@@ -6,7 +6,7 @@ current config (by computing its cache key, as a dry run would), and collects th
 ``table.md`` and ``accuracy.png`` (accuracy vs training threshold, one curve per test bucket: the
 paper's figure). The best threshold is the one most accurate on views with ambiguity < 0.5 (then
 on all views). Written to ``<artifacts>/<group>/summary/<key>/`` by the runner of every stage
-(:func:`aoc_core.pipeline.run_keyed`): keyed by the split and validate keys of each threshold and
+(:func:`aoc_core.runner.pipeline.run_keyed`): keyed by the split and validate keys of each threshold and
 this code.
 """
 
@@ -16,8 +16,8 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from aoc.app import ROOT, cli
-from aoc_core import artifacts, report, store
-from aoc_core.pipeline import run_keyed
+from aoc_core.data import artifacts, report, store
+from aoc_core.runner.pipeline import run_keyed
 
 NAME = "summary"
 VERSION = 1
@@ -28,7 +28,7 @@ BEST_BUCKET = "lt_0.5"
 def locate_inputs(cfg: DictConfig) -> tuple[dict[str, Path], list[float]]:
     """The split and validate folders of every ``sweep.thresholds`` under ``cfg`` (found by their
     keys, as a dry run finds them), and the thresholds that have no complete validate artifact."""
-    from aoc_core.pipeline import run_pipeline
+    from aoc_core.runner.pipeline import run_pipeline
 
     inputs, missing = {}, []
     for t in cfg.sweep.thresholds:

@@ -14,8 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
-from aoc_core import artifacts, bop, classifier, encoders, inference, nbv, render, store
-from aoc_core.pipeline import run_pipeline
+from aoc_core.active import inference, nbv
+from aoc_core.data import artifacts, bop, store
+from aoc_core.perception import classifier, encoders
+from aoc_core.runner.pipeline import run_pipeline
+from aoc_core.sim import render
 from bench.common import ROOT, config, record
 
 WARM_UP = 5  # steps run before the timed ones, by each classifier

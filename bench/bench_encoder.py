@@ -20,8 +20,10 @@ import time
 import numpy as np
 import torch
 
-from aoc_core import aae, backgrounds, encoders, geometry, render, store
-from aoc_core.pipeline import run_pipeline
+from aoc_core.data import store
+from aoc_core.perception import aae, encoders
+from aoc_core.runner.pipeline import run_pipeline
+from aoc_core.sim import backgrounds, geometry, render
 from bench.common import ROOT, config, record
 
 AUGMENT = dict(

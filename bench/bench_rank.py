@@ -13,8 +13,10 @@ import time
 
 import numpy as np
 
-from aoc_core import ambiguity, artifacts, encoders, geometry, render, store
-from aoc_core.pipeline import run_pipeline
+from aoc_core.data import artifacts, store
+from aoc_core.perception import ambiguity, encoders
+from aoc_core.runner.pipeline import run_pipeline
+from aoc_core.sim import geometry, render
 from bench.common import ROOT, config, record
 
 

@@ -14,8 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from aoc_core import artifacts, geometry, render
-from aoc_core.pipeline import run_pipeline
+from aoc_core.data import artifacts
+from aoc_core.runner.pipeline import run_pipeline
+from aoc_core.sim import geometry, render
 from bench.common import ROOT, config, record
 
 

@@ -129,7 +129,7 @@ sweep:
   thresholds: [0.15, 0.3, 0.5, 0.7, 0.9, 1.0]   # split.threshold values of `make sweep`
 
 active:                # active classification (inference loop, next best view, evaluation)
-  policy: belief       # what decides (aoc_core.policy): belief (a posterior over object and orientation from every view) | paper (the current view's ambiguity)
+  policy: belief       # what decides (aoc_core.active.policy): belief (a posterior over object and orientation from every view) | paper (the current view's ambiguity)
   threshold: 0.4       # paper: classify when the view's ambiguity is below this (paper: 0.4), else move
   confidence: 0.95     # belief: classify once the top class probability reaches this
   min_gain: 0.02       # belief: move only where the expected gain in P(correct), less the motion cost, is at least this
@@ -191,7 +191,7 @@ record:                # simulated robot-camera recordings in the BOP format
   noise_std: 0.02      # colour noise, of the full range
   blur_sigma: 0.6      # pixels
   depth_noise: 0.003   # depth noise std = depth_noise * z^2 (metres)
-  renderer: pyrender   # pyrender: rasterised like the training views | mitsuba: path-traced (aoc_core/pathtrace.py)
+  renderer: pyrender   # pyrender: rasterised like the training views | mitsuba: path-traced (aoc_core/sim/pathtrace.py)
   mitsuba:             # the path tracer's settings (record.renderer=mitsuba)
     spp: 16            # samples per pixel
     max_depth: 4       # light bounces

@@ -1,11 +1,11 @@
 """Stage ``active``: active classification, evaluated offline on the recordings and online in
 simulation, every policy against a random next view and against not moving.
 
-The evaluation is :mod:`aoc_core.evaluation`; this stage hands it the group's
-:class:`~aoc_core.inference.ActiveClassifier` (the one a robot program gets), the recorded
+The evaluation is :mod:`aoc_core.active.evaluation`; this stage hands it the group's
+:class:`~aoc_core.active.inference.ActiveClassifier` (the one a robot program gets), the recorded
 ``test_active`` scenes with their reachable poses (offline), and ``active.online.trials`` seeded
 trials on the recording scene (online, rendered by ``record.renderer`` as the recordings are). The
-policies (:mod:`aoc_core.policy`): ``paper`` and ``belief``; ``active.policy`` names the one
+policies (:mod:`aoc_core.active.policy`): ``paper`` and ``belief``; ``active.policy`` names the one
 reported under the top-level keys (``online_accuracy`` ...), and each is reported under
 ``policies.<name>``. Calibration of the final class probability per policy: expected calibration
 error (10 bins) and negative log-likelihood.
@@ -19,7 +19,9 @@ import csv
 
 from tqdm import tqdm
 
-from aoc_core import artifacts, evaluation, inference, nbv, policy, recording, render, report, scene, store
+from aoc_core.active import evaluation, inference, nbv, policy
+from aoc_core.data import artifacts, report, store
+from aoc_core.sim import recording, render, scene
 
 NAME = "active"
 VERSION = 2

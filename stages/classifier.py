@@ -12,7 +12,9 @@ training inputs with their labels).
 import numpy as np
 import torch
 
-from aoc_core import artifacts, classifier, render, report
+from aoc_core.data import artifacts, report
+from aoc_core.perception import classifier
+from aoc_core.sim import render
 
 NAME = "classifier"
 VERSION = 1

@@ -2,7 +2,8 @@
 
 import shutil
 
-from aoc_core import artifacts, meshes
+from aoc_core.data import artifacts
+from aoc_core.sim import meshes
 
 NAME = "cleanup"
 VERSION = 1

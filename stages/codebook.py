@@ -2,8 +2,8 @@
 grid, with their rotations (``<object>/codebook.zarr``), and the orientation error of the codebook
 on held-out random rotations (``heldout.json``), and the temperature that turns the encoder's
 similarity into a likelihood of the object, fitted on those views augmented as a camera might see
-them (``calibration.json``, :func:`aoc_core.codebook.fit_temperature`). Shardable
-(:mod:`aoc_core.shards`): one unit is one chunk of ``codebook.chunk`` views of one object.
+them (``calibration.json``, :func:`aoc_core.perception.codebook.fit_temperature`). Shardable
+(:mod:`aoc_core.runner.shards`): one unit is one chunk of ``codebook.chunk`` views of one object.
 """
 
 import sys
@@ -11,8 +11,11 @@ import sys
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from aoc_core import artifacts, encoders, geometry, render, shards, store
-from aoc_core.codebook import Codebook, fit_temperature
+from aoc_core.data import artifacts, store
+from aoc_core.perception import encoders
+from aoc_core.perception.codebook import Codebook, fit_temperature
+from aoc_core.runner import shards
+from aoc_core.sim import geometry, render
 
 NAME = "codebook"
 VERSION = 1
@@ -62,7 +65,7 @@ def compute(unit: dict) -> dict:
     """Render one chunk of views and encode them: grid views as templates (with their masks), the
     held-out views as queries, as a camera's crops are."""
     render.choose_gl_platform(unit["gl_platform"])
-    enc = encoders.cached(unit["encoder"])  # before the first render (import order, see aoc_core.render)
+    enc = encoders.cached(unit["encoder"])  # before the first render (import order, see aoc_core.sim.render)
     views = render.render_range(unit["mesh"], None, unit["settings"], unit["R"], unit["start"])
     out = {k: unit[k] for k in ("object", "kind", "start")}
     with encoders.one_thread():  # the same bits for any number of workers or shards
@@ -79,7 +82,8 @@ def augmented(views: dict, p: dict, seed) -> np.ndarray:
     colour, blur, noise), seeded by ``seed``: the queries the similarity temperature is fitted on."""
     import torch
 
-    from aoc_core import aae, backgrounds
+    from aoc_core.perception import aae
+    from aoc_core.sim import backgrounds
 
     gen = np.random.default_rng(seed)
     torch.manual_seed(int(gen.integers(1 << 31)))

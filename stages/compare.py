@@ -10,7 +10,9 @@ pairs sorted by ambiguity, the paper's 2 x 2 figure).
 
 import numpy as np
 
-from aoc_core import artifacts, encoders, render, report, similarity, store
+from aoc_core.data import artifacts, report, store
+from aoc_core.perception import encoders, similarity
+from aoc_core.sim import render
 
 NAME = "compare"
 VERSION = 1

@@ -1,4 +1,4 @@
-"""Stage ``encoder``: the view encoder every later stage uses (:mod:`aoc_core.encoders`).
+"""Stage ``encoder``: the view encoder every later stage uses (:mod:`aoc_core.perception.encoders`).
 
 ``encoder=mobilenet`` (default): a frozen ImageNet MobileNetV2, no training; the weights file is
 copied in (``mobilenet_v2_features.pt``) and keyed by its content.
@@ -7,7 +7,7 @@ Inputs are re-rendered here under ``aae.light_variants`` random lights per view 
 direction vary at render time); the rest of the augmentation is re-drawn for every sample.
 Writes ``aae.pt`` (weights, ``torch.load(..., weights_only=True)``), ``aae.ckpt`` (Lightning),
 ``logs/`` (CSV), ``reconstructions.png`` (input / output / target) and images/s in the manifest.
-Both write ``encoder.json``, what :func:`aoc_core.encoders.load` reads.
+Both write ``encoder.json``, what :func:`aoc_core.perception.encoders.load` reads.
 """
 
 import shutil
@@ -15,7 +15,9 @@ import shutil
 import numpy as np
 import torch
 
-from aoc_core import aae, artifacts, backgrounds, encoders, render, report, store
+from aoc_core.data import artifacts, report, store
+from aoc_core.perception import aae, encoders
+from aoc_core.sim import backgrounds, render
 
 NAME = "encoder"
 VERSION = 1

@@ -8,7 +8,8 @@ from pathlib import Path
 
 from PIL import Image
 
-from aoc_core import artifacts, meshes, objects, store
+from aoc_core.data import artifacts, store
+from aoc_core.sim import meshes, objects
 
 NAME = "objects"
 VERSION = 1

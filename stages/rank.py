@@ -5,14 +5,17 @@ similarity any other object B reaches, by descent search from B's codebook match
 ``<object>/rank.zarr`` (rgb, R, direction, diff_fraction, raw_similarity, matched_R,
 matched_object, renders, history, ambiguity), ``metrics.json`` (agreement with the difference
 masks, codebook orientation error), ``pairs_<object>.png`` and ``ambiguity.png``. Shardable
-(:mod:`aoc_core.shards`): one unit is ``rank.chunk`` label views of one object searched in another.
+(:mod:`aoc_core.runner.shards`): one unit is ``rank.chunk`` label views of one object searched in another.
 """
 
 import sys
 
 import numpy as np
 
-from aoc_core import ambiguity, artifacts, encoders, geometry, render, report, shards, store
+from aoc_core.data import artifacts, report, store
+from aoc_core.perception import ambiguity, encoders
+from aoc_core.runner import shards
+from aoc_core.sim import geometry, render
 
 NAME = "rank"
 VERSION = 1

@@ -15,7 +15,9 @@ but for an in-plane rotation); with ``kind=workspace`` elevation and azimuth lim
 import numpy as np
 from tqdm import tqdm
 
-from aoc_core import artifacts, bop, nbv, reachability, report
+from aoc_core.active import nbv
+from aoc_core.data import artifacts, bop, report
+from aoc_core.sim import reachability
 
 NAME = "reachability"
 VERSION = 1

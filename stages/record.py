@@ -5,7 +5,7 @@ recorded along each trajectory of ``record.trajectories`` (parallel circles of c
 looking at the object): full frames with RealSense-like intrinsics, varied room light, sensor
 noise, optional distractors, and the *uncleaned* source mesh (a small sim-to-real gap), rasterised
 by pyrender (``record.renderer=pyrender``, the engine of the training views) or path-traced by
-Mitsuba (``mitsuba``: :mod:`aoc_core.pathtrace`, soft shadows, highlights, a room light: a domain
+Mitsuba (``mitsuba``: :mod:`aoc_core.sim.pathtrace`, soft shadows, highlights, a room light: a domain
 gap the training never sees). Writes a
 BOP dataset under ``bop/``: ``camera.json``, ``models/`` (PLY in mm, ``models_info.json``), one
 split per trajectory (``test_<trajectory>/<scene_id>/`` with ``scene_camera.json``,
@@ -18,7 +18,9 @@ A user's own recordings in the same format can replace it (``validate.bop_split`
 import numpy as np
 from tqdm import tqdm
 
-from aoc_core import artifacts, bop, pathtrace, recording, render, report, scene, shards, store
+from aoc_core.data import artifacts, bop, report, store
+from aoc_core.runner import shards
+from aoc_core.sim import pathtrace, recording, render, scene
 
 NAME = "record"
 VERSION = 1

@@ -2,14 +2,16 @@
 
 Writes ``<object>/views.zarr`` (rgb, mask, R, direction/in-plane indices, diff_fraction, K) and
 ``sheet.png``, a contact sheet with the objects in rows and the same poses in columns. Shardable
-(:mod:`aoc_core.shards`): one unit is one chunk of ``render.chunk`` views of one object.
+(:mod:`aoc_core.runner.shards`): one unit is one chunk of ``render.chunk`` views of one object.
 """
 
 import sys
 
 import numpy as np
 
-from aoc_core import artifacts, geometry, render, report, shards, store
+from aoc_core.data import artifacts, report, store
+from aoc_core.runner import shards
+from aoc_core.sim import geometry, render
 
 NAME = "render"
 VERSION = 1

@@ -12,7 +12,10 @@ never none, and 1 keeps every view.
 
 import numpy as np
 
-from aoc_core import ambiguity, artifacts, geometry, nbv
+from aoc_core.active import nbv
+from aoc_core.data import artifacts
+from aoc_core.perception import ambiguity
+from aoc_core.sim import geometry
 
 NAME = "split"
 VERSION = 1

@@ -4,7 +4,7 @@ Reads a BOP split (the ``record`` stage's ``test_classification`` by default, or
 recordings: ``validate.bop_split`` with ``validate.obj_ids``), crops each annotated object from
 its known pose (``validate.crop=pose``, the paper's setting) or from its visible-mask box
 (``crop=mask``, a perfect detector), classifies the crop, and looks up the ambiguity of the
-ground-truth view (:mod:`aoc_core.validation`). Writes ``metrics.json`` (accuracy and confusion
+ground-truth view (:mod:`aoc_core.perception.validation`). Writes ``metrics.json`` (accuracy and confusion
 matrix per bucket ``lt_0.25``, ``lt_0.5``, ``lt_0.75``, ``all``; the largest fraction of
 predictions given to one class; with ``validate.detector``, how well the RGB-D tabletop detector
 finds the object in every frame with a depth image: the share of boxes with IoU >= 0.7 against the
@@ -18,7 +18,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from aoc_core import artifacts, bop, classifier, render, report, store, validation
+from aoc_core.data import artifacts, bop, report, store
+from aoc_core.perception import classifier, validation
+from aoc_core.sim import render
 
 NAME = "validate"
 VERSION = 1

@@ -14,7 +14,7 @@ import pytest
 from hydra.core.global_hydra import GlobalHydra
 
 from aoc.app import ROOT, compose
-from aoc_core.pipeline import run_pipeline
+from aoc_core.runner.pipeline import run_pipeline
 
 
 def make_cfg(artifacts: Path, *overrides: str, group: str = "foodboxes", preset: str = "tiny"):

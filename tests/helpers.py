@@ -4,7 +4,7 @@ from pathlib import Path
 
 import numpy as np
 
-from aoc_core import objects
+from aoc_core.sim import objects
 
 FACE_COLOURS = {  # saturated, so lighting changes brightness but never which one is closest
     "front": (255, 0, 0),

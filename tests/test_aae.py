@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from aoc_core import aae, store
+from aoc_core.data import store
+from aoc_core.perception import aae
 
 
 def test_bootstrapped_loss_takes_the_largest_errors_of_each_image():

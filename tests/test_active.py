@@ -8,7 +8,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from aoc import app, groups
-from aoc_core import geometry, inference, nbv, policy, reachability
+from aoc_core.active import inference, nbv, policy
+from aoc_core.sim import geometry, reachability
 from tests.conftest import Runner
 
 
@@ -35,7 +36,7 @@ def test_next_best_view_goes_where_the_hypothesis_says_the_label_is():
 def test_next_best_view_picks_the_front_of_the_mustard_from_its_back(tmp_path):
     """Real renders of mustard_ideal: label-view ambiguity from the difference mask (the ground
     truth), the true pose as the one hypothesis; from behind, NBV goes to the label."""
-    from aoc_core import render
+    from aoc_core.sim import render
 
     runner = Runner(tmp_path / "artifacts")
     cleanup = runner("cleanup", group="mustard_ideal")[-1].path
@@ -72,7 +73,7 @@ class Toy:
     only unambiguous side is their +Y face."""
 
     def __init__(self):
-        from aoc_core.codebook import Codebook
+        from aoc_core.perception.codebook import Codebook
 
         dirs = geometry.fibonacci_directions(200)
         self.names = ["a", "b"]
@@ -176,7 +177,7 @@ def test_belief_policy_fuses_views_and_moves_to_where_the_label_shows():
 
 
 def test_panda_reaches_in_front_of_it_not_behind_its_base_or_under_the_table():
-    from aoc_core.scene import look_at_w2c
+    from aoc_core.sim.scene import look_at_w2c
 
     panda = reachability.Panda(object_box=([0, 0, 0.13], [0.1, 0.1, 0.13]))  # base at x = -0.6, the object at 0
     target = np.array([0.0, 0.0, 0.13])
@@ -241,7 +242,7 @@ def tiny_active(shared):
 
 
 def test_active_classifier_classifies_or_asks_to_move(tiny_active):
-    from aoc_core import bop
+    from aoc_core.data import bop
 
     runner, out = tiny_active
     paths = {k: out[k].path for k in ("cleanup", "render", "encoder", "codebook", "rank", "classifier")}
@@ -347,7 +348,8 @@ def test_the_tabletop_detector_finds_the_object_in_the_depth_image(tiny_active):
     is the object's visible mask, and step() without the object's position uses it."""
     from PIL import Image
 
-    from aoc_core import bop, tabletop
+    from aoc_core.data import bop
+    from aoc_core.perception import tabletop
 
     runner, out = tiny_active
     ious, errors = [], []
@@ -382,7 +384,8 @@ def test_the_tabletop_detector_survives_holes_and_finds_nothing_on_an_empty_tabl
     same table without the object gives None."""
     from PIL import Image
 
-    from aoc_core import bop, tabletop
+    from aoc_core.data import bop
+    from aoc_core.perception import tabletop
 
     _, out = tiny_active
     sc = bop.scenes(out["record"].path / "bop" / "test_active")[0]
@@ -424,7 +427,7 @@ def test_the_tabletop_detector_survives_holes_and_finds_nothing_on_an_empty_tabl
 def test_the_stage_decides_as_a_loop_of_step_calls_does(tiny_active, name):
     """The offline replay's paths and answers are those of a robot program calling step() on the
     recorded pictures, moving where each decision says, until it classifies."""
-    from aoc_core import bop, store
+    from aoc_core.data import bop, store
 
     runner, out = tiny_active
     folder = out["active"].path
@@ -513,7 +516,8 @@ def test_faster_rcnn_detector_loads_a_weights_file_and_feeds_the_crop(tiny_activ
     import torch
     import torchvision
 
-    from aoc_core import bop, detection
+    from aoc_core.data import bop
+    from aoc_core.perception import detection
 
     runner, out = tiny_active
     sc = bop.scenes(out["record"].path / "bop" / "test_active")[0]
@@ -557,7 +561,7 @@ def test_grouped_active_classifier_picks_a_group_from_the_evidence_of_every_view
     import subprocess
     import sys
 
-    from aoc_core import bop
+    from aoc_core.data import bop
     from tests.conftest import ROOT
 
     runner, out = tiny_active
@@ -603,7 +607,7 @@ def test_grouped_active_classifier_picks_a_group_from_the_evidence_of_every_view
 def test_memory_keeps_the_hypothesis_that_explains_every_view():
     """A symmetric first view: codebook entries 0 and 4 (object turned 180 degrees) look the same.
     The second view, from 90 degrees further round, shows what only entry 0 predicts there."""
-    from aoc_core.codebook import Codebook
+    from aoc_core.perception.codebook import Codebook
 
     Rz = lambda deg: Rotation.from_euler("z", deg, degrees=True).as_matrix()
     R = np.stack([Rz(45 * k) for k in range(8)])
@@ -626,7 +630,7 @@ def test_memory_keeps_the_hypothesis_that_explains_every_view():
 
 
 def test_memory_of_one_view_is_the_view_alone(tiny_active):
-    from aoc_core import bop
+    from aoc_core.data import bop
 
     runner, out = tiny_active
     paths = {k: out[k].path for k in ("cleanup", "render", "encoder", "codebook", "rank", "classifier")}
@@ -649,8 +653,8 @@ def test_codebook_search_is_the_brute_force_answer_near_its_best(tiny_active):
     """The coarse-to-fine search returns, per object, entries best first with their true
     similarities, none beaten by an entry near the coarse pass's best; ``similarity_at`` is the
     similarity to the codebook's nearest entry (:meth:`Codebook.nearest`)."""
-    from aoc_core import bop
-    from aoc_core.inference import FINE_RADIUS, axis_correction
+    from aoc_core.active.inference import FINE_RADIUS, axis_correction
+    from aoc_core.data import bop
 
     _, out = tiny_active
     paths = {k: out[k].path for k in ("cleanup", "render", "encoder", "codebook", "rank", "classifier")}
@@ -674,7 +678,7 @@ def test_codebook_search_is_the_brute_force_answer_near_its_best(tiny_active):
         R = np.stack([h[1] for h in hyps])
         assert np.allclose(clf.similarity_at(j, R, z[0]), book.embeddings[book.nearest(R)] @ z[0])
     # the compiled copies a step runs: the same embedding and class probabilities
-    from aoc_core import classifier, encoders
+    from aoc_core.perception import classifier, encoders
 
     enc, (_, net) = encoders.load(paths["encoder"]), classifier.load_model(paths["classifier"])
     assert clf.shared and clf.step_encoder.net is not clf.encoder.net
@@ -696,7 +700,7 @@ def test_hypotheses_command_measures_the_codebooks_on_the_recorded_frames(tiny_a
     import sys
 
     from aoc.hypotheses import measure
-    from aoc_core import bop
+    from aoc_core.data import bop
     from tests.conftest import ROOT
 
     runner, out = tiny_active
@@ -741,7 +745,7 @@ def test_hypotheses_command_measures_the_codebooks_on_the_recorded_frames(tiny_a
 def test_belief_evidence_classifier_leaves_the_objects_to_the_classifier():
     """evidence=joint: the codebooks' likelihoods weigh the objects too; evidence=classifier: they only
     rank each object's orientations, and an unsure classifier leaves the objects even."""
-    from aoc_core.codebook import Codebook
+    from aoc_core.perception.codebook import Codebook
 
     toy, cands = Toy(), nbv.sphere_candidates([0, 0, 0], 0.5, [0.0], 8)
     R = toy.codebooks[0].R

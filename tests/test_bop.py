@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from aoc_core import bop
+from aoc_core.data import bop
 
 K = [600.0, 0.0, 319.5, 0.0, 600.0, 239.5, 0.0, 0.0, 1.0]  # principal point at the centre of 640 x 480
 R_M2C = np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])  # camera above the object, looking down

@@ -11,8 +11,8 @@ import torch
 from omegaconf import OmegaConf
 from PIL import Image
 
-from aoc_core import bop, store
-from aoc_core.pipeline import Context
+from aoc_core.data import bop, store
+from aoc_core.runner.pipeline import Context
 from stages import split as split_stage
 from tests.conftest import ROOT, Runner
 

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from aoc_core import similarity
+from aoc_core.perception import similarity
 
 
 def test_similarities_prefer_the_same_picture():

@@ -32,5 +32,5 @@ def test_every_docs_page_is_in_the_site_and_every_readme_link_exists():
 
 
 def test_no_tool_writes_into_the_readme():
-    for path in [*(ROOT / "aoc").glob("*.py"), *(ROOT / "aoc_core").glob("*.py"), *(ROOT / "bench").glob("*.py")]:
+    for path in [*(ROOT / "aoc").glob("*.py"), *(ROOT / "aoc_core").rglob("*.py"), *(ROOT / "bench").glob("*.py")]:
         assert '"README.md"' not in path.read_text(), path

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from aoc_core import aae, encoders, geometry, objects, render
-from aoc_core.codebook import Codebook
+from aoc_core.perception import aae, encoders
+from aoc_core.perception.codebook import Codebook
+from aoc_core.sim import geometry, objects, render
 from tests.helpers import colour_box
 
 
@@ -93,7 +94,7 @@ def test_missing_or_wrong_weights_are_a_clear_error(tmp_path):
 
 
 def test_encoder_stage_refuses_a_missing_weights_file(runner, tmp_path):
-    from aoc_core.pipeline import StageFailed
+    from aoc_core.runner.pipeline import StageFailed
 
     with pytest.raises((StageFailed, encoders.EncoderError), match="encoder.weights: .* not found"):
         runner("encoder", f"encoder.weights={tmp_path / 'missing.pt'}")
@@ -103,7 +104,7 @@ def test_encoder_stage_refuses_a_missing_weights_file(runner, tmp_path):
 def test_the_mobilenet_classifier_learns_on_the_encoders_frozen_trunk_and_shares_its_pass(views, tmp_path):
     """classifier.arch=mobilenet: the frozen trunk is the encoder's own (one pass per view serves
     both); training moves the head only; the shared pass gives the classifier's own posteriors."""
-    from aoc_core import classifier
+    from aoc_core.perception import classifier
 
     enc = encoders.FeatureMapEncoder(encoders.resolve_mobilenet_weights(None))
     rgb = np.concatenate([views["a"]["rgb"], views["b"]["rgb"]])

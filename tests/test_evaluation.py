@@ -5,7 +5,7 @@ ambiguous and wrong. What every policy reaches is known in advance."""
 import numpy as np
 import pytest
 
-from aoc_core import evaluation, inference, nbv, policy
+from aoc_core.active import evaluation, inference, nbv, policy
 
 CENTRES = np.array([[1.0, 0, 0], [0, 1.0, 0], [-1.0, 0, 0]])  # the camera centres; the object at the origin
 AMB = np.array([0.9, 0.1, 0.9])  # the true ambiguity of each pose's view

@@ -15,8 +15,10 @@ import pytest
 from PIL import Image
 
 from aoc.app import split_overrides
-from aoc_core import meshes, schema, shards, store
-from aoc_core.pipeline import StageFailed
+from aoc_core.data import store
+from aoc_core.runner import schema, shards
+from aoc_core.runner.pipeline import StageFailed
+from aoc_core.sim import meshes
 from tests.conftest import ROOT, Runner
 from tests.helpers import colour_box
 

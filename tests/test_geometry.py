@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from aoc_core import geometry as g
+from aoc_core.sim import geometry as g
 
 
 @pytest.mark.parametrize("n", [1, 7, 100, 1000])

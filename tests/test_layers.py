@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from aoc_core.cachekey import code_files
+from aoc_core.runner.cachekey import code_files
 from tests.conftest import ROOT
 
 PACKAGES = ("aoc_core", "stages", "aoc", "bench", "tests")
@@ -19,8 +19,9 @@ PACKAGES = ("aoc_core", "stages", "aoc", "bench", "tests")
 def project_modules() -> dict[str, Path]:
     out = {}
     for pkg in PACKAGES:
-        for f in (ROOT / pkg).glob("*.py"):
-            out[pkg if f.stem == "__init__" else f"{pkg}.{f.stem}"] = f
+        for f in (ROOT / pkg).rglob("*.py"):
+            parts = f.relative_to(ROOT).with_suffix("").parts
+            out[".".join(parts[:-1] if f.stem == "__init__" else parts)] = f
     return out
 
 
@@ -83,9 +84,11 @@ def test_every_module_imports_alone_in_a_fresh_process():
 
 def test_code_dependencies_are_derived_from_imports():
     validate = code_files("stages.validate")
-    assert {"aoc_core.render", "aoc_core.bop", "aoc_core.classifier"} <= set(validate)
-    assert "aoc_core.detection" in code_files("stages.active") and "aoc_core.scene" in code_files("stages.active")
-    assert "aoc_core.similarity" not in code_files("stages.render")
+    assert {"aoc_core.sim.render", "aoc_core.data.bop", "aoc_core.perception.classifier"} <= set(validate)
+    assert "aoc_core.perception.detection" in code_files("stages.active") and "aoc_core.sim.scene" in code_files(
+        "stages.active"
+    )
+    assert "aoc_core.perception.similarity" not in code_files("stages.render")
 
 
 def _keys(tree: Path, artifacts: Path) -> dict[str, str]:
@@ -112,25 +115,25 @@ def test_editing_a_module_changes_the_keys_of_the_stages_that_use_it_and_no_othe
             else shutil.copy(src, tree / part)
         )
     before = _keys(tree, tmp_path / "a")
-    with open(tree / "aoc_core" / "similarity.py", "a") as f:
+    with open(tree / "aoc_core" / "perception" / "similarity.py", "a") as f:
         f.write("\n# a comment and a blank line change no key\n\n")
     assert _keys(tree, tmp_path / "a") == before
-    with open(tree / "aoc_core" / "similarity.py", "a") as f:
+    with open(tree / "aoc_core" / "perception" / "similarity.py", "a") as f:
         f.write("\n_AN_EDIT = 1\n")
     after = _keys(tree, tmp_path / "a")
     changed = sorted(s for s in before if before[s] != after[s])
     assert changed == ["compare"]
-    with open(tree / "aoc_core" / "bop.py", "a") as f:
+    with open(tree / "aoc_core" / "data" / "bop.py", "a") as f:
         f.write("\n_AN_EDIT = 1\n")
     again = _keys(tree, tmp_path / "a")
     changed = {s for s in after if after[s] != again[s]}
-    users = {s for s in again if "aoc_core.bop" in code_files(f"stages.{s}")}
+    users = {s for s in again if "aoc_core.data.bop" in code_files(f"stages.{s}")}
     assert changed >= users and {"validate", "record", "active"} <= changed and "render" not in changed
 
 
 def _joined_file_names(path: Path) -> list[tuple[int, str]]:
     """Where ``path`` joins an artifact's file name onto a path (``folder / "views.zarr"``)."""
-    from aoc_core.artifacts import FILE_NAMES
+    from aoc_core.data.artifacts import FILE_NAMES
 
     found = []
     for node in ast.walk(ast.parse(path.read_text())):
@@ -142,13 +145,13 @@ def _joined_file_names(path: Path) -> list[tuple[int, str]]:
 
 
 def test_only_the_artifact_readers_know_where_an_artifacts_files_lie(tmp_path):
-    """Stages, tools, benchmarks and the robot API ask :mod:`aoc_core.artifacts`; none joins a file
+    """Stages, tools, benchmarks and the robot API ask :mod:`aoc_core.data.artifacts`; none joins a file
     name of another stage's artifact itself."""
     mods = project_modules()
     offenders = {
         name: hits
         for name, path in mods.items()
-        if not name.startswith("tests") and name != "aoc_core.artifacts" and (hits := _joined_file_names(path))
+        if not name.startswith("tests") and name != "aoc_core.data.artifacts" and (hits := _joined_file_names(path))
     }
     assert not offenders, offenders
     planted = tmp_path / "planted.py"  # the rule sees a join when there is one

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from aoc_core import meshes
-from aoc_core.objects import write_obj
+from aoc_core.sim import meshes
+from aoc_core.sim.objects import write_obj
 from tests.helpers import colour_box, write_dirty_obj
 
 

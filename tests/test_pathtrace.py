@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from aoc_core import pathtrace, scene
+from aoc_core.sim import pathtrace, scene
 from tests.helpers import colour_box
 
 pytest.importorskip("mitsuba")

@@ -7,8 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from aoc_core import geometry, store
-from aoc_core.pipeline import StageFailed, execution_order, load_pipeline
+from aoc_core.data import store
+from aoc_core.runner.pipeline import StageFailed, execution_order, load_pipeline
+from aoc_core.sim import geometry
 from tests.conftest import ROOT
 from tests.helpers import write_dirty_obj
 
@@ -169,7 +170,7 @@ def test_a_stage_that_does_not_write_a_declared_output_publishes_nothing(runner,
     monkeypatch.undo()
     out = runner("render")[-1]
     manifest = store.read_manifest(out.path)
-    from aoc_core.pipeline import source_revision
+    from aoc_core.runner.pipeline import source_revision
 
     assert manifest["source"] == source_revision()  # the git revision the code came from
     assert (source_revision() is not None) == (ROOT / ".git").exists()

@@ -5,8 +5,9 @@ import json
 import numpy as np
 import pytest
 
-from aoc_core import ambiguity, store
-from aoc_core.codebook import Codebook
+from aoc_core.data import store
+from aoc_core.perception import ambiguity
+from aoc_core.perception.codebook import Codebook
 from tests.conftest import ROOT, Runner
 
 SEARCH = ("rank.steps=4", "rank.points=3", "rank.n_directions=8", "rank.chunk=3")
@@ -79,7 +80,8 @@ def test_rank_stage_outputs(ranked):
 def test_the_reported_best_match_is_real(ranked):
     """Re-render each label view's reported match and re-encode both: the similarity is the one
     the search reported, and the search ends no lower than its codebook start."""
-    from aoc_core import encoders, render
+    from aoc_core.perception import encoders
+    from aoc_core.sim import render
 
     out, _ = ranked
     o = {x.stage: x.path for x in out}

@@ -5,7 +5,7 @@ import shutil
 
 from aoc import reference
 from aoc.app import locate
-from aoc_core import store
+from aoc_core.data import store
 from tests.conftest import make_cfg
 
 

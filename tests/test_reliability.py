@@ -15,7 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from aoc_core import bop, checks, inference, nbv, store
+from aoc_core.active import checks, inference, nbv
+from aoc_core.data import bop, store
 from tests.conftest import ROOT
 
 slow = pytest.mark.slow
@@ -246,7 +247,7 @@ def _user_group(tmp_path: Path, objects: list[tuple[str, Path]]) -> dict:
 
 @slow
 def test_two_objects_no_view_tells_apart_are_an_error_naming_the_pair(runner, tmp_path):
-    from aoc_core.pipeline import StageFailed
+    from aoc_core.runner.pipeline import StageFailed
 
     lemon = ROOT / "examples" / "mesh_group" / "juice_lemon"
     group = _user_group(tmp_path, [("lemon_a", lemon), ("lemon_b", lemon)])
@@ -257,7 +258,7 @@ def test_two_objects_no_view_tells_apart_are_an_error_naming_the_pair(runner, tm
 
 @slow
 def test_a_vertex_that_is_not_a_number_is_refused_naming_the_file(runner, tmp_path):
-    from aoc_core.pipeline import StageFailed
+    from aoc_core.runner.pipeline import StageFailed
 
     ex = ROOT / "examples" / "mesh_group"
     group = _user_group(tmp_path, [("lemon", ex / "juice_lemon"), ("strawberry", ex / "juice_strawberry")])
@@ -272,7 +273,7 @@ def test_a_vertex_that_is_not_a_number_is_refused_naming_the_file(runner, tmp_pa
 
 @slow
 def test_an_object_of_absurd_size_is_refused_at_cleanup_with_its_extent(runner, tmp_path):
-    from aoc_core.pipeline import StageFailed
+    from aoc_core.runner.pipeline import StageFailed
 
     ex = ROOT / "examples" / "mesh_group"
     group = _user_group(tmp_path, [("lemon", ex / "juice_lemon"), ("strawberry", ex / "juice_strawberry")])
@@ -294,7 +295,7 @@ def test_damage_of_the_same_size_is_noticed_wherever_it_is_read(runner):
     refuses: the runner before a stage reads an input, the robot API before it loads weights,
     the results tables before they show a figure."""
     from aoc import app
-    from aoc_core.pipeline import StageFailed
+    from aoc_core.runner.pipeline import StageFailed
 
     out = {o.stage: o for o in runner("classifier")}
     _flip_a_byte(out["classifier"].path / "classifier.pt")
@@ -323,7 +324,7 @@ PLANTED_MARK = Path("/tmp/aoc-planted-checkpoint-ran")
 def test_a_planted_pickle_as_checkpoint_is_set_aside_unrun(tmp_path, capfd):
     import pickle
 
-    from aoc_core import training
+    from aoc_core.perception import training
 
     PLANTED_MARK.unlink(missing_ok=True)
     ckpt = tmp_path / "last.ckpt"
@@ -373,7 +374,7 @@ def test_values_the_schema_used_to_let_through_are_one_line_naming_the_key(overr
     from omegaconf import OmegaConf
 
     from aoc.app import compose
-    from aoc_core import schema
+    from aoc_core.runner import schema
 
     with pytest.raises(schema.ConfigError, match=re.escape(message)):
         schema.check(OmegaConf.to_container(compose("foodboxes", "tiny", [override]), resolve=True))
@@ -381,8 +382,8 @@ def test_values_the_schema_used_to_let_through_are_one_line_naming_the_key(overr
 
 def test_more_workers_than_cores_is_refused(tmp_path):
     from aoc.app import PIPELINE, compose
-    from aoc_core import schema
-    from aoc_core.pipeline import run_pipeline
+    from aoc_core.runner import schema
+    from aoc_core.runner.pipeline import run_pipeline
 
     cfg = compose("foodboxes", "tiny", [f"artifacts_dir={tmp_path}"])
     with pytest.raises(schema.ConfigError, match="workers: must be at most the .* cores"):
@@ -459,7 +460,7 @@ def _png_header(path: Path, width: int, height: int) -> None:
 
 @slow
 def test_a_huge_texture_is_refused_by_its_size(runner, tmp_path):
-    from aoc_core.pipeline import StageFailed
+    from aoc_core.runner.pipeline import StageFailed
 
     ex = ROOT / "examples" / "mesh_group"
     group = _user_group(tmp_path, [("lemon", ex / "juice_lemon"), ("strawberry", ex / "juice_strawberry")])
@@ -473,7 +474,7 @@ def test_unknown_units_are_refused_before_anything_runs():
     from omegaconf import OmegaConf
 
     from aoc.app import compose
-    from aoc_core import schema
+    from aoc_core.runner import schema
 
     cfg = OmegaConf.to_container(compose("example_files", "tiny"), resolve=True)
     cfg["group"]["objects"][0]["units"] = "inch"

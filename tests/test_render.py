@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from aoc_core import geometry, objects, render
+from aoc_core.sim import geometry, objects, render
 from tests.helpers import FACE_COLOURS, FACE_DIRECTIONS, colour_box
 
 
@@ -43,7 +43,7 @@ def test_inplane_step_of_90_degrees_rotates_the_image(box_renderer):
     R0 = geometry.look_at_rotation(np.array([0.4, -1.0, 0.6]))
     a = box_renderer.render(R0)
     b = box_renderer.render(geometry.inplane_rotation(np.pi / 2) @ R0)
-    expected = np.rot90(a.rgb, k=-1)  # clockwise, as documented in aoc_core.geometry
+    expected = np.rot90(a.rgb, k=-1)  # clockwise, as documented in aoc_core.sim.geometry
     same = np.all(np.abs(b.rgb.astype(int) - expected) <= 8, axis=-1).mean()
     assert same > 0.98
     assert (b.mask == np.rot90(a.mask, k=-1)).mean() > 0.97  # only silhouette pixels may differ

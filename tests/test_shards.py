@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from aoc_core import store
+from aoc_core.data import store
 from tests.conftest import ROOT, Runner
 
 

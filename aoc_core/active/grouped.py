@@ -1,0 +1,79 @@
+"""Several groups at once: the group classifier (``make groups``) tells which group the object
+belongs to, and that group's :class:`~aoc_core.active.inference.ActiveClassifier` does the rest."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from aoc_core.active import nbv
+from aoc_core.active.inference import ActiveClassifier, Decision, picture_digest
+from aoc_core.data import bop
+from aoc_core.perception import classifier
+
+
+class GroupedActiveClassifier:
+    """Several groups: the group classifier (``make groups``) decides which group the object
+    belongs to, from the evidence of every view since :meth:`reset` (the sum of its log
+    posteriors, each view cropped as that group would crop it); that group's ActiveClassifier
+    then classifies or asks to move. :meth:`step` takes the same arguments."""
+
+    def __init__(self, group_net, members: dict[str, ActiveClassifier]):
+        self.group_net, self.members, self.groups = group_net, members, list(members)
+        self.size = {m.size for m in members.values()}.pop()
+        self.reset()
+
+    @classmethod
+    def from_artifacts(cls, group_classifier: Path, members: dict[str, ActiveClassifier]) -> GroupedActiveClassifier:
+        names, net = classifier.load_model(group_classifier)
+        if sorted(names) != sorted(members):
+            raise ValueError(f"the group classifier in {group_classifier} tells {names} apart, not {sorted(members)}")
+        return cls(net, {n: members[n] for n in names})
+
+    def reset(self) -> None:
+        self._log_evidence = np.zeros(len(self.groups))
+        self._seen: set[bytes] = set()  # the pictures whose group evidence is counted
+        for m in self.members.values():
+            m.reset()
+
+    def detections(self, rgb: np.ndarray) -> dict:
+        """Per group, its detector's box in this image (None without a detector); a detector that
+        several groups share runs once."""
+        found = {}
+        for m in self.members.values():
+            if m.detector is not None and id(m.detector) not in found:
+                found[id(m.detector)] = m.detect(rgb)
+        return {g: found[id(m.detector)] if m.detector is not None else None for g, m in self.members.items()}
+
+    def group_probs(
+        self, rgb: np.ndarray, K: np.ndarray, t_obj_cam: np.ndarray, boxes: dict | None = None
+    ) -> np.ndarray:
+        """Group posteriors of one view: group g's probability on the crop group g would take."""
+        boxes = self.detections(rgb) if boxes is None else boxes
+        crops = np.stack(
+            [bop.crop_square(rgb, m.first_box(rgb, K, t_obj_cam, boxes[g]), self.size) for g, m in self.members.items()]
+        )
+        p = classifier.predict(self.group_net, crops)
+        return np.diag(p) / np.diag(p).sum()
+
+    def step(
+        self,
+        rgb: np.ndarray,
+        K: np.ndarray,
+        R_w2c: np.ndarray,
+        t_w2c: np.ndarray,
+        object_position: np.ndarray,
+        candidates: nbv.Candidates | None = None,
+    ) -> Decision:
+        boxes = self.detections(rgb)
+        digest = picture_digest(rgb)
+        if digest not in self._seen:  # the same picture again is no new evidence of the group either
+            self._seen.add(digest)
+            p = self.group_probs(rgb, K, R_w2c @ object_position + t_w2c, boxes)
+            self._log_evidence += np.log(np.clip(p, 1e-6, 1.0))
+        q = np.exp(self._log_evidence - self._log_evidence.max())
+        k = int(np.argmax(q))
+        d = self.members[self.groups[k]].step(rgb, K, R_w2c, t_w2c, object_position, candidates, boxes[self.groups[k]])
+        d.group, d.group_confidence = self.groups[k], float(q[k] / q.sum())
+        return d

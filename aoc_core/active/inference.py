@@ -1,0 +1,464 @@
+"""The object a robot program calls: classify the current view, or say where to move next.
+
+    clf = aoc.app.active_classifier("foodboxes", preset="cpu", policy="belief")   # the artifacts of that config
+    clf.reset()                                          # a new object
+    decision = clf.step(rgb, K, R_w2c, t_w2c, object_position, candidates)
+    if decision.kind == "classify": print(decision.label, decision.confidence)
+    else: move the camera to (decision.next_R_w2c, decision.next_t_w2c) and call step again
+
+One step: crop the object (from its known position; without one, found in the depth image by
+:mod:`aoc_core.perception.tabletop`, the table plane and what stands on it; or pass ``detector``, e.g.
+:func:`aoc_core.perception.detection.faster_rcnn`, to find it in the image instead), encode the crop with
+the group's encoder, take the top-k orientation hypotheses of every object's codebook, compute the
+view's ambiguity (the mean over the hypotheses of the ambiguity of their label views, as in the
+paper) and the classifier's posteriors (:meth:`ActiveClassifier.observe`); then the policy
+(:mod:`aoc_core.active.policy`: ``paper``, the paper's rule, or ``belief``, a posterior over object and
+orientation fused over every view since :meth:`reset`) decides from all the views so far: classify,
+or move to one of ``candidates``. With ``fuse=True`` the paper policy decides from the classifier's
+posteriors over every view visited since :meth:`reset`, each weighted by ``1 - its ambiguity``,
+instead of the last view alone. With ``memory=True`` the orientation
+hypotheses are checked against every view since :meth:`reset` (the object does not move): the
+hypotheses of all those views are pooled in the world frame, each is scored by the mean cosine
+similarity between each view's embedding and its codebook's entry for the rotation that hypothesis
+predicts in that view, and the top-k per object by that score replace the current view's own.
+
+Several groups at once: :class:`aoc_core.active.grouped.GroupedActiveClassifier` lets the group
+classifier (``make groups``) tell which group the object belongs to, and that group's
+ActiveClassifier do the rest.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import threading
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from aoc_core.active import checks, nbv
+from aoc_core.active import policy as policy_module
+from aoc_core.data import artifacts, bop, store
+from aoc_core.perception import classifier, encoders, tabletop
+from aoc_core.perception.codebook import Codebook
+from aoc_core.perception.detection import Detector, NoObjectFound
+from aoc_core.sim import render
+
+
+@dataclass
+class Decision:
+    kind: str  # "classify" or "move"
+    ambiguity: float  # of the current view
+    probs: np.ndarray  # classifier posteriors of the current view (fused ones when fuse=True)
+    label: str | None = None
+    confidence: float | None = None
+    hypotheses: list = field(default_factory=list)  # (object, R_m2c (3, 3), similarity), best first per object
+    next_index: int | None = None  # into the candidates
+    next_R_w2c: np.ndarray | None = None
+    next_t_w2c: np.ndarray | None = None
+    expected_ambiguity: np.ndarray | None = None  # per candidate (paper policy)
+    expected_gain: np.ndarray | None = None  # per candidate (belief policy)
+    group: str | None = None  # with GroupedActiveClassifier: the group the object was taken for
+    group_confidence: float | None = None
+    repeated: bool = False  # step() got a view it had already seen: this is the last answer again
+
+
+# a view within this of one seen since reset() adds nothing: a robot whose move failed sends it again
+SAME_POSE_M, SAME_POSE_DEG = 0.005, 1.0
+
+
+def picture_digest(rgb: np.ndarray) -> bytes:
+    """What tells one picture from another: a hash of its pixels (about 2 ms for 640 x 480)."""
+    return hashlib.blake2b(np.ascontiguousarray(rgb).data, digest_size=16).digest()
+
+
+def axis_correction(t: np.ndarray) -> np.ndarray:
+    """The rotation taking the optical axis to the ray through ``t``: a codebook rotation (object on
+    the axis) becomes the object's rotation in the camera when it is off-axis."""
+    from scipy.spatial.transform import Rotation
+
+    z = np.array([0.0, 0.0, 1.0])
+    ray = t / np.linalg.norm(t)
+    axis = np.cross(z, ray)
+    s = np.linalg.norm(axis)
+    if s < 1e-12:
+        return np.eye(3)
+    return Rotation.from_rotvec(axis / s * np.arctan2(s, z @ ray)).as_matrix()
+
+
+DEFAULT_TEMPERATURE = 0.02  # codebook similarity -> log likelihood, when a codebook has no calibration
+COARSE_STEP = 4  # the coarse pass matches every 4th direction of the codebooks (every in-plane angle)
+FINE_RADIUS = 2.5  # the fine pass: the directions within this many grid steps of the coarse pass's best
+FINE_SEEDS = 8  # around the coarse pass's best this many entries
+
+
+def _top(x: np.ndarray, k: int) -> np.ndarray:
+    """Indices of the ``k`` largest of ``x``, largest first (ties: the lower index first)."""
+    k = min(k, len(x))
+    part = np.argpartition(-x, k - 1)[:k] if k < len(x) else np.arange(len(x))
+    return part[np.lexsort((part, -x[part]))]
+
+
+_TRACE = threading.Lock()  # TorchScript's tracer keeps global state: one trace at a time
+
+
+def _compiled(encoder, net):
+    with _TRACE:
+        return _compile(encoder, net)
+
+
+def _compile(encoder, net):
+    """Copies of a feature-map encoder and of the classifier head on its trunk, each traced and
+    frozen by TorchScript: every batch norm folded into its convolution, the weights constants,
+    and the trunk's convolutions on oneDNN (``optimize_for_inference``; it does not pay on the head's
+    small maps). The same function up to float rounding (about 1e-5 on the class probabilities),
+    a quarter less time a step on one core."""
+    import copy
+    import warnings
+
+    import torch
+
+    enc, head = copy.copy(encoder), copy.deepcopy(net)
+    x = torch.zeros(1, 3, encoder.input_px, encoder.input_px)
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # tracing's and optimize_for_inference's notices: nothing to act on here
+        enc.net = torch.jit.optimize_for_inference(torch.jit.freeze(torch.jit.trace(encoder.net.eval(), x)))
+        head.head = torch.jit.freeze(torch.jit.trace(net.head.eval(), encoder.net(x)))
+    return enc, head
+
+
+class ActiveClassifier:
+    """``policy``: ``"paper"`` (default), ``"belief"``, or a policy object of :mod:`aoc_core.active.policy`;
+    ``threshold``, ``aggregate``, ``fuse``, ``confidence``, ``min_gain``, ``max_moves``,
+    ``motion_cost`` ... are handed to the policy made by name (each takes its own)."""
+
+    def __init__(
+        self,
+        names,
+        encoder,
+        codebooks,
+        labels,
+        net,
+        hulls,
+        size: int,
+        crop_scale: float,
+        top_k: int = 3,
+        detector: Detector | None = None,
+        memory: bool = False,
+        policy="paper",
+        temperature: float = DEFAULT_TEMPERATURE,
+        threads: int | None = 1,
+        coarse: list[np.ndarray] | None = None,
+        **policy_options,
+    ):
+        import torch
+
+        checks.number(top_k, "top_k", lo=1, integer=True)
+        if threads is not None:
+            checks.number(threads, "threads", lo=1, integer=True)
+        checks.number(temperature, "temperature", lo=0, open_lo=True)
+        self.names, self.encoder, self.codebooks, self.labels, self.net = names, encoder, codebooks, labels, net
+        self.hulls, self.size, self.crop_scale, self.detector = hulls, size, crop_scale, detector
+        self.top_k, self.memory, self.temperature, self.threads = top_k, memory, temperature, threads
+        # the codebooks' rows, for torch's matrix-vector products (on the networks' one thread) and as
+        # numpy views of the same memory, and the entries the first, rough crop is matched against
+        # (every entry when None)
+        self._rows = [torch.from_numpy(np.ascontiguousarray(b.embeddings, np.float32)) for b in codebooks]
+        self._rows_np = [r.numpy() for r in self._rows]
+        self.coarse = coarse
+        self._coarse_rows = (
+            None if coarse is None else [r[c].contiguous() for r, c in zip(self._rows, coarse)]
+        )  # gathered once
+        # the fine pass's neighbourhoods, once: each entry's viewing direction in the object frame
+        # (in-plane turns keep it), and for every direction the directions within FINE_RADIUS grid steps
+        self._dir_of, self._near = [], []
+        for b in codebooks:
+            dirs, self_dir = np.unique(np.round(b.R[:, 2, :], 4), axis=0, return_inverse=True)
+            self._dir_of.append(self_dir.ravel())
+            self._near.append(dirs @ dirs.T >= np.cos(FINE_RADIUS * np.sqrt(4 * np.pi / len(dirs))))
+        self._R9 = [
+            np.ascontiguousarray(b.R.reshape(len(b.R), 9).T) for b in codebooks
+        ]  # (9, N): nearest entry by one product
+        self.shared = classifier.shares_trunk(net, encoder)  # one trunk pass a view for the encoder and the classifier
+        # what a step runs: with a shared trunk, compiled copies (the same function, to float
+        # rounding); encoder and net stay as given
+        self.step_encoder, self.step_net = _compiled(encoder, net) if self.shared else (encoder, net)
+        self.policy = policy_module.make(policy, **policy_options) if isinstance(policy, str) else policy
+        self.radius = max(float(np.linalg.norm(h, axis=1).max()) for h in hulls)
+        self.reset()
+
+    @classmethod
+    def from_artifacts(cls, paths: dict[str, Path], verify: bool = True, **options) -> ActiveClassifier:
+        """From the artifact folders of one group: ``cleanup``, ``render``, ``encoder``,
+        ``codebook``, ``rank`` and ``classifier``. ``verify``: first check every file of them
+        against its manifest's sha256 (:class:`~aoc_core.data.store.ArtifactError` naming a damaged one),
+        so that damaged weights are never loaded onto a robot."""
+
+        if verify:
+            for stage in ("cleanup", "render", "encoder", "codebook", "rank", "classifier"):
+                store.check_intact(Path(paths[stage]))
+
+        names, net = classifier.load_model(paths["classifier"])
+        encoder = encoders.load(paths["encoder"])
+        settings = render.settings_of(paths["render"])
+        books, labels, hulls = [], [], []
+        coarse = []
+        for n in names:
+            g = artifacts.codebook(Path(paths["codebook"]), n)
+            books.append(Codebook(g["embeddings"][:], g["R"][:]))
+            coarse.append(np.flatnonzero(g["direction_index"][:] % COARSE_STEP == 0))
+            r = artifacts.rank(Path(paths["rank"]), n)
+            labels.append((r["direction"][:], r["ambiguity"][:]))
+            hulls.append(artifacts.hull(Path(paths["cleanup"]), n))
+        found = {
+            "temperature": artifacts.temperature(paths["codebook"]),
+            "trusted_below": artifacts.training_threshold(paths["classifier"]),
+        }  # the belief trusts the views it was trained on
+        options = {k: v for k, v in found.items() if v is not None} | options  # what the caller gives wins
+        return cls(
+            names,
+            encoder,
+            books,
+            labels,
+            net,
+            hulls,
+            settings.size,
+            settings.crop_scale,
+            **({"coarse": coarse} | options),
+        )
+
+    def reset(self) -> None:
+        """Forget the views of the previous object."""
+        self.policy.reset()
+        self._views, self._pool = [], []  # (z, R_w2c, axis correction) per view; (object, R_wo) hypotheses
+        self._seen, self._last = [], None  # what step() was given since: (R_w2c, camera centre, picture digest)
+
+    # ------------------------------------------------------------------ pieces of a step
+    def detect(self, rgb: np.ndarray) -> np.ndarray:
+        """The detector's box ``(x0, y0, x1, y1)`` in one image; :class:`NoObjectFound` if none."""
+        box = self.detector(rgb)
+        if box is None:
+            raise NoObjectFound(
+                "the detector found no object in the image; move the camera or lower its score_threshold"
+            )
+        return np.asarray(box, float)
+
+    def first_box(
+        self, rgb: np.ndarray, K: np.ndarray, t_obj_cam: np.ndarray, box: np.ndarray | None = None
+    ) -> np.ndarray:
+        """The detector's box (``box`` when one already ran on this image) squared as the training
+        crops are, or without one a square around the projection of the object's bounding sphere."""
+        if self.detector is not None or box is not None:
+            return bop.square_box(self.detect(rgb) if box is None else np.asarray(box, float), self.crop_scale)
+        z = t_obj_cam[2]
+        c = (K[:2, :2] @ t_obj_cam[:2]) / z + K[:2, 2] + 0.5
+        half = self.crop_scale * K[0, 0] * self.radius / z * 0.8
+        return np.array([c[0] - half, c[1] - half, c[0] + half, c[1] + half])
+
+    def crop(self, rgb: np.ndarray, K: np.ndarray, t_obj_cam: np.ndarray, box: np.ndarray | None = None) -> np.ndarray:
+        """The crop the AAE and the classifier see: the detector's box, or from the known position
+        a first box from the bounding sphere, then the box of the hull under the best orientation
+        hypothesis of that first crop (what the training crops are)."""
+        first = bop.crop_square(rgb, self.first_box(rgb, K, t_obj_cam, box), self.size)
+        if self.detector is not None or box is not None:
+            return first
+        j, R, _ = max(self.hypotheses(first, t_obj_cam, coarse=True), key=lambda h: h[2])
+        box = bop.box_from_pose(K, R, t_obj_cam, self.hulls[self.names.index(j)], self.crop_scale)
+        return bop.crop_square(rgb, box, self.size)
+
+    def hypotheses(
+        self, crop: np.ndarray, t_obj_cam: np.ndarray, z: np.ndarray | None = None, coarse: bool = False
+    ) -> list:
+        """Top-k (object, R_m2c, similarity) of every object's codebook for one crop (or its
+        embedding ``z (1, D)``). Coarse to fine: the coarse subset of the entries first, then every
+        entry whose direction is near one of its top-k (``coarse``: the coarse pass only)."""
+        import torch
+
+        z = torch.from_numpy(np.asarray(self.step_encoder.encode(crop[None]) if z is None else z, np.float32)[0])
+        fix = axis_correction(t_obj_cam)
+        out = []
+        for j, (n, book) in enumerate(zip(self.names, self.codebooks)):
+            idx = np.arange(len(book.R)) if self.coarse is None else self.coarse[j]
+            sims = torch.mv(self._rows[j] if self.coarse is None else self._coarse_rows[j], z).numpy()
+            fine = not coarse and self.coarse is not None
+            best = idx[_top(sims, FINE_SEEDS if fine else self.top_k)]
+            if fine:  # the fine pass: every entry whose direction is near one of the coarse pass's best
+                idx = np.flatnonzero(self._near[j][self._dir_of[j][best]].any(0)[self._dir_of[j]])
+                best = idx[
+                    _top(torch.mv(torch.index_select(self._rows[j], 0, torch.from_numpy(idx)), z).numpy(), self.top_k)
+                ]
+            sims = self._rows_np[j][best] @ z.numpy()
+            out += [(n, fix @ book.R[i], float(s)) for i, s in zip(best, sims)]  # best first
+        return out
+
+    def similarity_at(self, j: int, R_m2c: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """The similarity of embedding ``z (D,)`` to object ``j``'s codebook entry nearest each of
+        the rotations ``R_m2c (M, 3, 3)`` (the entry of the largest trace of ``R_entry^T R``)."""
+        idx = np.argmax(np.asarray(R_m2c).reshape(len(R_m2c), 9) @ self._R9[j], axis=1)
+        return self._rows_np[j][idx] @ z
+
+    def _threads(self):
+        """torch on ``threads`` threads inside (one by default: one picture is too little work to share)."""
+        import contextlib
+
+        return encoders.one_thread() if self.threads == 1 else contextlib.nullcontext()
+
+    def verified_hypotheses(self, R_w2c: np.ndarray) -> list:
+        """The top-k (object, R_m2c in the current view, score) per object among the pooled
+        hypotheses of every view since :meth:`reset`, scored against all those views."""
+        objs = np.array([self.names.index(n) for n, _ in self._pool])
+        R_wo = np.stack([R for _, R in self._pool])
+        score = np.zeros(len(objs))
+        for z, Rw2c, fix in self._views:
+            for j in range(len(self.codebooks)):
+                sel = objs == j
+                score[sel] += self.similarity_at(j, fix.T @ Rw2c @ R_wo[sel], z)
+        score /= len(self._views)
+        out = []
+        for j, n in enumerate(self.names):
+            sel = np.flatnonzero(objs == j)
+            best = sel[np.argsort(-score[sel], kind="stable")[: self.top_k]]
+            out += [(n, R_w2c @ R_wo[i], float(score[i])) for i in best]
+        return out
+
+    def view_ambiguity(self, hyps: list, R_c2w: np.ndarray, cam_centre: np.ndarray, target: np.ndarray) -> float:
+        """Mean ambiguity of the current view under the hypotheses (the paper's Eq. for inference)."""
+        objs, R_wo = self.world_hypotheses(hyps, R_c2w)
+        return float(nbv.expected_ambiguity(objs, R_wo, cam_centre[None], target, self.labels, "mean")[0])
+
+    def world_hypotheses(self, hyps, R_c2w):
+        """Object indices ``(H,)`` and object-to-world rotations ``(H, 3, 3)`` of hypotheses in a view."""
+        return np.array([self.names.index(h[0]) for h in hyps]), np.stack([R_c2w @ h[1] for h in hyps])
+
+    # ------------------------------------------------------------------ the step
+    def locate(
+        self, depth: np.ndarray, K: np.ndarray, R_w2c: np.ndarray, t_w2c: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The object's position in the world and its box in the image, found in the depth image
+        (:func:`aoc_core.perception.tabletop.detect`: the table plane, what stands on it, the region nearest
+        the image centre); :class:`NoObjectFound` when nothing stands on the table."""
+        found = tabletop.detect(depth, K, up=R_w2c @ np.array([0.0, 0.0, 1.0]))
+        if found is None:
+            raise NoObjectFound("nothing stands on the table in the depth image; move the camera")
+        return R_w2c.T @ (found.position_cam - t_w2c), found.box
+
+    def observe(
+        self,
+        rgb: np.ndarray,
+        K: np.ndarray,
+        R_w2c: np.ndarray,
+        t_w2c: np.ndarray,
+        object_position: np.ndarray | None,
+        box: np.ndarray | None = None,
+        depth: np.ndarray | None = None,
+    ) -> dict:
+        """What one view says, before any decision: the crop, its embedding, the hypotheses (object,
+        R_m2c, similarity), the view's ambiguity and the classifier's posteriors, with the pose.
+        Without ``memory`` it depends on the picture and the pose alone. ``object_position`` None:
+        found in ``depth (H, W)`` metres (:meth:`locate`), unless a detector gives the box."""
+        with self._threads():
+            return self._observe(rgb, K, R_w2c, t_w2c, object_position, box, depth)
+
+    def _observe(self, rgb, K, R_w2c, t_w2c, object_position, box, depth) -> dict:
+        if object_position is None:
+            if depth is None:
+                raise ValueError("give the object's position (world, metres) or a depth image to find it in")
+            object_position, found_box = self.locate(np.asarray(depth, np.float32), K, R_w2c, t_w2c)
+            box = found_box if box is None and self.detector is None else box
+        R_c2w, centre = R_w2c.T, -R_w2c.T @ t_w2c
+        t_obj = R_w2c @ object_position + t_w2c
+        fix = axis_correction(t_obj)
+        crop = self.crop(rgb, K, t_obj, box)
+        if self.shared:
+            trunk = self.step_encoder.trunk_map(crop[None])
+            z, probs = self.step_encoder.query_rows(trunk), classifier.predict_trunk(self.step_net, trunk)[0]
+        else:
+            z, probs = self.step_encoder.encode(crop[None]), classifier.predict(self.step_net, crop[None])[0]
+        hyps = self.hypotheses(crop, t_obj, z)
+        if self.memory:
+            self._views.append((z[0], R_w2c, fix))
+            self._pool += [(n, R_c2w @ R) for n, R, _ in hyps]
+            hyps = self.verified_hypotheses(R_w2c)
+        return {
+            "crop": crop,
+            "z": z[0],
+            "hypotheses": hyps,
+            "ambiguity": self.view_ambiguity(hyps, R_c2w, centre, object_position),
+            "probs": probs,
+            "R_c2w": R_c2w,
+            "R_w2c": R_w2c,
+            "centre": centre,
+            "target": np.asarray(object_position, float),
+            "fix": fix,
+        }
+
+    def step(
+        self,
+        rgb: np.ndarray,
+        K: np.ndarray,
+        R_w2c: np.ndarray,
+        t_w2c: np.ndarray,
+        object_position: np.ndarray | None = None,
+        candidates: nbv.Candidates | None = None,
+        box: np.ndarray | None = None,
+        depth: np.ndarray | None = None,
+    ) -> Decision:
+        """One observation: ``rgb (H, W, 3)``, intrinsics, world-to-camera pose (m), the object's
+        centre in the world (m; None: found in ``depth``, the depth image in metres), and the
+        reachable candidate poses for the next view; ``box``: the detector's box in this image if
+        it already ran (it is not run again).
+
+        Every argument is checked first (:mod:`aoc_core.active.checks`: one line naming what is wrong). A
+        view already seen since :meth:`reset` (the same picture, or a pose within 5 mm and 1 degree
+        of one) adds no evidence: the last decision comes back again, with ``repeated=True``."""
+        rgb = checks.image(rgb)
+        K = checks.intrinsics(K)
+        R_w2c = checks.rotation(R_w2c)
+        t_w2c = checks.finite(t_w2c, (3,), "t_w2c", "a 3-vector (metres)")
+        if object_position is not None:
+            object_position = checks.finite(object_position, (3,), "object_position", "a 3-vector (world, metres)")
+            checks.object_in_view(R_w2c @ object_position + t_w2c, K, rgb.shape[:2], self.radius)
+        depth = checks.depth_image(depth, rgb)
+        if object_position is None and depth is None:
+            raise ValueError(
+                "object_position: give the object's position (world, metres) or a depth image to find it in"
+            )
+        box = checks.box(box, rgb.shape[:2])
+        centre, digest = -R_w2c.T @ t_w2c, picture_digest(rgb)
+        if self._last is not None and any(self._same_view(R_w2c, centre, digest, *seen) for seen in self._seen):
+            return replace(self._last, repeated=True)
+        obs = self.observe(rgb, K, R_w2c, t_w2c, object_position, box, depth)
+        self._last = self.decide(obs, candidates, obs["target"])
+        self._seen.append((R_w2c, centre, digest))
+        return self._last
+
+    @staticmethod
+    def _same_view(R, centre, digest, R0, centre0, digest0) -> bool:
+        if digest == digest0:
+            return True
+        angle = np.degrees(np.arccos(np.clip((np.trace(R0.T @ R) - 1) / 2, -1.0, 1.0)))
+        return bool(np.linalg.norm(centre - centre0) <= SAME_POSE_M and angle <= SAME_POSE_DEG)
+
+    def decide(self, obs: dict, candidates: nbv.Candidates | None, object_position: np.ndarray) -> Decision:
+        """The second half of :meth:`step`: the policy takes in what :meth:`observe` said about the
+        new view and decides from every view since :meth:`reset`."""
+        self.policy.update(self, obs)
+        choice = self.policy.decide(self, candidates, np.asarray(object_position, float))
+        paper = isinstance(getattr(self.policy, "base", self.policy), policy_module.PaperPolicy)
+        d = Decision(
+            choice.kind,
+            obs["ambiguity"],
+            choice.probs,
+            hypotheses=obs["hypotheses"],
+            expected_ambiguity=choice.score if paper else None,
+            expected_gain=None if paper else choice.score,
+        )
+        if choice.kind == "move":
+            d.next_index, d.next_R_w2c, d.next_t_w2c = (
+                choice.next_index,
+                candidates.R_w2c[choice.next_index],
+                candidates.t_w2c[choice.next_index],
+            )
+        k = int(np.argmax(d.probs))
+        d.label, d.confidence = self.names[k], float(d.probs[k])
+        return d

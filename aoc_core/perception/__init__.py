@@ -1,0 +1,1 @@
+"""Perception: the view encoders and codebooks, the ambiguity of label views, the classifier, detection."""

@@ -1,0 +1,73 @@
+"""The one process pool: ``imap(fn, items, workers)`` in spawned processes, light to start.
+
+Spawned (not forked): a forked child would inherit this process's GL state if it has rendered.
+Each worker marks itself (``AOC_POOL_WORKER``) so that :mod:`aoc_core.sim.render` preloads only torch
+and torchvision there, not Lightning: a worker runs one function, which loads its encoder (and
+with it Lightning, for the AAE) before it renders, so the import order that Mesa needs holds.
+"""
+
+from __future__ import annotations
+
+import os
+
+WORKER_ENV = "AOC_POOL_WORKER"
+
+
+def in_worker() -> bool:
+    return os.environ.get(WORKER_ENV) == "1"
+
+
+def _mark_worker() -> None:
+    os.environ[WORKER_ENV] = "1"
+    _die_with_parent()
+
+
+def _die_with_parent() -> None:
+    """Ask Linux to kill this process when its parent dies (``kill -9``, the OOM killer), so that no
+    worker is left computing for nobody; elsewhere a no-op."""
+    import ctypes
+    import signal
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() == 1:  # the parent died before the request was made
+        os._exit(1)
+
+
+class WorkerDied(RuntimeError):
+    """A worker process ended without a result (killed, out of memory, a crash in native code)."""
+
+
+def imap(fn, items, workers: int = 1):
+    """Yield ``fn(item)`` for every item, in order; ``workers > 1``: in that many processes.
+
+    A worker that dies raises :class:`WorkerDied` here instead of leaving the caller waiting."""
+    if workers <= 1:
+        yield from map(fn, items)
+        return
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+
+    pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_mark_worker)
+    done = False
+    try:
+        yield from pool.map(fn, items)
+        done = True
+    except BrokenProcessPool as e:
+        raise WorkerDied(
+            f"a worker process of {getattr(fn, '__qualname__', fn)} died without a result "
+            "(killed, out of memory, or a crash in native code); rerun with workers=1 to see it"
+        ) from e
+    finally:  # an error, a signal or a caller that stopped early: the pool ends with its caller, now
+        if not done:
+            for p in list((pool._processes or {}).values()):
+                if p.is_alive():
+                    p.terminate()
+        pool.shutdown(wait=True, cancel_futures=True)
