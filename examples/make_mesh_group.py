@@ -8,7 +8,7 @@ from pathlib import Path
 
 from PIL import Image
 
-from aoc_core import objects
+from aoc_core.sim import objects
 
 HERE = Path(__file__).resolve().parent / "mesh_group"
 

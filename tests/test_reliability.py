@@ -30,7 +30,7 @@ def test_a_crop_box_far_larger_than_the_frame_stays_within_a_small_memory_limit(
     code = (
         "import resource, numpy as np\n"
         "resource.setrlimit(resource.RLIMIT_AS, (1 << 30, 1 << 30))\n"
-        "from aoc_core import bop\n"
+        "from aoc_core.data import bop\n"
         "rgb = np.full((120, 160, 3), 200, np.uint8)\n"
         "out = bop.crop_square(rgb, np.array([-5e5, -5e5, 5e5, 5e5]), 64)\n"
         "assert out.shape == (64, 64, 3) and out.dtype == np.uint8\n"
