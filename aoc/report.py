@@ -19,13 +19,14 @@ from omegaconf import DictConfig
 
 from aoc.app import cli, locate
 from aoc_core.data import store
+from aoc_core.perception import encoders
 
 SECTIONS = [  # (id, title, stage, pictures, what to run)
     ("objects", "Objects and sample views", "render", ["sheet.png"], "render"),
     ("ranking", "Ambiguity ranking", "rank", ["ambiguity.png", "pairs_*.png"], "rank"),
     ("ground-truth", "Ground-truth check", "rank", [], "rank"),
     ("comparison", "Other similarity metrics", "compare", ["compare.png"], "compare"),
-    ("reconstructions", "AAE reconstructions (encoder=aae)", "encoder", ["reconstructions.png"], "encoder"),
+    ("encoder", "View encoder", "encoder", ["reconstructions.png"], "encoder"),
     ("recordings", "Recorded frames", "record", ["frames.png", "renderers.png"], "record"),
     ("validation", "Classifier on the recordings", "validate", ["crops.png", "confusion.png"], "validate"),
     ("sweep", "Accuracy vs training threshold", None, [], "sweep"),
@@ -48,6 +49,9 @@ def _table(rows: list[list], head: list[str]) -> str:
 def section_body(sid, folder, out: Path, cfg) -> str:
     """The HTML of one section whose stage has run (pictures copied next to the page)."""
     parts = []
+    if sid == "encoder":  # which encoder ran, and its settings (an AAE also shows its reconstructions)
+        spec = encoders.spec_of(folder)
+        parts.append(_table([[k, spec[k]] for k in spec], ["encoder", str(spec["kind"])]))
     if sid == "ground-truth":
         m = store.read_verified_json(folder, "metrics.json")
         keys = [

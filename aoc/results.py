@@ -139,6 +139,31 @@ TABLES = {
 }
 
 
+# how a stage's columns are shown: one table per question (default: one table of every column)
+SHOWN = {
+    "active": [
+        (
+            "online: how often is the answer right, and at what cost?",
+            ["policy", "online", "mean moves", "random next view", "no move", "fused", "position from depth", "trials"],
+        ),
+        ("online: each policy on the same trials", ["paper", "belief", "belief moves", "ECE paper / belief"]),
+        (
+            "offline: right after 0 / 1 / 2 / 3 moves on the recorded circles",
+            ["offline 0/1/2/3 moves", "offline random", "offline, truly best next view"],
+        ),
+        (
+            "offline: where some view shows the difference, does the next view find it?",
+            [
+                "1 move, where a view shows the difference: chosen / random / truly best",
+                "starts there",
+                "offline, 1 move, chosen minus random next view: paper / belief",
+                "its ceiling",
+            ],
+        ),
+    ]
+}
+
+
 # the renderer gap: each figure on the rasterised and on the path-traced recordings of one config
 PATH_TRACED = "record.renderer=mitsuba"
 GAP_FIGURES = [
@@ -291,29 +316,9 @@ def markdown(rows: list[dict]) -> str:
     ]
     for stage, (title, cols) in TABLES.items():
         mine = [r for r in rows if r["stage"] == stage]
-        if not mine:
-            continue
-        lines += [
-            f"## {stage}: {title}",
-            "",
-            "| group | preset | overrides | encoder | " + " | ".join(c for c, _ in cols) + " | source | created |",
-            "|" + "---|" * (len(cols) + 6),
-        ]
-        configs = {}  # one line per artifact: configs that differ only where this stage does not look share it
-        for r in mine:
-            configs.setdefault((r["group"], r["key"]), []).append(
-                " ".join(f"`{o}`" for o in r["overrides"]) or "(default)"
-            )
-        for r in mine:
-            over = " / ".join(configs.pop((r["group"], r["key"]), []))
-            if not over:
-                continue
-            vals = " | ".join(_fmt(r["values"].get(c)) for c, _ in cols)
-            lines.append(
-                f"| `{r['group']}` | {r['preset']} | {over} | {r['encoder']} | {vals} | "
-                f"{r['source'] or '-'} | {(r['created'] or '-')[:10]} |"
-            )
-        lines.append("")
+        if mine:
+            for heading, shown in SHOWN.get(stage, [(title, [c for c, _ in cols])]):
+                lines += [f"## {stage}: {heading}", "", *_table(mine, shown), ""]
     gap = renderer_gap(rows)
     if gap:
         lines += ["## renderer gap: path-traced against rasterised recordings, the same config", "", gap, ""]
@@ -321,6 +326,27 @@ def markdown(rows: list[dict]) -> str:
     if enc:
         lines += [f"## encoders: the ranking by each encoder, `{NO_SAME_POSE}`", "", enc, ""]
     return "\n".join(lines)
+
+
+def _table(mine: list[dict], cols: list[str]) -> list[str]:
+    """The lines of one markdown table: a row per artifact, the columns ``cols`` of its values."""
+    lines = [
+        "| group | preset | overrides | encoder | " + " | ".join(cols) + " | source | created |",
+        "|" + "---|" * (len(cols) + 6),
+    ]
+    configs = {}  # one line per artifact: configs that differ only where this stage does not look share it
+    for r in mine:
+        configs.setdefault((r["group"], r["key"]), []).append(" ".join(f"`{o}`" for o in r["overrides"]) or "(default)")
+    for r in mine:
+        over = " / ".join(configs.pop((r["group"], r["key"]), []))
+        if not over:
+            continue
+        vals = " | ".join(_fmt(r["values"].get(c)) for c in cols)
+        lines.append(
+            f"| `{r['group']}` | {r['preset']} | {over} | {r['encoder']} | {vals} | "
+            f"{r['source'] or '-'} | {(r['created'] or '-')[:10]} |"
+        )
+    return lines
 
 
 def write(rows: list[dict], docs: Path = DOCS) -> Path:

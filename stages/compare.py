@@ -63,6 +63,8 @@ def run(ctx) -> dict:
             light[str(power)] = similarity.spearman(np.einsum("nd,nd->n", za, zb), enc_sim)
         metrics[a]["light_stability_spearman"] = light
         curves[a] = (amb, scores)
-    report.compare_figure(curves, cnn is not None, ctx.out / "compare.png")
+    report.compare_figure(
+        curves, cnn is not None, ctx.out / "compare.png", encoders.spec_of(ctx.inputs["encoder"])["kind"]
+    )
     store.write_json(ctx.out / "metrics.json", metrics)
     return metrics

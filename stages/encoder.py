@@ -46,8 +46,6 @@ def run(ctx) -> dict:
     e = ctx.cfg.encoder
     if e.kind == "aae":
         return train_aae(ctx)
-    if e.kind != "mobilenet":
-        raise ValueError(f"encoder.kind must be aae or mobilenet, got {e.kind!r}")
     weights = encoders.resolve_mobilenet_weights(e.get("weights"))
     shutil.copyfile(weights, ctx.out / encoders.MOBILENET_FILE)
     spec = {"kind": "mobilenet", "input_px": int(e.input_px), "blocks": int(e.blocks), "pool": int(e.pool)}

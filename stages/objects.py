@@ -67,7 +67,7 @@ def run(ctx) -> dict:
             objects.write_obj(mesh, ctx.out / name)
             Image.fromarray(mask).save(artifacts.diff_mask_file(ctx.out, name))
             listing.append({"name": name, "units": "m", "diff_mask": True})
-    elif group.source == "files":
+    else:  # "files" (the schema allows no other source)
         allow = bool(group.get("allow_external_textures", False))
         for obj in group.objects:
             mesh = meshes.check_mesh_file(Path(obj.mesh), allow_external_textures=allow)
@@ -80,8 +80,6 @@ def run(ctx) -> dict:
             listing.append(
                 {"name": obj.name, "units": obj.get("units", "auto"), "diff_mask": bool(obj.get("diff_mask"))}
             )
-    else:
-        raise ValueError(f"group {group.name!r}: source must be 'procedural' or 'files', got {group.source!r}")
     if len({o["name"] for o in listing}) != len(listing) or len(listing) < 2:
         raise ValueError(f"group {group.name!r}: needs two or more objects with distinct names")
     artifacts.write_objects(ctx.out, listing)

@@ -56,18 +56,16 @@ def checker(robot, box, seed: int, rolls: int = 1):
             return [r[0] for r in res], turned, np.array([r[3] for r in res])
 
         return check, panda.close
-    if robot.kind == "workspace":
 
-        def check(c):
-            ok = nbv.geometric_workspace(c, tuple(robot.elevation_deg), tuple(robot.azimuth_deg))
-            return (
-                [reachability.Reach(bool(o), np.zeros(7), 0.0, 0.0, "ok" if o else "workspace") for o in ok],
-                c,
-                np.zeros(len(c)),
-            )
+    def check(c):  # "workspace" (the schema allows no other kind)
+        ok = nbv.geometric_workspace(c, tuple(robot.elevation_deg), tuple(robot.azimuth_deg))
+        return (
+            [reachability.Reach(bool(o), np.zeros(7), 0.0, 0.0, "ok" if o else "workspace") for o in ok],
+            c,
+            np.zeros(len(c)),
+        )
 
-        return check, lambda: None
-    raise ValueError(f"active.robot.kind must be 'panda' or 'workspace', got {robot.kind!r}")
+    return check, lambda: None
 
 
 def run(ctx) -> dict:

@@ -34,8 +34,6 @@ def view_ambiguity(render_dir, rank_dir, name: str) -> np.ndarray:
 
 def run(ctx) -> dict:
     t = float(ctx.cfg.split.threshold)
-    if not 0.0 <= t <= 1.0:
-        raise ValueError(f"split.threshold must be in [0, 1] (1 keeps every view), got {t}")
     listing = artifacts.objects(ctx.inputs["render"])
     names = [o["name"] for o in listing]
     ranks = {n: artifacts.rank(ctx.inputs["rank"], n) for n in names}

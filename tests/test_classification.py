@@ -89,9 +89,6 @@ def test_split_that_leaves_an_object_without_views_is_an_error(tiny, tmp_path):
     )
     with pytest.raises(ValueError, match=r"leaves no training views for: blueberry \(least ambiguous view: 0.900\)"):
         split_stage.run(ctx)
-    ctx.cfg.split.threshold = 1.5
-    with pytest.raises(ValueError, match=r"must be in \[0, 1\]"):
-        split_stage.run(ctx)
 
 
 def test_classifier_writes_weights_that_load_and_is_seeded(tiny):

@@ -426,6 +426,8 @@ def test_make_passes_a_dict_in_args_unsplit(tmp_path):
         ("aae.max_steps=2.5", "aae.max_steps: must be an integer >= 1, got 2.5"),
         ("split.threshold=1.5", "split.threshold: must be a number >= 0 and <= 1, got 1.5"),
         ("active.aggregate=median", "active.aggregate: must be one of mean, max, got 'median'"),
+        ("encoder.kind=sift", "encoder.kind: must be one of aae, mobilenet, got 'sift'"),
+        ("active.robot.kind=ur5", "active.robot.kind: must be one of panda, workspace, got 'ur5'"),
     ],
 )
 @pytest.mark.slow

@@ -52,6 +52,9 @@ def test_report_page_has_every_section_and_its_images(shared):
             im.load()
             assert im.width > 0 and im.height > 0
     assert "not run yet: <code>make sweep" in text and 'src="active_moves.png"' in text  # the sweep alone was not run
+    encoder = text[text.index('<section id="encoder">') :].split("</section>")[0]
+    assert "<th>mobilenet</th>" in encoder and "reconstructions" not in encoder  # the encoder that ran, named
+    assert "AAE" not in text
     assert 'href="foodboxes/report/index.html"' in (runner.artifacts / "index.html").read_text()
 
 
@@ -120,7 +123,7 @@ def test_report_opens_in_headless_chromium_with_every_image_loaded(shared, tmp_p
         return re.search(r'data-images-loaded="(\d+)/(\d+)"', dom).groups(), re.findall(r'<section id="([^"]+)"', dom)
 
     (ok, total), sections = loaded()
-    assert ok == total and int(total) >= 5 and sections == [s[0] for s in SECTIONS]  # no AAE reconstructions by default
+    assert ok == total and int(total) >= 5 and sections == [s[0] for s in SECTIONS]
     next(page.parent.glob("rank_pairs_*.png")).unlink()  # a broken image is seen as one
     (ok2, total2), _ = loaded()
     assert int(ok2) == int(total2) - 1
@@ -304,3 +307,26 @@ def test_the_same_overrides_in_another_order_replace_a_configs_row():
         ([], 0.3),
         (["rank.a=1", "rank.b=2"], 0.2),
     ]
+
+
+def test_every_column_a_stage_collects_is_shown_in_exactly_one_of_its_tables():
+    from aoc import results
+
+    for stage, shown in results.SHOWN.items():
+        collected = [c for c, _ in results.TABLES[stage][1]]
+        placed = [c for _, cols in shown for c in cols]
+        assert sorted(placed) == sorted(collected), stage
+    row = {
+        "group": "g",
+        "stage": "active",
+        "preset": "cpu",
+        "overrides": [],
+        "encoder": "mobilenet",
+        "key": "k",
+        "source": "s",
+        "created": "2026-01-01",
+        "values": {"online": 0.9876, "starts there": 12},
+    }
+    md = results.markdown([row])
+    assert md.count("## active:") == len(results.SHOWN["active"])
+    assert "| 0.987 |" in md and "| 12 |" in md  # each figure lands in its own table

@@ -60,13 +60,15 @@ def ambiguity_curves(histories: dict[str, np.ndarray], normalize: str, path) -> 
     _save(fig, path)
 
 
-def compare_figure(curves, have_cnn: bool, path) -> None:
+def compare_figure(curves, have_cnn: bool, path, encoder: str) -> None:
+    """Each metric's similarity of the label-view pairs beside the ambiguity ``encoder`` (the kind
+    of encoder that ranked them) gave them."""
     plt = _pyplot()
     titles = {
         "mse": "pixel MSE (1 - mse)",
         "sift": "SIFT good-match share",
         "cnn": "CNN embedding (MobileNetV2, ImageNet)",
-        "encoder": "the encoder's similarity",
+        "encoder": f"the {encoder} encoder's similarity",
     }
     fig, axes = plt.subplots(2, 2, figsize=(9, 6))
     for ax, m in zip(axes.ravel(), ("mse", "sift", "cnn", "encoder")):
@@ -87,7 +89,7 @@ def compare_figure(curves, have_cnn: bool, path) -> None:
                 transform=ax.transAxes,
             )
         ax.set_title(titles[m], fontsize=9)
-        ax.set_xlabel("view pairs, by AAE ambiguity (dashed)", fontsize=8)
+        ax.set_xlabel(f"view pairs, by ambiguity ({encoder} encoder, dashed)", fontsize=8)
         ax.legend(fontsize=7)
     _save(fig, path)
 

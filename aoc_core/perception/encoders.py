@@ -154,13 +154,19 @@ class FeatureMapEncoder:
         return np.concatenate(out) if out else np.zeros((0, self.dim), np.float32)
 
 
+def spec_of(folder: Path) -> dict:
+    """What an ``encoder`` stage artifact holds: its ``kind`` (``aae``, ``mobilenet``) and settings."""
+    spec_path = Path(folder) / SPEC
+    if not spec_path.is_file():
+        raise EncoderError(f"{folder}: no {SPEC}; not an encoder artifact")
+    return json.loads(spec_path.read_text())
+
+
 def load(folder: Path):
     """The encoder of an ``encoder`` stage artifact folder."""
     folder = Path(folder)
     spec_path = folder / SPEC
-    if not spec_path.is_file():
-        raise EncoderError(f"{folder}: no {SPEC}; not an encoder artifact")
-    spec = json.loads(spec_path.read_text())
+    spec = spec_of(folder)
     if spec["kind"] == "aae":
         return AAEEncoder(folder / "aae.pt", spec["size"], spec["filters"], spec["latent"])
     if spec["kind"] == "mobilenet":

@@ -174,6 +174,7 @@ RULES: dict[str, object] = {
     "record.trajectories.active.elevations_deg": Numbers(-90.0, 90.0),
     "record.trajectories.active.radius_m": POS,
     "active.robot.kind": OneOf(("panda", "workspace")),
+    "encoder.kind": OneOf(("aae", "mobilenet")),
     "active.robot.restarts": POS_INT,
     "active.robot.rolls": POS_INT,
     "active.online.trials": POS_INT,
