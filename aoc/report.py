@@ -6,6 +6,7 @@ beside it (no network needed), and ``<artifacts>/index.html`` listing every grou
 A section whose stage has not run says so and names the make target.
 """
 
+import dataclasses
 import html
 import json
 import shutil
@@ -18,7 +19,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from aoc.app import cli, locate
-from aoc_core.data import store
+from aoc_core.data import metrics
 from aoc_core.perception import encoders
 
 SECTIONS = [  # (id, title, stage, pictures, what to run)
@@ -53,53 +54,50 @@ def section_body(sid, folder, out: Path, cfg) -> str:
         spec = encoders.spec_of(folder)
         parts.append(_table([[k, spec[k]] for k in spec], ["encoder", str(spec["kind"])]))
     if sid == "ground-truth":
-        m = store.read_verified_json(folder, "metrics.json")
+        m = metrics.read("rank", folder)
         keys = [
             "spearman_gt",
             "mean_ambiguity_nondiscriminative",
             "mean_ambiguity_discriminative",
             "orientation_median_error_deg",
         ]
-        parts.append(_table([[o] + [m[o].get(k) for k in keys] for o in m], ["object"] + keys))
+        rows = [[o] + [getattr(r, k) for k in keys] for o, r in m.objects.items()]
+        rows.append(["group_mean"] + [getattr(m.group_mean, k) for k in keys])
+        parts.append(_table(rows, ["object"] + keys))
     if sid == "comparison":
-        m = store.read_verified_json(folder, "metrics.json")
+        m = metrics.read("compare", folder)
         rows = [
-            [o, k, v["spearman_vs_ambiguity"], v["spearman_vs_ground_truth"]]
-            for o in m
-            if o != "cnn_weights"
-            for k, v in m[o].items()
-            if k != "light_stability_spearman"
+            [o, k, v.spearman_vs_ambiguity, v.spearman_vs_ground_truth]
+            for o, per in m.objects.items()
+            for k, v in per.items()
         ]
         parts.append(_table(rows, ["object", "metric", "Spearman vs ambiguity", "Spearman vs ground truth"]))
     if sid == "validation":
-        m = store.read_verified_json(folder, "metrics.json")
-        parts.append(
-            _table([[b["bucket"], b["accuracy"], b["n"]] for b in m["buckets"]], ["test views", "accuracy", "n"])
-        )
+        m = metrics.read("validate", folder)
+        parts.append(_table([[b.bucket, b.accuracy, b.n] for b in m.buckets], ["test views", "accuracy", "n"]))
     if sid == "active":
-        m = store.read_verified_json(folder, "metrics.json")
-        keys = [k for k in m if k.startswith("online") or k in ("n_trials", "policy")]
-        parts.append(_table([[k, m[k]] for k in keys], ["online", "value"]))
-        per = m.get("policies", {})
+        m = metrics.read("active", folder)
+        online = ["policy", "n_trials"] + [f.name for f in dataclasses.fields(m) if f.name.startswith("online")]
+        parts.append(_table([[k, getattr(m, k)] for k in online], ["online", "value"]))
         parts.append(
             _table(
                 [
                     [
                         n,
-                        p["online_accuracy"],
-                        p["mean_moves"],
-                        p["ece"],
-                        p["nll"],
-                        " / ".join(f"{v:.3f}" for v in p["accuracy_vs_moves"]),
+                        p.online_accuracy,
+                        p.mean_moves,
+                        p.ece,
+                        p.nll,
+                        " / ".join(f"{v:.3f}" for v in p.accuracy_vs_moves),
                     ]
-                    for n, p in per.items()
+                    for n, p in m.policies.items()
                 ],
                 ["policy (same trials)", "online accuracy", "mean moves", "ECE", "NLL", "accuracy after 0/1/2/3 moves"],
             )
         )
         parts.append(
             _table(
-                [["NBV"] + m["offline_nbv_success"], ["random"] + m["offline_random_success"]],
+                [["NBV"] + m.offline_nbv_success, ["random"] + m.offline_random_success],
                 ["offline success", "0 moves", "1", "2", "3"],
             )
         )

@@ -23,7 +23,7 @@ from pathlib import Path
 from omegaconf import DictConfig
 
 from aoc.app import ROOT, cli, locate
-from aoc_core.data import store
+from aoc_core.data import metrics, store
 
 DOCS = ROOT / "docs"
 DOCS_ENV = "AOC_RESULTS_DIR"  # where results.json/.md go instead of docs/ (tests)
@@ -43,83 +43,89 @@ NOT_CONFIG = {
 
 
 def _object_mean(metric: str):
-    """The mean over objects of one metric's Spearman with the ambiguity (compare's metrics.json)."""
+    """The mean over objects of one metric's Spearman with the ambiguity (the compare stage's)."""
 
-    def get(m):
-        vals = [v[metric]["spearman_vs_ambiguity"] for k, v in m.items() if isinstance(v, dict) and metric in v]
+    def get(m: metrics.Compare):
+        vals = [per[metric].spearman_vs_ambiguity for per in m.objects.values() if metric in per]
         return float(sum(vals) / len(vals)) if vals else None
 
     return get
 
 
-def _gap_at_one_move(m: dict, name: str) -> float | None:
+def _gap_at_one_move(m: metrics.Active, name: str) -> float | None:
     """How much policy ``name``'s next view beats a random next view (its own evidence and stop
     rule) after one move on the recorded circles (the active stage's ``offline.policies``)."""
-    p = _get(m, ("offline", "policies", name))
+    p = m.offline.policies.get(name)
     return p["nbv"][1] - p["random"][1] if p and len(p.get("nbv", [])) > 1 else None
 
 
-def _gap_ceiling(m: dict) -> float | None:
+def _gap_ceiling(m: metrics.Active) -> float | None:
     """The most ``active.policy``'s next view can beat a random one by after one move, if it did as
     well as the random one where no pose truly shows the difference (there the answer is luck):
     the share of starts where some pose shows it, times what the random next view leaves wrong there."""
-    reach, off = m.get("offline_reachable"), m.get("offline")
-    if not reach or not off or not off.get("starts") or len(reach.get("random", [])) < 2:
+    reach, off = m.offline_reachable, m.offline
+    if not reach or not off.starts or len(reach.get("random", [])) < 2:
         return None
-    return reach["starts"] / off["starts"] * (1.0 - reach["random"][1])
+    return reach["starts"] / off.starts * (1.0 - reach["random"][1])
 
 
-# stage -> (title, [(column, path of keys in metrics.json, or a function of it)])
+def _at(d: dict | None, key: str):
+    return (d or {}).get(key)
+
+
+def _policy(name: str, what: str):
+    return lambda m: getattr(m.policies[name], what) if name in m.policies else None
+
+
+# stage -> (title, [(column, its figure as a function of the stage's typed metrics)])
 TABLES = {
     "rank": (
         "Ranking: ambiguity of the label views against the difference masks",
         [
-            ("spearman_gt", ("group_mean", "spearman_gt")),
-            ("ambiguity, non-discriminative views", ("group_mean", "mean_ambiguity_nondiscriminative")),
-            ("ambiguity, discriminative views", ("group_mean", "mean_ambiguity_discriminative")),
-            ("codebook median error (deg)", ("group_mean", "orientation_median_error_deg")),
+            ("spearman_gt", lambda m: m.group_mean.spearman_gt),
+            ("ambiguity, non-discriminative views", lambda m: m.group_mean.mean_ambiguity_nondiscriminative),
+            ("ambiguity, discriminative views", lambda m: m.group_mean.mean_ambiguity_discriminative),
+            ("codebook median error (deg)", lambda m: m.group_mean.orientation_median_error_deg),
         ],
     ),
     "validate": (
         "Classifier on the recorded frames, by the ambiguity of the true view",
         [
-            ("< 0.25", ("accuracy", "lt_0.25")),
-            ("n", ("n", "lt_0.25")),
-            ("< 0.5", ("accuracy", "lt_0.5")),
-            ("n ", ("n", "lt_0.5")),
-            ("< 0.75", ("accuracy", "lt_0.75")),
-            ("all", ("accuracy", "all")),
-            ("one class", ("one_class_fraction",)),
-            ("RGB-D detector: IoU >= 0.7", ("detector", "iou_ge_0.7")),
-            ("median IoU", ("detector", "median_iou")),
-            ("position error (m)", ("detector", "median_position_error_m")),
+            ("< 0.25", lambda m: m.accuracy.get("lt_0.25")),
+            ("n", lambda m: m.n.get("lt_0.25")),
+            ("< 0.5", lambda m: m.accuracy.get("lt_0.5")),
+            ("n ", lambda m: m.n.get("lt_0.5")),
+            ("< 0.75", lambda m: m.accuracy.get("lt_0.75")),
+            ("all", lambda m: m.accuracy.get("all")),
+            ("one class", lambda m: m.one_class_fraction),
+            ("RGB-D detector: IoU >= 0.7", lambda m: _at(m.detector, "iou_ge_0.7")),
+            ("median IoU", lambda m: _at(m.detector, "median_iou")),
+            ("position error (m)", lambda m: _at(m.detector, "median_position_error_m")),
         ],
     ),
     "active": (
         "Active classification (online: simulated trials; offline: the recorded circles)",
         [
-            ("policy", ("policy",)),
-            ("online", ("online_accuracy",)),
-            ("mean moves", ("online_mean_moves",)),
-            ("paper", ("policies", "paper", "online_accuracy")),
-            ("belief", ("policies", "belief", "online_accuracy")),
-            ("belief moves", ("policies", "belief", "mean_moves")),
-            ("random next view", ("online_random_accuracy",)),
-            ("no move", ("online_nomove_accuracy",)),
-            ("fused", ("online_fused_accuracy",)),
-            ("position from depth", ("online_detected_accuracy",)),
-            ("ECE paper / belief", lambda m: [_get(m, ("policies", n, "ece")) for n in ("paper", "belief")]),
-            ("trials", ("n_trials",)),
-            ("offline 0/1/2/3 moves", ("offline_nbv_success",)),
-            ("offline random", ("offline_random_success",)),
-            ("offline, truly best next view", ("offline_best_view_success",)),
+            ("policy", lambda m: m.policy),
+            ("online", lambda m: m.online_accuracy),
+            ("mean moves", lambda m: m.online_mean_moves),
+            ("paper", _policy("paper", "online_accuracy")),
+            ("belief", _policy("belief", "online_accuracy")),
+            ("belief moves", _policy("belief", "mean_moves")),
+            ("random next view", lambda m: m.online_random_accuracy),
+            ("no move", lambda m: m.online_nomove_accuracy),
+            ("fused", lambda m: m.online_fused_accuracy),
+            ("position from depth", lambda m: m.online_detected_accuracy),
+            ("ECE paper / belief", lambda m: [_policy(n, "ece")(m) for n in ("paper", "belief")]),
+            ("trials", lambda m: m.n_trials),
+            ("offline 0/1/2/3 moves", lambda m: m.offline_nbv_success),
+            ("offline random", lambda m: m.offline_random_success),
+            ("offline, truly best next view", lambda m: m.offline_best_view_success),
             (
                 "1 move, where a view shows the difference: chosen / random / truly best",
-                lambda m: [
-                    (_get(m, ("offline_reachable", k)) or [None, None])[1] for k in ("nbv", "random", "best_view")
-                ],
+                lambda m: [(m.offline_reachable.get(k) or [None, None])[1] for k in ("nbv", "random", "best_view")],
             ),
-            ("starts there", ("offline_reachable", "starts")),
+            ("starts there", lambda m: m.offline_reachable.get("starts")),
             (
                 "offline, 1 move, chosen minus random next view: paper / belief",
                 lambda m: [_gap_at_one_move(m, n) for n in ("paper", "belief")],
@@ -190,16 +196,6 @@ BLOCK = BLOCKS["renderer-gap"]
 BLOCK_PAGES = {"renderer-gap": "recordings.md", "encoders": "encoder.md"}  # the docs page each block is in
 
 
-def _get(d, path):
-    if callable(path):
-        return path(d)
-    for part in path:
-        if not isinstance(d, dict) or part not in d:
-            return None
-        d = d[part]
-    return d
-
-
 def _fmt(v) -> str:
     if v is None:
         return "-"
@@ -218,10 +214,10 @@ def collect(cfg: DictConfig, groups: list[str], preset: str, overrides: list[str
     for group in groups:
         c = compose(group, preset, [*overrides, f"artifacts_dir={cfg.artifacts_dir}"])
         for stage, (folder, done) in locate(c, "all").items():
-            if stage not in TABLES or not done or not (folder / "metrics.json").is_file():
+            if stage not in TABLES or not done:
                 continue
             manifest = store.read_manifest(folder)
-            metrics = store.read_verified_json(folder, "metrics.json")
+            typed = metrics.read(stage, folder)
             rows.append(
                 {
                     "group": group,
@@ -233,7 +229,7 @@ def collect(cfg: DictConfig, groups: list[str], preset: str, overrides: list[str
                     "source": manifest.get("source"),
                     "created": manifest.get("created"),
                     "wall_s": manifest.get("wall_s"),
-                    "values": {col: _get(metrics, path) for col, path in TABLES[stage][1]},
+                    "values": {col: get(typed) for col, get in TABLES[stage][1]},
                 }
             )
     return rows

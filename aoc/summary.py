@@ -16,7 +16,7 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from aoc.app import ROOT, cli
-from aoc_core.data import artifacts, report, store
+from aoc_core.data import artifacts, metrics, report, store
 from aoc_core.runner.pipeline import run_keyed
 
 NAME = "summary"
@@ -58,16 +58,14 @@ def collect(inputs: dict[str, Path], thresholds: list[float]) -> tuple[list[dict
     rows, found = [], {}
     for t in thresholds:
         validate = inputs[f"validate@{t:g}"]
-        metrics = store.read_verified_json(validate, "metrics.json")
+        m = metrics.read("validate", validate)
         found[t] = {
             "validate": validate.name,
             "path": str(validate),
             "train_fraction": kept_fractions(inputs[f"split@{t:g}"]),
-            "one_class_fraction": metrics["one_class_fraction"],
+            "one_class_fraction": m.one_class_fraction,
         }
-        rows += [
-            {"threshold": t, "bucket": b["bucket"], "accuracy": b["accuracy"], "n": b["n"]} for b in metrics["buckets"]
-        ]
+        rows += [{"threshold": t, "bucket": b.bucket, "accuracy": b.accuracy, "n": b.n} for b in m.buckets]
     return rows, found
 
 

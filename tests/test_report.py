@@ -163,8 +163,10 @@ def test_results_tables_are_the_metrics_files_of_the_current_config(shared, tmp_
         f"| `foodboxes` | tiny | (default) | mobilenet | {math.floor(gt * 1000 + 1e-9) / 1000:.3f} |" in text
     )  # cut, not rounded
     active = next(r for r in rows if r["stage"] == "active")
-    m = json.loads((shared.artifacts / "foodboxes" / "active" / active["key"] / "metrics.json").read_text())
     from aoc import results  # the row's figures are this artifact's (the formulas: the test below)
+    from aoc_core.data import metrics
+
+    m = metrics.read("active", shared.artifacts / "foodboxes" / "active" / active["key"])
 
     gap = active["values"]["offline, 1 move, chosen minus random next view: paper / belief"]
     assert gap == [results._gap_at_one_move(m, n) for n in ("paper", "belief")] and gap[0] is not None
@@ -176,12 +178,14 @@ def test_results_tables_are_the_metrics_files_of_the_current_config(shared, tmp_
 
 
 def test_the_gap_over_a_random_next_view_and_its_ceiling_on_known_numbers():
+    from types import SimpleNamespace
+
     from aoc import results
 
-    m = {
-        "offline": {"starts": 100, "policies": {"belief": {"nbv": [0.5, 0.9], "random": [0.5, 0.7]}}},
-        "offline_reachable": {"starts": 60, "random": [0.5, 0.75]},
-    }
+    m = SimpleNamespace(  # the two parts of the active stage's metrics these figures read
+        offline=SimpleNamespace(starts=100, policies={"belief": {"nbv": [0.5, 0.9], "random": [0.5, 0.7]}}),
+        offline_reachable={"starts": 60, "random": [0.5, 0.75]},
+    )
     assert results._gap_at_one_move(m, "belief") == pytest.approx(0.2)
     assert results._gap_at_one_move(m, "paper") is None
     assert results._gap_ceiling(m) == pytest.approx(0.6 * 0.25)  # 60 of 100 starts, a quarter wrong there
