@@ -19,8 +19,8 @@ class Observed:
     names = ["a", "b"]
     labels = [(CENTRES, AMB), (CENTRES, AMB)]  # both objects' label views: ambiguous but for the middle pose
     memory = False
+    tables = policy.Tables(names, labels, rows=[], R9=[], top_k=1, temperature=0.02)
     decide = inference.ActiveClassifier.decide
-    world_hypotheses = inference.ActiveClassifier.world_hypotheses
 
     def __init__(self, pol):
         self.policy = pol

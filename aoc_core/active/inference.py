@@ -291,11 +291,15 @@ class ActiveClassifier:
             out += [(n, fix @ book.R[i], float(s)) for i, s in zip(best, sims)]  # best first
         return out
 
+    @property
+    def tables(self) -> policy_module.Tables:
+        """What the policy is handed besides the views: the group's objects, label views and codebooks."""
+        return policy_module.Tables(self.names, self.labels, self._rows_np, self._R9, self.top_k, self.temperature)
+
     def similarity_at(self, j: int, R_m2c: np.ndarray, z: np.ndarray) -> np.ndarray:
         """The similarity of embedding ``z (D,)`` to object ``j``'s codebook entry nearest each of
-        the rotations ``R_m2c (M, 3, 3)`` (the entry of the largest trace of ``R_entry^T R``)."""
-        idx = np.argmax(np.asarray(R_m2c).reshape(len(R_m2c), 9) @ self._R9[j], axis=1)
-        return self._rows_np[j][idx] @ z
+        the rotations ``R_m2c (M, 3, 3)``."""
+        return self.tables.similarity_at(j, R_m2c, z)
 
     def _threads(self):
         """torch on ``threads`` threads inside (one by default: one picture is too little work to share)."""
@@ -309,10 +313,11 @@ class ActiveClassifier:
         objs = np.array([self.names.index(n) for n, _ in self._pool])
         R_wo = np.stack([R for _, R in self._pool])
         score = np.zeros(len(objs))
+        tables = self.tables
         for z, Rw2c, fix in self._views:
             for j in range(len(self.codebooks)):
                 sel = objs == j
-                score[sel] += self.similarity_at(j, fix.T @ Rw2c @ R_wo[sel], z)
+                score[sel] += tables.similarity_at(j, fix.T @ Rw2c @ R_wo[sel], z)
         score /= len(self._views)
         out = []
         for j, n in enumerate(self.names):
@@ -328,7 +333,7 @@ class ActiveClassifier:
 
     def world_hypotheses(self, hyps, R_c2w):
         """Object indices ``(H,)`` and object-to-world rotations ``(H, 3, 3)`` of hypotheses in a view."""
-        return np.array([self.names.index(h[0]) for h in hyps]), np.stack([R_c2w @ h[1] for h in hyps])
+        return self.tables.world_hypotheses(hyps, R_c2w)
 
     # ------------------------------------------------------------------ the step
     def locate(
@@ -442,8 +447,9 @@ class ActiveClassifier:
     def decide(self, obs: dict, candidates: nbv.Candidates | None, object_position: np.ndarray) -> Decision:
         """The second half of :meth:`step`: the policy takes in what :meth:`observe` said about the
         new view and decides from every view since :meth:`reset`."""
-        self.policy.update(self, obs)
-        choice = self.policy.decide(self, candidates, np.asarray(object_position, float))
+        tables = self.tables
+        self.policy.update(tables, obs)
+        choice = self.policy.decide(tables, candidates, np.asarray(object_position, float))
         paper = isinstance(getattr(self.policy, "base", self.policy), policy_module.PaperPolicy)
         d = Decision(
             choice.kind,

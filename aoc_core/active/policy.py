@@ -24,8 +24,9 @@ loop's limits (moves, revisits, motion cost, when to stop) are the policy's own 
   baseline every next-view choice is measured against); :class:`GivenNextView`: the same with the
   next views given in order (the truly least ambiguous first: a next-view choice that knew the truth).
 
-Everything here works on cached per-view tables (embeddings, codebooks, label-view ambiguities):
-nothing is rendered in the loop. :func:`calibration` scores how far the final class probabilities
+A policy decides from the data it is handed: the views, and the group's :class:`Tables` (the
+objects, their label-view ambiguities and codebooks), computed before the loop. Nothing is
+rendered or encoded in it. :func:`calibration` scores how far the final class probabilities
 of a set of trials are from their accuracy.
 """
 
@@ -36,6 +37,30 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from aoc_core.active import checks, nbv
+
+
+@dataclass(frozen=True)
+class Tables:
+    """What a policy knows of the group besides the views: the objects, each one's label views
+    (``(directions (L, 3), ambiguity (L,))``), its codebook's rows and their rotations (``R9``:
+    ``(9, N)``, the rotations flattened), the hypotheses per object, and the similarity temperature."""
+
+    names: list
+    labels: list
+    rows: list
+    R9: list
+    top_k: int
+    temperature: float
+
+    def similarity_at(self, j: int, R_m2c: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """The similarity of embedding ``z (D,)`` to object ``j``'s codebook entry nearest each of
+        the rotations ``R_m2c (M, 3, 3)`` (the entry of the largest trace of ``R_entry^T R``)."""
+        idx = np.argmax(np.asarray(R_m2c).reshape(len(R_m2c), 9) @ self.R9[j], axis=1)
+        return self.rows[j][idx] @ z
+
+    def world_hypotheses(self, hyps, R_c2w):
+        """Object indices ``(H,)`` and object-to-world rotations ``(H, 3, 3)`` of hypotheses in a view."""
+        return np.array([self.names.index(h[0]) for h in hyps]), np.stack([R_c2w @ h[1] for h in hyps])
 
 
 @dataclass
@@ -82,7 +107,7 @@ class PaperPolicy:
         self.views: list[dict] = []
         self.evidence = None
 
-    def update(self, model, view: dict) -> None:
+    def update(self, tables, view: dict) -> None:
         self.views.append(view)
         w = fused_evidence([view])
         self.evidence = w if self.evidence is None else self.evidence + w
@@ -90,11 +115,11 @@ class PaperPolicy:
     def probs(self) -> np.ndarray:
         return _softmax(self.evidence) if self.fuse else self.views[-1]["probs"]
 
-    def expected(self, model, view: dict, candidates: nbv.Candidates, target: np.ndarray) -> np.ndarray:
-        objs, R_wo = model.world_hypotheses(view["hypotheses"], view["R_c2w"])
-        return nbv.expected_ambiguity(objs, R_wo, candidates.centres, target, model.labels, self.aggregate)
+    def expected(self, tables, view: dict, candidates: nbv.Candidates, target: np.ndarray) -> np.ndarray:
+        objs, R_wo = tables.world_hypotheses(view["hypotheses"], view["R_c2w"])
+        return nbv.expected_ambiguity(objs, R_wo, candidates.centres, target, tables.labels, self.aggregate)
 
-    def decide(self, model, candidates: nbv.Candidates | None, target: np.ndarray) -> Choice:
+    def decide(self, tables, candidates: nbv.Candidates | None, target: np.ndarray) -> Choice:
         view, probs = self.views[-1], self.probs()
         if (
             candidates is None
@@ -103,7 +128,7 @@ class PaperPolicy:
             or len(self.views) > self.max_moves
         ):
             return Choice("classify", probs)
-        cost = self.expected(model, view, candidates, target)
+        cost = self.expected(tables, view, candidates, target)
         total = cost + self.motion_cost * np.linalg.norm(candidates.centres - view["centre"], axis=1)
         if np.linalg.norm(candidates.centres[int(np.argmin(total))] - view["centre"]) < 1e-3:
             return Choice("classify", probs, score=cost)  # the current pose is the best there is
@@ -138,38 +163,38 @@ class BeliefPolicy:
         self.cls = None  # (views, J) the classifier's log posteriors
         self.amb = np.zeros(0)  # (views,) expected ambiguity of each view under the belief
 
-    def _scores(self, model, view: dict, objs: np.ndarray, R_wo: np.ndarray) -> np.ndarray:
+    def _scores(self, tables, view: dict, objs: np.ndarray, R_wo: np.ndarray) -> np.ndarray:
         """Log likelihood of hypotheses ``(objs, R_wo)`` in one view: the similarity of the view's
         embedding to its codebook's entry at the rotation each hypothesis predicts there, / T."""
-        T = self.temperature if self.temperature is not None else model.temperature
+        T = self.temperature if self.temperature is not None else tables.temperature
         out = np.zeros(len(objs))
         R_m2c = view["fix"].T @ view["R_w2c"] @ R_wo
-        for j in range(len(model.codebooks)):
+        for j in range(len(tables.names)):
             sel = objs == j
             if sel.any():
-                out[sel] = model.similarity_at(j, R_m2c[sel], view["z"])
+                out[sel] = tables.similarity_at(j, R_m2c[sel], view["z"])
         return out / T
 
-    def update(self, model, view: dict) -> None:
-        new_objs, new_R = model.world_hypotheses(view["hypotheses"], view["R_c2w"])
-        old = [self._scores(model, v, new_objs, new_R) for v in self.views]  # the new hypotheses in earlier views
+    def update(self, tables, view: dict) -> None:
+        new_objs, new_R = tables.world_hypotheses(view["hypotheses"], view["R_c2w"])
+        old = [self._scores(tables, v, new_objs, new_R) for v in self.views]  # the new hypotheses in earlier views
         self.objs, self.R_wo = np.concatenate([self.objs, new_objs]), np.concatenate([self.R_wo, new_R])
         self.loglik = np.hstack([self.loglik, np.array(old).reshape(len(self.views), len(new_objs))])
-        self.loglik = np.vstack([self.loglik, self._scores(model, view, self.objs, self.R_wo)[None]])
+        self.loglik = np.vstack([self.loglik, self._scores(tables, view, self.objs, self.R_wo)[None]])
         self.views.append(view)
-        post = self.hypothesis_posterior(model, with_classifier=False)
-        a = float(post @ self._label_ambiguity(model, view["centre"][None], view["target"])[:, 0])
+        post = self.hypothesis_posterior(tables, with_classifier=False)
+        a = float(post @ self._label_ambiguity(tables, view["centre"][None], view["target"])[:, 0])
         self.amb = np.append(self.amb, a)
         row = _log(view["probs"])[None]
         self.cls = row if self.cls is None else np.vstack([self.cls, row])
 
-    def _label_ambiguity(self, model, centres: np.ndarray, target: np.ndarray) -> np.ndarray:
+    def _label_ambiguity(self, tables, centres: np.ndarray, target: np.ndarray) -> np.ndarray:
         """``(H, N)``: the ambiguity of each candidate's view under each pooled hypothesis."""
         v = centres - target
         v = v / np.linalg.norm(v, axis=1, keepdims=True)
         out = np.empty((len(self.objs), len(centres)))
         for h, (j, R) in enumerate(zip(self.objs, self.R_wo)):
-            out[h] = nbv.view_ambiguity(*model.labels[j], v @ R)
+            out[h] = nbv.view_ambiguity(*tables.labels[j], v @ R)
         return out
 
     def _view_weights(self) -> np.ndarray:
@@ -185,15 +210,15 @@ class BeliefPolicy:
             return np.zeros(n_classes)
         return self.classifier_weight * (self._view_weights()[:, None] * self.cls).sum(0)
 
-    def hypothesis_posterior(self, model, with_classifier: bool = True) -> np.ndarray:
+    def hypothesis_posterior(self, tables, with_classifier: bool = True) -> np.ndarray:
         """``(H,)`` posterior of the pooled hypotheses: each object's hypotheses share its prior.
         With ``evidence="classifier"`` the codebooks' likelihoods are normalised within each object
         (they say which orientation, not which object), and only the classifier moves the objects;
         with ``evidence="weighted"`` see :meth:`_weighted_posterior`."""
-        J = len(model.names)
+        J = len(tables.names)
         counts = np.bincount(self.objs, minlength=J).astype(float)
         if self.evidence == "weighted":
-            return self._weighted_posterior(model, counts, with_classifier)
+            return self._weighted_posterior(tables, counts, with_classifier)
         logp = self.loglik.sum(0) - np.log(counts[self.objs])
         if self.evidence == "classifier":
             for j in range(J):
@@ -205,14 +230,14 @@ class BeliefPolicy:
             logp = logp + self._class_log_evidence(J)[self.objs]
         return _softmax(logp)
 
-    def _weighted_posterior(self, model, counts: np.ndarray, with_classifier: bool) -> np.ndarray:
+    def _weighted_posterior(self, tables, counts: np.ndarray, with_classifier: bool) -> np.ndarray:
         """``evidence="weighted"``: each view's codebook likelihood split into what it says about the
         orientation (within each object) and about the object (each object's log-sum-exp), the
         latter weighted by 1 - the view's ambiguity under the belief, as the classifier's posteriors
         are: at a view that shows no difference the other object imitates this one, so its
         likelihood ratio between the objects is noise. A view not weighted yet counts for its
         orientation only."""
-        J = len(model.names)
+        J = len(tables.names)
         w = np.zeros(len(self.loglik))
         w[: len(self.amb)] = self._view_weights()
         per_object = np.full((len(self.loglik), J), -np.inf)
@@ -229,11 +254,11 @@ class BeliefPolicy:
             logp = logp + self._class_log_evidence(J)[self.objs]
         return _softmax(logp)
 
-    def probs_of(self, model) -> np.ndarray:
-        return np.bincount(self.objs, weights=self.hypothesis_posterior(model), minlength=len(model.names))
+    def probs_of(self, tables) -> np.ndarray:
+        return np.bincount(self.objs, weights=self.hypothesis_posterior(tables), minlength=len(tables.names))
 
-    def decide(self, model, candidates: nbv.Candidates | None, target: np.ndarray) -> Choice:
-        probs = self.probs_of(model)
+    def decide(self, tables, candidates: nbv.Candidates | None, target: np.ndarray) -> Choice:
+        probs = self.probs_of(tables)
         if (
             candidates is None
             or not len(candidates)
@@ -241,14 +266,14 @@ class BeliefPolicy:
             or len(self.views) > self.max_moves
         ):
             return Choice("classify", probs)
-        post = self.hypothesis_posterior(model)
+        post = self.hypothesis_posterior(tables)
         if self.plan == "top_k":  # each object's top_k hypotheses, equally: robust to a confident wrong orientation
             w = np.zeros_like(post)
-            for j in range(len(model.names)):
+            for j in range(len(tables.names)):
                 sel = np.flatnonzero(self.objs == j)
-                w[sel[np.argsort(-post[sel], kind="stable")[: model.top_k]]] = 1.0
+                w[sel[np.argsort(-post[sel], kind="stable")[: tables.top_k]]] = 1.0
             post = w / w.sum()
-        discriminative = post @ (1.0 - self._label_ambiguity(model, candidates.centres, target))
+        discriminative = post @ (1.0 - self._label_ambiguity(tables, candidates.centres, target))
         gain = discriminative * (1.0 - probs.max())
         value = gain - self.motion_cost * np.linalg.norm(candidates.centres - self.views[-1]["centre"], axis=1)
         value[~_unvisited(candidates, [v["centre"] for v in self.views])] = -np.inf
@@ -267,11 +292,11 @@ class _OtherNextView:
     def reset(self) -> None:
         self.base.reset()
 
-    def update(self, model, view: dict) -> None:
-        self.base.update(model, view)
+    def update(self, tables, view: dict) -> None:
+        self.base.update(tables, view)
 
-    def decide(self, model, candidates: nbv.Candidates | None, target: np.ndarray) -> Choice:
-        choice = self.base.decide(model, candidates, target)
+    def decide(self, tables, candidates: nbv.Candidates | None, target: np.ndarray) -> Choice:
+        choice = self.base.decide(tables, candidates, target)
         if choice.kind != "move":
             return choice
         return Choice("move", choice.probs, self.pick(_unvisited(candidates, [v["centre"] for v in self.base.views])))
