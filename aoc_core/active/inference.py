@@ -250,10 +250,7 @@ class ActiveClassifier:
         crops are, or without one a square around the projection of the object's bounding sphere."""
         if self.detector is not None or box is not None:
             return bop.square_box(self.detect(rgb) if box is None else np.asarray(box, float), self.crop_scale)
-        z = t_obj_cam[2]
-        c = (K[:2, :2] @ t_obj_cam[:2]) / z + K[:2, 2] + 0.5
-        half = self.crop_scale * K[0, 0] * self.radius / z * 0.8
-        return np.array([c[0] - half, c[1] - half, c[0] + half, c[1] + half])
+        return bop.sphere_box(K, t_obj_cam, self.radius, self.crop_scale)
 
     def crop(self, rgb: np.ndarray, K: np.ndarray, t_obj_cam: np.ndarray, box: np.ndarray | None = None) -> np.ndarray:
         """The crop the AAE and the classifier see: the detector's box, or from the known position

@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from aoc_core.sim import geometry
+
 
 class BopError(ValueError):
     """A BOP folder is missing a file or holds a value of the wrong shape; says which."""
@@ -280,12 +282,21 @@ def write_json(path: Path, obj) -> None:
 def box_from_pose(
     K: np.ndarray, R_m2c: np.ndarray, t_m2c: np.ndarray, points: np.ndarray, crop_scale: float
 ) -> np.ndarray:
-    """The square ``(x0, y0, x1, y1)`` (pixel-edge coordinates) around the projection of the
-    model ``points (N, 3)`` under the pose, ``crop_scale`` times its longer side: the same crop
-    as the training renders (:meth:`aoc_core.sim.render.Renderer.crop_intrinsics`)."""
-    p = points @ R_m2c.T + t_m2c
-    uv = p[:, :2] / p[:, 2:3] * np.array([K[0, 0], K[1, 1]]) + K[:2, 2] + 0.5
-    return square_box(np.concatenate([uv.min(0), uv.max(0)]), crop_scale)
+    """The square ``(x0, y0, x1, y1)`` of :func:`projected_square`: the same crop as the training
+    renders (:meth:`aoc_core.sim.render.Renderer.crop_intrinsics`)."""
+    return square_box(np.concatenate(geometry.projected_bounds(K, R_m2c, t_m2c, points)), crop_scale)
+
+
+SPHERE_SHARE = 0.8  # a first guess: an object's silhouette is smaller than its bounding sphere's
+
+
+def sphere_box(K: np.ndarray, t_obj_cam: np.ndarray, radius: float, crop_scale: float) -> np.ndarray:
+    """A first square around an object of bounding-sphere ``radius`` at ``t_obj_cam`` (camera
+    frame), before its orientation is known (:meth:`ActiveClassifier.crop` then takes the box of its hull)."""
+    z = t_obj_cam[2]
+    c = (K[:2, :2] @ t_obj_cam[:2]) / z + K[:2, 2] + 0.5
+    half = crop_scale * K[0, 0] * radius / z * SPHERE_SHARE
+    return np.array([c[0] - half, c[1] - half, c[0] + half, c[1] + half])
 
 
 def box_from_mask(mask: np.ndarray, crop_scale: float) -> np.ndarray:

@@ -94,3 +94,21 @@ def rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
     M = np.einsum("...ji,...jk->...ik", Ra, Rb)
     cos = (np.trace(M, axis1=-2, axis2=-1) - 1.0) / 2.0
     return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def projected_square(
+    K: np.ndarray, R_m2c: np.ndarray, t_m2c: np.ndarray, points: np.ndarray, crop_scale: float
+) -> tuple[np.ndarray, float]:
+    """The corner ``(x0, y0)`` and the side of the square around the projection of the model
+    ``points (N, 3)`` under the pose, ``crop_scale`` times its longer side (pixel-edge
+    coordinates): the crop of every training render and of every known-pose crop."""
+    lo, hi = projected_bounds(K, R_m2c, t_m2c, points)
+    side = crop_scale * float((hi - lo).max())
+    return (lo + hi) / 2 - side / 2, side
+
+
+def projected_bounds(K, R_m2c, t_m2c, points) -> tuple[np.ndarray, np.ndarray]:
+    """The lowest and highest pixel-edge coordinates of the projected ``points (N, 3)``."""
+    p = points @ R_m2c.T + t_m2c
+    uv = p[:, :2] / p[:, 2:3] * np.array([K[0, 0], K[1, 1]]) + K[:2, 2] + 0.5
+    return uv.min(0), uv.max(0)

@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from aoc_core.sim import geometry
+
 _GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])  # OpenGL camera axes (y up, -z forward) <-> OpenCV
 
 
@@ -194,11 +196,7 @@ class Renderer:
 
     def crop_intrinsics(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
         """Intrinsics of the square crop around the projected hull under pose (R, t), ``(3, 3)``."""
-        p = self.hull @ R.T + t
-        uv = p[:, :2] / p[:, 2:3] * self.K_full[0, 0] + self.K_full[:2, 2] + 0.5  # pixel-edge coords
-        lo, hi = uv.min(0), uv.max(0)
-        side = self.s.crop_scale * float((hi - lo).max())
-        corner = (lo + hi) / 2 - side / 2
+        corner, side = geometry.projected_square(self.K_full, R, t, self.hull, self.s.crop_scale)
         scale = self.s.size / side
         f = self.K_full[0, 0] * scale
         c = (self.K_full[:2, 2] + 0.5 - corner) * scale - 0.5
