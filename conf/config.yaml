@@ -170,6 +170,13 @@ hypotheses:            # `make hypotheses`: the orientation hypotheses on the re
   ks: [1, 3, 10]       # the best hypothesis of the k best, and the estimated ambiguity from k per object
   every: 3            # every n-th recorded active frame
 
+serve:                 # `make serve`: the classifier of this config over a websocket (aoc_client on the robot)
+  host: 127.0.0.1      # 0.0.0.0 (other machines) only with an api_key
+  port: 8765
+  api_key: ${oc.env:AOC_API_KEY,null}  # clients send it as the X-API-Key header; set it in the environment
+  max_message_mb: 16   # a request larger than this is refused (a 640 x 480 frame with depth is about 2.2 MB)
+  threads: null        # steps at once (each on one torch thread); null: the usable cores
+  sessions: 8          # independent beliefs one connection may hold
 record:                # simulated robot-camera recordings in the BOP format
   camera:              # RealSense D415-like colour camera at 640 x 480
     width: 640

@@ -30,24 +30,12 @@ OUTPUTS = ["metrics.json", "trials.csv", "offline.csv", "offline.png", "moves.pn
 OPTIONAL = ["trial.png"]  # a few trials that moved, when there are
 
 
-def policy_options(cfg) -> dict:
-    """The options of every policy, from the ``active`` config and the classifier's training
-    threshold (``split.threshold``: up to which ambiguity the belief trusts a view)."""
-    a = cfg.active
-    keys = ("threshold", "aggregate", "confidence", "min_gain", "classifier_weight", "max_moves", "motion_cost")
-    return {k: a[k] for k in keys} | {"trusted_below": cfg.split.threshold, "evidence": a.evidence, "plan": a.plan}
-
-
 def make_classifier(ctx) -> inference.ActiveClassifier:
-    """The ActiveClassifier a robot program gets for this config."""
-    a = ctx.cfg.active
+    """The ActiveClassifier a robot program gets for this config (and ``make serve`` serves)."""
     return inference.ActiveClassifier.from_artifacts(
         ctx.inputs,
         verify=False,  # the runner checked every input before the stage began
-        top_k=a.top_k,
-        memory=a.memory,
-        policy=a.policy,
-        **policy_options(ctx.cfg),
+        **inference.options_from_config(ctx.cfg.active, ctx.cfg.split.threshold),
     )
 
 
@@ -55,7 +43,8 @@ def run(ctx) -> dict:
     render.choose_gl_platform(ctx.gl_platform)
     a = ctx.cfg.active
     clf = make_classifier(ctx)
-    pols = {n: policy.make(n, **policy_options(ctx.cfg)) for n in policy.POLICIES}
+    opts = inference.policy_options(ctx.cfg.active, ctx.cfg.split.threshold)
+    pols = {n: policy.make(n, **opts) for n in policy.POLICIES}
     off, off_rows = offline(ctx, clf, pols)
     on, rows, shown = online(ctx, clf, pols)
     k = list(a.offline.thresholds).index(a.threshold) if a.threshold in a.offline.thresholds else None

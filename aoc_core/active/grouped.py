@@ -31,6 +31,15 @@ class GroupedActiveClassifier:
             raise ValueError(f"the group classifier in {group_classifier} tells {names} apart, not {sorted(members)}")
         return cls(net, {n: members[n] for n in names})
 
+    def fork(self) -> GroupedActiveClassifier:
+        """A state of its own over the same networks and tables (see :meth:`ActiveClassifier.fork`)."""
+        import copy
+
+        other = copy.copy(self)
+        other.members = {g: m.fork() for g, m in self.members.items()}
+        other.reset()
+        return other
+
     def reset(self) -> None:
         self._log_evidence = np.zeros(len(self.groups))
         self._seen: set[bytes] = set()  # the pictures whose group evidence is counted

@@ -127,6 +127,27 @@ def _compile(encoder, net):
     return enc, head
 
 
+POLICY_KEYS = ("threshold", "aggregate", "confidence", "min_gain", "classifier_weight", "max_moves", "motion_cost")
+
+
+def policy_options(active, trusted_below: float) -> dict:
+    """Every policy's options from an ``active`` config (a mapping) and the classifier's training
+    threshold (``split.threshold``: up to which ambiguity the belief trusts a view)."""
+    return {k: active[k] for k in POLICY_KEYS} | {
+        "trusted_below": trusted_below,
+        "evidence": active["evidence"],
+        "plan": active["plan"],
+    }
+
+
+def options_from_config(active, trusted_below: float) -> dict:
+    """The options of :meth:`ActiveClassifier.from_artifacts` that an ``active`` config gives:
+    the classifier ``make active`` evaluates and ``make serve`` serves."""
+    return {"top_k": active["top_k"], "memory": active["memory"], "policy": active["policy"]} | policy_options(
+        active, trusted_below
+    )
+
+
 class ActiveClassifier:
     """``policy``: ``"paper"`` (default), ``"belief"``, or a policy object of :mod:`aoc_core.active.policy`;
     ``threshold``, ``aggregate``, ``fuse``, ``confidence``, ``min_gain``, ``max_moves``,
@@ -227,11 +248,22 @@ class ActiveClassifier:
             **({"coarse": coarse} | options),
         )
 
+    def fork(self) -> ActiveClassifier:
+        """A classifier with a state of its own (its own belief, its own views) that shares every
+        table and network with this one: one per robot or server session, at no memory cost."""
+        import copy
+
+        other = copy.copy(self)
+        other.policy = copy.deepcopy(self.policy)
+        other.reset()
+        return other
+
     def reset(self) -> None:
         """Forget the views of the previous object."""
         self.policy.reset()
         self._views, self._pool = [], []  # (z, R_w2c, axis correction) per view; (object, R_wo) hypotheses
         self._seen, self._last = [], None  # what step() was given since: (R_w2c, camera centre, picture digest)
+        self.last_box = None  # the crop box of the last view
 
     # ------------------------------------------------------------------ pieces of a step
     def detect(self, rgb: np.ndarray) -> np.ndarray:
@@ -255,13 +287,14 @@ class ActiveClassifier:
     def crop(self, rgb: np.ndarray, K: np.ndarray, t_obj_cam: np.ndarray, box: np.ndarray | None = None) -> np.ndarray:
         """The crop the AAE and the classifier see: the detector's box, or from the known position
         a first box from the bounding sphere, then the box of the hull under the best orientation
-        hypothesis of that first crop (what the training crops are)."""
-        first = bop.crop_square(rgb, self.first_box(rgb, K, t_obj_cam, box), self.size)
+        hypothesis of that first crop (what the training crops are). ``last_box`` keeps the box, to show."""
+        self.last_box = self.first_box(rgb, K, t_obj_cam, box)
+        first = bop.crop_square(rgb, self.last_box, self.size)
         if self.detector is not None or box is not None:
             return first
         j, R, _ = max(self.hypotheses(first, t_obj_cam, coarse=True), key=lambda h: h[2])
-        box = bop.box_from_pose(K, R, t_obj_cam, self.hulls[self.names.index(j)], self.crop_scale)
-        return bop.crop_square(rgb, box, self.size)
+        self.last_box = bop.box_from_pose(K, R, t_obj_cam, self.hulls[self.names.index(j)], self.crop_scale)
+        return bop.crop_square(rgb, self.last_box, self.size)
 
     def hypotheses(
         self, crop: np.ndarray, t_obj_cam: np.ndarray, z: np.ndarray | None = None, coarse: bool = False

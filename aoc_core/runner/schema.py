@@ -194,9 +194,14 @@ RULES: dict[str, object] = {
     "record.camera.fy": POS,
     "record.noise_std": Number(float, 0.0, 1.0),
     "record.blur_sigma": Number(float, 0.0),
+    "serve.port": Number(int, 1, 65535),
+    "serve.max_message_mb": Number(float, 0.1, 1024.0),
+    "serve.threads": Number(int, 1, 256, null=True),
+    "serve.sessions": Number(int, 1, 1024),
 }
 
 _MISSING = object()
+LOOPBACK = ("127.0.0.1", "localhost", "::1")  # serve.host values that need no api_key
 
 
 def _get(cfg: dict, dotted: str):
@@ -225,6 +230,12 @@ def check(cfg: dict) -> None:
         if not Name().ok(name):
             where = "group.variants" if group.get("source") == "procedural" else "group.objects"
             raise ConfigError(f"{where}[{i}]: object name must be {Name().allowed()}, got {name!r}")
+    serve = cfg.get("serve") or {}
+    if serve.get("host") not in (None, *LOOPBACK) and not serve.get("api_key"):
+        raise ConfigError(
+            f"serve.host: {serve.get('host')} lets other machines in; give an api_key (AOC_API_KEY=...), "
+            "or keep 127.0.0.1"
+        )
     if group.get("source") == "files":
         units = OneOf(("m", "cm", "mm", "auto"))
         for i, o in enumerate(group.get("objects") or []):

@@ -1,0 +1,121 @@
+"""aoc-client: the robot's side of an aoc classifier server (``make serve``).
+
+    from aoc_client import Client
+    clf = Client("ws://127.0.0.1:8765")
+    clf.reset()
+    d = clf.step(rgb, K, R_w2c, t_w2c, object_position, candidates)
+
+The same ``reset()`` and ``step(...)`` as the project's ``ActiveClassifier``; the decision comes
+back as a :class:`Decision` with the same fields. Python 3.8+, numpy, websockets and msgpack only.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+
+from aoc_client.wire import PROTOCOL, WireError, pack, unpack
+
+__all__ = ["PROTOCOL", "Client", "Decision", "ServerError", "WireError", "sphere_candidates"]
+__version__ = "0.1.0"
+
+
+class ServerError(RuntimeError):
+    """The server refused a request; the message says why (the same words as in-process)."""
+
+
+class Decision:
+    """What the classifier says about the current view: ``kind`` ("classify" or "move"),
+    ``label``, ``confidence``, ``probs``, the view's ``ambiguity``, and for a move
+    ``next_index``, ``next_R_w2c``, ``next_t_w2c``; also ``expected_ambiguity`` or
+    ``expected_gain`` per candidate, ``hypotheses``, ``repeated``, and with several groups
+    ``group`` and ``group_confidence``."""
+
+    def __init__(self, fields: dict):
+        self.__dict__.update(fields)
+
+    def __repr__(self) -> str:
+        return f"Decision(kind={self.kind!r}, label={self.label!r}, confidence={self.confidence})"
+
+
+def sphere_candidates(center, radius: float, elevations_deg, n_azimuths: int) -> dict:
+    """Camera poses on circles of constant elevation around ``center``, built on the server
+    (the same poses as the project's ``nbv.sphere_candidates``)."""
+    return {
+        "sphere": {
+            "center": np.asarray(center, float),
+            "radius": float(radius),
+            "elevations_deg": [float(e) for e in elevations_deg],
+            "n_azimuths": int(n_azimuths),
+        }
+    }
+
+
+def _candidates(c):
+    if c is None or isinstance(c, dict):
+        return c
+    return {"R_w2c": np.asarray(c.R_w2c, float), "t_w2c": np.asarray(c.t_w2c, float)}  # an nbv.Candidates
+
+
+class Client:
+    """One connection to the server, with its own classifier state (two robots never share a
+    belief). ``api_key``: the server's key, when it has one. ``session``: a name for a second,
+    independent belief on the same connection."""
+
+    def __init__(self, url: str = "ws://127.0.0.1:8765", api_key=None, session=None, timeout: float = 60.0):
+        import inspect
+
+        from websockets.sync.client import connect
+
+        headers = {"X-API-Key": api_key} if api_key else None
+        known = inspect.signature(connect).parameters
+        # newer websockets: a connection held outside a with block, and no system proxy for a robot's LAN
+        extra = {k: v for k, v in (("legacy", True), ("proxy", None)) if k in known}
+        self.ws = connect(
+            url, additional_headers=headers, open_timeout=timeout, compression=None, max_size=None, **extra
+        )
+        self.session, self.timeout = session, timeout
+        self._ids = itertools.count(1)
+
+    def _call(self, op: str, **fields) -> dict:
+        rid = next(self._ids)
+        request = {"op": op, "id": rid, "protocol": PROTOCOL, **fields}
+        if self.session is not None:
+            request["session"] = self.session
+        self.ws.send(pack(request))
+        reply = unpack(self.ws.recv(timeout=self.timeout))
+        if not reply.get("ok"):
+            raise ServerError(reply.get("error", "the server refused the request"))
+        return reply
+
+    def metadata(self) -> dict:
+        """The group(s), objects, encoder, policy, input sizes and protocol of the server."""
+        return self._call("metadata")["metadata"]
+
+    def reset(self) -> None:
+        """Forget the views of the previous object."""
+        self._call("reset")
+
+    def step(self, rgb, K, R_w2c, t_w2c, object_position=None, candidates=None, depth=None, box=None) -> Decision:
+        """One view: classify it, or say where to move (see the project's ``ActiveClassifier.step``)."""
+        fields = {"rgb": np.asarray(rgb), "K": np.asarray(K, float), "R_w2c": np.asarray(R_w2c, float)}
+        fields["t_w2c"] = np.asarray(t_w2c, float)
+        if object_position is not None:
+            fields["object_position"] = np.asarray(object_position, float)
+        if candidates is not None:
+            fields["candidates"] = _candidates(candidates)
+        if depth is not None:
+            fields["depth"] = np.asarray(depth, np.float32)
+        if box is not None:
+            fields["box"] = np.asarray(box, float)
+        return Decision(self._call("step", **fields)["decision"])
+
+    def close(self) -> None:
+        self.ws.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

@@ -1,0 +1,265 @@
+"""The classifier server and its client, over a real loopback socket: the client in another
+process decides as the in-process classifier does, every bad request gets a one-line error and
+the server serves on, a client gone mid-step leaves nothing behind, SIGTERM closes it."""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from aoc.app import compose
+from aoc_client import Client, wire
+from aoc_core.active import inference, nbv
+from aoc_core.data import artifacts, bop
+from tests.conftest import ROOT
+
+pytestmark = pytest.mark.xdist_group("serve")  # one server for the module's tests, in one worker
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start(artifacts_dir, *overrides, env=None):
+    port = free_port()
+    cmd = [sys.executable, "-m", "aoc.serve", "group=foodboxes", "preset=tiny", f"artifacts_dir={artifacts_dir}"]
+    p = subprocess.Popen(
+        [*cmd, f"serve.port={port}", *overrides],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, **(env or {})},
+    )
+    line = p.stdout.readline()  # the ready line, once it listens
+    if "aoc.serve:" not in line:
+        p.kill()
+        raise AssertionError(line + p.stderr.read())
+    return p, port
+
+
+@pytest.fixture(scope="module")
+def server(shared):
+    p, port = start(shared.artifacts)
+    yield p, port, shared
+    if p.poll() is None:
+        p.send_signal(signal.SIGTERM)
+        p.wait(30)
+
+
+def recorded(shared, scene: int = 1):
+    cfg = compose("foodboxes", "tiny", [f"artifacts_dir={shared.artifacts}"])
+    from aoc.app import locate
+
+    root = artifacts.bop_root(locate(cfg, "record")["record"][0])
+    sc = bop.BopScene(bop.scene_folder(root, "test_active", scene))
+    return cfg, sc
+
+
+def in_process(cfg, shared):
+    from aoc.app import active_classifier
+
+    return active_classifier(
+        "foodboxes",
+        "tiny",
+        (f"artifacts_dir={shared.artifacts}",),
+        **inference.options_from_config(cfg.active, cfg.split.threshold),
+    )
+
+
+CLIENT = """
+import json, sys
+import numpy as np
+from aoc_client import Client
+from aoc_core.data import bop
+port, folder = sys.argv[1], sys.argv[2]
+sc = bop.BopScene(__import__("pathlib").Path(folder))
+clf = Client(f"ws://127.0.0.1:{port}")
+cands = {"R_w2c": np.stack([sc.camera[i]["R_w2c"] for i in sc.im_ids]),
+         "t_w2c": np.stack([sc.camera[i]["t_w2c"] for i in sc.im_ids])}
+out = []
+for start in sc.im_ids[:4]:
+    clf.reset()
+    i, path = start, []
+    for _ in range(4):
+        f = sc.frame(i)
+        d = clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), cands)
+        path.append([d.kind, d.label, d.next_index, d.probs.tolist(), d.ambiguity])
+        if d.kind == "classify":
+            break
+        i = sc.im_ids[d.next_index]
+    out.append(path)
+print(json.dumps(out))
+"""
+
+
+def test_the_client_in_another_process_decides_as_the_in_process_classifier(server):
+    p, port, shared = server
+    cfg, sc = recorded(shared)
+    r = subprocess.run(
+        [sys.executable, "-c", CLIENT, str(port), str(sc.folder)], cwd=ROOT, capture_output=True, text=True
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    remote = json.loads(r.stdout)
+    clf = in_process(cfg, shared)
+    cands = nbv.Candidates.from_scene(sc)
+    moved = 0
+    for start, path in zip(sc.im_ids[:4], remote):
+        clf.reset()
+        i = start
+        for kind, label, nxt, probs, amb in path:
+            f = sc.frame(i)
+            d = clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), cands)
+            assert (d.kind, d.label, d.next_index) == (kind, label, nxt)
+            np.testing.assert_array_equal(d.probs, probs)  # the same arithmetic: one torch thread each
+            assert d.ambiguity == amb
+            if d.kind == "move":
+                moved += 1
+                i = sc.im_ids[d.next_index]
+    assert moved  # the recorded starts include views that ask for a move
+
+
+def good_step(clf: Client, sc):
+    f = sc.frame(sc.im_ids[0])
+    return clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), nbv.Candidates.from_scene(sc))
+
+
+def test_bad_requests_get_one_line_errors_and_the_server_serves_on(server):
+    p, port, shared = server
+    _, sc = recorded(shared)
+    f = sc.frame(sc.im_ids[0])
+    clf = Client(f"ws://127.0.0.1:{port}")
+    clf.reset()
+    first = good_step(clf, sc)
+    base = {"op": "step", "rgb": f.rgb, "K": f.K, "R_w2c": f.R_w2c, "t_w2c": f.t_w2c}
+    base["object_position"] = f.object_position()
+    cases = {
+        "wrong image shape": (base | {"rgb": f.rgb[..., 0]}, "rgb: "),
+        "wrong dtype": (base | {"rgb": f.rgb.astype(np.float32)}, "rgb: must be uint8"),
+        "NaN pose": (base | {"t_w2c": np.array([np.nan, 0, 0])}, "t_w2c: "),
+        "missing field": ({k: v for k, v in base.items() if k != "K"}, "step needs K"),
+        "unknown session": (base | {"session": "nobody"}, "unknown session 'nobody'"),
+        "unknown op": ({"op": "fly"}, "op: one of metadata, reset, step"),
+        "garbage bytes": (b"\x93\xc1\xff garbage", "not a msgpack message"),
+        "an array of objects": (
+            msgpack.packb({"op": "step", "rgb": {"__nd__": True, "dtype": "|O", "shape": [1], "data": b"x"}}),
+            "an array of dtype object is refused",
+        ),
+    }
+    for name, (request, words) in cases.items():
+        raw = request if isinstance(request, bytes) else wire.pack(request)
+        clf.ws.send(raw)
+        reply = wire.unpack(clf.ws.recv(timeout=30))
+        assert reply["ok"] is False and words in reply["error"] and "\n" not in reply["error"], (name, reply)
+        clf.reset()
+        again = good_step(clf, sc)  # and the next good request is answered as before
+        assert (again.kind, again.next_index) == (first.kind, first.next_index), name
+        np.testing.assert_array_equal(again.probs, first.probs)
+    clf.ws.send("text, not msgpack")
+    assert "send binary msgpack frames" in wire.unpack(clf.ws.recv(timeout=30))["error"]
+    clf.close()
+
+
+def test_an_oversized_message_is_refused_and_others_are_served(server):
+    p, port, shared = server
+    _, sc = recorded(shared)
+    other = Client(f"ws://127.0.0.1:{port}")
+    big = Client(f"ws://127.0.0.1:{port}")
+    big.ws.send(wire.pack({"op": "step", "rgb": np.zeros((3000, 3000, 3), np.uint8)}))  # 27 MB > 16 MB
+    from websockets.exceptions import ConnectionClosed
+
+    with pytest.raises(ConnectionClosed) as e:
+        big.ws.recv(timeout=30)
+    assert e.value.rcvd.code == 1009  # "message too big", said in the close frame
+    other.reset()
+    assert good_step(other, sc).kind in ("move", "classify")
+    other.close()
+
+
+def test_two_connections_hold_beliefs_of_their_own_and_a_dropped_client_leaves_none(server):
+    p, port, shared = server
+    cfg, sc = recorded(shared)
+    a, b = Client(f"ws://127.0.0.1:{port}"), Client(f"ws://127.0.0.1:{port}")
+    a.reset()
+    b.reset()
+    cands = nbv.Candidates.from_scene(sc)
+    f0, f1 = sc.frame(sc.im_ids[0]), sc.frame(sc.im_ids[3])
+    a.step(f0.rgb, f0.K, f0.R_w2c, f0.t_w2c, f0.object_position(), cands)
+    db = b.step(f1.rgb, f1.K, f1.R_w2c, f1.t_w2c, f1.object_position(), cands)
+    fresh = in_process(cfg, shared)
+    fresh.reset()
+    alone = fresh.step(f1.rgb, f1.K, f1.R_w2c, f1.t_w2c, f1.object_position(), cands)
+    np.testing.assert_array_equal(db.probs, alone.probs)  # b's first view, untouched by a's
+    watcher = Client(f"ws://127.0.0.1:{port}")
+    before = watcher.metadata()["sessions"]
+    a.ws.send(wire.pack({"op": "step", "rgb": f0.rgb, "K": f0.K, "R_w2c": f0.R_w2c, "t_w2c": f0.t_w2c}))
+    a.ws.close()  # gone before the reply
+    b.close()
+    deadline = time.time() + 20
+    while watcher.metadata()["sessions"] != before - 2 and time.time() < deadline:
+        time.sleep(0.2)
+    assert watcher.metadata()["sessions"] == before - 2 == 1  # the watcher's own alone
+    watcher.close()
+
+
+def test_other_machines_need_an_api_key_and_every_client_sends_it(shared):
+    r = subprocess.run(
+        [sys.executable, "-m", "aoc.serve", "preset=tiny", f"artifacts_dir={shared.artifacts}", "serve.host=0.0.0.0"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env={k: v for k, v in os.environ.items() if k != "AOC_API_KEY"},
+    )
+    assert r.returncode == 1 and r.stderr.strip().startswith("error: serve.host: 0.0.0.0 lets other machines in")
+    p, port = start(shared.artifacts, env={"AOC_API_KEY": "s3cret"})
+    try:
+        from websockets.exceptions import InvalidStatus
+
+        with pytest.raises(InvalidStatus) as e:
+            Client(f"ws://127.0.0.1:{port}")
+        assert e.value.response.status_code == 401
+        with Client(f"ws://127.0.0.1:{port}", api_key="s3cret") as c:
+            assert c.metadata()["objects"] == {"foodboxes": ["strawberry", "blueberry"]}
+        p.send_signal(signal.SIGTERM)
+        out, err = p.communicate(timeout=30)
+        assert p.returncode == 0 and "aoc.serve: stopped (SIGTERM)" in out, err[-1000:]
+    finally:
+        if p.poll() is None:
+            p.kill()
+
+
+def test_the_client_is_python_3_8_and_needs_no_torch(tmp_path):
+    ruff = ROOT / ".venv" / "bin" / "ruff"
+    r = subprocess.run([str(ruff), "check", "--target-version", "py38", "--select", "UP,E,F", str(ROOT / "client")])
+    assert r.returncode == 0
+    planted = tmp_path / "new.py"
+    planted.write_text("def f(x: int | None):\n    match x:\n        case _:\n            return x\n")
+    r = subprocess.run([str(ruff), "check", "--target-version", "py38", str(planted)], capture_output=True, text=True)
+    assert r.returncode != 0  # the check sees newer syntax when there is some
+    import tomllib
+
+    meta = tomllib.loads((ROOT / "client" / "pyproject.toml").read_text())["project"]
+    assert meta["requires-python"] == ">=3.8" and not any("torch" in d for d in meta["dependencies"])
+
+
+@pytest.mark.slow
+def test_the_client_installs_and_imports_in_a_venv_without_torch(tmp_path):
+    venv = tmp_path / "robot"
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
+    py = venv / "bin" / "python"
+    r = subprocess.run(
+        [str(py), "-m", "pip", "install", "--quiet", str(ROOT / "client")], capture_output=True, text=True, timeout=600
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    code = "import importlib.util, aoc_client; print(importlib.util.find_spec('torch') is None, aoc_client.PROTOCOL)"
+    r = subprocess.run([str(py), "-c", code], capture_output=True, text=True, cwd=tmp_path)
+    assert r.stdout.split() == ["True", "1"], r.stderr
