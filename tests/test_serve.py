@@ -263,3 +263,85 @@ def test_the_client_installs_and_imports_in_a_venv_without_torch(tmp_path):
     code = "import importlib.util, aoc_client; print(importlib.util.find_spec('torch') is None, aoc_client.PROTOCOL)"
     r = subprocess.run([str(py), "-c", code], capture_output=True, text=True, cwd=tmp_path)
     assert r.stdout.split() == ["True", "1"], r.stderr
+
+
+def _devtools(port: int, timeout: float = 30.0):
+    """The first page of a headless Chromium listening for DevTools on ``port``."""
+    import urllib.request
+
+    deadline = time.time() + timeout
+    while True:
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=2) as r:
+                pages = [t for t in json.loads(r.read()) if t.get("type") == "page"]
+            if pages:
+                return pages[0]["webSocketDebuggerUrl"]
+        except OSError:
+            pass
+        if time.time() > deadline:
+            raise AssertionError("headless Chromium did not open its page")
+        time.sleep(0.3)
+
+
+def test_the_live_view_loads_in_headless_chromium_and_follows_the_robot(server, tmp_path):
+    import shutil
+
+    from websockets.sync.client import connect
+
+    browser = shutil.which("chromium") or shutil.which("chromium-browser")
+    if browser is None:
+        pytest.skip("chromium is not installed (make test installs Debian's chromium when apt-get can)")
+    p, port, shared = server
+    _, sc = recorded(shared)
+    debug = free_port()
+    chrome = subprocess.Popen(
+        [
+            browser,
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            f"--remote-debugging-port={debug}",
+            "--remote-allow-origins=*",
+            f"--user-data-dir={tmp_path / 'profile'}",
+            f"http://127.0.0.1:{port}/",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        page = connect(_devtools(debug), max_size=None, legacy=True)
+        ids = iter(range(1, 10**6))
+
+        def read() -> tuple[int, str, str]:
+            expr = "[document.body.dataset.step, document.body.dataset.imagesLoaded, document.body.innerText]"
+            page.send(json.dumps({"id": next(ids), "method": "Runtime.evaluate", "params": {"expression": expr,
+                                  "returnByValue": True}}))  # fmt: skip
+            while True:
+                msg = json.loads(page.recv(timeout=30))
+                if "result" in msg:
+                    step, loaded, text = msg["result"]["result"]["value"]
+                    return int(step), loaded, text
+
+        def wait(ok, what):
+            deadline = time.time() + 30
+            while time.time() < deadline:
+                got = read()
+                if ok(*got):
+                    return got
+                time.sleep(0.3)
+            raise AssertionError(f"{what}: the page shows {got[:2]}")
+
+        clf = Client(f"ws://127.0.0.1:{port}")
+        clf.reset()
+        good_step(clf, sc)
+        first, loaded, text = wait(lambda s, l, t: s > 0 and l == "2/2", "the first step with both pictures")
+        assert "Belief" in text and "strawberry" in text and "blueberry" in text
+        f = sc.frame(sc.im_ids[2])
+        d = clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), nbv.Candidates.from_scene(sc))
+        step, loaded, text = wait(lambda s, l, t: s > first and l == "2/2", "the page after another step")
+        assert d.label in text and text.count("move") + text.count("classify") >= 2  # two views in the history
+        clf.close()
+        page.close()
+    finally:
+        chrome.kill()
+        chrome.wait(10)
