@@ -148,7 +148,10 @@ active:                # active classification (inference loop, next best view, 
     elevations_deg: [10, 25, 40, 55, 70]
     azimuths: 32
   robot:
-    kind: panda        # panda: Franka Panda in PyBullet | workspace: elevation/azimuth limits only
+    kind: panda        # panda: Franka Panda in PyBullet | urdf: your arm (urdf, ee_link) | workspace: elevation/azimuth limits only
+    urdf: null         # kind=urdf: the arm's URDF file (absolute, from the current folder, or in pybullet_data)
+    ee_link: null      # kind=urdf: the link the camera is fixed to (camera_xyz, camera_rpy_deg are in its frame)
+    home: null         # kind=urdf: joint angles (rad) of the first IK start, one per movable joint (null: zeros)
     base_xyz: [-0.6, 0.0, 0.0]    # on the table, the object at the origin; azimuth 180 faces the robot
     base_yaw_deg: 0.0
     camera_xyz: [0.0, -0.06, 0.03]  # camera on the flange (panda_link8), its +z along the flange's +z

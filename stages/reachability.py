@@ -16,13 +16,22 @@ import numpy as np
 from tqdm import tqdm
 
 from aoc_core.active import nbv
-from aoc_core.data import artifacts, bop, report
+from aoc_core.data import artifacts, bop, report, store
 from aoc_core.sim import reachability
 
 NAME = "reachability"
 VERSION = 1
 PARAMS = ["active.candidates", "active.robot", "seed"]
 OUTPUTS = ["*/reach.zarr", "recorded.zarr", "reach.png"]  # what the runner checks before it publishes
+
+
+def key_material(params: dict) -> dict:
+    """A user's arm is keyed by the content of its URDF file, not by where it lies."""
+    robot = params["active"]["robot"]
+    if robot.get("kind") != "urdf":
+        return params
+    path = reachability.resolve_urdf(robot["urdf"])
+    return params | {"urdf_file": store.file_digest(path)}
 
 
 def object_box(cleanup_dir, name: str) -> tuple[np.ndarray, np.ndarray]:
@@ -35,12 +44,14 @@ def checker(robot, box, seed: int, rolls: int = 1):
     """A function candidates -> (list of Reach, the candidates as reached: turned about their
     optical axis by up to ``rolls`` angles, and the roll of each in degrees), and a function
     releasing the robot model. ``box``: (centre, half extents) of the object in the world."""
-    if robot.kind == "panda":
-        panda = reachability.Panda(
-            tuple(robot.base_xyz),
-            robot.base_yaw_deg,
-            tuple(robot.camera_xyz),
-            tuple(robot.camera_rpy_deg),
+    if robot.kind in ("panda", "urdf"):
+        arm = (robot.urdf, robot.ee_link, robot.get("home")) if robot.kind == "urdf" else ()
+        panda = reachability.Arm(
+            *arm,
+            base_xyz=tuple(robot.base_xyz),
+            base_yaw_deg=robot.base_yaw_deg,
+            camera_xyz=tuple(robot.camera_xyz),
+            camera_rpy_deg=tuple(robot.camera_rpy_deg),
             object_box=box,
             pos_tol_m=robot.pos_tol_m,
             rot_tol_deg=robot.rot_tol_deg,

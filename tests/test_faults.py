@@ -427,7 +427,8 @@ def test_make_passes_a_dict_in_args_unsplit(tmp_path):
         ("split.threshold=1.5", "split.threshold: must be a number >= 0 and <= 1, got 1.5"),
         ("active.aggregate=median", "active.aggregate: must be one of mean, max, got 'median'"),
         ("encoder.kind=sift", "encoder.kind: must be one of aae, mobilenet, got 'sift'"),
-        ("active.robot.kind=ur5", "active.robot.kind: must be one of panda, workspace, got 'ur5'"),
+        ("active.robot.kind=ur5", "active.robot.kind: must be one of panda, workspace, urdf, got 'ur5'"),
+        ("active.robot.kind=urdf", "active.robot.urdf: kind=urdf needs it (a file)"),
     ],
 )
 @pytest.mark.slow

@@ -173,7 +173,7 @@ RULES: dict[str, object] = {
     "record.trajectories.active.azimuths": POS_INT,
     "record.trajectories.active.elevations_deg": Numbers(-90.0, 90.0),
     "record.trajectories.active.radius_m": POS,
-    "active.robot.kind": OneOf(("panda", "workspace")),
+    "active.robot.kind": OneOf(("panda", "workspace", "urdf")),
     "encoder.kind": OneOf(("aae", "mobilenet")),
     "active.robot.restarts": POS_INT,
     "active.robot.rolls": POS_INT,
@@ -230,6 +230,13 @@ def check(cfg: dict) -> None:
         if not Name().ok(name):
             where = "group.variants" if group.get("source") == "procedural" else "group.objects"
             raise ConfigError(f"{where}[{i}]: object name must be {Name().allowed()}, got {name!r}")
+    robot = (cfg.get("active") or {}).get("robot") or {}
+    if robot.get("kind") == "urdf":
+        for key in ("urdf", "ee_link"):
+            if not isinstance(robot.get(key), str) or not robot.get(key):
+                raise ConfigError(
+                    f"active.robot.{key}: kind=urdf needs it (a {'file' if key == 'urdf' else 'link name'})"
+                )
     serve = cfg.get("serve") or {}
     if serve.get("host") not in (None, *LOOPBACK) and not serve.get("api_key"):
         raise ConfigError(

@@ -1,8 +1,10 @@
-"""Which camera poses a Franka Panda with a camera on its flange can reach (PyBullet).
+"""Which camera poses an arm with a camera on its end effector can reach (PyBullet).
 
-The robot (``pybullet_data/franka_panda/panda.urdf``) stands on the table top (``z = 0``) at
-``base_xyz`` facing the object; the camera is fixed to the flange (``panda_link8``) at
-``camera_xyz`` and ``camera_rpy_deg`` (its +z = the optical axis, OpenCV axes). A pose is
+:class:`Arm` loads any URDF (a path, or one of ``pybullet_data``'s); :func:`Panda` is the default,
+a Franka Panda (``pybullet_data/franka_panda/panda.urdf``). The robot stands on the table top
+(``z = 0``) at ``base_xyz`` facing the object; the camera is fixed to the end-effector link (the
+Panda's flange, ``panda_link8``) at ``camera_xyz`` and ``camera_rpy_deg`` (its +z = the optical
+axis, OpenCV axes). A pose is
 reachable when inverse kinematics (several restarts) finds joints within their limits whose
 forward kinematics put the camera within ``pos_tol_m`` and ``rot_tol_deg`` of the pose, with no
 collision of the arm with itself, the table or the object's bounding box. The view a camera gets
@@ -18,8 +20,20 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-FLANGE = 7  # link index of panda_link8
-ARM = list(range(7))  # the seven revolute joints
+PANDA_URDF, PANDA_FLANGE = "franka_panda/panda.urdf", "panda_link8"
+PANDA_HOME = (0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8)  # joints 1-7, rad; the fingers at 0.02 m
+
+
+def resolve_urdf(path: str):
+    """The URDF file of ``path``: as given (absolute, or from the current folder), else in pybullet_data."""
+    from pathlib import Path
+
+    import pybullet_data
+
+    for candidate in (Path(path).expanduser(), Path(pybullet_data.getDataPath()) / path):
+        if candidate.is_file():
+            return candidate.resolve()
+    raise FileNotFoundError(f"active.robot.urdf: no URDF file {path} (nor in pybullet_data)")
 
 
 @dataclass
@@ -31,9 +45,16 @@ class Reach:
     reason: str  # "ok", "ik", "limits", "self-collision", "table", "object"
 
 
-class Panda:
+class Arm:
+    """A fixed-base arm of a URDF: ``ee_link`` carries the camera; ``home`` (rad, one per movable
+    joint) is the first IK start and the pose of joints IK does not move (default: the Panda's for
+    the Panda, else zeros within the limits). IK moves the revolute joints, which come first."""
+
     def __init__(
         self,
+        urdf: str = PANDA_URDF,
+        ee_link: str = PANDA_FLANGE,
+        home=None,
         base_xyz=(-0.6, 0.0, 0.0),
         base_yaw_deg: float = 0.0,
         camera_xyz=(0.0, -0.06, 0.03),
@@ -51,14 +72,27 @@ class Panda:
         self.cid = p.connect(p.DIRECT)
         p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=self.cid)
         orn = p.getQuaternionFromEuler([0, 0, np.radians(base_yaw_deg)])
-        self.robot = p.loadURDF(
-            "franka_panda/panda.urdf", list(base_xyz), orn, useFixedBase=True, physicsClientId=self.cid
-        )
+        path = str(resolve_urdf(urdf))
+        try:
+            self.robot = p.loadURDF(path, list(base_xyz), orn, useFixedBase=True, physicsClientId=self.cid)
+        except p.error as e:
+            p.disconnect(physicsClientId=self.cid)
+            raise ValueError(f"active.robot.urdf: PyBullet cannot load {path} ({e})") from e
         info = [
             p.getJointInfo(self.robot, j, physicsClientId=self.cid)
             for j in range(p.getNumJoints(self.robot, physicsClientId=self.cid))
         ]
+        links = {i[12].decode(): j for j, i in enumerate(info)}  # link j is the child of joint j
+        if ee_link not in links:
+            p.disconnect(physicsClientId=self.cid)
+            raise ValueError(f"active.robot.ee_link: {ee_link!r} is not a link of {path}; its links: {sorted(links)}")
+        self.ee = links[ee_link]
         self.movable = [j for j, i in enumerate(info) if i[2] != p.JOINT_FIXED]
+        kinds = [info[j][2] for j in self.movable]
+        self.n = kinds.index(p.JOINT_PRISMATIC) if p.JOINT_PRISMATIC in kinds else len(kinds)  # the arm's joints
+        if not self.n or any(k != p.JOINT_REVOLUTE for k in kinds[: self.n]):
+            p.disconnect(physicsClientId=self.cid)
+            raise ValueError(f"{path}: the arm's revolute joints must come first among its movable joints")
         self.lower = np.array([info[j][8] for j in self.movable])
         self.upper = np.array([info[j][9] for j in self.movable])
         table = p.createCollisionShape(p.GEOM_BOX, halfExtents=[2, 2, 0.01], physicsClientId=self.cid)
@@ -72,7 +106,13 @@ class Panda:
         self.T_flange_cam[:3, :3], self.T_flange_cam[:3, 3] = R, camera_xyz
         self.pos_tol, self.rot_tol, self.restarts = pos_tol_m, rot_tol_deg, restarts
         self.rng = np.random.default_rng(seed)
-        self.home = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8] + [0.02] * (len(self.movable) - 7))
+        if home is None and urdf == PANDA_URDF:
+            home = [*PANDA_HOME, *[0.02] * (len(self.movable) - 7)]
+        self.home = np.clip(
+            np.zeros(len(self.movable)) if home is None else np.asarray(home, float), self.lower, self.upper
+        )
+        if len(self.home) != len(self.movable):
+            raise ValueError(f"active.robot.home: {len(self.movable)} joint angles for {path}, got {len(self.home)}")
         links = list(range(-1, p.getNumJoints(self.robot, physicsClientId=self.cid)))
         self._set(self.home)
         touching_at_home = {(a, b) for a in links for b in links if a < b and self._touch(self.robot, self.robot, a, b)}
@@ -88,9 +128,9 @@ class Panda:
         return bool(self.p.getClosestPoints(A, B, margin, physicsClientId=self.cid, **kw))
 
     def camera_pose(self, q) -> np.ndarray:
-        """World pose ``(4, 4)`` of the camera for joint angles ``q (7,)``."""
-        self._set(np.concatenate([q, self.home[7:]]))
-        s = self.p.getLinkState(self.robot, FLANGE, computeForwardKinematics=True, physicsClientId=self.cid)
+        """World pose ``(4, 4)`` of the camera for the arm's joint angles ``q``."""
+        self._set(np.concatenate([q, self.home[self.n :]]))
+        s = self.p.getLinkState(self.robot, self.ee, computeForwardKinematics=True, physicsClientId=self.cid)
         T = np.eye(4)
         T[:3, :3] = Rotation.from_quat(s[5]).as_matrix()  # the URDF link frame
         T[:3, 3] = s[4]
@@ -109,7 +149,7 @@ class Panda:
             q = np.array(
                 self.p.calculateInverseKinematics(
                     self.robot,
-                    FLANGE,
+                    self.ee,
                     target_pos,
                     target_orn,
                     lowerLimits=self.lower.tolist(),
@@ -120,7 +160,7 @@ class Panda:
                     residualThreshold=1e-5,
                     physicsClientId=self.cid,
                 )
-            )[:7]
+            )[: self.n]
             r = self._check(q, T_wc)
             if r.ok:
                 return r
@@ -150,7 +190,7 @@ class Panda:
         rot = float(np.degrees(Rotation.from_matrix(T[:3, :3].T @ T_wc[:3, :3]).magnitude()))
         if pos > self.pos_tol or rot > self.rot_tol:
             return Reach(False, q, pos, rot, "ik")
-        if (q < self.lower[:7] - 1e-6).any() or (q > self.upper[:7] + 1e-6).any():
+        if (q < self.lower[: self.n] - 1e-6).any() or (q > self.upper[: self.n] + 1e-6).any():
             return Reach(False, q, pos, rot, "limits")
         self.p.performCollisionDetection(physicsClientId=self.cid)
         if any(self._touch(self.robot, self.robot, a, b) for a, b in self.pairs):
@@ -166,3 +206,8 @@ class Panda:
 
     def close(self) -> None:
         self.p.disconnect(physicsClientId=self.cid)
+
+
+def Panda(**options) -> Arm:
+    """The Franka Panda of pybullet_data, the camera on its flange."""
+    return Arm(PANDA_URDF, PANDA_FLANGE, None, **options)
