@@ -42,11 +42,13 @@ help:  ## list the targets
 	@echo "make summary               accuracy vs training threshold (figure, table, summary.json) from the sweep's results"
 	@echo "make groups                the group classifier over GROUPS=$(GROUPS) (their render stages must exist)"
 	@echo "make active                active classification: offline on the recordings and online in simulation (metrics.json, figures)"
+	@echo "make serve                 the classifier of GROUP over a websocket for a robot (aoc_client), live view at http://127.0.0.1:8765/"
 	@echo "make report                one HTML page of the group's pictures, tables and timings (artifacts/<group>/report/index.html)"
 	@echo "make results               docs/results.md: the measured tables of every group's current config, from its metrics files"
 	@echo "make hypotheses            how good the orientation hypotheses are on the recorded active frames (a table)"
 	@echo "make dry-run               for every stage: 'skipped (up to date)' or 'would run (reason)'"
 	@echo "make bench-render          render throughput: the stage with 1 and 2 workers vs the raw pyrender loop"
+	@echo "make bench-serve           step latency in-process vs through make serve with 1, 4, 8 clients; request size"
 	@echo "make bench-rank            descent search: reference schedule vs default (renders/view, similarity); AAE and codebook speed"
 	@echo "make bench-encoder         encoders side by side: same-pose gap and margin on mustard_ideal, bottles, foodboxes; encode time"
 	@echo "make bench-active          classifier training images/s, inference step latency, wall time of every stage"
@@ -154,7 +156,10 @@ bench-active: setup
 bench-encoder: setup
 	$(PY) -m bench.bench_encoder --preset $(PRESET) --artifacts "$(ART)"
 
-bench: bench-render bench-rank bench-encoder bench-active
+bench-serve: setup
+	$(PY) -m bench.bench_serve --group $(GROUP) --preset $(PRESET) --artifacts "$(ART)"
+
+bench: bench-render bench-rank bench-encoder bench-active bench-serve
 
 clean:
 	rm -rf "$(ART)"/*/

@@ -1,0 +1,174 @@
+"""Step latency in-process and through the classifier server (``make serve``) with 1, 4 and 8
+clients at once, on recorded frames, and the size of one request.
+
+Needs the group's ``classifier`` and ``record`` artifacts (built if missing, with the chosen
+preset). Each client is its own process running ``aoc_client``; the clients start together and
+step through the same frames (a new object every ``active.max_moves + 1`` views). Prints figures;
+asserts nothing.
+"""
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from aoc_client import wire
+from aoc_core.active import inference, nbv
+from aoc_core.data import artifacts, bop
+from aoc_core.runner.pipeline import run_pipeline
+from aoc_core.sim import render
+from bench.common import ROOT, config, record
+
+WARM_UP = 5
+CLIENT = """
+import json, sys, time
+from pathlib import Path
+import numpy as np
+from aoc_client import Client
+from aoc_core.active import nbv
+from aoc_core.data import bop
+port, start_at, repeats, every = int(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
+scenes = [bop.BopScene(Path(p)) for p in sys.argv[5:]]
+frames = [(sc.frame(i), nbv.Candidates.from_scene(sc)) for sc in scenes for i in sc.im_ids]
+clf = Client(f"ws://127.0.0.1:{port}")
+for f, c in frames[:5]:
+    clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), c)
+time.sleep(max(0.0, start_at - time.time()))
+out = []
+for _ in range(repeats):
+    for n, (f, c) in enumerate(frames):
+        if n % every == 0:
+            clf.reset()
+        t0 = time.perf_counter()
+        clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), c)
+        out.append(time.perf_counter() - t0)
+print(json.dumps(out))
+"""
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def python_loop_s() -> float:
+    t0 = time.perf_counter()
+    x = 0
+    for i in range(10**7):
+        x += i
+    return time.perf_counter() - t0
+
+
+def ms(x, q=50) -> float:
+    return 1000 * float(np.percentile(x, q))
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--group", default="foodboxes")
+    ap.add_argument("--preset", default="cpu")
+    ap.add_argument("--artifacts", default=str(ROOT / "artifacts"))
+    ap.add_argument("--scenes", type=int, default=2, help="recorded active scenes whose frames are stepped")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--clients", default="1,4,8")
+    args = ap.parse_args()
+    render.choose_gl_platform("auto")
+    common = [f"group={args.group}", f"preset={args.preset}", f"artifacts_dir={args.artifacts}"]
+    cfg = config(*common)
+    out = {}
+    for target in ("classifier", "record"):
+        out |= {o.stage: o for o in run_pipeline(cfg, ROOT / "pipeline.yaml", target=target, progress=True)}
+    root = artifacts.bop_root(out["record"].path)
+    folders = [bop.scene_folder(root, "test_active", s + 1) for s in range(args.scenes)]
+    scenes = [bop.BopScene(f) for f in folders]
+    frames = [(sc.frame(i), nbv.Candidates.from_scene(sc)) for sc in scenes for i in sc.im_ids]
+    every = cfg.active.max_moves + 1
+    f, c = frames[0]
+    request = {"op": "step", "rgb": f.rgb, "K": f.K, "R_w2c": f.R_w2c, "t_w2c": f.t_w2c}
+    request |= {"object_position": f.object_position(), "candidates": {"R_w2c": c.R_w2c, "t_w2c": c.t_w2c}}
+    size = len(wire.pack(request))
+
+    # in-process: the classifier a robot program would hold, on one torch thread
+    import torch
+
+    torch.set_num_threads(1)
+    paths = {s: out[s].path for s in ("cleanup", "render", "encoder", "codebook", "rank", "classifier")}
+    clf = inference.ActiveClassifier.from_artifacts(
+        paths, **inference.options_from_config(cfg.active, cfg.split.threshold)
+    )
+    for f, c in frames[:WARM_UP]:
+        clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), c)
+    local = []
+    for _ in range(args.repeats):
+        for n, (f, c) in enumerate(frames):
+            if n % every == 0:
+                clf.reset()
+            t0 = time.perf_counter()
+            clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), c)
+            local.append(time.perf_counter() - t0)
+    del clf
+
+    port = free_port()
+    server = subprocess.Popen(
+        [sys.executable, "-m", "aoc.serve", *common, f"serve.port={port}"],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    print(server.stdout.readline().strip())
+    runs = {}
+    try:
+        for n in [int(k) for k in args.clients.split(",")]:
+            start_at = time.time() + 15 + 2 * n  # after every client loaded its frames and warmed up
+            procs = [
+                subprocess.Popen(
+                    [sys.executable, "-c", CLIENT, str(port), str(start_at), str(args.repeats), str(every)]
+                    + [str(x) for x in folders],
+                    cwd=ROOT,
+                    stdout=subprocess.PIPE,
+                    text=True,
+                    env={**os.environ, "OMP_NUM_THREADS": "1"},
+                )
+                for _ in range(n)
+            ]
+            runs[n] = [json.loads(p.communicate()[0]) for p in procs]
+    finally:
+        server.send_signal(signal.SIGTERM)
+        server.wait(60)
+    loop = python_loop_s()
+    cores = len(os.sched_getaffinity(0))
+    print(f"machine: {cores} cores; speed: a pure-Python loop of 10^7 additions took {loop:.2f} s")
+    print(f"request: one {f.rgb.shape[1]} x {f.rgb.shape[0]} frame with {len(c)} candidates = {size / 1e6:.2f} MB")
+    print(f"{len(local)} steps per client ({len(frames)} recorded frames x {args.repeats})")
+    print(f"{'where':<28} {'median ms':>10} {'p99 ms':>8}   each client's p99 (ms)")
+    print(f"{'in-process, one thread':<28} {ms(local):>10.1f} {ms(local, 99):>8.1f}")
+    figures = {"serve_request_mb": round(size / 1e6, 3), "serve_inprocess_median_ms": round(ms(local), 2)}
+    figures["serve_inprocess_p99_ms"] = round(ms(local, 99), 2)
+    for n, per in runs.items():
+        allt = np.concatenate(per)
+        p99s = [ms(x, 99) for x in per]
+        name = f"server, {n} client{'s' if n > 1 else ''}"
+        print(f"{name:<28} {ms(allt):>10.1f} {ms(allt, 99):>8.1f}   {' '.join(f'{p:.0f}' for p in p99s)}")
+        figures[f"serve_{n}_clients_median_ms"] = round(ms(allt), 2)
+        figures[f"serve_{n}_clients_max_p99_ms"] = round(max(p99s), 2)
+    single = max(ms(x, 99) for x in runs.get(1, [[np.nan]]))
+    if 1 in runs:
+        print(f"through the server, 1 client: median {ms(np.concatenate(runs[1])) - ms(local):+.1f} ms over in-process")
+    for n in runs:
+        if n > 1:
+            print(
+                f"{n} clients: the worst client's p99 is {max(ms(x, 99) for x in runs[n]) / single:.2f}x one client's"
+            )
+    figures |= {"serve_python_loop_1e7_s": round(loop, 2), "serve_cores": cores}
+    record(figures)
+
+
+if __name__ == "__main__":
+    main()
