@@ -12,6 +12,7 @@ nav:
   - Your own objects: own-objects.md
   - The view encoder: encoder.md
   - Active classification: active.md
+  - On the robot: robot.md
   - Recordings and the detector: recordings.md
   - Failure and recovery: failures.md
   - Scaling out: scaling.md
