@@ -64,10 +64,17 @@ class Client:
     independent belief on the same connection."""
 
     def __init__(self, url: str = "ws://127.0.0.1:8765", api_key=None, session=None, timeout: float = 60.0):
+        import inspect
+
         from websockets.sync.client import connect
 
         headers = {"X-API-Key": api_key} if api_key else None
-        self.ws = connect(url, additional_headers=headers, open_timeout=timeout, compression=None, max_size=None)
+        known = inspect.signature(connect).parameters
+        # newer websockets: a connection held outside a with block, and no system proxy for a robot's LAN
+        extra = {k: v for k, v in (("legacy", True), ("proxy", None)) if k in known}
+        self.ws = connect(
+            url, additional_headers=headers, open_timeout=timeout, compression=None, max_size=None, **extra
+        )
         self.session, self.timeout = session, timeout
         self._ids = itertools.count(1)
 
