@@ -19,9 +19,10 @@ import csv
 
 from tqdm import tqdm
 
-from aoc_core.active import evaluation, inference, nbv, policy
+from aoc_core.active import evaluation, jobs, policy
 from aoc_core.data import artifacts, report, store
-from aoc_core.sim import recording, render, scene
+from aoc_core.runner import shards
+from aoc_core.sim import recording, render
 
 NAME = "active"
 VERSION = 2
@@ -30,23 +31,23 @@ OUTPUTS = ["metrics.json", "trials.csv", "offline.csv", "offline.png", "moves.pn
 OPTIONAL = ["trial.png"]  # a few trials that moved, when there are
 
 
-def make_classifier(ctx) -> inference.ActiveClassifier:
-    """The ActiveClassifier a robot program gets for this config (and ``make serve`` serves)."""
-    return inference.ActiveClassifier.from_artifacts(
-        ctx.inputs,
-        verify=False,  # the runner checked every input before the stage began
-        **inference.options_from_config(ctx.cfg.active, ctx.cfg.split.threshold),
-    )
+def spec(ctx) -> dict:
+    """What every work unit of the evaluation needs (:mod:`aoc_core.active.jobs`), as plain data."""
+    return {
+        "inputs": {k: str(v) for k, v in ctx.inputs.items()},
+        "active": store.plain(ctx.cfg.active),
+        "record": store.plain(ctx.cfg.record),
+        "trusted_below": float(ctx.cfg.split.threshold),
+        "seed": int(ctx.cfg.seed),
+        "gl_platform": ctx.gl_platform,
+    }
 
 
 def run(ctx) -> dict:
     render.choose_gl_platform(ctx.gl_platform)
-    a = ctx.cfg.active
-    clf = make_classifier(ctx)
-    opts = inference.policy_options(ctx.cfg.active, ctx.cfg.split.threshold)
-    pols = {n: policy.make(n, **opts) for n in policy.POLICIES}
-    off, off_rows = offline(ctx, clf, pols)
-    on, rows, shown = online(ctx, clf, pols)
+    a, job = ctx.cfg.active, spec(ctx)
+    off, off_rows = offline(ctx, job)
+    on, rows, shown = online(ctx, job)
     k = list(a.offline.thresholds).index(a.threshold) if a.threshold in a.offline.thresholds else None
     chosen = off["policies"][a.policy]
     metrics = {
@@ -76,43 +77,25 @@ def run(ctx) -> dict:
     return {k: metrics[k] for k in metrics if k not in ("offline", "policies")}
 
 
-def offline(ctx, clf, pols) -> tuple[dict, list[dict]]:
+def offline(ctx, job: dict) -> tuple[dict, list[dict]]:
     a = ctx.cfg.active
-    scenes = artifacts.recorded_scenes(ctx.inputs["record"])
     r = artifacts.recorded_reach(ctx.inputs["reachability"])
     reach = {(int(s), int(i)): bool(ok) for s, i, ok in zip(r["scene"][:], r["im_id"][:], r["reachable"][:])}
-    total = sum(len(s["images"]) for s in scenes.values())
-    with tqdm(total=total, desc="active (offline)", unit="view", disable=not ctx.progress) as bar:
-        recorded = evaluation.observe_recorded(clf, artifacts.bop_root(ctx.inputs["record"]), scenes, reach, bar=bar)
-        out = evaluation.offline(
-            clf, pols, recorded, a.threshold, a.offline.thresholds, a.max_moves, a.offline.random_runs, ctx.cfg.seed
-        )
-    clf.policy = pols[a.policy]
-    return out
+    work = jobs.offline_units(job, artifacts.recorded_scenes(ctx.inputs["record"]), reach)
+    tallies, views = [], sum(u["views"] for u in work)
+    with tqdm(total=views, desc="active (offline)", unit="view", disable=not ctx.progress) as bar:
+        for unit, tally in zip(work, shards.map_units(jobs.offline_unit, work, ctx.workers)):
+            bar.update(unit["views"])
+            tallies += [tally] if tally is not None else []
+    return evaluation.offline_summary(tallies, a.offline.thresholds, a.offline.random_runs)
 
 
-def online(ctx, clf, pols):
-    a, rec = ctx.cfg.active, ctx.cfg.record
-    reach = {}
-    for n in clf.names:
-        g = artifacts.reach(ctx.inputs["reachability"], n)
-        c = nbv.Candidates(g["R_w2c"][:], g["t_w2c"][:], g["elevation_deg"][:], g["azimuth_deg"][:])
-        reach[n] = c.subset(g["reachable"][:])
-    cam = scene.camera_from(rec.camera)
-    trials = evaluation.simulated_trials(
-        a.online.trials, clf.names, clf.labels, lambda n: _model(ctx, n), reach, cam, rec, ctx.cfg.seed
-    )
+def online(ctx, job: dict):
+    a = ctx.cfg.active
+    work = jobs.online_units(job)
+    results = []
     with tqdm(total=a.online.trials, desc="active (online)", unit="trial", disable=not ctx.progress) as bar:
-        return evaluation.online(
-            clf, pols, trials, a.policy, a.threshold, a.max_moves, a.online.detected, on_trial=lambda: bar.update(1)
-        )
-
-
-_MODELS: dict = {}  # loaded once per process; two groups may both have an object called "strawberry"
-
-
-def _model(ctx, name):
-    key = (str(ctx.inputs["objects"]), str(ctx.inputs["cleanup"]), name, ctx.cfg.record.mesh)
-    if key not in _MODELS:
-        _MODELS[key] = scene.source_model(ctx.inputs["objects"], ctx.inputs["cleanup"], name, ctx.cfg.record.mesh)
-    return _MODELS[key]
+        for unit, part in zip(work, shards.map_units(jobs.online_unit, work, ctx.workers)):
+            bar.update(len(unit["indices"]))
+            results += part
+    return evaluation.online_summary(results, list(policy.POLICIES), a.policy, a.max_moves, a.online.detected)

@@ -802,3 +802,18 @@ def test_calibration_is_zero_when_confidence_is_accuracy_and_grows_when_overconf
     assert over["ece"] == pytest.approx(0.19)
     assert over["nll"] > policy.calibration([0.8] * 10, right)["nll"]
     assert np.isnan(policy.calibration([], [])["ece"])
+
+
+def test_the_evaluation_gives_the_same_figures_for_one_and_two_workers(tiny_active, tmp_path):
+    """The evaluation's scenes and trials run in any number of processes: the figures, the trial
+    log and the offline log of two workers are those of one, to the bit."""
+    import shutil
+
+    shared, out = tiny_active
+    art = tmp_path / "artifacts"
+    shutil.copytree(shared.artifacts / "foodboxes", art / "foodboxes")
+    two = {o.stage: o for o in Runner(art)("active", force="active", workers=2)}["active"]
+    assert two.status == "ran" and two.key == out["active"].key
+    two = two.path
+    for name in ("metrics.json", "trials.csv", "offline.csv"):
+        assert (two / name).read_bytes() == (out["active"].path / name).read_bytes(), name

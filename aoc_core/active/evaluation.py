@@ -77,23 +77,31 @@ def observe_recorded(clf, root, scenes: dict, reachable: dict, split: str = "tes
     """The :class:`Recorded` scenes of a BOP dataset ``root`` (``scenes``: its index), each with
     its reachable poses (``reachable[(scene, im_id)]``); scenes with fewer than two are left out."""
     for sid, info in scenes.items():
-        sc = bop.BopScene(bop.scene_folder(root, split, sid))
-        ids = [i for i in sc.im_ids if reachable[(int(sid), i)]]
+        ok = {i for (s, i), yes in reachable.items() if s == int(sid) and yes}
+        rec = observe_scene(clf, root, split, int(sid), info["object"], ok, bar)
+        if rec is not None:
+            yield rec
+
+
+def observe_scene(clf, root, split: str, sid: int, obj: str, reachable: set, bar=None) -> Recorded | None:
+    """Recorded scene ``sid`` of object ``obj``, observed at its ``reachable`` im_ids (None: fewer than two)."""
+    sc = bop.BopScene(bop.scene_folder(root, split, sid))
+    ids = [i for i in sc.im_ids if i in reachable]
+    if bar is not None:
+        bar.update(len(sc.im_ids) - len(ids))
+    if len(ids) < 2:
+        return None
+    truth = clf.names.index(obj)
+    position = sc.frame(ids[0]).object_position()
+    views, true_amb = [], []
+    for i in ids:
+        f = sc.frame(i)
+        clf.reset()
+        views.append(clf.observe(f.rgb, f.K, f.R_w2c, f.t_w2c, position))
+        true_amb.append(nbv.view_ambiguity(*clf.labels[truth], bop.view_direction(f.gt[0].R_m2c, f.gt[0].t_m2c)))
         if bar is not None:
-            bar.update(len(sc.im_ids) - len(ids))
-        if len(ids) < 2:
-            continue
-        truth = clf.names.index(info["object"])
-        position = sc.frame(ids[0]).object_position()
-        views, true_amb = [], []
-        for i in ids:
-            f = sc.frame(i)
-            clf.reset()
-            views.append(clf.observe(f.rgb, f.K, f.R_w2c, f.t_w2c, position))
-            true_amb.append(nbv.view_ambiguity(*clf.labels[truth], bop.view_direction(f.gt[0].R_m2c, f.gt[0].t_m2c)))
-            if bar is not None:
-                bar.update(1)
-        yield Recorded(int(sid), ids, truth, views, np.array(true_amb), nbv.Candidates.from_scene(sc, ids), position)
+            bar.update(1)
+    return Recorded(sid, ids, truth, views, np.array(true_amb), nbv.Candidates.from_scene(sc, ids), position)
 
 
 def offline(
@@ -101,6 +109,16 @@ def offline(
 ) -> tuple[dict, list[dict]]:
     """Success rates of every policy over the recorded ``scenes`` (see the module's text), and one
     row per start and policy (path and answer). ``pols`` holds ``paper`` and the other policies."""
+    args = threshold, thresholds, max_moves, random_runs, seed
+    return offline_summary([offline_scene(clf, pols, rec, *args) for rec in scenes], thresholds, random_runs)
+
+
+def offline_scene(
+    clf, pols: dict, rec: Recorded, threshold: float, thresholds, max_moves: int, random_runs: int, seed
+) -> dict:
+    """The counts of one recorded scene (:func:`offline_summary` adds them up): every start of it
+    under every policy, threshold and random run. It depends on the scene alone, so the scenes
+    may be counted in any number of processes."""
     thresholds, budgets = list(thresholds), list(range(max_moves + 1))
     paper_t = {t: policy.with_limits(pols["paper"], threshold=t) for t in thresholds}
     wins = {
@@ -112,57 +130,64 @@ def offline(
     per = {n: {k + part: np.zeros(len(budgets)) for k in kinds for part in ("", "_reachable")} for n in pols}
     n_starts, n_random, n_reach, rows = 0, 0, 0, []
     others = [n for n in pols if n != "paper"]
-    for rec in scenes:
-        truth, views, cands, position = rec.truth, rec.views, rec.candidates, rec.position
-        see = views.__getitem__
-        best_first = np.argsort(rec.true_ambiguity, kind="stable")  # the reference's next views
-        for start in range(len(rec.im_ids)):
-            n_starts += 1
-            shows = bool(np.delete(rec.true_ambiguity, start).min() < threshold)  # another pose shows the difference
-            n_reach += shows
+    truth, views, cands, position = rec.truth, rec.views, rec.candidates, rec.position
+    see = views.__getitem__
+    best_first = np.argsort(rec.true_ambiguity, kind="stable")  # the reference's next views
+    for start in range(len(rec.im_ids)):
+        n_starts += 1
+        shows = bool(np.delete(rec.true_ambiguity, start).min() < threshold)  # another pose shows the difference
+        n_reach += shows
 
-            def right(dec, truth=truth):
-                return np.array(answers_by_budget(dec, budgets)) == truth
+        def right(dec, truth=truth):
+            return np.array(answers_by_budget(dec, budgets)) == truth
 
-            def count(name, kind, ok, shows=shows):
-                per[name][kind] += ok
-                per[name][kind + "_reachable"] += ok * shows
+        def count(name, kind, ok, shows=shows):
+            per[name][kind] += ok
+            per[name][kind + "_reachable"] += ok * shows
 
-            def row(name, path, dec, rec=rec, start=start):
-                rows.append(_offline_row(rec, start, name, path, dec, clf.names))
+        def row(name, path, dec, start=start):
+            rows.append(_offline_row(rec, start, name, path, dec, clf.names))
 
-            for name in pols:
-                given = policy.GivenNextView(pols[name], best_first)
-                count(name, "best_view", right(run_loop(clf, given, start, see, cands, position)[1]))
+        for name in pols:
+            given = policy.GivenNextView(pols[name], best_first)
+            count(name, "best_view", right(run_loop(clf, given, start, see, cands, position)[1]))
+        for ti, t in enumerate(thresholds):
+            path, dec = run_loop(clf, paper_t[t], start, see, cands, position)
+            ok = right(dec)
+            wins["paper"][ti] += ok
+            wins["paper_fused"][ti] += int(np.argmax(policy.fused_evidence([views[v] for v in path]))) == truth
+            if t == threshold:
+                count("paper", "nbv", ok)
+                row("paper", path, dec)
+        for name in others:
+            path, dec = run_loop(clf, pols[name], start, see, cands, position)
+            count(name, "nbv", right(dec))
+            row(name, path, dec)
+        for r in range(random_runs):
+            run_seed = [seed, rec.scene_id, start, r]
+            n_random += 1
             for ti, t in enumerate(thresholds):
-                path, dec = run_loop(clf, paper_t[t], start, see, cands, position)
+                _, dec = run_loop(clf, policy.RandomPolicy(paper_t[t], run_seed), start, see, cands, position)
                 ok = right(dec)
-                wins["paper"][ti] += ok
-                wins["paper_fused"][ti] += int(np.argmax(policy.fused_evidence([views[v] for v in path]))) == truth
+                wins["paper_random"][ti] += ok
                 if t == threshold:
-                    count("paper", "nbv", ok)
-                    row("paper", path, dec)
+                    count("paper", "random", ok)
             for name in others:
-                path, dec = run_loop(clf, pols[name], start, see, cands, position)
-                count(name, "nbv", right(dec))
-                row(name, path, dec)
-            for r in range(random_runs):
-                run_seed = [seed, rec.scene_id, start, r]
-                n_random += 1
-                for ti, t in enumerate(thresholds):
-                    _, dec = run_loop(clf, policy.RandomPolicy(paper_t[t], run_seed), start, see, cands, position)
-                    ok = right(dec)
-                    wins["paper_random"][ti] += ok
-                    if t == threshold:
-                        count("paper", "random", ok)
-                for name in others:
-                    _, dec = run_loop(clf, policy.RandomPolicy(pols[name], run_seed), start, see, cands, position)
-                    count(name, "random", right(dec))
-    if not n_starts:
+                _, dec = run_loop(clf, policy.RandomPolicy(pols[name], run_seed), start, see, cands, position)
+                count(name, "random", right(dec))
+    return {"wins": wins, "per": per, "starts": n_starts, "random_runs": n_random, "reach": n_reach, "rows": rows}
+
+
+def offline_summary(tallies: list[dict], thresholds, random_runs: int) -> tuple[dict, list[dict]]:
+    """The success rates of :func:`offline` from the counts of its scenes, in scene order."""
+    if not tallies:
         raise ValueError("no recorded active scene has two or more reachable poses: check active.robot")
+    wins = {k: sum(t["wins"][k] for t in tallies) for k in tallies[0]["wins"]}
+    per = {n: {k: sum(t["per"][n][k] for t in tallies) for k in v} for n, v in tallies[0]["per"].items()}
+    n_starts, n_random, n_reach = (sum(t[k] for t in tallies) for k in ("starts", "random_runs", "reach"))
     summary = {
-        "thresholds": thresholds,
-        "extra_moves": budgets,
+        "thresholds": list(thresholds),
+        "extra_moves": list(range(wins["paper"].shape[1])),
         "starts": n_starts,
         "random_runs": n_random,
         "nbv": (wins["paper"] / n_starts).tolist(),
@@ -171,7 +196,7 @@ def offline(
         "starts_reachable": n_reach,
         "policies": {n: _rates(v, n_starts, n_reach, random_runs) for n, v in per.items()},
     }
-    return summary, rows
+    return summary, [r for t in tallies for r in t["rows"]]
 
 
 def _rates(v: dict, n_starts: int, n_reach: int, runs: int) -> dict:
@@ -220,23 +245,35 @@ class Trial:
 
 
 def simulated_trials(
-    n: int, names: list, labels: list, model: Callable, reach: dict, cam: scene.CameraModel, rec, seed: int
+    n: int,
+    names: list,
+    labels: list,
+    model: Callable,
+    reach: dict,
+    cam: scene.CameraModel,
+    rec,
+    seed: int,
+    indices: Iterable[int] | None = None,
 ) -> Iterator[Trial]:
     """``n`` seeded trials on the recording scene of the ``record`` config ``rec``: a random object,
     yaw, offset and start among its reachable candidates ``reach[name]`` (a :class:`Candidates`
-    around the origin, moved with the object); ``model(name)`` is the mesh pictured by ``cam``."""
+    around the origin, moved with the object); ``model(name)`` is the mesh pictured by ``cam``.
+    ``indices``: only these of the ``n`` trials, each the same as in the whole sequence."""
     rng = np.random.default_rng([seed, 7])
+    wanted = set(range(n) if indices is None else indices)
     for trial in range(n):
         j = int(rng.integers(len(names)))
         yaw, offset = rng.uniform(0, 2 * np.pi), rng.uniform(-rec["offset_m"], rec["offset_m"], 2)
         trial_seed = int(rng.integers(1 << 31))
+        c = reach[names[j]]
+        start = int(rng.integers(len(c.R_w2c)))
+        if trial not in wanted:  # its draws are made all the same: every trial is the one of the whole sequence
+            continue
         tab = recording.table_scene(model(names[j]), cam, yaw, offset, trial_seed, rec)
         camera = recording.recording_camera(tab, rec, np.random.default_rng([trial_seed, 2]))
-        c = reach[names[j]]
         shift = np.array([offset[0], offset[1], 0.0])
         t_w2c = c.t_w2c - np.einsum("nij,j->ni", c.R_w2c, shift)
         cands = nbv.Candidates(c.R_w2c, t_w2c, c.elevation_deg, c.azimuth_deg)
-        start = int(rng.integers(len(cands)))
         true_amb = nbv.expected_ambiguity(np.array([j]), tab.R_w2o[None], cands.centres, tab.center, labels)
 
         def capture(i, masks, camera=camera, cands=cands, trial_seed=trial_seed):
@@ -268,70 +305,87 @@ def online(
     """Every policy of ``pols``, a random next view with ``chosen``'s stop rule and (``detected``)
     ``chosen`` with the object's position found in each view's depth image, on every trial.
     Returns the summary, one row per trial and policy, and a few trials of ``chosen`` to show."""
-    names = clf.names
-    budgets = list(range(max_moves + 1))
-    runs = {**pols, "random": None, **({"detected": None} if detected else {})}
-    stats = {n: {"correct": [], "conf": [], "moves": [], "length": [], "by_budget": []} for n in (*runs, "nomove")}
-    fused_ok, reachable_ok, rows, shown, n_trials = [], [], [], [], 0
+    results = []
     for t in trials:
-        n_trials += 1
-        j, cands, true_amb = t.truth, t.candidates, t.true_ambiguity
-        reachable_ok.append(bool(true_amb.min() < threshold))
-        seen: dict[int, dict] = {}
-
-        def see(i, t=t, seen=seen):
-            if i not in seen or clf.memory:  # with memory, observe depends on the views before
-                rgb = t.capture(i, False)["rgb"]
-                seen[i] = clf.observe(rgb, t.K, t.candidates.R_w2c[i], t.candidates.t_w2c[i], t.centre)
-            return seen[i]
-
-        def see_depth(i, t=t):  # the same picture, the object found in its depth image
-            shot = t.capture(i, True)
-            c = t.candidates
-            return clf.observe(shot["rgb"], t.K, c.R_w2c[i], c.t_w2c[i], None, depth=shot["depth"] / 1000.0)
-
-        for name, pol in runs.items():
-            if name == "random":
-                pol = policy.RandomPolicy(pols[chosen], [t.seed, 1])
-            elif name == "detected":
-                pol = pols[chosen]
-            try:
-                path, dec = run_loop(
-                    clf, pol, t.start, see_depth if name == "detected" else see, cands,
-                    None if name == "detected" else t.centre,
-                )  # fmt: skip
-            except NoObjectFound:  # nothing found on the table: the trial fails
-                path, dec = [t.start], _failed(names, j)
-            pred = int(np.argmax(dec[-1].probs))
-            length = float(np.sum(np.linalg.norm(np.diff(cands.centres[path], axis=0), axis=1)))
-            st = stats[name]
-            st["correct"].append(pred == j)
-            st["conf"].append(float(dec[-1].probs[pred]))
-            st["moves"].append(len(path) - 1)
-            st["length"].append(length)
-            st["by_budget"].append([b == j for b in answers_by_budget(dec, budgets)])
-            if name == "paper":
-                first = seen[t.start]["probs"]
-                stats["nomove"]["correct"].append(int(np.argmax(first)) == j)
-                stats["nomove"]["conf"].append(float(first.max()))
-                fused_ok.append(int(np.argmax(policy.fused_evidence([seen[i] for i in path]))) == j)
-            if name == chosen and len(shown) < 4 and len(path) > 1:
-                shown.append(
-                    (
-                        f"trial {t.index} ({names[j]}, {name})",
-                        [seen[i]["crop"] for i in path],
-                        [
-                            f"amb {seen[i]['ambiguity']:.2f} p {d.confidence:.2f} {d.label[:6]}"
-                            for i, d in zip(path, dec)
-                        ],  # noqa: E501
-                    )
-                )
-            rows.append(_online_row(t, name, path, dec, names, pred, length))
-        t.close()
+        results.append(online_trial(clf, pols, t, chosen, threshold, max_moves, detected))
         if on_trial is not None:
             on_trial()
     clf.policy = pols[chosen]
-    return _online_summary(stats, fused_ok, reachable_ok, chosen, budgets, n_trials), rows, shown
+    return online_summary(results, list(pols), chosen, max_moves, detected)
+
+
+def runs_of(pols, detected: bool) -> list[str]:
+    """What runs on every trial: the policies, a random next view and, with ``detected``, the chosen
+    policy with the object found in depth."""
+    return [*pols, "random", *(["detected"] if detected else [])]
+
+
+def online_trial(clf, pols: dict, t: Trial, chosen: str, threshold: float, max_moves: int, detected: bool) -> dict:
+    """One trial under every run of :func:`runs_of` (:func:`online_summary` adds the trials up). It
+    depends on the trial alone, so the trials may run in any number of processes."""
+    names, budgets = clf.names, list(range(max_moves + 1))
+    j, cands, true_amb = t.truth, t.candidates, t.true_ambiguity
+    out = {"stats": {}, "fused_ok": None, "reachable_ok": bool(true_amb.min() < threshold), "rows": [], "shown": None}
+    seen: dict[int, dict] = {}
+
+    def see(i):
+        if i not in seen or clf.memory:  # with memory, observe depends on the views before
+            rgb = t.capture(i, False)["rgb"]
+            seen[i] = clf.observe(rgb, t.K, t.candidates.R_w2c[i], t.candidates.t_w2c[i], t.centre)
+        return seen[i]
+
+    def see_depth(i):  # the same picture, the object found in its depth image
+        shot = t.capture(i, True)
+        c = t.candidates
+        return clf.observe(shot["rgb"], t.K, c.R_w2c[i], c.t_w2c[i], None, depth=shot["depth"] / 1000.0)
+
+    for name in runs_of(pols, detected):
+        pol = {"random": policy.RandomPolicy(pols[chosen], [t.seed, 1]), "detected": pols[chosen]}.get(name)
+        pol = pols[name] if pol is None else pol
+        try:
+            path, dec = run_loop(
+                clf, pol, t.start, see_depth if name == "detected" else see, cands,
+                None if name == "detected" else t.centre,
+            )  # fmt: skip
+        except NoObjectFound:  # nothing found on the table: the trial fails
+            path, dec = [t.start], _failed(names, j)
+        pred = int(np.argmax(dec[-1].probs))
+        out["stats"][name] = {
+            "correct": pred == j,
+            "conf": float(dec[-1].probs[pred]),
+            "moves": len(path) - 1,
+            "length": float(np.sum(np.linalg.norm(np.diff(cands.centres[path], axis=0), axis=1))),
+            "by_budget": [b == j for b in answers_by_budget(dec, budgets)],
+        }
+        if name == "paper":
+            first = seen[t.start]["probs"]
+            out["stats"]["nomove"] = {"correct": int(np.argmax(first)) == j, "conf": float(first.max())}
+            out["fused_ok"] = int(np.argmax(policy.fused_evidence([seen[i] for i in path]))) == j
+        if name == chosen and len(path) > 1:
+            out["shown"] = (
+                f"trial {t.index} ({names[j]}, {name})",
+                [seen[i]["crop"] for i in path],
+                [f"amb {seen[i]['ambiguity']:.2f} p {d.confidence:.2f} {d.label[:6]}" for i, d in zip(path, dec)],
+            )
+        out["rows"].append(_online_row(t, name, path, dec, names, pred, out["stats"][name]["length"]))
+    t.close()
+    return out
+
+
+def online_summary(results: list[dict], pols, chosen: str, max_moves: int, detected: bool):
+    """:func:`online`'s summary, rows and trials to show from its trials' results, in trial order."""
+    budgets = list(range(max_moves + 1))
+    keys = ("correct", "conf", "moves", "length", "by_budget")
+    stats = {n: {k: [] for k in keys} for n in (*runs_of(pols, detected), "nomove")}
+    for r in results:
+        for name, st in r["stats"].items():
+            for k, v in st.items():
+                stats[name][k].append(v)
+    fused_ok = [r["fused_ok"] for r in results if r["fused_ok"] is not None]
+    shown = [r["shown"] for r in results if r["shown"] is not None][:4]
+    rows = [row for r in results for row in r["rows"]]
+    summary = _online_summary(stats, fused_ok, [r["reachable_ok"] for r in results], chosen, budgets, len(results))
+    return summary, rows, shown
 
 
 def _online_row(t: Trial, name, path, dec, names, pred, length) -> dict:

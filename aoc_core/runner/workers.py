@@ -9,6 +9,7 @@ with it Lightning, for the AAE) before it renders, so the import order that Mesa
 from __future__ import annotations
 
 import os
+from contextlib import contextmanager
 
 WORKER_ENV = "AOC_POOL_WORKER"
 
@@ -40,6 +41,24 @@ def _die_with_parent() -> None:
         os._exit(1)
 
 
+@contextmanager
+def _one_blas_thread():
+    """The environment in which workers start: numpy's BLAS on one thread. The workers already
+    fill the cores; a BLAS pool in each would put two threads on every core, and OpenBLAS's
+    threads spin while they wait, so two workers ran slower than one."""
+    keys = ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+    before = {k: os.environ.get(k) for k in keys}
+    os.environ.update({k: "1" for k in keys})
+    try:
+        yield
+    finally:
+        for k, v in before.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
 class WorkerDied(RuntimeError):
     """A worker process ended without a result (killed, out of memory, a crash in native code)."""
 
@@ -58,7 +77,9 @@ def imap(fn, items, workers: int = 1):
     pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_mark_worker)
     done = False
     try:
-        yield from pool.map(fn, items)
+        with _one_blas_thread():  # the workers start in map(), with this environment
+            results = pool.map(fn, items)
+        yield from results
         done = True
     except BrokenProcessPool as e:
         raise WorkerDied(

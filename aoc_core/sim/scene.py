@@ -214,8 +214,8 @@ class TableScene:
 
 
 def camera_from(c) -> CameraModel:
-    """The recording camera of the ``record.camera`` config."""
-    return CameraModel(c.width, c.height, c.fx, c.fy, c.cx, c.cy)
+    """The recording camera of the ``record.camera`` config (a mapping)."""
+    return CameraModel(*(c[k] for k in ("width", "height", "fx", "fy", "cx", "cy")))
 
 
 def source_model(objects_dir, cleanup_dir, name: str, use: str):
