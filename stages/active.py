@@ -34,7 +34,7 @@ OPTIONAL = ["trial.png"]  # a few trials that moved, when there are
 def spec(ctx) -> dict:
     """What every work unit of the evaluation needs (:mod:`aoc_core.active.jobs`), as plain data."""
     return {
-        "inputs": {k: str(v) for k, v in ctx.inputs.items()},
+        "inputs": {k: str(v) for k, v in dict(ctx.inputs).items()},  # every input: the classifier reads most
         "active": store.plain(ctx.cfg.active),
         "record": store.plain(ctx.cfg.record),
         "trusted_below": float(ctx.cfg.split.threshold),

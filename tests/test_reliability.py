@@ -430,14 +430,12 @@ def test_two_groups_in_one_process_each_record_their_own_mesh_of_a_shared_name(s
     """foodboxes and bottles both have a "strawberry": the online trials' mesh cache was keyed by
     the name alone, so a process that ran foodboxes' active stage first (the guard, a tool over
     several groups) rendered bottles' trials with a box. Found by the guard."""
-    from types import SimpleNamespace
+    from aoc_core.active import jobs
 
-    from stages import active
-
-    cfg = SimpleNamespace(record=SimpleNamespace(mesh="source"))
     box, bottle = (
-        active._model(
-            SimpleNamespace(inputs={o.stage: o.path for o in shared("cleanup", group=g)}, cfg=cfg), "strawberry"
+        jobs._model(
+            {"inputs": {o.stage: str(o.path) for o in shared("cleanup", group=g)}, "record": {"mesh": "source"}},
+            "strawberry",
         )
         for g in ("foodboxes", "bottles")
     )
