@@ -77,10 +77,14 @@ def observe_recorded(clf, root, scenes: dict, reachable: dict, split: str = "tes
     """The :class:`Recorded` scenes of a BOP dataset ``root`` (``scenes``: its index), each with
     its reachable poses (``reachable[(scene, im_id)]``); scenes with fewer than two are left out."""
     for sid, info in scenes.items():
-        ok = {i for (s, i), yes in reachable.items() if s == int(sid) and yes}
-        rec = observe_scene(clf, root, split, int(sid), info["object"], ok, bar)
+        rec = observe_scene(clf, root, split, int(sid), info["object"], reachable_ids(reachable, sid), bar)
         if rec is not None:
             yield rec
+
+
+def reachable_ids(reachable: dict, sid) -> set[int]:
+    """The im_ids of scene ``sid`` that ``reachable[(scene, im_id)]`` marks reachable."""
+    return {i for (s, i), yes in reachable.items() if s == int(sid) and yes}
 
 
 def observe_scene(clf, root, split: str, sid: int, obj: str, reachable: set, bar=None) -> Recorded | None:

@@ -57,7 +57,7 @@ def offline_units(spec: dict, scenes: dict, reachable: dict) -> list[dict]:
             "scene": int(sid),
             "object": info["object"],
             "views": len(info["images"]),
-            "reachable": sorted(i for (s, i), ok in reachable.items() if s == int(sid) and ok),
+            "reachable": sorted(evaluation.reachable_ids(reachable, sid)),
         }
         for sid, info in scenes.items()
     ]
