@@ -62,3 +62,18 @@ def write_dirty_obj(folder: Path, scale: float = 1000.0) -> Path:
     faces.append((base, base + 1, base + 2))
     mesh = objects.TexturedMesh(np.array(verts), np.array(faces), np.array(uv), box.texture)
     return objects.write_obj(mesh, folder)
+
+
+def copy_of_shared(shared, dest: Path, stages, *overrides: str, group: str = "foodboxes"):
+    """A runner on ``dest`` holding the shared tiny pipeline's artifacts of ``stages`` (the keys
+    of its config with ``overrides``), for a test that builds on them: it trains or searches only
+    what it is about, and its counts of folders are its own."""
+    import shutil
+
+    from tests.conftest import Runner
+
+    for o in shared("all", *overrides, group=group, dry_run=True):
+        if o.stage in stages:
+            assert o.status == "skipped", f"the shared pipeline has no {o.stage} artifact"
+            shutil.copytree(o.path, dest / o.path.relative_to(shared.artifacts))
+    return Runner(dest)

@@ -15,6 +15,7 @@ from aoc_core.data import bop, store
 from aoc_core.runner.pipeline import Context
 from stages import split as split_stage
 from tests.conftest import ROOT, Runner
+from tests.helpers import copy_of_shared
 
 
 @pytest.fixture(scope="module")
@@ -160,16 +161,20 @@ def test_validate_reads_the_users_own_recordings(tiny, tmp_path):
 
 
 @pytest.mark.slow
-def test_sweep_runs_every_threshold_shares_upstream_and_summarises(tmp_path):
+def test_sweep_runs_every_threshold_shares_upstream_and_summarises(shared, tmp_path):
     art = tmp_path / "artifacts"
+    copy_of_shared(shared, art, ["objects", "cleanup", "render", "encoder", "codebook", "rank", "record"])
     common = ["preset=tiny", f"artifacts_dir={art}", "progress=false"]
     run = lambda *a: subprocess.run([sys.executable, "-m", *a], cwd=ROOT, capture_output=True, text=True)
     sweep = run("aoc.run", "-m", "target=validate", "split.threshold=0.5,1.0", *common)
     assert sweep.returncode == 0, sweep.stderr[-2000:]
-    for stage in ("render", "rank", "record"):  # computed once, shared by both jobs
+    for stage in ("render", "rank", "record"):  # one artifact, read by both jobs
         assert len([p for p in (art / "foodboxes" / stage).iterdir() if not p.name.endswith(".work")]) == 1
     for stage in ("split", "classifier", "validate"):  # one each per threshold
         assert len(list((art / "foodboxes" / stage).glob("*/manifest.json"))) == 2
+    read = [store.read_manifest(m.parent)["inputs"] for m in (art / "foodboxes" / "validate").glob("*/manifest.json")]
+    assert all(read[0][s] == read[1][s] for s in ("render", "rank", "record"))
+    assert read[0]["classifier"] != read[1]["classifier"]
     res = run("aoc.summary", "sweep.thresholds=[0.5,1.0]", *common)
     assert res.returncode == 0, res.stderr[-2000:]
     [folder] = list((art / "foodboxes" / "summary").glob("*/summary.json"))

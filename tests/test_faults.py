@@ -20,7 +20,7 @@ from aoc_core.runner import schema, shards
 from aoc_core.runner.pipeline import StageFailed
 from aoc_core.sim import meshes
 from tests.conftest import ROOT, Runner
-from tests.helpers import colour_box
+from tests.helpers import colour_box, copy_of_shared
 
 
 def _cli(*args, env=None):
@@ -40,19 +40,19 @@ def _leftovers(root: Path) -> list[Path]:
 # 1. kill -9 during training, then a rerun resumes from the last checkpoint --------------------------------------
 
 
-@pytest.mark.parametrize("stage,steps,total", [("encoder", "aae", 200), ("classifier", "classifier", 30)])
+@pytest.mark.parametrize("stage,steps,total,every", [("encoder", "aae", 60, 10), ("classifier", "classifier", 16, 4)])
 @pytest.mark.slow
-def test_training_killed_with_sigkill_resumes_from_its_checkpoint(tmp_path, stage, steps, total):
+def test_training_killed_with_sigkill_resumes_from_its_checkpoint(shared, tmp_path, stage, steps, total, every):
     art = tmp_path / "a"
-    upstream = {"encoder": "render", "classifier": "split"}[stage]
-    Runner(art)(upstream)
+    before = {"encoder": ["render"], "classifier": ["render", "encoder", "codebook", "rank", "split"]}[stage]
+    copy_of_shared(shared, art, ["objects", "cleanup", *before])  # only the training is this test's
     args = [
         f"target={stage}",
         "preset=tiny",
         f"artifacts_dir={art}",
         "progress=false",
         f"{steps}.max_steps={total}",
-        f"{steps}.checkpoint_every=10",
+        f"{steps}.checkpoint_every={every}",
     ] + (["encoder=aae"] if stage == "encoder" else [])
     proc = subprocess.Popen(
         [sys.executable, "-m", "aoc.run", *args],
@@ -77,7 +77,7 @@ def test_training_killed_with_sigkill_resumes_from_its_checkpoint(tmp_path, stag
     done = [p for p in folder.iterdir() if store.is_complete(p)]
     assert len(done) == 1
     manifest = store.read_manifest(done[0])
-    assert manifest["summary"]["resumed_from_step"] >= 10
+    assert manifest["summary"]["resumed_from_step"] >= every
     assert manifest["summary"]["steps"] == total
     assert not _leftovers(folder), "the rerun removes the dead run's temporary folder"
     assert not list(folder.glob("*.work")), "checkpoints are removed once the stage is complete"

@@ -9,6 +9,7 @@ from aoc_core.data import store
 from aoc_core.perception import ambiguity
 from aoc_core.perception.codebook import Codebook
 from tests.conftest import ROOT, Runner
+from tests.helpers import copy_of_shared
 
 SEARCH = ("rank.steps=4", "rank.points=3", "rank.n_directions=8", "rank.chunk=3")
 
@@ -103,9 +104,10 @@ def test_the_reported_best_match_is_real(ranked):
 
 
 def test_same_result_for_one_and_two_workers(ranked, tmp_path):
-    out, _ = ranked
-    other = Runner(tmp_path / "artifacts")("rank", *SEARCH, workers=2)
-    assert other[-1].key == out[-1].key
+    out, shared = ranked
+    upstream = ("objects", "cleanup", "render", "encoder", "codebook")
+    other = copy_of_shared(shared, tmp_path / "artifacts", upstream)("rank", *SEARCH, workers=2)
+    assert other[-1].status == "ran" and other[-1].key == out[-1].key
     for name in ("strawberry", "blueberry"):
         a = store.open_zarr(out[-1].path / name / "rank.zarr")
         b = store.open_zarr(other[-1].path / name / "rank.zarr")

@@ -319,8 +319,9 @@ def test_the_live_view_loads_in_headless_chromium_and_follows_the_robot(server, 
             while True:
                 msg = json.loads(page.recv(timeout=30))
                 if "result" in msg:
-                    step, loaded, text = msg["result"]["result"]["value"]
-                    return int(step), loaded, text
+                    # about:blank comes first: its body has no data attributes until our page loads
+                    step, loaded, text = msg["result"]["result"].get("value") or (None, None, "")
+                    return int(step or 0), loaded or "0/0", text or ""
 
         def wait(ok, what):
             deadline = time.time() + 30
