@@ -71,9 +71,8 @@ class LiveState:
 
     def update(self, session: str, req: dict, cands, decision, steps: list, clf) -> None:
         member = clf.members[decision.group] if getattr(decision, "group", None) else clf
-        with self.lock:
-            self.step += 1
-            self.last = {
+        self.record(
+            {
                 "session": session,
                 "rgb": np.asarray(req["rgb"]),
                 "box": None if getattr(member, "last_box", None) is None else np.asarray(member.last_box, float),
@@ -83,6 +82,22 @@ class LiveState:
                 "centres": None if cands is None else cands.centres,
                 "position": req.get("object_position"),
             }
+        )
+
+    def record(self, entry: dict) -> None:
+        """A step's entry, from :meth:`update` here or from a step process; its ``rgb`` may be a
+        function that decodes the frame when a browser asks for it."""
+        with self.lock:
+            self.step += 1
+            self.last = entry
+
+    def entry(self, with_rgb: bool = True) -> dict | None:
+        """The last step's entry (without the frame: what a step process sends the main one)."""
+        with self.lock:
+            last = None if self.last is None else dict(self.last)
+        if last is not None and not with_rgb:
+            last.pop("rgb")
+        return last
 
     def state(self) -> dict:
         with self.lock:
@@ -117,7 +132,8 @@ class LiveState:
             last = self.last
         if last is None:
             return _png(Image.new("RGB", (320, 240), (40, 40, 40)))
-        im = Image.fromarray(np.ascontiguousarray(last["rgb"][..., :3]).astype(np.uint8))
+        rgb = last["rgb"]() if callable(last["rgb"]) else last["rgb"]
+        im = Image.fromarray(np.ascontiguousarray(rgb[..., :3]).astype(np.uint8))
         if last["box"] is not None:
             ImageDraw.Draw(im).rectangle([float(v) for v in last["box"]], outline=(255, 60, 60), width=3)
         im.thumbnail((480, 480))

@@ -9,8 +9,11 @@ error reply of one line, and the server serves on. The same port serves the live
 ``http://127.0.0.1:8765/`` in a browser while the robot runs (:mod:`aoc.liveview`).
 
 It binds to 127.0.0.1. ``serve.host=0.0.0.0`` needs ``serve.api_key`` (or ``AOC_API_KEY``); every
-client then sends it as the ``X-API-Key`` header. Each step runs on one torch thread;
-``serve.threads`` steps run at once (default: the usable cores). SIGTERM and Ctrl-C close it.
+client then sends it as the ``X-API-Key`` header. Steps run in ``serve.workers`` step processes
+(default: the usable cores), each with its own copy of the classifier and one torch thread; a
+connection is served by one of them for its whole life (the one with the fewest connections when
+it opened). Processes, not threads: much of a step is Python, and two threads of one process
+take turns on the interpreter. SIGTERM and Ctrl-C close it.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from __future__ import annotations
 import asyncio
 import hmac
 import itertools
+import multiprocessing
 import os
 import signal
 import sys
@@ -87,10 +91,11 @@ class Service:
         self.connections: dict[int, dict[str, Session]] = {}
         self.lock = threading.Lock()
         self.live = liveview.LiveState()
+        self.elsewhere = 0  # sessions held by the server's other step processes
         self._ids = itertools.count(1)
 
-    def open(self) -> int:
-        cid = next(self._ids)
+    def open(self, cid: int | None = None) -> int:
+        cid = next(self._ids) if cid is None else cid
         with self.lock:
             self.connections[cid] = {"": Session(self.clf.fork())}
         return cid
@@ -99,9 +104,10 @@ class Service:
         with self.lock:
             self.connections.pop(cid, None)
 
-    def sessions(self) -> int:
+    def sessions(self, here_only: bool = False) -> int:
         with self.lock:
-            return sum(len(s) for s in self.connections.values())
+            here = sum(len(s) for s in self.connections.values())
+        return here if here_only else here + self.elsewhere
 
     def handle(self, cid: int, raw) -> bytes:
         rid = None
@@ -122,7 +128,9 @@ class Service:
         name = req.get("session") or ""
         if not isinstance(name, str):
             raise RequestError(f"session: a name (text), got {type(name).__name__}")
-        mine = self.connections[cid]
+        mine = self.connections.get(cid)
+        if mine is None:
+            raise RequestError("this connection's beliefs were lost (its step process ended); connect again")
         if op == "reset":
             if name not in mine:
                 if len(mine) >= self.max_sessions:
@@ -178,6 +186,156 @@ def load(cfg: DictConfig, preset: str, overrides: list[str]):
     return active_classifier(cfg.group.name, preset, tuple(overrides), **options), [cfg.group.name]
 
 
+def _serve_steps(conn, job: dict) -> None:
+    """A step process: load the classifier once, then answer the main process's calls in order
+    (``open``, ``close``, ``message`` with the raw request after it) until the pipe closes."""
+    import torch
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the main process ends us
+    torch.set_num_threads(1)
+    try:
+        cfg = OmegaConf.create(job["cfg"])
+        clf, groups = load(cfg, job["preset"], job["overrides"])
+        service = Service(clf, metadata_of(cfg, clf, groups), job["sessions"])
+    except Exception as e:  # said by the main process, in one line
+        conn.send(("error", str(e).splitlines()[0] if str(e) else type(e).__name__))
+        return
+    conn.send(("ready", service.meta))
+    while True:
+        try:
+            op, cid, elsewhere = conn.recv()
+        except (EOFError, OSError):
+            return
+        service.elsewhere = elsewhere
+        if op == "open":
+            service.open(cid)
+        elif op == "close":
+            service.close(cid)
+        if op != "message":
+            conn.send(service.sessions(here_only=True))
+            continue
+        raw = conn.recv_bytes()
+        step = service.live.step
+        reply = service.handle(cid, raw)
+        live = service.live.entry(with_rgb=False) if service.live.step != step else None
+        conn.send_bytes(reply)
+        conn.send((service.sessions(here_only=True), live))
+
+
+class StepProcess:
+    """One step process seen from the main process: its pipe, and one thread that talks to it,
+    so that its calls run one at a time, in the order they came."""
+
+    def __init__(self, job: dict, index: int):
+        self.job, self.index = job, index
+        self.thread = ThreadPoolExecutor(1, thread_name_prefix=f"step{index}")
+        self.connections = 0  # open connections it serves
+        self.sessions = 0  # sessions it holds, as it said after its last call
+        self._start()
+
+    def _start(self) -> None:
+        from aoc_core.runner import workers
+
+        ctx = multiprocessing.get_context("spawn")  # a forked child would share torch's threads' state
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_serve_steps, args=(child, self.job), daemon=True, name=f"aoc-step{self.index}")
+        with workers._one_blas_thread():  # the processes fill the cores; one BLAS thread each
+            self.proc.start()
+        child.close()
+
+    def ready(self) -> dict:
+        """The classifier's metadata once loaded; :class:`RuntimeError` with the reason when it cannot load."""
+        try:
+            what, payload = self.conn.recv()
+        except (EOFError, OSError):
+            raise RuntimeError(f"the step process ended while loading (exit code {self.proc.exitcode})") from None
+        if what == "error":
+            raise RuntimeError(payload)
+        return payload
+
+    def call(self, op: str, cid: int, elsewhere: int, raw: bytes | None = None):
+        """``open``/``close``: None. ``message``: (reply bytes, live-view entry or None). A step
+        process that died answers an error and is started again (its connections' beliefs are lost)."""
+        try:
+            self.conn.send((op, cid, elsewhere))
+            if raw is None:
+                self.sessions = self.conn.recv()
+                return None
+            self.conn.send_bytes(raw)
+            reply = self.conn.recv_bytes()
+            self.sessions, live = self.conn.recv()
+            return reply, live
+        except (EOFError, OSError):
+            self.proc.join(5)
+            code = self.proc.exitcode
+            self._start()
+            self.ready()
+            self.sessions = 0
+            if op == "open":  # a new connection is served by the new process as if nothing happened
+                return self.call(op, cid, elsewhere)
+            if op == "close":
+                return None
+            error = f"internal error: the step process ended (exit code {code}); connect again"
+            return wire.pack({"ok": False, "id": None, "error": error}), None
+
+    def stop(self) -> None:
+        self.conn.close()
+        self.proc.join(10)
+        if self.proc.is_alive():
+            self.proc.kill()
+        self.thread.shutdown(wait=False, cancel_futures=True)
+
+
+class StepPool:
+    """The server's step processes and which connection each serves."""
+
+    def __init__(self, job: dict, n: int):
+        self.procs = [StepProcess(job, i) for i in range(n)]
+        try:
+            metas = [p.ready() for p in self.procs]
+        except BaseException:
+            self.stop()
+            raise
+        self.meta = metas[0]
+        self.live = liveview.LiveState()
+        self._ids = itertools.count(1)
+
+    def elsewhere(self, proc: StepProcess) -> int:
+        return sum(p.sessions for p in self.procs if p is not proc)
+
+    async def open(self) -> tuple[int, StepProcess]:
+        proc = min(self.procs, key=lambda p: p.connections)  # ties: the first
+        proc.connections += 1
+        cid = next(self._ids)
+        await self._run(proc, "open", cid)
+        return cid, proc
+
+    async def close(self, cid: int, proc: StepProcess) -> None:
+        proc.connections -= 1
+        await self._run(proc, "close", cid)
+
+    async def message(self, cid: int, proc: StepProcess, raw) -> bytes:
+        if isinstance(raw, str):  # refused here, in the words of the wire format
+            try:
+                wire.unpack(raw)
+            except wire.WireError as e:
+                return wire.pack({"ok": False, "id": None, "error": str(e)})
+        raw = bytes(raw)
+        reply, live = await self._run(proc, "message", cid, raw)
+        if live is not None:  # the frame stays in the request until a browser asks for it
+            live["rgb"] = lambda: wire.unpack(raw)["rgb"]
+            self.live.record(live)
+        return reply
+
+    def _run(self, proc: StepProcess, op: str, cid: int, raw: bytes | None = None):
+        loop = asyncio.get_running_loop()
+        return loop.run_in_executor(proc.thread, lambda: proc.call(op, cid, self.elsewhere(proc), raw))
+
+    def stop(self) -> None:
+        for p in self.procs:
+            p.stop()
+
+
 def _authorised(key: str | None):
     def check(connection, request):
         if key and not hmac.compare_digest(request.headers.get("X-API-Key", ""), key):
@@ -187,11 +345,10 @@ def _authorised(key: str | None):
     return check
 
 
-async def run_server(service: Service, host: str, port: int, key: str | None, threads: int, max_bytes: int, ready=None):
+async def run_server(pool: StepPool, host: str, port: int, key: str | None, max_bytes: int, ready=None):
     """Serve until SIGTERM or SIGINT; ``ready(port)`` is called once it listens."""
     from websockets.asyncio.server import serve
 
-    pool = ThreadPoolExecutor(threads, thread_name_prefix="step")
     loop = asyncio.get_running_loop()
     check = _authorised(key)
 
@@ -199,18 +356,17 @@ async def run_server(service: Service, host: str, port: int, key: str | None, th
         refused = check(connection, request)
         if refused is not None or request.headers.get("Upgrade", "").lower() == "websocket":
             return refused
-        return liveview.respond(service.live, connection, request)  # a browser: the live view
+        return liveview.respond(pool.live, connection, request)  # a browser: the live view
 
     async def handler(ws):
-        cid = service.open()
+        cid, proc = await pool.open()
         try:
             async for message in ws:
-                reply = await loop.run_in_executor(pool, service.handle, cid, message)
-                await ws.send(reply)
+                await ws.send(await pool.message(cid, proc, message))
         except Exception:  # the client went away mid-step: nothing of it stays
             pass
         finally:
-            service.close(cid)
+            await pool.close(cid, proc)
 
     stop = loop.create_future()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -222,20 +378,17 @@ async def run_server(service: Service, host: str, port: int, key: str | None, th
         if ready is not None:
             ready(bound)
         got = await stop
-    pool.shutdown(wait=True, cancel_futures=True)
     return got
 
 
 @cli
 def main(cfg: DictConfig) -> None:
-    import torch
     from hydra.core.hydra_config import HydraConfig
 
     from aoc_core.runner import schema
 
     OmegaConf.set_struct(cfg, False)
     schema.check(OmegaConf.to_container(cfg, resolve=True))
-    torch.set_num_threads(1)  # one thread a step, several steps at once: the in-process arithmetic
     preset = HydraConfig.get().runtime.choices["preset"]
     overrides = [
         o for o in HydraConfig.get().overrides.task if o.split("=")[0].lstrip("+~") not in ("group", "groups", "preset")
@@ -243,20 +396,25 @@ def main(cfg: DictConfig) -> None:
     overrides = [o for o in overrides if not o.lstrip("+~").startswith("serve.")]
     s = cfg.serve
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    clf, groups = load(cfg, preset, overrides)
-    service = Service(clf, metadata_of(cfg, clf, groups), s.sessions)
+    job = {"cfg": OmegaConf.to_container(cfg, resolve=True), "preset": preset, "overrides": overrides}
+    try:
+        pool = StepPool(job | {"sessions": s.sessions}, s.workers or cores)
+    except RuntimeError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(1)
     where = f"{s.host}:{s.port}"
 
     def ready(port):
-        print(f"aoc.serve: {', '.join(groups)} on ws://{s.host}:{port} (live view http://{s.host}:{port}/)", flush=True)
+        groups = ", ".join(pool.meta["groups"])
+        print(f"aoc.serve: {groups} on ws://{s.host}:{port} (live view http://{s.host}:{port}/)", flush=True)
 
     try:
-        got = asyncio.run(
-            run_server(service, s.host, s.port, s.api_key, s.threads or cores, int(s.max_message_mb * 2**20), ready)
-        )
+        got = asyncio.run(run_server(pool, s.host, s.port, s.api_key, int(s.max_message_mb * 2**20), ready))
     except OSError as e:
         print(f"error: cannot listen on {where}: {e.strerror or e}", file=sys.stderr)
         sys.exit(1)
+    finally:
+        pool.stop()
     print(f"aoc.serve: stopped ({signal.Signals(got).name})", flush=True)
 
 

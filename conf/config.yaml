@@ -178,7 +178,7 @@ serve:                 # `make serve`: the classifier of this config over a webs
   port: 8765
   api_key: ${oc.env:AOC_API_KEY,null}  # clients send it as the X-API-Key header; set it in the environment
   max_message_mb: 16   # a request larger than this is refused (a 640 x 480 frame with depth is about 2.2 MB)
-  threads: null        # steps at once (each on one torch thread); null: the usable cores
+  workers: null        # step processes, each with its own classifier and one torch thread; null: the usable cores
   sessions: 8          # independent beliefs one connection may hold
 record:                # simulated robot-camera recordings in the BOP format
   camera:              # RealSense D415-like colour camera at 640 x 480

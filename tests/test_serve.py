@@ -9,13 +9,14 @@ import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import msgpack
 import numpy as np
 import pytest
 
 from aoc.app import compose
-from aoc_client import Client, wire
+from aoc_client import Client, ServerError, wire
 from aoc_core.active import inference, nbv
 from aoc_core.data import artifacts, bop
 from tests.conftest import ROOT
@@ -183,6 +184,38 @@ def test_an_oversized_message_is_refused_and_others_are_served(server):
     other.reset()
     assert good_step(other, sc).kind in ("move", "classify")
     other.close()
+
+
+def _step_processes(pid: int) -> list[int]:
+    """The server's step processes (its spawned children, not multiprocessing's resource tracker)."""
+    kids = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        kids += [int(k) for k in (task / "children").read_text().split()]
+    return [k for k in kids if b"resource_tracker" not in Path(f"/proc/{k}/cmdline").read_bytes()]
+
+
+def test_a_killed_step_process_is_replaced_and_its_clients_are_told_in_one_line(server):
+    p, port, shared = server
+    _, sc = recorded(shared)
+    clf = Client(f"ws://127.0.0.1:{port}")
+    clf.reset()
+    first = good_step(clf, sc)
+    killed = _step_processes(p.pid)
+    assert killed, "the server runs its steps in processes of its own"
+    for k in killed:
+        os.kill(k, signal.SIGKILL)
+    with pytest.raises(ServerError, match=r"the step process ended \(exit code -9\); connect again"):
+        good_step(clf, sc)
+    with pytest.raises(ServerError, match="this connection's beliefs were lost"):
+        good_step(clf, sc)  # nothing is made up for it: its belief is gone
+    clf.close()
+    again = Client(f"ws://127.0.0.1:{port}")  # a new connection is served as before
+    again.reset()
+    d = good_step(again, sc)
+    assert (d.kind, d.next_index) == (first.kind, first.next_index)
+    np.testing.assert_array_equal(d.probs, first.probs)
+    assert p.poll() is None
+    again.close()
 
 
 def test_two_connections_hold_beliefs_of_their_own_and_a_dropped_client_leaves_none(server):

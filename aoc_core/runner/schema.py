@@ -196,7 +196,7 @@ RULES: dict[str, object] = {
     "record.blur_sigma": Number(float, 0.0),
     "serve.port": Number(int, 1, 65535),
     "serve.max_message_mb": Number(float, 0.1, 1024.0),
-    "serve.threads": Number(int, 1, 256, null=True),
+    "serve.workers": Number(int, 1, 256, null=True),
     "serve.sessions": Number(int, 1, 1024),
 }
 
