@@ -51,6 +51,11 @@ class Session:
     steps: list = field(default_factory=list)  # what the live view shows of the current object
 
 
+def error_reply(error: str, rid=None) -> bytes:
+    """The reply to a request the server could not act on: one line saying why."""
+    return wire.pack({"ok": False, "id": rid, "error": error})
+
+
 def decision_fields(d: inference.Decision) -> dict:
     """A decision as plain numbers, lists and arrays (what goes on the wire)."""
     out = asdict(d)
@@ -92,13 +97,10 @@ class Service:
         self.lock = threading.Lock()
         self.live = liveview.LiveState()
         self.elsewhere = 0  # sessions held by the server's other step processes
-        self._ids = itertools.count(1)
 
-    def open(self, cid: int | None = None) -> int:
-        cid = next(self._ids) if cid is None else cid
+    def open(self, cid: int) -> None:
         with self.lock:
             self.connections[cid] = {"": Session(self.clf.fork())}
-        return cid
 
     def close(self, cid: int) -> None:
         with self.lock:
@@ -117,9 +119,9 @@ class Service:
             reply = self._dispatch(cid, req)
             return wire.pack({"ok": True, "id": rid, **reply})
         except (RequestError, wire.WireError, NoObjectFound, ValueError, TypeError) as e:
-            return wire.pack({"ok": False, "id": rid, "error": str(e).splitlines()[0] if str(e) else type(e).__name__})
+            return error_reply(str(e).splitlines()[0] if str(e) else type(e).__name__, rid)
         except Exception as e:  # a fault of this request alone: say so and serve on
-            return wire.pack({"ok": False, "id": rid, "error": f"internal error: {type(e).__name__}: {e}"})
+            return error_reply(f"internal error: {type(e).__name__}: {e}", rid)
 
     def _dispatch(self, cid: int, req: dict) -> dict:
         op = req.get("op")
@@ -276,7 +278,7 @@ class StepProcess:
             if op == "close":
                 return None
             error = f"internal error: the step process ended (exit code {code}); connect again"
-            return wire.pack({"ok": False, "id": None, "error": error}), None
+            return error_reply(error), None
 
     def stop(self) -> None:
         self.conn.close()
@@ -319,7 +321,7 @@ class StepPool:
             try:
                 wire.unpack(raw)
             except wire.WireError as e:
-                return wire.pack({"ok": False, "id": None, "error": str(e)})
+                return error_reply(str(e))
         raw = bytes(raw)
         reply, live = await self._run(proc, "message", cid, raw)
         if live is not None:  # the frame stays in the request until a browser asks for it
