@@ -19,10 +19,13 @@ import csv
 
 from tqdm import tqdm
 
-from aoc_core.active import evaluation, jobs, policy
+from aoc_core.active import policy
 from aoc_core.data import artifacts, report, store
 from aoc_core.runner import shards
 from aoc_core.sim import recording, render
+
+# the evaluation (the classifier: torch, Lightning) is imported where the stage runs: the runner
+# imports every stage to read its declarations, and a dry run or a cached stage should not pay ~10 s
 
 NAME = "active"
 VERSION = 2
@@ -78,6 +81,8 @@ def run(ctx) -> dict:
 
 
 def offline(ctx, job: dict) -> tuple[dict, list[dict]]:
+    from aoc_core.active import evaluation, jobs
+
     a = ctx.cfg.active
     r = artifacts.recorded_reach(ctx.inputs["reachability"])
     reach = {(int(s), int(i)): bool(ok) for s, i, ok in zip(r["scene"][:], r["im_id"][:], r["reachable"][:])}
@@ -91,6 +96,8 @@ def offline(ctx, job: dict) -> tuple[dict, list[dict]]:
 
 
 def online(ctx, job: dict):
+    from aoc_core.active import evaluation, jobs
+
     a = ctx.cfg.active
     work = jobs.online_units(job)
     results = []

@@ -10,11 +10,12 @@ training inputs with their labels).
 """
 
 import numpy as np
-import torch
 
 from aoc_core.data import artifacts, report
-from aoc_core.perception import classifier
 from aoc_core.sim import render
+
+# torch and Lightning are imported where the stage runs: the runner imports every stage to read
+# its declarations, and a dry run or a cached stage should not pay ~10 s for them
 
 NAME = "classifier"
 VERSION = 1
@@ -24,6 +25,8 @@ OPTIONAL = ["classifier.ckpt", "logs"]  # the Lightning checkpoint and CSV log o
 
 
 def run(ctx) -> dict:
+    from aoc_core.perception import classifier
+
     render.choose_gl_platform(ctx.gl_platform)
     c = ctx.cfg.classifier
     listing = artifacts.objects(ctx.inputs["split"])
@@ -65,12 +68,15 @@ def run(ctx) -> dict:
     }
 
 
-@torch.no_grad()
 def _inputs_sheet(module, data, names, path, seed: int, n: int = 8) -> None:
+    import torch
+
     torch.manual_seed(seed)
     idx = np.random.default_rng(seed).choice(len(data), size=min(2 * n, len(data)), replace=False)
     batch = torch.utils.data.default_collate([data[int(i)] for i in idx])
-    x = (module.make_input(batch).clamp(0, 1).permute(0, 2, 3, 1).numpy() * 255).astype(np.uint8)
+    with torch.no_grad():
+        x = module.make_input(batch).clamp(0, 1).permute(0, 2, 3, 1).numpy()
+    x = (x * 255).astype(np.uint8)
     rows = [list(x[:n]), list(x[n : 2 * n])]
     caps = [[names[int(batch["label"][i])] for i in range(r * n, min((r + 1) * n, len(x)))] for r in range(2)]
     rows = [r for r in rows if r]

@@ -13,11 +13,13 @@ Both write ``encoder.json``, what :func:`aoc_core.perception.encoders.load` read
 import shutil
 
 import numpy as np
-import torch
 
 from aoc_core.data import artifacts, report, store
-from aoc_core.perception import aae, encoders
+from aoc_core.perception import encoders
 from aoc_core.sim import backgrounds, render
+
+# the AAE (torch, Lightning) is imported where the stage runs: the runner imports every stage to read
+# its declarations, and a dry run or a cached stage should not pay ~10 s for them
 
 NAME = "encoder"
 VERSION = 1
@@ -57,6 +59,10 @@ def run(ctx) -> dict:
 
 
 def train_aae(ctx) -> dict:
+    import torch
+
+    from aoc_core.perception import aae
+
     render.choose_gl_platform(ctx.gl_platform)
     c = ctx.cfg.aae
     listing, settings, stores = load_views(ctx.inputs["render"])
@@ -117,14 +123,16 @@ def train_aae(ctx) -> dict:
     return {k: (round(v, 5) if isinstance(v, float) else v) for k, v in stats.items()} | {"train_views": len(data)}
 
 
-@torch.no_grad()
 def reconstruction_sheet(module, data, path, seed: int, n: int = 10) -> None:
+    import torch
+
     module.eval()
     idx = np.random.default_rng(seed).choice(len(data), size=min(n, len(data)), replace=False)
     torch.manual_seed(seed)
     batch = torch.utils.data.default_collate([data[int(i)] for i in idx])
-    x = module.make_input(batch)
-    y = module(x)
+    with torch.no_grad():
+        x = module.make_input(batch)
+        y = module(x)
     to_img = lambda t: (t.permute(0, 2, 3, 1).clamp(0, 1).numpy() * 255).astype(np.uint8)
     rows = [list(to_img(x)), list(to_img(y)), list(to_img(batch["target"]))]
     report.contact_sheet(rows, ["input", "output", "target"], scale_to=96).save(path)

@@ -19,8 +19,11 @@ import numpy as np
 from tqdm import tqdm
 
 from aoc_core.data import artifacts, bop, report, store
-from aoc_core.perception import classifier, validation
+from aoc_core.perception import validation
 from aoc_core.sim import render
+
+# the classifier (torch, Lightning) is imported where the stage runs: the runner imports every stage to read
+# its declarations, and a dry run or a cached stage should not pay ~10 s for them
 
 NAME = "validate"
 VERSION = 1
@@ -42,6 +45,8 @@ def key_material(params: dict) -> dict:
 
 
 def run(ctx) -> dict:
+    from aoc_core.perception import classifier
+
     c = ctx.cfg.validate
     names = [o["name"] for o in artifacts.objects(ctx.inputs["classifier"])]
     model_info = artifacts.model_info(ctx.inputs["classifier"])
