@@ -62,6 +62,18 @@ poll();
 """
 
 
+def shown(d, scores: bool = False) -> dict:
+    """What the page shows of a decision, as plain data (a step process sends it to the main
+    process, which never loads the classifier)."""
+    out = {k: getattr(d, k) for k in ("kind", "label", "next_index", "repeated")}
+    out |= {k: float(getattr(d, k)) for k in ("confidence", "ambiguity")}
+    if scores:
+        out["probs"] = [float(p) for p in d.probs]
+        for k in ("expected_gain", "expected_ambiguity"):
+            out[k] = None if getattr(d, k) is None else np.asarray(getattr(d, k), float)
+    return out
+
+
 class LiveState:
     """What the page shows: the last step of any session (the newest robot)."""
 
@@ -77,8 +89,8 @@ class LiveState:
                 "rgb": np.asarray(req["rgb"]),
                 "box": None if getattr(member, "last_box", None) is None else np.asarray(member.last_box, float),
                 "names": list(member.names),
-                "decision": decision,
-                "steps": steps,
+                "decision": shown(decision, scores=True),
+                "steps": [shown(s) for s in steps],
                 "centres": None if cands is None else cands.centres,
                 "position": req.get("object_position"),
             }
@@ -105,23 +117,14 @@ class LiveState:
         if last is None:
             return {"step": 0}
         d = last["decision"]
-        kind = f"move to candidate {d.next_index}" if d.kind == "move" else f"classify: {d.label}"
-        score = "expected gain" if d.expected_gain is not None else "expected ambiguity"
+        kind = f"move to candidate {d['next_index']}" if d["kind"] == "move" else f"classify: {d['label']}"
+        score = "expected gain" if d["expected_gain"] is not None else "expected ambiguity"
         return {
             "step": step,
             "session": f"session {last['session']}",
-            "status": f"{kind} (confidence {d.confidence:.3f}, ambiguity {d.ambiguity:.3f})",
-            "belief": [{"name": n, "p": float(p)} for n, p in zip(last["names"], d.probs)],
-            "history": [
-                {
-                    "kind": s.kind,
-                    "label": s.label,
-                    "confidence": float(s.confidence),
-                    "ambiguity": float(s.ambiguity),
-                    "repeated": s.repeated,
-                }
-                for s in last["steps"]
-            ],
+            "status": f"{kind} (confidence {d['confidence']:.3f}, ambiguity {d['ambiguity']:.3f})",
+            "belief": [{"name": n, "p": p} for n, p in zip(last["names"], d["probs"])],
+            "history": [{k: s[k] for k in ("kind", "label", "confidence", "ambiguity", "repeated")} for s in last["steps"]],
             "sphere_caption": f"candidate poses by azimuth and elevation, coloured by {score}; ring: the next pose",
         }
 
@@ -153,7 +156,7 @@ class LiveState:
         v = last["centres"] - np.asarray(last["position"], float)
         az = np.degrees(np.arctan2(v[:, 1], v[:, 0])) % 360
         el = np.degrees(np.arcsin(np.clip(v[:, 2] / np.linalg.norm(v, axis=1), -1, 1)))
-        score = d.expected_gain if d.expected_gain is not None else d.expected_ambiguity
+        score = d["expected_gain"] if d["expected_gain"] is not None else d["expected_ambiguity"]
         score = np.zeros(len(v)) if score is None else np.nan_to_num(np.asarray(score, float), posinf=0, neginf=0)
         t = (score - score.min()) / max(float(np.ptp(score)), 1e-12)
         draw = ImageDraw.Draw(im)
@@ -162,8 +165,8 @@ class LiveState:
         for (x, y), c in zip(xy, t):
             colour = (int(40 + 215 * c), int(60 + 160 * c), int(200 - 170 * c))
             draw.ellipse([x - 4, y - 4, x + 4, y + 4], fill=colour)
-        if d.next_index is not None:
-            x, y = xy[d.next_index]
+        if d["next_index"] is not None:
+            x, y = xy[d["next_index"]]
             draw.ellipse([x - 8, y - 8, x + 8, y + 8], outline=(220, 0, 0), width=2)
         return _png(im)
 

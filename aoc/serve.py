@@ -35,8 +35,11 @@ from omegaconf import DictConfig, OmegaConf
 from aoc import liveview
 from aoc.app import active_classifier, cli
 from aoc_client import wire
-from aoc_core.active import inference, nbv
+from aoc_core.active import nbv
 from aoc_core.perception.detection import NoObjectFound
+
+# The classifier (torch, Lightning) is imported in the step processes only: the main process that
+# holds the sockets starts in a second, and a refused configuration is said at once.
 
 STEP_NEEDS = ("rgb", "K", "R_w2c", "t_w2c")
 
@@ -56,8 +59,8 @@ def error_reply(error: str, rid=None) -> bytes:
     return wire.pack({"ok": False, "id": rid, "error": error})
 
 
-def decision_fields(d: inference.Decision) -> dict:
-    """A decision as plain numbers, lists and arrays (what goes on the wire)."""
+def decision_fields(d) -> dict:
+    """An :class:`~aoc_core.active.inference.Decision` as plain numbers, lists and arrays (the wire's)."""
     out = asdict(d)
     out["hypotheses"] = [[str(n), np.asarray(R, float), float(s)] for n, R, s in d.hypotheses]
     out["probs"] = np.asarray(d.probs, float)
@@ -148,6 +151,8 @@ class Service:
         raise RequestError(f"op: one of metadata, reset, step; got {op!r}")
 
     def _step(self, cid: int, name: str, s: Session, req: dict) -> dict:
+        from aoc_core.active import inference  # loaded already: this runs where the classifier is
+
         missing = [k for k in STEP_NEEDS if k not in req]
         if missing:
             raise RequestError(f"step needs {', '.join(missing)}")
@@ -180,6 +185,7 @@ def metadata_of(cfg: DictConfig, clf, groups: list[str]) -> dict:
 def load(cfg: DictConfig, preset: str, overrides: list[str]):
     """The classifier a config serves, and the groups it covers."""
     from aoc.groups import grouped_active_classifier
+    from aoc_core.active import inference
 
     options = inference.options_from_config(cfg.active, cfg.split.threshold)
     groups = list(cfg.get("groups") or [])

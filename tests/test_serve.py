@@ -374,6 +374,8 @@ def test_the_live_view_loads_in_headless_chromium_and_follows_the_robot(server, 
         d = clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), nbv.Candidates.from_scene(sc))
         step, loaded, text = wait(lambda s, l, t: s > first and l == "2/2", "the page after another step")
         assert d.label in text and text.count("move") + text.count("classify") >= 2  # two views in the history
+        # the process that holds the sockets and draws the page never loaded the classifier
+        assert "libtorch" not in Path(f"/proc/{p.pid}/maps").read_text()
         clf.close()
         page.close()
     finally:
