@@ -65,7 +65,8 @@ poll();
 def shown(d, scores: bool = False) -> dict:
     """What the page shows of a decision, as plain data (a step process sends it to the main
     process, which never loads the classifier)."""
-    out = {k: getattr(d, k) for k in ("kind", "label", "next_index", "repeated")}
+    out = {"kind": str(d.kind), "label": str(d.label), "repeated": bool(d.repeated)}
+    out |= {"next_index": None if d.next_index is None else int(d.next_index)}
     out |= {k: float(getattr(d, k)) for k in ("confidence", "ambiguity")}
     if scores:
         out["probs"] = [float(p) for p in d.probs]
@@ -124,7 +125,7 @@ class LiveState:
             "session": f"session {last['session']}",
             "status": f"{kind} (confidence {d['confidence']:.3f}, ambiguity {d['ambiguity']:.3f})",
             "belief": [{"name": n, "p": p} for n, p in zip(last["names"], d["probs"])],
-            "history": [{k: s[k] for k in ("kind", "label", "confidence", "ambiguity", "repeated")} for s in last["steps"]],
+            "history": last["steps"],
             "sphere_caption": f"candidate poses by azimuth and elevation, coloured by {score}; ring: the next pose",
         }
 

@@ -26,6 +26,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 
@@ -115,12 +116,13 @@ class Service:
         return here if here_only else here + self.elsewhere
 
     def handle(self, cid: int, raw) -> bytes:
-        rid = None
+        """The reply to one message; ``server_ms``: how long this took, to tell the step from the network."""
+        rid, t0 = None, time.perf_counter()
         try:
             req = wire.unpack(raw)
             rid = req.get("id")
             reply = self._dispatch(cid, req)
-            return wire.pack({"ok": True, "id": rid, **reply})
+            return wire.pack({"ok": True, "id": rid, **reply, "server_ms": 1000 * (time.perf_counter() - t0)})
         except (RequestError, wire.WireError, NoObjectFound, ValueError, TypeError) as e:
             return error_reply(str(e).splitlines()[0] if str(e) else type(e).__name__, rid)
         except Exception as e:  # a fault of this request alone: say so and serve on

@@ -15,7 +15,8 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from aoc_core.data import artifacts
-from aoc_core.perception import classifier
+
+# the classifier (torch, Lightning) is imported where the job runs: a cached or refused run need not pay for it
 
 NAME = "groups"
 VERSION = 1
@@ -44,6 +45,8 @@ def group_views(paths: dict[str, Path]):
 
 def run(ctx) -> dict:
     """Train the group classifier on every rendered view of the groups ``ctx.inputs`` (their render folders)."""
+    from aoc_core.perception import classifier
+
     names, c, seed = list(ctx.inputs), ctx.cfg.classifier, ctx.cfg.seed
     rgb, mask, labels, size = group_views(ctx.inputs)
     rng = np.random.default_rng(seed)

@@ -12,6 +12,7 @@ back as a :class:`Decision` with the same fields. Python 3.8+, numpy, websockets
 from __future__ import annotations
 
 import itertools
+import time
 
 import numpy as np
 
@@ -77,14 +78,18 @@ class Client:
         )
         self.session, self.timeout = session, timeout
         self._ids = itertools.count(1)
+        # of the last call: its round trip and the server's share of it, in milliseconds
+        self.last_timing = {"round_trip_ms": None, "server_ms": None}
 
     def _call(self, op: str, **fields) -> dict:
         rid = next(self._ids)
         request = {"op": op, "id": rid, "protocol": PROTOCOL, **fields}
         if self.session is not None:
             request["session"] = self.session
+        t0 = time.perf_counter()
         self.ws.send(pack(request))
         reply = unpack(self.ws.recv(timeout=self.timeout))
+        self.last_timing = {"round_trip_ms": 1000 * (time.perf_counter() - t0), "server_ms": reply.get("server_ms")}
         if not reply.get("ok"):
             raise ServerError(reply.get("error", "the server refused the request"))
         return reply
