@@ -65,9 +65,10 @@ poll();
 def shown(d, scores: bool = False) -> dict:
     """What the page shows of a decision, as plain data (a step process sends it to the main
     process, which never loads the classifier)."""
-    out = {"kind": str(d.kind), "label": str(d.label), "repeated": bool(d.repeated)}
-    out |= {"next_index": None if d.next_index is None else int(d.next_index)}
-    out |= {k: float(getattr(d, k)) for k in ("confidence", "ambiguity")}
+    number = lambda v, kind: None if v is None else kind(v)  # numpy scalars do not go into JSON
+    out = {"kind": d.kind, "label": number(d.label, str), "repeated": bool(d.repeated)}
+    out |= {"next_index": number(d.next_index, int), "confidence": number(d.confidence, float)}
+    out["ambiguity"] = float(d.ambiguity)
     if scores:
         out["probs"] = [float(p) for p in d.probs]
         for k in ("expected_gain", "expected_ambiguity"):
