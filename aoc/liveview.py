@@ -135,9 +135,13 @@ class LiveState:
 
         with self.lock:
             last = self.last
+        blank = _png(Image.new("RGB", (320, 240), (40, 40, 40)))
         if last is None:
-            return _png(Image.new("RGB", (320, 240), (40, 40, 40)))
-        rgb = last["rgb"]() if callable(last["rgb"]) else last["rgb"]
+            return blank
+        try:
+            rgb = last["rgb"]() if callable(last["rgb"]) else last["rgb"]
+        except ValueError:  # its client left, and took its shared memory along
+            return blank
         im = Image.fromarray(np.ascontiguousarray(rgb[..., :3]).astype(np.uint8))
         if last["box"] is not None:
             ImageDraw.Draw(im).rectangle([float(v) for v in last["box"]], outline=(255, 60, 60), width=3)

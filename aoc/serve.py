@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import asyncio
 import hmac
+import ipaddress
 import itertools
 import multiprocessing
 import os
@@ -98,17 +99,26 @@ class Service:
     def __init__(self, clf, metadata: dict, sessions: int = 8):
         self.clf, self.meta, self.max_sessions = clf, metadata, sessions
         self.connections: dict[int, dict[str, Session]] = {}
+        self.local: set[int] = set()  # connections from this machine: they may leave frames in shared memory
+        self.max_bytes = int(metadata["max_message_mb"] * 2**20)
         self.lock = threading.Lock()
         self.live = liveview.LiveState()
         self.elsewhere = 0  # sessions held by the server's other step processes
 
-    def open(self, cid: int) -> None:
+    def open(self, cid: int, local: bool = False) -> None:
         with self.lock:
             self.connections[cid] = {"": Session(self.clf.fork())}
+            if local:
+                self.local.add(cid)
 
     def close(self, cid: int) -> None:
         with self.lock:
             self.connections.pop(cid, None)
+            self.local.discard(cid)
+
+    def shared_reader(self, cid: int):
+        """How to read the frames connection ``cid`` leaves in shared memory (None: it may not)."""
+        return (lambda ref: wire.read_shared(ref, self.max_bytes)) if cid in self.local else None
 
     def sessions(self, here_only: bool = False) -> int:
         with self.lock:
@@ -119,7 +129,7 @@ class Service:
         """The reply to one message; ``server_ms``: how long this took, to tell the step from the network."""
         rid, t0 = None, time.perf_counter()
         try:
-            req = wire.unpack(raw)
+            req = wire.unpack(raw, shared=self.shared_reader(cid))
             rid = req.get("id")
             reply = self._dispatch(cid, req)
             return wire.pack({"ok": True, "id": rid, **reply, "server_ms": 1000 * (time.perf_counter() - t0)})
@@ -181,6 +191,7 @@ def metadata_of(cfg: DictConfig, clf, groups: list[str]) -> dict:
         "policy": getattr(pol, "name", type(pol).__name__),
         "crop_px": int(clf.size),
         "max_message_mb": float(cfg.serve.max_message_mb),
+        "shared_memory": os.path.isdir(wire.SHARED_DIR),  # frames of this machine's clients, without their bytes
     }
 
 
@@ -213,12 +224,12 @@ def _serve_steps(conn, job: dict) -> None:
     conn.send(("ready", service.meta))
     while True:
         try:
-            op, cid, elsewhere = conn.recv()
+            op, cid, elsewhere, local = conn.recv()
         except (EOFError, OSError):
             return
         service.elsewhere = elsewhere
         if op == "open":
-            service.open(cid)
+            service.open(cid, local)
         elif op == "close":
             service.close(cid)
         if op != "message":
@@ -263,11 +274,12 @@ class StepProcess:
             raise RuntimeError(payload)
         return payload
 
-    def call(self, op: str, cid: int, elsewhere: int, raw: bytes | None = None):
+    def call(self, op: str, cid: int, elsewhere: int, raw: bytes | None = None, local: bool = False):
         """``open``/``close``: None. ``message``: (reply bytes, live-view entry or None). A step
-        process that died answers an error and is started again (its connections' beliefs are lost)."""
+        process that died answers an error and is started again (its connections' beliefs are lost).
+        ``local``: the connection opened comes from this machine."""
         try:
-            self.conn.send((op, cid, elsewhere))
+            self.conn.send((op, cid, elsewhere, local))
             if raw is None:
                 self.sessions = self.conn.recv()
                 return None
@@ -282,7 +294,7 @@ class StepProcess:
             self.ready()
             self.sessions = 0
             if op == "open":  # a new connection is served by the new process as if nothing happened
-                return self.call(op, cid, elsewhere)
+                return self.call(op, cid, elsewhere, local=local)
             if op == "close":
                 return None
             error = f"internal error: the step process ended (exit code {code}); connect again"
@@ -307,21 +319,26 @@ class StepPool:
             self.stop()
             raise
         self.meta = metas[0]
+        self.max_bytes = int(self.meta["max_message_mb"] * 2**20)
+        self.local: set[int] = set()  # connections from this machine
         self.live = liveview.LiveState()
         self._ids = itertools.count(1)
 
     def elsewhere(self, proc: StepProcess) -> int:
         return sum(p.sessions for p in self.procs if p is not proc)
 
-    async def open(self) -> tuple[int, StepProcess]:
+    async def open(self, local: bool) -> tuple[int, StepProcess]:
         proc = min(self.procs, key=lambda p: p.connections)  # ties: the first
         proc.connections += 1
         cid = next(self._ids)
-        await self._run(proc, "open", cid)
+        if local:
+            self.local.add(cid)
+        await self._run(proc, "open", cid, local=local)
         return cid, proc
 
     async def close(self, cid: int, proc: StepProcess) -> None:
         proc.connections -= 1
+        self.local.discard(cid)
         await self._run(proc, "close", cid)
 
     async def message(self, cid: int, proc: StepProcess, raw) -> bytes:
@@ -332,14 +349,15 @@ class StepPool:
                 return error_reply(str(e))
         raw = bytes(raw)
         reply, live = await self._run(proc, "message", cid, raw)
-        if live is not None:  # the frame stays in the request until a browser asks for it
-            live["rgb"] = lambda: wire.unpack(raw)["rgb"]
+        if live is not None:  # the frame stays in the request (or shared memory) until a browser asks for it
+            shared = (lambda ref: wire.read_shared(ref, self.max_bytes)) if cid in self.local else None
+            live["rgb"] = lambda: wire.unpack(raw, shared=shared)["rgb"]
             self.live.record(live)
         return reply
 
-    def _run(self, proc: StepProcess, op: str, cid: int, raw: bytes | None = None):
+    def _run(self, proc: StepProcess, op: str, cid: int, raw: bytes | None = None, local: bool = False):
         loop = asyncio.get_running_loop()
-        return loop.run_in_executor(proc.thread, lambda: proc.call(op, cid, self.elsewhere(proc), raw))
+        return loop.run_in_executor(proc.thread, lambda: proc.call(op, cid, self.elsewhere(proc), raw, local))
 
     def stop(self) -> None:
         for p in self.procs:
@@ -369,7 +387,7 @@ async def run_server(pool: StepPool, host: str, port: int, key: str | None, max_
         return liveview.respond(pool.live, connection, request)  # a browser: the live view
 
     async def handler(ws):
-        cid, proc = await pool.open()
+        cid, proc = await pool.open(ipaddress.ip_address(ws.remote_address[0]).is_loopback)
         try:
             async for message in ws:
                 await ws.send(await pool.message(cid, proc, message))

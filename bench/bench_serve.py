@@ -47,7 +47,7 @@ for _ in range(repeats):
             clf.reset()
         t0 = time.perf_counter()
         clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), c)
-        out.append(time.perf_counter() - t0)
+        out.append([time.perf_counter() - t0, clf.last_timing["server_ms"] / 1000])
 print(json.dumps(out))
 """
 
@@ -123,7 +123,7 @@ def main():
         text=True,
     )
     print(server.stdout.readline().strip())
-    runs = {}
+    runs, server_s = {}, {}  # each client's round trips, and the server's time in each
     try:
         for n in [int(k) for k in args.clients.split(",")]:
             start_at = time.time() + 15 + 2 * n  # after every client loaded its frames and warmed up
@@ -138,7 +138,8 @@ def main():
                 )
                 for _ in range(n)
             ]
-            runs[n] = [json.loads(p.communicate()[0]) for p in procs]
+            got = [np.array(json.loads(p.communicate()[0])) for p in procs]
+            runs[n], server_s[n] = [g[:, 0] for g in got], [g[:, 1] for g in got]
     finally:
         server.send_signal(signal.SIGTERM)
         server.wait(60)
@@ -161,6 +162,13 @@ def main():
     single = max(ms(x, 99) for x in runs.get(1, [[np.nan]]))
     if 1 in runs:
         print(f"through the server, 1 client: median {ms(np.concatenate(runs[1])) - ms(local):+.1f} ms over in-process")
+        rest = np.concatenate(runs[1]) - np.concatenate(server_s[1])
+        print(
+            f"  of which in the step process (unpack, step, pack): median {ms(np.concatenate(server_s[1])):.1f} ms; "
+            f"the network, the main process and the client's messages: median {ms(rest):.1f} ms"
+        )
+        figures["serve_1_client_server_median_ms"] = round(ms(np.concatenate(server_s[1])), 2)
+        figures["serve_1_client_outside_median_ms"] = round(ms(rest), 2)
     for n in runs:
         if n > 1:
             print(

@@ -85,6 +85,7 @@ from aoc_core.data import bop
 port, folder = sys.argv[1], sys.argv[2]
 sc = bop.BopScene(__import__("pathlib").Path(folder))
 clf = Client(f"ws://127.0.0.1:{port}")
+assert clf.shared is not None, "a client on the server's machine leaves its frames in shared memory"
 cands = {"R_w2c": np.stack([sc.camera[i]["R_w2c"] for i in sc.im_ids]),
          "t_w2c": np.stack([sc.camera[i]["t_w2c"] for i in sc.im_ids])}
 out = []
@@ -143,6 +144,8 @@ def test_bad_requests_get_one_line_errors_and_the_server_serves_on(server):
     first = good_step(clf, sc)
     base = {"op": "step", "rgb": f.rgb, "K": f.K, "R_w2c": f.R_w2c, "t_w2c": f.t_w2c}
     base["object_position"] = f.object_position()
+    mine, big = wire.SharedArrays(), wire.SharedArrays()  # segments of this test's, as a client's
+    shm = mine.put({"rgb": f.rgb})["rgb"]  # the frame, exactly as long as its segment
     cases = {
         "wrong image shape": (base | {"rgb": f.rgb[..., 0]}, "rgb: "),
         "wrong dtype": (base | {"rgb": f.rgb.astype(np.float32)}, "rgb: must be uint8"),
@@ -155,6 +158,10 @@ def test_bad_requests_get_one_line_errors_and_the_server_serves_on(server):
             msgpack.packb({"op": "step", "rgb": {"__nd__": True, "dtype": "|O", "shape": [1], "data": b"x"}}),
             "an array of dtype object is refused",
         ),
+        "a path for a shared segment": (base | {"rgb": shm | {"name": "../../etc/passwd"}}, "not a client's"),
+        "a shared segment that is not there": (base | {"rgb": shm | {"name": "aoc_" + "0" * 16}}, "no segment aoc_"),
+        "a shared array past its segment's end": (base | {"rgb": shm | {"offset": 64}}, "holds fewer bytes"),
+        "a shared array over the size limit": (big.put(base | {"rgb": np.zeros((3000, 3000, 3), np.uint8)}), "is more"),
     }
     for name, (request, words) in cases.items():
         raw = request if isinstance(request, bytes) else wire.pack(request)
@@ -168,6 +175,28 @@ def test_bad_requests_get_one_line_errors_and_the_server_serves_on(server):
     clf.ws.send("text, not msgpack")
     assert "send binary msgpack frames" in wire.unpack(clf.ws.recv(timeout=30))["error"]
     clf.close()
+    mine.close()
+    big.close()
+
+
+def test_frames_in_shared_memory_or_in_the_message_give_the_same_decision(server):
+    p, port, shared = server
+    _, sc = recorded(shared)
+    local, sent = Client(f"ws://127.0.0.1:{port}"), Client(f"ws://127.0.0.1:{port}", shared_memory=False)
+    assert local.shared is not None and sent.shared is None  # on this machine, shared memory by default
+    decisions = []
+    for clf in (local, sent):
+        clf.reset()
+        decisions.append(good_step(clf, sc))
+        assert 0 < clf.last_timing["server_ms"] < clf.last_timing["round_trip_ms"]
+    a, b = decisions
+    assert (a.kind, a.label, a.next_index) == (b.kind, b.label, b.next_index)
+    np.testing.assert_array_equal(a.probs, b.probs)
+    segment = Path(wire.SHARED_DIR) / local.shared.segment.name
+    assert segment.exists()
+    local.close()
+    sent.close()
+    assert not segment.exists()  # a closed client leaves no segment behind
 
 
 def test_an_oversized_message_is_refused_and_others_are_served(server):
@@ -244,6 +273,17 @@ def test_two_connections_hold_beliefs_of_their_own_and_a_dropped_client_leaves_n
     watcher.close()
 
 
+def _own_address() -> str | None:
+    """This machine's address on its network (not loopback), if it has one."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.connect(("192.0.2.1", 9))  # no packet leaves: it only picks the interface
+        except OSError:
+            return None
+        ip = s.getsockname()[0]
+    return None if ip.startswith("127.") or ip == "0.0.0.0" else ip
+
+
 def test_other_machines_need_an_api_key_and_every_client_sends_it(shared):
     r = subprocess.run(
         [sys.executable, "-m", "aoc.serve", "preset=tiny", f"artifacts_dir={shared.artifacts}", "serve.host=0.0.0.0"],
@@ -253,7 +293,7 @@ def test_other_machines_need_an_api_key_and_every_client_sends_it(shared):
         env={k: v for k, v in os.environ.items() if k != "AOC_API_KEY"},
     )
     assert r.returncode == 1 and r.stderr.strip().startswith("error: serve.host: 0.0.0.0 lets other machines in")
-    p, port = start(shared.artifacts, env={"AOC_API_KEY": "s3cret"})
+    p, port = start(shared.artifacts, "serve.host=0.0.0.0", env={"AOC_API_KEY": "s3cret"})
     try:
         from websockets.exceptions import InvalidStatus
 
@@ -262,6 +302,17 @@ def test_other_machines_need_an_api_key_and_every_client_sends_it(shared):
         assert e.value.response.status_code == 401
         with Client(f"ws://127.0.0.1:{port}", api_key="s3cret") as c:
             assert c.metadata()["objects"] == {"foodboxes": ["strawberry", "blueberry"]}
+        ip = _own_address()
+        if ip is not None:  # a client from another machine, as this machine's own network address
+            _, sc = recorded(shared)
+            f = sc.frame(sc.im_ids[0])
+            with Client(f"ws://{ip}:{port}", api_key="s3cret") as c:
+                assert c.shared is None  # not a loopback address: the bytes travel
+                refs = wire.SharedArrays()
+                req = refs.put({"op": "step", "rgb": f.rgb, "K": f.K, "R_w2c": f.R_w2c, "t_w2c": f.t_w2c})
+                c.ws.send(wire.pack(req))
+                assert "taken only from a client on the server's own machine" in wire.unpack(c.ws.recv(30))["error"]
+                refs.close()
         p.send_signal(signal.SIGTERM)
         out, err = p.communicate(timeout=30)
         assert p.returncode == 0 and "aoc.serve: stopped (SIGTERM)" in out, err[-1000:]

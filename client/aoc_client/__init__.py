@@ -12,11 +12,13 @@ back as a :class:`Decision` with the same fields. Python 3.8+, numpy, websockets
 from __future__ import annotations
 
 import itertools
+import os
 import time
 
 import numpy as np
 
-from aoc_client.wire import PROTOCOL, WireError, pack, unpack
+from aoc_client import wire
+from aoc_client.wire import PROTOCOL, SharedArrays, WireError, pack, unpack
 
 __all__ = ["PROTOCOL", "Client", "Decision", "ServerError", "WireError", "sphere_candidates"]
 __version__ = "0.1.0"
@@ -59,12 +61,23 @@ def _candidates(c):
     return {"R_w2c": np.asarray(c.R_w2c, float), "t_w2c": np.asarray(c.t_w2c, float)}  # an nbv.Candidates
 
 
+def _loopback(url: str) -> bool:
+    from urllib.parse import urlparse
+
+    return urlparse(url).hostname in ("127.0.0.1", "localhost", "::1")
+
+
 class Client:
     """One connection to the server, with its own classifier state (two robots never share a
     belief). ``api_key``: the server's key, when it has one. ``session``: a name for a second,
-    independent belief on the same connection."""
+    independent belief on the same connection. ``shared_memory``: leave frames in shared memory
+    instead of sending their bytes; by default, when the server is on this machine (a loopback
+    URL) and takes them. ``last_timing``: the last call's round trip and the server's time in it
+    (ms); the rest is the network's and the messages'."""
 
-    def __init__(self, url: str = "ws://127.0.0.1:8765", api_key=None, session=None, timeout: float = 60.0):
+    def __init__(
+        self, url: str = "ws://127.0.0.1:8765", api_key=None, session=None, timeout: float = 60.0, shared_memory=None
+    ):
         import inspect
 
         from websockets.sync.client import connect
@@ -80,6 +93,11 @@ class Client:
         self._ids = itertools.count(1)
         # of the last call: its round trip and the server's share of it, in milliseconds
         self.last_timing = {"round_trip_ms": None, "server_ms": None}
+        self.shared = None
+        if shared_memory is None:  # on the server's own machine, when the server takes it
+            shared_memory = _loopback(url) and os.path.isdir(wire.SHARED_DIR)
+            shared_memory = shared_memory and bool(self.metadata().get("shared_memory"))
+        self.shared = SharedArrays() if shared_memory else None
 
     def _call(self, op: str, **fields) -> dict:
         rid = next(self._ids)
@@ -87,9 +105,13 @@ class Client:
         if self.session is not None:
             request["session"] = self.session
         t0 = time.perf_counter()
-        self.ws.send(pack(request))
+        self.ws.send(pack(request if self.shared is None else self.shared.put(request)))
         reply = unpack(self.ws.recv(timeout=self.timeout))
         self.last_timing = {"round_trip_ms": 1000 * (time.perf_counter() - t0), "server_ms": reply.get("server_ms")}
+        if not reply.get("ok") and self.shared is not None and reply.get("error", "").startswith("shared memory:"):
+            self.shared.close()  # e.g. a server in a container of its own: send the bytes from now on
+            self.shared = None
+            return self._call(op, **fields)
         if not reply.get("ok"):
             raise ServerError(reply.get("error", "the server refused the request"))
         return reply
@@ -118,6 +140,8 @@ class Client:
 
     def close(self) -> None:
         self.ws.close()
+        if self.shared is not None:
+            self.shared.close()
 
     def __enter__(self):
         return self
