@@ -34,9 +34,11 @@ from aoc_client import Client
 from aoc_core.active import nbv
 from aoc_core.data import bop
 port, start_at, repeats, every = int(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
-scenes = [bop.BopScene(Path(p)) for p in sys.argv[5:]]
+shared = sys.argv[5] == "shared"
+scenes = [bop.BopScene(Path(p)) for p in sys.argv[6:]]
 frames = [(sc.frame(i), nbv.Candidates.from_scene(sc)) for sc in scenes for i in sc.im_ids]
-clf = Client(f"ws://127.0.0.1:{port}")
+clf = Client(f"ws://127.0.0.1:{port}", shared_memory=shared)
+assert (clf.shared is not None) == shared
 for f, c in frames[:5]:
     clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), c)
 time.sleep(max(0.0, start_at - time.time()))
@@ -77,7 +79,10 @@ def main():
     ap.add_argument("--artifacts", default=str(ROOT / "artifacts"))
     ap.add_argument("--scenes", type=int, default=2, help="recorded active scenes whose frames are stepped")
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--clients", default="1,4,8")
+    ap.add_argument("--clients", default="1,4,8", help="clients at once, frames in shared memory (on this machine)")
+    ap.add_argument(
+        "--sent-clients", default="1,4", help="clients at once, frames sent in the message (another machine)"
+    )
     args = ap.parse_args()
     render.choose_gl_platform("auto")
     common = [f"group={args.group}", f"preset={args.preset}", f"artifacts_dir={args.artifacts}"]
@@ -94,6 +99,9 @@ def main():
     request = {"op": "step", "rgb": f.rgb, "K": f.K, "R_w2c": f.R_w2c, "t_w2c": f.t_w2c}
     request |= {"object_position": f.object_position(), "candidates": {"R_w2c": c.R_w2c, "t_w2c": c.t_w2c}}
     size = len(wire.pack(request))
+    refs = wire.SharedArrays()
+    shared_size = len(wire.pack(refs.put(request)))
+    refs.close()
 
     # in-process: the classifier a robot program would hold, on one torch thread
     import torch
@@ -105,15 +113,19 @@ def main():
     )
     for f, c in frames[:WARM_UP]:
         clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), c)
-    local = []
-    for _ in range(args.repeats):
-        for n, (f, c) in enumerate(frames):
-            if n % every == 0:
-                clf.reset()
-            t0 = time.perf_counter()
-            clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), c)
-            local.append(time.perf_counter() - t0)
-    del clf
+
+    def in_process() -> list[float]:
+        out = []
+        for _ in range(args.repeats):
+            for n, (f, c) in enumerate(frames):
+                if n % every == 0:
+                    clf.reset()
+                t0 = time.perf_counter()
+                clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), c)
+                out.append(time.perf_counter() - t0)
+        return out
+
+    before = in_process()  # and again after the server: this machine's speed drifts over minutes
 
     port = free_port()
     server = subprocess.Popen(
@@ -125,11 +137,13 @@ def main():
     print(server.stdout.readline().strip())
     runs, server_s = {}, {}  # each client's round trips, and the server's time in each
     try:
-        for n in [int(k) for k in args.clients.split(",")]:
+        modes = [("shared", int(k)) for k in args.clients.split(",") if k]
+        modes += [("sent", int(k)) for k in args.sent_clients.split(",") if k]
+        for mode, n in modes:
             start_at = time.time() + 15 + 2 * n  # after every client loaded its frames and warmed up
             procs = [
                 subprocess.Popen(
-                    [sys.executable, "-c", CLIENT, str(port), str(start_at), str(args.repeats), str(every)]
+                    [sys.executable, "-c", CLIENT, str(port), str(start_at), str(args.repeats), str(every), mode]
                     + [str(x) for x in folders],
                     cwd=ROOT,
                     stdout=subprocess.PIPE,
@@ -139,41 +153,48 @@ def main():
                 for _ in range(n)
             ]
             got = [np.array(json.loads(p.communicate()[0])) for p in procs]
-            runs[n], server_s[n] = [g[:, 0] for g in got], [g[:, 1] for g in got]
+            runs[mode, n], server_s[mode, n] = [g[:, 0] for g in got], [g[:, 1] for g in got]
     finally:
         server.send_signal(signal.SIGTERM)
         server.wait(60)
+    after = in_process()
+    local = before + after
     loop = python_loop_s()
     cores = len(os.sched_getaffinity(0))
     print(f"machine: {cores} cores; speed: a pure-Python loop of 10^7 additions took {loop:.2f} s")
     print(f"request: one {f.rgb.shape[1]} x {f.rgb.shape[0]} frame with {len(c)} candidates = {size / 1e6:.2f} MB")
-    print(f"{len(local)} steps per client ({len(frames)} recorded frames x {args.repeats})")
-    print(f"{'where':<28} {'median ms':>10} {'p99 ms':>8}   each client's p99 (ms)")
-    print(f"{'in-process, one thread':<28} {ms(local):>10.1f} {ms(local, 99):>8.1f}")
-    figures = {"serve_request_mb": round(size / 1e6, 3), "serve_inprocess_median_ms": round(ms(local), 2)}
+    print(f"  with the frame in shared memory: {shared_size / 1e3:.1f} kB in the message")
+    print(f"{len(before)} steps per client ({len(frames)} recorded frames x {args.repeats})")
+    print(f"{'where':<36} {'median ms':>10} {'p99 ms':>8}   each client's p99 (ms)")
+    print(f"{'in-process, one thread':<36} {ms(local):>10.1f} {ms(local, 99):>8.1f}")
+    print(f"{'  (before the server, after it)':<36} {ms(before):>10.1f} {ms(after):>8.1f}")
+    figures = {"serve_request_mb": round(size / 1e6, 3), "serve_shared_request_kb": round(shared_size / 1e3, 1)}
+    figures["serve_inprocess_median_ms"] = round(ms(local), 2)
     figures["serve_inprocess_p99_ms"] = round(ms(local, 99), 2)
-    for n, per in runs.items():
+    how = {"shared": "frames in shared memory", "sent": "frames in the message"}
+    for (mode, n), per in runs.items():
         allt = np.concatenate(per)
         p99s = [ms(x, 99) for x in per]
-        name = f"server, {n} client{'s' if n > 1 else ''}"
-        print(f"{name:<28} {ms(allt):>10.1f} {ms(allt, 99):>8.1f}   {' '.join(f'{p:.0f}' for p in p99s)}")
-        figures[f"serve_{n}_clients_median_ms"] = round(ms(allt), 2)
-        figures[f"serve_{n}_clients_max_p99_ms"] = round(max(p99s), 2)
-    single = max(ms(x, 99) for x in runs.get(1, [[np.nan]]))
-    if 1 in runs:
-        print(f"through the server, 1 client: median {ms(np.concatenate(runs[1])) - ms(local):+.1f} ms over in-process")
-        rest = np.concatenate(runs[1]) - np.concatenate(server_s[1])
+        name = f"server, {n} client{'s' if n > 1 else ''}, {how[mode]}"
+        print(f"{name:<36} {ms(allt):>10.1f} {ms(allt, 99):>8.1f}   {' '.join(f'{p:.0f}' for p in p99s)}")
+        figures[f"serve_{mode}_{n}_clients_median_ms"] = round(ms(allt), 2)
+        figures[f"serve_{mode}_{n}_clients_max_p99_ms"] = round(max(p99s), 2)
+    for mode in how:
+        if (mode, 1) not in runs:
+            continue
+        one, inside = np.concatenate(runs[mode, 1]), np.concatenate(server_s[mode, 1])
+        print(f"{how[mode]}, 1 client: median {ms(one) - ms(local):+.1f} ms over in-process; in the step process")
         print(
-            f"  of which in the step process (unpack, step, pack): median {ms(np.concatenate(server_s[1])):.1f} ms; "
-            f"the network, the main process and the client's messages: median {ms(rest):.1f} ms"
+            f"  (unpack, step, pack) {ms(inside):.1f} ms, outside it (network, main process) {ms(one - inside):.1f} ms"
         )
-        figures["serve_1_client_server_median_ms"] = round(ms(np.concatenate(server_s[1])), 2)
-        figures["serve_1_client_outside_median_ms"] = round(ms(rest), 2)
-    for n in runs:
-        if n > 1:
-            print(
-                f"{n} clients: the worst client's p99 is {max(ms(x, 99) for x in runs[n]) / single:.2f}x one client's"
-            )
+        figures[f"serve_{mode}_1_client_server_median_ms"] = round(ms(inside), 2)
+        figures[f"serve_{mode}_1_client_outside_median_ms"] = round(ms(one - inside), 2)
+        single = max(ms(x, 99) for x in runs[mode, 1])
+        for (m, n), per in runs.items():
+            if m == mode and n > 1:
+                print(
+                    f"  {n} clients: the worst client's p99 is {max(ms(x, 99) for x in per) / single:.2f}x one client's"
+                )
     figures |= {"serve_python_loop_1e7_s": round(loop, 2), "serve_cores": cores}
     record(figures)
 
