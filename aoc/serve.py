@@ -61,6 +61,11 @@ def error_reply(error: str, rid=None) -> bytes:
     return wire.pack({"ok": False, "id": rid, "error": error})
 
 
+def shared_reader(local: bool, max_bytes: int):
+    """How to read the arrays a connection leaves in shared memory: only one from this machine may."""
+    return (lambda ref: wire.read_shared(ref, max_bytes)) if local else None
+
+
 def decision_fields(d) -> dict:
     """An :class:`~aoc_core.active.inference.Decision` as plain numbers, lists and arrays (the wire's)."""
     out = asdict(d)
@@ -116,10 +121,6 @@ class Service:
             self.connections.pop(cid, None)
             self.local.discard(cid)
 
-    def shared_reader(self, cid: int):
-        """How to read the frames connection ``cid`` leaves in shared memory (None: it may not)."""
-        return (lambda ref: wire.read_shared(ref, self.max_bytes)) if cid in self.local else None
-
     def sessions(self, here_only: bool = False) -> int:
         with self.lock:
             here = sum(len(s) for s in self.connections.values())
@@ -129,7 +130,7 @@ class Service:
         """The reply to one message; ``server_ms``: how long this took, to tell the step from the network."""
         rid, t0 = None, time.perf_counter()
         try:
-            req = wire.unpack(raw, shared=self.shared_reader(cid))
+            req = wire.unpack(raw, shared=shared_reader(cid in self.local, self.max_bytes))
             rid = req.get("id")
             reply = self._dispatch(cid, req)
             return wire.pack({"ok": True, "id": rid, **reply, "server_ms": 1000 * (time.perf_counter() - t0)})
@@ -350,7 +351,7 @@ class StepPool:
         raw = bytes(raw)
         reply, live = await self._run(proc, "message", cid, raw)
         if live is not None:  # the frame stays in the request (or shared memory) until a browser asks for it
-            shared = (lambda ref: wire.read_shared(ref, self.max_bytes)) if cid in self.local else None
+            shared = shared_reader(cid in self.local, self.max_bytes)
             live["rgb"] = lambda: wire.unpack(raw, shared=shared)["rgb"]
             self.live.record(live)
         return reply
