@@ -16,7 +16,7 @@ import numpy as np
 
 from aoc_core.active import inference, nbv
 from aoc_core.data import artifacts, bop, store
-from aoc_core.perception import classifier, encoders
+from aoc_core.perception import classifier, encoders, training
 from aoc_core.runner.pipeline import run_pipeline
 from aoc_core.sim import render
 from bench.common import ROOT, config, record
@@ -49,8 +49,8 @@ def main():
         rgb, mask, labels, _ = classifier.training_views(
             out["render"].path, out["split"].path, out["cleanup"].path, listing, c, settings, cfg.seed
         )
-        module = classifier.module_from_config(c, len(listing), settings.size, cfg.seed)
-        stats = classifier.train(
+        module = training.classifier_from_config(c, len(listing), settings.size, cfg.seed)
+        stats = training.train_classifier(
             module,
             classifier.LabelledViews(rgb, mask, labels),
             Path(tmp) / "work",

@@ -25,7 +25,7 @@ OPTIONAL = ["classifier.ckpt", "logs"]  # the Lightning checkpoint and CSV log o
 
 
 def run(ctx) -> dict:
-    from aoc_core.perception import classifier
+    from aoc_core.perception import classifier, training
 
     render.choose_gl_platform(ctx.gl_platform)
     c = ctx.cfg.classifier
@@ -42,9 +42,9 @@ def run(ctx) -> dict:
         ctx.cfg.seed,
         ctx.workers,
     )
-    module = classifier.module_from_config(c, len(names), settings.size, ctx.cfg.seed)
+    module = training.classifier_from_config(c, len(names), settings.size, ctx.cfg.seed)
     train = classifier.LabelledViews(rgb[~held], mask[~held], labels[~held])
-    stats = classifier.train(
+    stats = training.train_classifier(
         module,
         train,
         ctx.work,

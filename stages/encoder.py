@@ -61,7 +61,7 @@ def run(ctx) -> dict:
 def train_aae(ctx) -> dict:
     import torch
 
-    from aoc_core.perception import aae
+    from aoc_core.perception import aae, training
 
     render.choose_gl_platform(ctx.gl_platform)
     c = ctx.cfg.aae
@@ -91,7 +91,7 @@ def train_aae(ctx) -> dict:
     data = aae.ViewPairs(np.concatenate(inputs), np.concatenate(masks), np.concatenate(targets))
     bank = backgrounds.background_bank(c.backgrounds, settings.size, ctx.cfg.seed, c.get("background_folder"))
     torch.manual_seed(ctx.cfg.seed)
-    module = aae.AAEModule(
+    module = training.AAEModule(
         settings.size,
         list(c.filters),
         c.latent,
@@ -102,7 +102,7 @@ def train_aae(ctx) -> dict:
         backgrounds=bank,
     )
     trainer_kwargs = dict(ctx.trainer) if ctx.trainer else {}
-    stats = aae.train(
+    stats = training.train_aae(
         module,
         data,
         ctx.work,

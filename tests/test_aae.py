@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from aoc_core.data import store
-from aoc_core.perception import aae
+from aoc_core.perception import aae, training
 
 
 def test_bootstrapped_loss_takes_the_largest_errors_of_each_image():
@@ -23,7 +23,7 @@ def test_bootstrapped_loss_takes_the_largest_errors_of_each_image():
 
 
 def test_autoencoder_shapes():
-    m = aae.AAEModule(32, [8, 16, 16, 32], 12)
+    m = training.AAEModule(32, [8, 16, 16, 32], 12)
     x = torch.rand(3, 3, 32, 32)
     assert m.encoder(x).shape == (3, 12)
     y = m(x)
@@ -72,9 +72,9 @@ def test_real_training_writes_weights_and_resumes(tmp_path):
 
     def module():
         torch.manual_seed(0)
-        return aae.AAEModule(32, [8, 16, 16, 32], 12, augment=AUG, backgrounds=np.zeros((2, 32, 32, 3), np.uint8))
+        return training.AAEModule(32, [8, 16, 16, 32], 12, augment=AUG, backgrounds=np.zeros((2, 32, 32, 3), np.uint8))
 
-    first = aae.train(
+    first = training.train_aae(
         module(),
         data,
         tmp_path / "work",
@@ -91,7 +91,7 @@ def test_real_training_writes_weights_and_resumes(tmp_path):
     assert list((tmp_path / "out" / "logs").rglob("metrics.csv"))
     # a later run with more steps finds the checkpoint and carries on from step 4
     m = module()
-    second = aae.train(
+    second = training.train_aae(
         m,
         data,
         tmp_path / "work",
@@ -127,7 +127,7 @@ def test_ddp_training_on_two_cpu_processes(runner):
     assert manifest["trainer"]["devices"] == 2 and manifest["trainer"]["strategy"] == "ddp_spawn"
     trained = torch.load(out.path / "aae.pt", weights_only=True)
     torch.manual_seed(0)  # the stage's initial weights (seed 0, tiny sizes)
-    init = aae.AAEModule(32, [8, 16, 16, 32], 16).state_dict()
+    init = training.AAEModule(32, [8, 16, 16, 32], 16).state_dict()
     assert not torch.equal(trained["encoder.fc.weight"], init["encoder.fc.weight"])  # the workers' training came back
     assert (
         runner("encoder", "encoder=aae", dry_run=True)[-1].key == out.key

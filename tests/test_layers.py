@@ -82,6 +82,14 @@ def test_every_module_imports_alone_in_a_fresh_process():
     assert r.returncode == 0, r.stderr[-2000:]
 
 
+def test_inference_imports_no_lightning_and_no_renderer():
+    """A robot's classifier (a robot program, ``make serve``'s step processes) loads the networks
+    only: Lightning and pyrender take seconds to import and are for training and rendering."""
+    code = "import sys, aoc_core.active.inference\nprint(sorted({'pytorch_lightning', 'pyrender'} & set(sys.modules)))"
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 0 and r.stdout.strip() == "[]", r.stdout + r.stderr[-2000:]
+
+
 def test_code_dependencies_are_derived_from_imports():
     validate = code_files("stages.validate")
     assert {"aoc_core.sim.render", "aoc_core.data.bop", "aoc_core.perception.classifier"} <= set(validate)

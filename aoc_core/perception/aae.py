@@ -10,14 +10,9 @@ paper took them over the whole batch, available as ``bootstrap_per_image=False``
 from __future__ import annotations
 
 import numpy as np
-import pytorch_lightning as pl
 import torch
 import torch.nn.functional as F
 from torch import nn
-
-from aoc_core.data import store
-from aoc_core.perception import training
-from aoc_core.perception.training import CountsImages, prepare_fit
 
 
 class Encoder(nn.Module):
@@ -94,47 +89,6 @@ class Augment(nn.Module):
         return x
 
 
-class AAEModule(CountsImages, pl.LightningModule):
-    """Encoder + decoder trained with the bootstrapped L2 loss on augmented inputs."""
-
-    def __init__(
-        self,
-        size: int,
-        filters: list[int],
-        latent: int,
-        lr: float = 2e-4,
-        bootstrap_ratio: int = 4,
-        bootstrap_per_image: bool = True,
-        augment: dict | None = None,
-        backgrounds: np.ndarray | None = None,
-    ):
-        super().__init__()
-        augment = store.plain(augment)  # checkpoints hold plain data: they load with weights_only=True
-        self.save_hyperparameters(ignore=["backgrounds"])
-        self.encoder = Encoder(size, tuple(filters), latent)
-        self.decoder = Decoder(size, tuple(filters), latent)
-        bg = backgrounds if backgrounds is not None else np.full((1, size, size, 3), 127, np.uint8)
-        self.augment = Augment(bg, augment) if augment else None
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.decoder(self.encoder(x))
-
-    def make_input(self, batch) -> torch.Tensor:
-        rgb, mask = batch["input_rgb"], batch["input_mask"]
-        return self.augment(rgb, mask) if self.augment is not None else rgb
-
-    def training_step(self, batch, batch_idx):
-        with torch.no_grad():
-            x = self.make_input(batch)
-        loss = bootstrapped_l2(self(x), batch["target"], self.hparams.bootstrap_ratio, self.hparams.bootstrap_per_image)
-        self.log("train/loss", loss, prog_bar=True)
-        self._images += len(x)
-        return loss
-
-    def configure_optimizers(self):
-        return torch.optim.Adam(self.parameters(), lr=self.hparams.lr)
-
-
 @torch.no_grad()
 def encode(encoder: Encoder, images: np.ndarray, batch: int = 256) -> np.ndarray:
     """L2-normalised embeddings ``(N, D) float32`` of ``(N, S, S, 3) uint8`` images."""
@@ -173,45 +127,8 @@ class ViewPairs(torch.utils.data.Dataset):
         }
 
 
-def train(
-    module: AAEModule,
-    data: ViewPairs,
-    work_dir,
-    out_dir,
-    max_steps: int,
-    batch_size: int,
-    seed: int,
-    checkpoint_every: int,
-    trainer_kwargs: dict | None = None,
-    progress: bool = True,
-) -> dict:
-    """Fit ``module`` for ``max_steps`` (:func:`aoc_core.perception.training.fit`: resumes from ``work_dir``);
-    the final checkpoint goes to ``out_dir/aae.ckpt``."""
-    from pathlib import Path
-
-    prepare_fit(seed)
-    loader = torch.utils.data.DataLoader(
-        data,
-        batch_size=batch_size,
-        shuffle=True,
-        drop_last=len(data) > batch_size,
-        generator=torch.Generator().manual_seed(seed),
-    )
-    trainer, stats = training.fit(
-        module,
-        loader,
-        work_dir,
-        out_dir,
-        max_steps,
-        checkpoint_every,
-        {"deterministic": False, "max_epochs": None, **(trainer_kwargs or {})},
-        progress,
-    )
-    trainer.save_checkpoint(str(Path(out_dir) / "aae.ckpt"))
-    return stats
-
-
-def save_weights(module: AAEModule, path) -> None:
-    """Encoder and decoder weights as a plain state dict (loads with ``weights_only=True``)."""
+def save_weights(module: nn.Module, path) -> None:
+    """Encoder and decoder weights of a trained ``training.AAEModule``, as a plain state dict
+    (loads with ``weights_only=True``)."""
     state = {k: v.detach().cpu() for k, v in module.state_dict().items() if k.startswith(("encoder.", "decoder."))}
     torch.save(state, path)

@@ -1,14 +1,25 @@
-"""One Lightning fit for every model of the project (the AAE and the classifier): seeded, quiet,
-checkpointed every ``checkpoint_every`` steps into ``work_dir`` and resumed from its
-``checkpoints/last.ckpt`` after a kill, CSV logs under ``out_dir/logs``."""
+"""Training with Lightning: the LightningModules of the AAE and of the classifier, and one fit for
+both (seeded, quiet, checkpointed every ``checkpoint_every`` steps into ``work_dir`` and resumed
+from its ``checkpoints/last.ckpt`` after a kill, CSV logs under ``out_dir/logs``).
+
+Only training imports this module. The networks and their inference live in
+:mod:`aoc_core.perception.aae` and :mod:`aoc_core.perception.classifier`, which do not import
+Lightning: it takes seconds to import, and a robot's classifier (``make serve``, a robot
+program) needs the networks only."""
 
 from __future__ import annotations
 
 import time
 from pathlib import Path
 
+import numpy as np
 import pytorch_lightning as pl
 import torch
+import torch.nn.functional as F
+
+from aoc_core.data import store
+from aoc_core.perception.aae import Augment, Decoder, Encoder, bootstrapped_l2
+from aoc_core.perception.classifier import build, to_input
 
 
 class CountsImages:
@@ -106,3 +117,178 @@ def set_aside_if_unreadable(ckpt: Path) -> Path | None:
         file=sys.stderr,
     )
     return aside
+
+
+class AAEModule(CountsImages, pl.LightningModule):
+    """Encoder + decoder trained with the bootstrapped L2 loss on augmented inputs."""
+
+    def __init__(
+        self,
+        size: int,
+        filters: list[int],
+        latent: int,
+        lr: float = 2e-4,
+        bootstrap_ratio: int = 4,
+        bootstrap_per_image: bool = True,
+        augment: dict | None = None,
+        backgrounds: np.ndarray | None = None,
+    ):
+        super().__init__()
+        augment = store.plain(augment)  # checkpoints hold plain data: they load with weights_only=True
+        self.save_hyperparameters(ignore=["backgrounds"])
+        self.encoder = Encoder(size, tuple(filters), latent)
+        self.decoder = Decoder(size, tuple(filters), latent)
+        bg = backgrounds if backgrounds is not None else np.full((1, size, size, 3), 127, np.uint8)
+        self.augment = Augment(bg, augment) if augment else None
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.decoder(self.encoder(x))
+
+    def make_input(self, batch) -> torch.Tensor:
+        rgb, mask = batch["input_rgb"], batch["input_mask"]
+        return self.augment(rgb, mask) if self.augment is not None else rgb
+
+    def training_step(self, batch, batch_idx):
+        with torch.no_grad():
+            x = self.make_input(batch)
+        loss = bootstrapped_l2(self(x), batch["target"], self.hparams.bootstrap_ratio, self.hparams.bootstrap_per_image)
+        self.log("train/loss", loss, prog_bar=True)
+        self._images += len(x)
+        return loss
+
+    def configure_optimizers(self):
+        return torch.optim.Adam(self.parameters(), lr=self.hparams.lr)
+
+
+class ClassifierModule(CountsImages, pl.LightningModule):
+    def __init__(
+        self,
+        n_classes: int,
+        lr: float = 1e-3,
+        weight_decay: float = 1e-4,
+        weights_path: str | None = None,
+        augment: dict | None = None,
+        backgrounds: np.ndarray | None = None,
+        size: int = 64,
+        arch: str = "resnet18",
+        mobilenet: dict | None = None,
+    ):
+        super().__init__()
+        augment, mobilenet = (
+            store.plain(augment),
+            store.plain(mobilenet or {}),
+        )  # plain data: loads with weights_only=True
+        self.save_hyperparameters(ignore=["backgrounds"])
+        self.model = build(arch, n_classes, weights_path, **mobilenet)
+        bg = backgrounds if backgrounds is not None else np.full((1, size, size, 3), 127, np.uint8)
+        self.augment = Augment(bg, augment) if augment else None
+
+    def forward(self, rgb: torch.Tensor) -> torch.Tensor:
+        return self.model(to_input(rgb))
+
+    def make_input(self, batch) -> torch.Tensor:
+        return self.augment(batch["rgb"], batch["mask"]) if self.augment is not None else batch["rgb"]
+
+    def training_step(self, batch, batch_idx):
+        with torch.no_grad():
+            x = self.make_input(batch)
+        logits = self(x)
+        loss = F.cross_entropy(logits, batch["label"])
+        self.log("train/loss", loss, prog_bar=True)
+        self.log("train/acc", (logits.argmax(1) == batch["label"]).float().mean())
+        self._images += len(x)
+        return loss
+
+    def configure_optimizers(self):
+        opt = torch.optim.AdamW(
+            [p for p in self.parameters() if p.requires_grad],
+            lr=self.hparams.lr,
+            weight_decay=self.hparams.weight_decay,
+        )
+        total = max(1, self.trainer.max_steps)
+        return {
+            "optimizer": opt,
+            "lr_scheduler": {
+                "scheduler": torch.optim.lr_scheduler.OneCycleLR(opt, self.hparams.lr, total_steps=total),
+                "interval": "step",
+            },
+        }
+
+
+def train_aae(
+    module: AAEModule,
+    data: torch.utils.data.Dataset,
+    work_dir,
+    out_dir,
+    max_steps: int,
+    batch_size: int,
+    seed: int,
+    checkpoint_every: int,
+    trainer_kwargs: dict | None = None,
+    progress: bool = True,
+) -> dict:
+    """Fit ``module`` for ``max_steps`` (:func:`fit`: resumes from ``work_dir``);
+    the final checkpoint goes to ``out_dir/aae.ckpt``."""
+    prepare_fit(seed)
+    loader = torch.utils.data.DataLoader(
+        data,
+        batch_size=batch_size,
+        shuffle=True,
+        drop_last=len(data) > batch_size,
+        generator=torch.Generator().manual_seed(seed),
+    )
+    trainer, stats = fit(
+        module,
+        loader,
+        work_dir,
+        out_dir,
+        max_steps,
+        checkpoint_every,
+        {"deterministic": False, "max_epochs": None, **(trainer_kwargs or {})},
+        progress,
+    )
+    trainer.save_checkpoint(str(Path(out_dir) / "aae.ckpt"))
+    return stats
+
+
+def train_classifier(
+    module: ClassifierModule,
+    data: torch.utils.data.Dataset,
+    work_dir,
+    out_dir,
+    max_steps: int,
+    batch_size: int,
+    seed: int,
+    checkpoint_every: int,
+    trainer_kwargs: dict | None = None,
+    progress: bool = True,
+) -> dict:
+    """Fit for ``max_steps`` batches drawn class-balanced; resumes from ``work_dir`` like the AAE."""
+    prepare_fit(seed)
+    counts = np.bincount(data.labels, minlength=module.hparams.n_classes).astype(float)
+    weights = torch.from_numpy(1.0 / counts[data.labels])
+    sampler = torch.utils.data.WeightedRandomSampler(
+        weights, num_samples=max_steps * batch_size, replacement=True, generator=torch.Generator().manual_seed(seed)
+    )
+    loader = torch.utils.data.DataLoader(data, batch_size=batch_size, sampler=sampler, drop_last=True)
+    return fit(module, loader, work_dir, out_dir, max_steps, checkpoint_every, trainer_kwargs, progress)[1]
+
+
+def classifier_from_config(c, n_classes: int, size: int, seed: int) -> ClassifierModule:
+    """The classifier to train, from the ``classifier`` config: the one recipe of the classifier
+    stage, the group classifier and the benchmark (backgrounds drawn, then torch seeded)."""
+    from aoc_core.sim import backgrounds
+
+    bank = backgrounds.background_bank(c.backgrounds, size, seed, c.get("background_folder"))
+    torch.manual_seed(seed)
+    return ClassifierModule(
+        n_classes,
+        lr=c.lr,
+        weight_decay=c.weight_decay,
+        weights_path=c.weights,
+        augment=dict(c.augment),
+        backgrounds=bank,
+        size=size,
+        arch=c.arch,
+        mobilenet=dict(c.mobilenet),
+    )
