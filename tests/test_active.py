@@ -567,14 +567,15 @@ def test_grouped_active_classifier_picks_a_group_from_the_evidence_of_every_view
     runner, out = tiny_active
     overrides = (f"artifacts_dir={runner.artifacts}",)
     runner("classifier", group="bottles")
+    unbuilt = (*overrides, "classifier.lr=0.5")  # a group classifier no test builds
     with pytest.raises(FileNotFoundError, match="run `make groups GROUPS=foodboxes,bottles PRESET=tiny` first"):
-        groups.grouped_active_classifier(["foodboxes", "bottles"], preset="tiny", overrides=overrides)
-    res = subprocess.run(
-        [sys.executable, "-m", "aoc.groups", "preset=tiny", *overrides, "progress=false", "groups=[foodboxes,bottles]"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-    )
+        groups.grouped_active_classifier(["foodboxes", "bottles"], preset="tiny", overrides=unbuilt)
+    from filelock import FileLock
+
+    cmd = [sys.executable, "-m", "aoc.groups", "preset=tiny", *overrides, "progress=false"]
+    cmd.append("groups=[foodboxes,bottles]")
+    with FileLock(str(runner.lock)):  # the group classifier's own test builds the same artifact
+        res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     assert res.returncode == 0, res.stderr[-2000:]
     clf = groups.grouped_active_classifier(["foodboxes", "bottles"], preset="tiny", overrides=overrides, threshold=0.0)
     assert clf.groups == ["foodboxes", "bottles"] and clf.members["bottles"].names == ["lemon", "strawberry"]
@@ -734,6 +735,7 @@ def test_hypotheses_command_measures_the_codebooks_on_the_recorded_frames(tiny_a
         f"artifacts_dir={runner.artifacts}",
         "progress=false",
         "hypotheses.ks=[1,2]",
+        "hypotheses.every=6",
     ]
     res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     assert res.returncode == 0, res.stderr[-2000:]

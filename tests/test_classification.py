@@ -14,7 +14,7 @@ from PIL import Image
 from aoc_core.data import bop, store
 from aoc_core.runner.pipeline import Context
 from stages import split as split_stage
-from tests.conftest import ROOT, Runner
+from tests.conftest import ROOT
 from tests.helpers import copy_of_shared
 
 
@@ -163,7 +163,8 @@ def test_validate_reads_the_users_own_recordings(tiny, tmp_path):
 @pytest.mark.slow
 def test_sweep_runs_every_threshold_shares_upstream_and_summarises(shared, tmp_path):
     art = tmp_path / "artifacts"
-    copy_of_shared(shared, art, ["objects", "cleanup", "render", "encoder", "codebook", "rank", "record"])
+    upstream = ["objects", "cleanup", "render", "encoder", "codebook", "rank", "record"]
+    copy_of_shared(shared, art, [*upstream, "split", "classifier", "validate"])  # the default threshold's, 0.5
     common = ["preset=tiny", f"artifacts_dir={art}", "progress=false"]
     run = lambda *a: subprocess.run([sys.executable, "-m", *a], cwd=ROOT, capture_output=True, text=True)
     sweep = run("aoc.run", "-m", "target=validate", "split.threshold=0.5,1.0", *common)
@@ -173,8 +174,8 @@ def test_sweep_runs_every_threshold_shares_upstream_and_summarises(shared, tmp_p
     for stage in ("split", "classifier", "validate"):  # one each per threshold
         assert len(list((art / "foodboxes" / stage).glob("*/manifest.json"))) == 2
     read = [store.read_manifest(m.parent)["inputs"] for m in (art / "foodboxes" / "validate").glob("*/manifest.json")]
-    assert all(read[0][s] == read[1][s] for s in ("render", "rank", "record"))
-    assert read[0]["classifier"] != read[1]["classifier"]
+    assert all(read[0][s]["key"] == read[1][s]["key"] for s in ("render", "rank", "record"))
+    assert read[0]["classifier"]["key"] != read[1]["classifier"]["key"]
     res = run("aoc.summary", "sweep.thresholds=[0.5,1.0]", *common)
     assert res.returncode == 0, res.stderr[-2000:]
     [folder] = list((art / "foodboxes" / "summary").glob("*/summary.json"))
@@ -190,20 +191,21 @@ def test_sweep_runs_every_threshold_shares_upstream_and_summarises(shared, tmp_p
 
 
 @pytest.mark.slow
-def test_group_classifier_over_two_groups(tmp_path):
-    art = tmp_path / "artifacts"
-    runner = Runner(art)
-    runner("render", group="foodboxes")
+def test_group_classifier_over_two_groups(shared):
+    from filelock import FileLock
+
+    art = shared.artifacts  # the grouped active classifier's test builds the same artifact: one of them trains it
     run = lambda *a: subprocess.run(
         [sys.executable, "-m", "aoc.groups", "preset=tiny", f"artifacts_dir={art}", "progress=false", *a],
         cwd=ROOT,
         capture_output=True,
         text=True,
     )
-    missing = run("groups=[foodboxes,bottles]")
-    assert missing.returncode == 1 and "group 'bottles' has no render artifact" in missing.stderr
-    runner("render", group="bottles")
-    done = run("groups=[foodboxes,bottles]")
+    missing = run("groups=[foodboxes,mustard_ideal]")
+    assert missing.returncode == 1 and "group 'mustard_ideal' has no render artifact" in missing.stderr
+    shared("render", group="bottles")
+    with FileLock(str(shared.lock)):
+        done = run("groups=[foodboxes,bottles]")
     assert done.returncode == 0, done.stderr[-2000:]
     [folder] = list((art / "_groups").glob("*/manifest.json"))
     model = json.loads((folder.parent / "model.json").read_text())

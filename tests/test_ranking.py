@@ -128,11 +128,12 @@ def test_identical_objects_are_fully_ambiguous(tmp_path):
     # the search alone, on the AAE's smooth similarity (the feature encoder's is peaked: a search
     # ends within a few degrees of the pose, not at similarity 1)
     searched = runner("rank", *args, "rank.same_pose_start=false", "encoder=aae", group_cfg=twins)[-1].path
-    same = runner("rank", *args, group_cfg=twins)[-1].path  # the same pose competes for the start
+    # the same pose competes for the start: the start is the answer, whatever the codebook's size
+    same = runner("rank", "rank.steps=2", "rank.points=3", "rank.n_directions=3", group_cfg=twins)[-1].path
     for name in ("left", "right"):
         sim = store.open_zarr(searched / name / "rank.zarr")["raw_similarity"][:]
         assert sim.min() >= 0.999, sim
         g = store.open_zarr(same / name / "rank.zarr")
         # the twin at the view's own rotation renders the same image: the start is already the maximum
         np.testing.assert_allclose(g["raw_similarity"][:], 1.0, atol=1e-5)
-        assert np.all(g["renders"][:] == 6 * 26 + 1)
+        assert np.all(g["renders"][:] == 2 * 26 + 1)

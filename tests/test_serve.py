@@ -293,7 +293,7 @@ def test_other_machines_need_an_api_key_and_every_client_sends_it(shared):
         env={k: v for k, v in os.environ.items() if k != "AOC_API_KEY"},
     )
     assert r.returncode == 1 and r.stderr.strip().startswith("error: serve.host: 0.0.0.0 lets other machines in")
-    p, port = start(shared.artifacts, "serve.host=0.0.0.0", env={"AOC_API_KEY": "s3cret"})
+    p, port = start(shared.artifacts, "serve.host=0.0.0.0", "serve.workers=1", env={"AOC_API_KEY": "s3cret"})
     try:
         from websockets.exceptions import InvalidStatus
 

@@ -8,6 +8,7 @@ import pytest
 
 from aoc_core.data import store
 from tests.conftest import ROOT, Runner
+from tests.helpers import copy_of_shared
 
 
 def arrays(folder, name, store_name):
@@ -22,10 +23,9 @@ def same(a, b):
 
 
 @pytest.mark.slow
-def test_shards_in_process_assemble_to_the_single_run(tmp_path):
-    one, sharded = Runner(tmp_path / "one"), Runner(tmp_path / "sharded")
-    ref = {o.stage: o for o in one("codebook")}
-    sharded("cleanup")
+def test_shards_in_process_assemble_to_the_single_run(shared, tmp_path):
+    ref = {o.stage: o for o in shared("codebook")}  # the unsharded runs, built in one process
+    sharded = copy_of_shared(shared, tmp_path / "sharded", ["objects", "cleanup"])
     for stage, store_name in (("render", "views.zarr"), ("codebook", "codebook.zarr")):
         if stage == "codebook":
             sharded("encoder")
@@ -54,10 +54,9 @@ def test_shard_needs_complete_upstream_and_a_shardable_stage(tmp_path):
 
 
 @pytest.mark.slow
-def test_rank_shards_through_submitit_local_executor(tmp_path):
+def test_rank_shards_through_submitit_local_executor(shared, tmp_path):
     art = tmp_path / "artifacts"
-    r = Runner(art)
-    r("codebook")
+    r = copy_of_shared(shared, art, ["objects", "cleanup", "render", "encoder", "codebook"])
     common = ["preset=tiny", f"artifacts_dir={art}", "progress=false"]
     jobs = subprocess.run(
         [
@@ -78,8 +77,7 @@ def test_rank_shards_through_submitit_local_executor(tmp_path):
     assert jobs.returncode == 0, jobs.stderr[-2000:]
     assembled = r("rank")[-1]
     assert "assembled from 2 shards" in assembled.reason
-    got = {n: arrays(assembled.path, n, "rank.zarr") for n in ("strawberry", "blueberry")}
-    single = r("rank", force="rank")[-1]  # the same key computed in one process
-    assert single.key == assembled.key and single.reason == "forced"
-    for n in got:
-        same(got[n], arrays(single.path, n, "rank.zarr"))
+    single = shared("rank")[-1]  # the same key computed in one process
+    assert single.key == assembled.key
+    for n in ("strawberry", "blueberry"):
+        same(arrays(assembled.path, n, "rank.zarr"), arrays(single.path, n, "rank.zarr"))
