@@ -16,6 +16,10 @@ import subprocess
 import sys
 import time
 
+# Every step here runs on one thread, the in-process one as the server's step processes do: numpy's
+# BLAS reads this when it loads, so it is set before numpy is imported.
+os.environ.update({k: "1" for k in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OMP_NUM_THREADS")})
+
 import numpy as np
 
 from aoc_client import wire
