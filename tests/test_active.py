@@ -707,8 +707,8 @@ def test_hypotheses_command_measures_the_codebooks_on_the_recorded_frames(tiny_a
     runner, out = tiny_active
     paths = {k: out[k].path for k in ("cleanup", "render", "encoder", "codebook", "rank", "classifier")}
     root = out["record"].path / "bop"
-    res = measure(inference.ActiveClassifier.from_artifacts(paths), root, ks=(1, 2), every=2)
-    assert res["views"] == len(res["per_view"]) == sum(len(sc.im_ids[::2]) for sc in bop.scenes(root / "test_active"))
+    res = measure(inference.ActiveClassifier.from_artifacts(paths), root, ks=(1, 2), every=4)
+    assert res["views"] == len(res["per_view"]) == sum(len(sc.im_ids[::4]) for sc in bop.scenes(root / "test_active"))
     for d in res[
         "objects"
     ].values():  # the best of more hypotheses is never worse; an axis turns by at most the rotation

@@ -40,20 +40,21 @@ def _leftovers(root: Path) -> list[Path]:
 # 1. kill -9 during training, then a rerun resumes from the last checkpoint --------------------------------------
 
 
-@pytest.mark.parametrize("stage,steps,total,every", [("encoder", "aae", 60, 10), ("classifier", "classifier", 16, 4)])
 @pytest.mark.slow
-def test_training_killed_with_sigkill_resumes_from_its_checkpoint(shared, tmp_path, stage, steps, total, every):
+def test_training_killed_with_sigkill_resumes_from_its_checkpoint(shared, tmp_path):
+    """The classifier's training, killed in a process of its own. The AAE's goes through the same
+    fit (aoc_core.perception.training.fit); tests/test_aae.py resumes it in-process."""
+    stage, total, every = "classifier", 16, 4
     art = tmp_path / "a"
-    before = {"encoder": ["render"], "classifier": ["render", "encoder", "codebook", "rank", "split"]}[stage]
-    copy_of_shared(shared, art, ["objects", "cleanup", *before])  # only the training is this test's
+    copy_of_shared(shared, art, ["objects", "cleanup", "render", "encoder", "codebook", "rank", "split"])
     args = [
         f"target={stage}",
         "preset=tiny",
         f"artifacts_dir={art}",
         "progress=false",
-        f"{steps}.max_steps={total}",
-        f"{steps}.checkpoint_every={every}",
-    ] + (["encoder=aae"] if stage == "encoder" else [])
+        f"classifier.max_steps={total}",
+        f"classifier.checkpoint_every={every}",
+    ]
     proc = subprocess.Popen(
         [sys.executable, "-m", "aoc.run", *args],
         cwd=ROOT,
