@@ -54,6 +54,7 @@ for _ in range(repeats):
         t0 = time.perf_counter()
         clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), c)
         out.append([time.perf_counter() - t0, clf.last_timing["server_ms"] / 1000])
+clf.close()  # and its shared-memory segment with it
 print(json.dumps(out))
 """
 
