@@ -3,8 +3,9 @@ clients at once, on recorded frames, and the size of one request.
 
 Needs the group's ``classifier`` and ``record`` artifacts (built if missing, with the chosen
 preset). Each client is its own process running ``aoc_client``; the clients start together and
-step through the same frames (a new object every ``active.max_moves + 1`` views). Prints figures;
-asserts nothing.
+step through the same frames (a new object every ``active.max_moves + 1`` views). A round of
+several clients is compared with the single-client rounds just before and after it. Prints
+figures; asserts nothing.
 """
 
 import argparse
@@ -140,11 +141,17 @@ def main():
         text=True,
     )
     print(server.stdout.readline().strip())
-    runs, server_s = {}, {}  # each client's round trips, and the server's time in each
+    # Rounds run in this order: 1 client, 4, 1, 8, 1 (per way of sending the frames). Each round of several
+    # clients is compared with the single-client rounds just before and after it, as this machine's speed
+    # drifts over minutes.
+    rounds = []  # (mode, clients, each client's round trips, the server's time in each)
     try:
-        modes = [("shared", int(k)) for k in args.clients.split(",") if k]
-        modes += [("sent", int(k)) for k in args.sent_clients.split(",") if k]
-        for mode, n in modes:
+        plan = []
+        for mode, counts in (("shared", args.clients), ("sent", args.sent_clients)):
+            many = [int(k) for k in counts.split(",") if k and int(k) > 1]
+            if counts:
+                plan += [(mode, 1)] + [x for n in many for x in ((mode, n), (mode, 1))]
+        for mode, n in plan:
             start_at = time.time() + 15 + 2 * n  # after every client loaded its frames and warmed up
             procs = [
                 subprocess.Popen(
@@ -158,7 +165,7 @@ def main():
                 for _ in range(n)
             ]
             got = [np.array(json.loads(p.communicate()[0])) for p in procs]
-            runs[mode, n], server_s[mode, n] = [g[:, 0] for g in got], [g[:, 1] for g in got]
+            rounds.append((mode, n, [g[:, 0] for g in got], [g[:, 1] for g in got]))
     finally:
         server.send_signal(signal.SIGTERM)
         server.wait(60)
@@ -170,36 +177,40 @@ def main():
     print(f"request: one {f.rgb.shape[1]} x {f.rgb.shape[0]} frame with {len(c)} candidates = {size / 1e6:.2f} MB")
     print(f"  with the frame in shared memory: {shared_size / 1e3:.1f} kB in the message")
     print(f"{len(before)} steps per client ({len(frames)} recorded frames x {args.repeats})")
-    print(f"{'where':<36} {'median ms':>10} {'p99 ms':>8}   each client's p99 (ms)")
-    print(f"{'in-process, one thread':<36} {ms(local):>10.1f} {ms(local, 99):>8.1f}")
-    print(f"{'  (before the server, after it)':<36} {ms(before):>10.1f} {ms(after):>8.1f}")
+    print(f"{'where':<46} {'median ms':>10} {'p99 ms':>8}   each client's p99 (ms)")
+    print(f"{'in-process, one thread':<46} {ms(local):>10.1f} {ms(local, 99):>8.1f}")
+    print(f"{'  (before the server, after it)':<46} {ms(before):>10.1f} {ms(after):>8.1f}")
     figures = {"serve_request_mb": round(size / 1e6, 3), "serve_shared_request_kb": round(shared_size / 1e3, 1)}
     figures["serve_inprocess_median_ms"] = round(ms(local), 2)
     figures["serve_inprocess_p99_ms"] = round(ms(local, 99), 2)
     how = {"shared": "frames in shared memory", "sent": "frames in the message"}
-    for (mode, n), per in runs.items():
+    for mode, n, per, _ in rounds:
         allt = np.concatenate(per)
-        p99s = [ms(x, 99) for x in per]
         name = f"server, {n} client{'s' if n > 1 else ''}, {how[mode]}"
-        print(f"{name:<36} {ms(allt):>10.1f} {ms(allt, 99):>8.1f}   {' '.join(f'{p:.0f}' for p in p99s)}")
-        figures[f"serve_{mode}_{n}_clients_median_ms"] = round(ms(allt), 2)
-        figures[f"serve_{mode}_{n}_clients_max_p99_ms"] = round(max(p99s), 2)
+        print(f"{name:<46} {ms(allt):>10.1f} {ms(allt, 99):>8.1f}   {' '.join(f'{ms(x, 99):.0f}' for x in per)}")
     for mode in how:
-        if (mode, 1) not in runs:
+        ones = [r for r in rounds if r[0] == mode and r[1] == 1]
+        if not ones:
             continue
-        one, inside = np.concatenate(runs[mode, 1]), np.concatenate(server_s[mode, 1])
+        one = np.concatenate([x for r in ones for x in r[2]])
+        inside = np.concatenate([x for r in ones for x in r[3]])
         print(f"{how[mode]}, 1 client: median {ms(one) - ms(local):+.1f} ms over in-process; in the step process")
         print(
             f"  (unpack, step, pack) {ms(inside):.1f} ms, outside it (network, main process) {ms(one - inside):.1f} ms"
         )
+        figures[f"serve_{mode}_1_clients_median_ms"] = round(ms(one), 2)
         figures[f"serve_{mode}_1_client_server_median_ms"] = round(ms(inside), 2)
         figures[f"serve_{mode}_1_client_outside_median_ms"] = round(ms(one - inside), 2)
-        single = max(ms(x, 99) for x in runs[mode, 1])
-        for (m, n), per in runs.items():
-            if m == mode and n > 1:
-                print(
-                    f"  {n} clients: the worst client's p99 is {max(ms(x, 99) for x in per) / single:.2f}x one client's"
-                )
+        for i, (m, n, per, _) in enumerate(rounds):
+            if m != mode or n == 1:
+                continue
+            single = np.mean([ms(rounds[j][2][0], 99) for j in (i - 1, i + 1)])
+            worst = max(ms(x, 99) for x in per)
+            print(f"  {n} clients: the worst client's p99 is {worst / single:.2f}x one client's ({single:.1f} ms,")
+            print("    the mean of the single-client rounds before and after)")
+            figures[f"serve_{mode}_{n}_clients_median_ms"] = round(ms(np.concatenate(per)), 2)
+            figures[f"serve_{mode}_{n}_clients_max_p99_ms"] = round(worst, 2)
+            figures[f"serve_{mode}_{n}_clients_p99_ratio"] = round(worst / single, 2)
     figures |= {"serve_python_loop_1e7_s": round(loop, 2), "serve_cores": cores}
     record(figures)
 
