@@ -4,8 +4,8 @@ clients at once, on recorded frames, and the size of one request.
 Needs the group's ``classifier`` and ``record`` artifacts (built if missing, with the chosen
 preset). Each client is its own process running ``aoc_client``; the clients start together and
 step through the same frames (a new object every ``active.max_moves + 1`` views). A round of
-several clients is compared with the single-client rounds just before and after it. Prints
-figures; asserts nothing.
+several clients is compared with the single-client rounds just before and after it; each
+single-client round follows a round in-process. Prints figures; asserts nothing.
 """
 
 import argparse
@@ -131,8 +131,6 @@ def main():
                 out.append(time.perf_counter() - t0)
         return out
 
-    before = in_process()  # and again after the server: this machine's speed drifts over minutes
-
     port = free_port()
     server = subprocess.Popen(
         [sys.executable, "-m", "aoc.serve", *common, f"serve.port={port}"],
@@ -141,10 +139,11 @@ def main():
         text=True,
     )
     print(server.stdout.readline().strip())
-    # Rounds run in this order: 1 client, 4, 1, 8, 1 (per way of sending the frames). Each round of several
-    # clients is compared with the single-client rounds just before and after it, as this machine's speed
-    # drifts over minutes.
+    # Rounds run in this order: 1 client, 4, 1, 8, 1 (per way of sending the frames). This machine's speed
+    # drifts over minutes, so each round of several clients is compared with the single-client rounds just
+    # before and after it, and each single-client round follows an in-process round of its own.
     rounds = []  # (mode, clients, each client's round trips, the server's time in each)
+    local_rounds = []  # the in-process rounds
     try:
         plan = []
         for mode, counts in (("shared", args.clients), ("sent", args.sent_clients)):
@@ -152,6 +151,8 @@ def main():
             if counts:
                 plan += [(mode, 1)] + [x for n in many for x in ((mode, n), (mode, 1))]
         for mode, n in plan:
+            if n == 1:
+                local_rounds.append(in_process())
             start_at = time.time() + 15 + 2 * n  # after every client loaded its frames and warmed up
             procs = [
                 subprocess.Popen(
@@ -169,17 +170,16 @@ def main():
     finally:
         server.send_signal(signal.SIGTERM)
         server.wait(60)
-    after = in_process()
-    local = before + after
+    local = [t for r in local_rounds for t in r]
     loop = python_loop_s()
     cores = len(os.sched_getaffinity(0))
     print(f"machine: {cores} cores; speed: a pure-Python loop of 10^7 additions took {loop:.2f} s")
     print(f"request: one {f.rgb.shape[1]} x {f.rgb.shape[0]} frame with {len(c)} candidates = {size / 1e6:.2f} MB")
     print(f"  with the frame in shared memory: {shared_size / 1e3:.1f} kB in the message")
-    print(f"{len(before)} steps per client ({len(frames)} recorded frames x {args.repeats})")
+    print(f"{len(local_rounds[0])} steps per client ({len(frames)} recorded frames x {args.repeats})")
     print(f"{'where':<46} {'median ms':>10} {'p99 ms':>8}   each client's p99 (ms)")
     print(f"{'in-process, one thread':<46} {ms(local):>10.1f} {ms(local, 99):>8.1f}")
-    print(f"{'  (before the server, after it)':<46} {ms(before):>10.1f} {ms(after):>8.1f}")
+    print(f"{'  (each round, medians)':<46} {' '.join(f'{ms(r):.1f}' for r in local_rounds)}")
     figures = {"serve_request_mb": round(size / 1e6, 3), "serve_shared_request_kb": round(shared_size / 1e3, 1)}
     figures["serve_inprocess_median_ms"] = round(ms(local), 2)
     figures["serve_inprocess_p99_ms"] = round(ms(local, 99), 2)
