@@ -682,7 +682,8 @@ def test_codebook_search_is_the_brute_force_answer_near_its_best(tiny_active):
     from aoc_core.perception import classifier, encoders
 
     enc, (_, net) = encoders.load(paths["encoder"]), classifier.load_model(paths["classifier"])
-    assert clf.shared and clf.step_encoder.net is not clf.encoder.net
+    assert clf.shared and clf.step_encoder.run is not None and clf.step_encoder.run is not clf.encoder.run
+    enc.run = enc.net  # the reference: the trunk as it was trained, not traced
     trunk = enc.trunk_map(crop[None])
     assert np.allclose(enc.query_rows(trunk), z, atol=1e-4)
     assert np.allclose(

@@ -48,6 +48,21 @@ def test_identical_crops_score_one(views, encoder):
     assert q.shape == t.shape == (len(v["rgb"]), encoder.dim) and q.dtype == np.float32
 
 
+def test_the_feature_encoder_runs_its_trunk_frozen_as_the_same_function(views):
+    """encode runs the trunk traced and frozen (batch norms folded): the rows of the untraced
+    trunk to float rounding, for a batch of any size, the same bits on every call."""
+    enc = encoders.FeatureMapEncoder(encoders.resolve_mobilenet_weights(None))
+    v = views["a"]
+    assert enc.run is None
+    frozen = enc.encode(v["rgb"][:5], v["mask"][:5])
+    assert isinstance(enc.run, torch.jit.ScriptModule)
+    assert np.array_equal(enc.encode(v["rgb"][:5], v["mask"][:5]), frozen)
+    one = enc.encode(v["rgb"][:1], v["mask"][:1])
+    enc.run = enc.net  # the untraced trunk
+    eager = enc.encode(v["rgb"][:5], v["mask"][:5])
+    assert np.abs(frozen - eager).max() < 1e-6 and np.abs(one - eager[:1]).max() < 1e-6
+
+
 @pytest.mark.slow
 def test_the_feature_encoder_ignores_background_and_light_but_sees_the_front(views):
     enc = encoders.FeatureMapEncoder(encoders.resolve_mobilenet_weights(None))

@@ -30,7 +30,6 @@ ActiveClassifier do the rest.
 from __future__ import annotations
 
 import hashlib
-import threading
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -99,31 +98,20 @@ def _top(x: np.ndarray, k: int) -> np.ndarray:
     return part[np.lexsort((part, -x[part]))]
 
 
-_TRACE = threading.Lock()  # TorchScript's tracer keeps global state: one trace at a time
-
-
 def _compiled(encoder, net):
-    with _TRACE:
-        return _compile(encoder, net)
-
-
-def _compile(encoder, net):
-    """Copies of a feature-map encoder and of the classifier head on its trunk, each traced and
-    frozen by TorchScript: every batch norm folded into its convolution, the weights constants,
-    and the trunk's convolutions on oneDNN (``optimize_for_inference``; it does not pay on the head's
-    small maps). The same function up to float rounding (about 1e-5 on the class probabilities),
-    a quarter less time a step on one core."""
+    """Copies of a feature-map encoder and of the classifier head on its trunk, each frozen by
+    TorchScript (:func:`~aoc_core.perception.encoders.freeze`), the trunk's convolutions on oneDNN
+    (it pays for one crop; not on the head's small maps). The same function up to float rounding
+    (about 1e-5 on the class probabilities), a quarter less time a step on one core."""
     import copy
-    import warnings
 
     import torch
 
     enc, head = copy.copy(encoder), copy.deepcopy(net)
     x = torch.zeros(1, 3, encoder.input_px, encoder.input_px)
-    with torch.no_grad(), warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # tracing's and optimize_for_inference's notices: nothing to act on here
-        enc.net = torch.jit.optimize_for_inference(torch.jit.freeze(torch.jit.trace(encoder.net.eval(), x)))
-        head.head = torch.jit.freeze(torch.jit.trace(net.head.eval(), encoder.net(x)))
+    enc.run = encoders.freeze(encoder.net, x, onednn=True)
+    with torch.no_grad():
+        head.head = encoders.freeze(net.head, encoder.net(x))
     return enc, head
 
 

@@ -19,6 +19,8 @@ similarity of a query and a template is ``query @ template``; it is 1 for identi
 from __future__ import annotations
 
 import json
+import threading
+import warnings
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -26,6 +28,21 @@ import numpy as np
 
 SPEC = "encoder.json"
 MOBILENET_FILE = "mobilenet_v2_features.pt"
+
+_TRACE = threading.Lock()  # TorchScript's tracer keeps global state: one trace at a time
+
+
+def freeze(net, example, onednn: bool = False):
+    """``net`` traced on ``example`` and frozen by TorchScript: every batch norm folded into its
+    convolution and the weights constants. The same function up to float rounding (about 1e-8 on an
+    encoder's rows), 1.8x faster on one core for a batch of 26 crops. ``onednn``: the convolutions on
+    oneDNN as well (``optimize_for_inference``), which pays for one crop at a time, not for batches."""
+    import torch
+
+    with _TRACE, torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # tracing's and optimize_for_inference's notices: nothing to act on here
+        frozen = torch.jit.freeze(torch.jit.trace(net.eval(), example))
+        return torch.jit.optimize_for_inference(frozen) if onednn else frozen
 
 
 class EncoderError(ValueError):
@@ -110,6 +127,13 @@ class FeatureMapEncoder:
         self.dim = self.channels * self.grid[0] * self.grid[1]
         self.mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
         self.std = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+        self.run = None  # the trunk as it runs: ``net`` frozen (:func:`freeze`) on first use
+
+    def trunk(self):
+        """The trunk that :meth:`trunk_map` runs: ``net``, traced and frozen once."""
+        if self.run is None:
+            self.run = freeze(self.net, self.torch.zeros(1, 3, self.input_px, self.input_px))
+        return self.run
 
     def trunk_map(self, images: np.ndarray):
         """The frozen trunk's raw map ``(N, C, H, W)`` of ``(N, S, S, 3) uint8`` crops (what a
@@ -121,7 +145,7 @@ class FeatureMapEncoder:
                 x, size=(self.input_px, self.input_px), mode="bilinear", align_corners=False
             )
         with torch.no_grad():
-            return self.net((x - self.mean) / self.std)
+            return self.trunk()((x - self.mean) / self.std)
 
     def feature_map(self, images: np.ndarray, trunk=None):
         """Per-position unit features ``(N, C, h, w)`` of ``(N, S, S, 3) uint8`` crops (or of their
