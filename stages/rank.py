@@ -125,5 +125,6 @@ def write_outputs(ctx, names, R, directions, label, results, mesh, settings, c) 
     finite = lambda k: [metrics[a][k] for a in names if np.isfinite(metrics[a][k])]
     metrics["group_mean"] = {k: float(np.mean(finite(k))) if finite(k) else float("nan") for k in keys}
     store.write_json(ctx.out / "metrics.json", metrics)
-    report.ambiguity_curves({a: results[a]["history"] for a in names}, c.normalize, ctx.out / "ambiguity.png")
+    histories, found = ({a: results[a][k] for a in names} for k in ("history", "ambiguity"))
+    report.ambiguity_curves(histories, found, c.normalize, ctx.out / "ambiguity.png")
     return metrics

@@ -137,6 +137,11 @@ def test_editing_a_module_changes_the_keys_of_the_stages_that_use_it_and_no_othe
     changed = {s for s in after if after[s] != again[s]}
     users = {s for s in again if "aoc_core.data.bop" in code_files(f"stages.{s}")}
     assert changed >= users and {"validate", "record", "active"} <= changed and "render" not in changed
+    with open(tree / "aoc_core" / "perception" / "encoders.py", "a") as f:
+        f.write("\n_AN_EDIT = 1\n")
+    last = _keys(tree, tmp_path / "a")
+    changed = {s for s in again if again[s] != last[s]}
+    assert {"encoder", "codebook", "rank", "active"} <= changed and not changed & {"render", "record", "cleanup"}
 
 
 def _joined_file_names(path: Path) -> list[tuple[int, str]]:

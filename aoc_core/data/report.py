@@ -39,11 +39,11 @@ def contact_sheet(
     return sheet
 
 
-def ambiguity_curves(histories: dict[str, np.ndarray], normalize: str, path) -> None:
+def ambiguity_curves(histories: dict[str, np.ndarray], ambiguity: dict[str, np.ndarray], normalize: str, path) -> None:
     """The paper's mustard figure: normalised ambiguity over views sorted by it, one curve per
-    number of descent steps (0 = codebook match only). ``histories``: object -> ``(N, steps + 1)``."""
+    number of descent steps (0 = codebook match only). ``histories``: object -> ``(N, steps + 1)``;
+    ``ambiguity``: object -> its views' ambiguity ``(N,)``, normalised as ``normalize`` says."""
     plt = _pyplot()
-    from aoc_core.perception.ambiguity import normalize as norm
 
     fig, axes = plt.subplots(1, len(histories), figsize=(5 * len(histories), 3.6), squeeze=False)
     for ax, (name, hist) in zip(axes[0], histories.items()):
@@ -51,7 +51,7 @@ def ambiguity_curves(histories: dict[str, np.ndarray], normalize: str, path) -> 
         shown = sorted({0, 1, steps // 2, steps})
         for s in shown:
             ax.plot(np.sort(hist[:, s])[::-1], label=f"{s} steps (raw)", lw=1.2)
-        ax.plot(np.sort(norm(hist[:, -1], normalize))[::-1], "k--", lw=1.5, label=f"ambiguity ({normalize})")
+        ax.plot(np.sort(ambiguity[name])[::-1], "k--", lw=1.5, label=f"ambiguity ({normalize})")
         ax.set_title(name)
         ax.set_xlabel("label views, sorted")
         ax.set_ylabel("similarity / ambiguity")
