@@ -59,6 +59,17 @@ def _gap_at_one_move(m: metrics.Active, name: str) -> float | None:
     return p["nbv"][1] - p["random"][1] if p and len(p.get("nbv", [])) > 1 else None
 
 
+def _oracle_share(m: metrics.Active, name: str) -> float | None:
+    """The share of the truly best next view's gain over a random one that policy ``name``'s next
+    view captures after one move, over the starts where some reachable pose shows the difference:
+    (chosen - random) / (best - random), each with the policy's own evidence and stop rule."""
+    p = m.offline.policies.get(name)
+    if not p or len(p.get("nbv_reachable", [])) < 2:
+        return None
+    chosen, rnd, best = (p[k + "_reachable"][1] for k in ("nbv", "random", "best_view"))
+    return (chosen - rnd) / (best - rnd) if best > rnd else None
+
+
 def _gap_ceiling(m: metrics.Active) -> float | None:
     """The most ``active.policy``'s next view can beat a random one by after one move, if it did as
     well as the random one where no pose truly shows the difference (there the answer is luck):
@@ -127,6 +138,10 @@ TABLES = {
             ),
             ("starts there", lambda m: m.offline_reachable.get("starts")),
             (
+                "share of the truly best view's gain over random: paper / belief",
+                lambda m: [_oracle_share(m, n) for n in ("paper", "belief")],
+            ),
+            (
                 "offline, 1 move, chosen minus random next view: paper / belief",
                 lambda m: [_gap_at_one_move(m, n) for n in ("paper", "belief")],
             ),
@@ -162,6 +177,7 @@ SHOWN = {
             [
                 "1 move, where a view shows the difference: chosen / random / truly best",
                 "starts there",
+                "share of the truly best view's gain over random: paper / belief",
                 "offline, 1 move, chosen minus random next view: paper / belief",
                 "its ceiling",
             ],

@@ -820,3 +820,64 @@ def test_the_evaluation_gives_the_same_figures_for_one_and_two_workers(tiny_acti
     two = two.path
     for name in ("metrics.json", "trials.csv", "offline.csv"):
         assert (two / name).read_bytes() == (out["active"].path / name).read_bytes(), name
+
+
+def test_a_compact_codebook_keeps_the_similarities_its_basis_spans():
+    """Rows that span few directions lose nothing in that many; a query is projected on the basis
+    first; fewer dimensions than the rows span lose what the dropped ones held, no more."""
+    from aoc_core.perception.codebook import Codebook
+    from aoc_core.perception.compact import CompactCodebook, compact, principal_basis, project
+
+    rng = np.random.default_rng(0)
+    span = np.linalg.qr(rng.standard_normal((64, 6)))[0]  # 6 orthonormal directions in 64 values
+    weights = rng.standard_normal((2, 40, 6)) * np.array([8, 4, 2, 1, 0.5, 0.1])
+    R = Rotation.random(40, random_state=1).as_matrix()
+    books = [Codebook((w @ span.T).astype(np.float32), R) for w in weights]
+    z = rng.standard_normal((5, 64)).astype(np.float32)
+    small = compact(books, 6)
+    assert all(isinstance(b, CompactCodebook) and b.embeddings.shape == (40, 6) for b in small)
+    for full, c in zip(books, small):
+        assert np.allclose(project(small, z) @ c.embeddings.T, z @ full.embeddings.T, atol=1e-4)
+        assert (c.topk(z, 3)[2] == full.topk(z, 3)[2]).all()  # the same entries, from the encoder's rows
+    P = principal_basis(books, 6)
+    assert np.allclose(P.T @ P, np.eye(6), atol=1e-5) and (P[np.abs(P).argmax(0), range(6)] > 0).all()
+    assert np.allclose(P, principal_basis(books[::-1], 6), atol=1e-4)  # the same axes, whatever the order of the rows
+    two = compact(books, 2)  # the two strongest directions: the rest of the rows' energy is lost
+    lost = [np.abs(project(two, z) @ c.embeddings.T - z @ b.embeddings.T).max() for b, c in zip(books, two)]
+    residual = [np.linalg.norm(b.embeddings - c.embeddings @ P[:, :2].T, axis=1).max() for b, c in zip(books, two)]
+    assert all(0 < e <= r * np.linalg.norm(z, axis=1).max() for e, r in zip(lost, residual))
+    assert compact(books, None) is books and compact(books, 64) is books
+    with pytest.raises(ValueError, match="between 1 and"):
+        compact(books, 65)
+    with pytest.raises(ValueError, match="compact already"):
+        compact(small, 3)
+
+
+def test_a_compact_codebook_that_spans_the_rows_steps_as_the_full_one(tiny_active):
+    """With as many dimensions as the group's codebooks have rows, the compact rows hold every
+    similarity: the same decisions, hypotheses and ambiguities, in fewer bytes."""
+    from aoc_core.data import bop
+
+    _, out = tiny_active
+    paths = {k: out[k].path for k in ("cleanup", "render", "encoder", "codebook", "rank", "classifier")}
+    full = inference.ActiveClassifier.from_artifacts(paths, policy="belief")
+    rows, width = sum(len(b.R) for b in full.codebooks), full.codebooks[0].embeddings.shape[1]
+    assert rows < width  # the tiny codebooks: fewer rows than values a row
+    small = inference.ActiveClassifier.from_artifacts(paths, policy="belief", codebook_dims=rows)
+    assert small.codebooks[0].embeddings.nbytes * width == full.codebooks[0].embeddings.nbytes * rows
+    sc = bop.scenes(out["record"].path / "bop" / "test_active")[0]
+    cands = nbv.Candidates.from_scene(sc)
+    for clf in (full, small):
+        clf.reset()
+    for i in sc.im_ids[:4]:
+        f = sc.frame(i)
+        a, b = (c.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), cands) for c in (full, small))
+        assert (a.kind, a.label, a.next_index) == (b.kind, b.label, b.next_index)
+        assert a.ambiguity == pytest.approx(b.ambiguity, abs=1e-4)
+        assert np.allclose([h[2] for h in a.hypotheses], [h[2] for h in b.hypotheses], atol=1e-4)
+        assert np.allclose(a.expected_gain, b.expected_gain, atol=1e-3) if a.expected_gain is not None else True
+    fewer = inference.ActiveClassifier.from_artifacts(paths, policy="belief", codebook_dims=8)
+    f = sc.frame(sc.im_ids[0])
+    assert fewer.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), cands).kind in ("classify", "move")
+    with pytest.raises(ValueError, match="codebook_dims"):
+        inference.ActiveClassifier.from_artifacts(paths, codebook_dims=0)

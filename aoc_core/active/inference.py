@@ -40,6 +40,7 @@ from aoc_core.active import policy as policy_module
 from aoc_core.data import artifacts, bop, store
 from aoc_core.perception import classifier, encoders, tabletop
 from aoc_core.perception.codebook import Codebook
+from aoc_core.perception.compact import compact, project
 from aoc_core.perception.detection import Detector, NoObjectFound
 from aoc_core.sim import render
 
@@ -131,15 +132,16 @@ def policy_options(active, trusted_below: float) -> dict:
 def options_from_config(active, trusted_below: float) -> dict:
     """The options of :meth:`ActiveClassifier.from_artifacts` that an ``active`` config gives:
     the classifier ``make active`` evaluates and ``make serve`` serves."""
-    return {"top_k": active["top_k"], "memory": active["memory"], "policy": active["policy"]} | policy_options(
-        active, trusted_below
-    )
+    keys = ("top_k", "memory", "policy", "codebook_dims")
+    return {k: active[k] for k in keys} | policy_options(active, trusted_below)
 
 
 class ActiveClassifier:
     """``policy``: ``"paper"`` (default), ``"belief"``, or a policy object of :mod:`aoc_core.active.policy`;
     ``threshold``, ``aggregate``, ``fuse``, ``confidence``, ``min_gain``, ``max_moves``,
-    ``motion_cost`` ... are handed to the policy made by name (each takes its own)."""
+    ``motion_cost`` ... are handed to the policy made by name (each takes its own).
+    ``codebook_dims``: hold the codebooks' rows in that many principal directions of the group's
+    rows (:mod:`aoc_core.perception.compact`; None: as the codebook stage wrote them)."""
 
     def __init__(
         self,
@@ -158,6 +160,7 @@ class ActiveClassifier:
         temperature: float = DEFAULT_TEMPERATURE,
         threads: int | None = 1,
         coarse: list[np.ndarray] | None = None,
+        codebook_dims: int | None = None,
         **policy_options,
     ):
         import torch
@@ -166,6 +169,9 @@ class ActiveClassifier:
         if threads is not None:
             checks.number(threads, "threads", lo=1, integer=True)
         checks.number(temperature, "temperature", lo=0, open_lo=True)
+        if codebook_dims is not None:
+            checks.number(codebook_dims, "codebook_dims", lo=1, integer=True)
+        codebooks = compact(codebooks, codebook_dims)  # the rows a step multiplies: fewer bytes, less time
         self.names, self.encoder, self.codebooks, self.labels, self.net = names, encoder, codebooks, labels, net
         self.hulls, self.size, self.crop_scale, self.detector = hulls, size, crop_scale, detector
         self.top_k, self.memory, self.temperature, self.threads = top_k, memory, temperature, threads
@@ -288,11 +294,13 @@ class ActiveClassifier:
         self, crop: np.ndarray, t_obj_cam: np.ndarray, z: np.ndarray | None = None, coarse: bool = False
     ) -> list:
         """Top-k (object, R_m2c, similarity) of every object's codebook for one crop (or its
-        embedding ``z (1, D)``). Coarse to fine: the coarse subset of the entries first, then every
-        entry whose direction is near one of its top-k (``coarse``: the coarse pass only)."""
+        embedding ``z (1, D)`` in the codebooks' space). Coarse to fine: the coarse subset of the
+        entries first, then every entry whose direction is near one of its top-k (``coarse``: the
+        coarse pass only)."""
         import torch
 
-        z = torch.from_numpy(np.asarray(self.step_encoder.encode(crop[None]) if z is None else z, np.float32)[0])
+        z = project(self.codebooks, self.step_encoder.encode(crop[None])) if z is None else z
+        z = torch.from_numpy(np.asarray(z, np.float32)[0])
         fix = axis_correction(t_obj_cam)
         out = []
         for j, (n, book) in enumerate(zip(self.names, self.codebooks)):
@@ -397,6 +405,7 @@ class ActiveClassifier:
             z, probs = self.step_encoder.query_rows(trunk), classifier.predict_trunk(self.step_net, trunk)[0]
         else:
             z, probs = self.step_encoder.encode(crop[None]), classifier.predict(self.step_net, crop[None])[0]
+        z = project(self.codebooks, z)  # in the codebooks' space (a compact codebook's basis)
         hyps = self.hypotheses(crop, t_obj, z)
         if self.memory:
             self._views.append((z[0], R_w2c, fix))

@@ -1,0 +1,139 @@
+"""Compact codebooks (``active.codebook_dims``): what fewer dimensions a row cost and save.
+
+For every group given, on every recorded frame of its ``test_active`` split, each frame the first
+view of an object: the decision of ``ActiveClassifier.step`` with the codebooks as the codebook
+stage wrote them, and with their rows in ``--dims`` principal directions of the group's rows
+(:mod:`aoc_core.perception.compact`). Prints, per group and dims: the bytes a row holds per
+object, how often the decision is the same (kind, label, next pose), the largest change of the
+confidence and of the view's ambiguity, how often the best hypothesis is the same codebook entry,
+the step's median latency on one core, and the time the basis takes to fit at load.
+
+Needs the groups' artifacts up to ``validate`` (built if missing). The active figures themselves
+(``make active ARGS='active.codebook_dims=512'``) are compared in docs/benchmarks.md. Asserts nothing.
+"""
+
+import argparse
+import time
+
+import numpy as np
+
+from aoc_core.active import inference, nbv
+from aoc_core.data import bop
+from aoc_core.runner.pipeline import run_pipeline
+from aoc_core.sim import geometry, render
+from bench.common import ROOT, config, record
+
+STAGES = ("cleanup", "render", "encoder", "codebook", "rank", "classifier")
+
+
+def loop_seconds() -> float:
+    t0, x = time.perf_counter(), 0
+    for i in range(10**7):  # how fast this machine is right now
+        x += i
+    return time.perf_counter() - t0
+
+
+def frames_of(record_path) -> list:
+    """Every recorded test_active frame, with its scene's candidates."""
+    out = []
+    for sc in bop.scenes(record_path / "bop" / "test_active"):
+        cands = nbv.Candidates.from_scene(sc)
+        out += [(sc.frame(i), cands) for i in sc.im_ids]
+    return out
+
+
+def decisions(clf, frames) -> tuple[list, list]:
+    """Each frame's decision as the first view of an object, and the step's seconds."""
+    out, secs = [], []
+    for f, cands in frames:
+        clf.reset()
+        t0 = time.perf_counter()
+        d = clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), cands)
+        secs.append(time.perf_counter() - t0)
+        out.append(d)
+    return out, secs
+
+
+def best(d) -> tuple:
+    return max(d.hypotheses, key=lambda h: h[2])
+
+
+def compare(full: list, other: list) -> dict:
+    pairs = list(zip(full, other))
+    same = [a.kind == b.kind and a.label == b.label and a.next_index == b.next_index for a, b in pairs]
+    top = [best(a)[0] == best(b)[0] and geometry.rotation_angle_deg(best(a)[1], best(b)[1]) < 1e-3 for a, b in pairs]
+    conf = [abs(a.confidence - b.confidence) for a, b in pairs if a.confidence is not None and b.confidence is not None]
+    return {
+        "same_decision": float(np.mean(same)),
+        "same_best_entry": float(np.mean(top)),
+        "max_confidence_change": float(max(conf, default=0.0)),
+        "max_ambiguity_change": float(max(abs(a.ambiguity - b.ambiguity) for a, b in pairs)),
+    }
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--groups", default="foodboxes,bottles")
+    ap.add_argument("--preset", default="cpu")
+    ap.add_argument("--artifacts", default=str(ROOT / "artifacts"))
+    ap.add_argument("--dims", default="1024,512,256,128")
+    ap.add_argument("overrides", nargs="*", help="Hydra overrides")
+    args = ap.parse_args()
+    render.choose_gl_platform("auto")
+    dims = [int(d) for d in args.dims.split(",")]
+    print(f"machine speed: a pure-Python loop of 10^7 additions took {loop_seconds():.2f} s")
+    figures = {}
+    for group in args.groups.split(","):
+        cfg = config(f"group={group}", f"preset={args.preset}", f"artifacts_dir={args.artifacts}", *args.overrides)
+        out = {
+            o.stage: o
+            for o in run_pipeline(
+                cfg, ROOT / "pipeline.yaml", target="validate", progress=True, trainer=dict(cfg.trainer)
+            )
+        }
+        paths = {k: out[k].path for k in STAGES}
+        options = inference.options_from_config(cfg.active, cfg.split.threshold) | {"codebook_dims": None}
+        frames = frames_of(out["record"].path)
+        clfs, fit_s = {}, {}
+        for d in [None, *dims]:
+            t0 = time.perf_counter()
+            clfs[d] = inference.ActiveClassifier.from_artifacts(paths, verify=False, **(options | {"codebook_dims": d}))
+            fit_s[d] = time.perf_counter() - t0
+            decisions(clfs[d], frames[:3])  # warm-up: TorchScript's optimising runs, the rows paged in
+        full, secs = decisions(clfs[None], frames)
+        step_ms = {None: [1000 * np.median(secs)]}
+        rows = {}
+        for d in dims:
+            got, secs = decisions(clfs[d], frames)
+            step_ms[d] = [1000 * np.median(secs)]
+            rows[d] = compare(full, got)
+        for _ in range(2):  # more turns, so that the machine's changes of speed hit every variant alike
+            for d in [None, *dims]:
+                step_ms[d].append(1000 * np.median(decisions(clfs[d], frames)[1]))
+        row_bytes = {d: int(np.mean([b.embeddings.nbytes for b in clfs[d].codebooks])) for d in [None, *dims]}
+        encoder_dims = clfs[None].codebooks[0].embeddings.shape[1]
+        print(
+            f"\n{group}: {len(frames)} recorded frames, {len(clfs[None].names)} objects, encoder rows of {encoder_dims}"
+        )
+        print(f"{'dims':>6}{'MB/object':>11}{'smaller':>9}{'same decision':>15}{'same best':>11}"
+              f"{'max d conf':>12}{'max d amb':>11}{'step ms':>9}{'load s':>8}")  # fmt: skip
+        for d in [None, *dims]:
+            r = rows.get(d, {"same_decision": 1.0, "same_best_entry": 1.0, "max_confidence_change": 0.0,
+                             "max_ambiguity_change": 0.0})  # fmt: skip
+            print(
+                f"{d or encoder_dims:>6}{row_bytes[d] / 1e6:>11.1f}{row_bytes[None] / row_bytes[d]:>8.0f}x"
+                f"{r['same_decision']:>15.3f}{r['same_best_entry']:>11.3f}{r['max_confidence_change']:>12.4f}"
+                f"{r['max_ambiguity_change']:>11.4f}{np.median(step_ms[d]):>9.1f}{fit_s[d]:>8.1f}"
+            )
+            figures[f"{group}_{d or encoder_dims}"] = {
+                "row_bytes_per_object": row_bytes[d],
+                "step_ms": round(float(np.median(step_ms[d])), 1),
+                "load_s": round(fit_s[d], 1),
+                **{k: round(v, 4) for k, v in r.items()},
+            }
+    print(f"\nmachine speed: a pure-Python loop of 10^7 additions took {loop_seconds():.2f} s")
+    record({"codebook_dims": figures})
+
+
+if __name__ == "__main__":
+    main()
