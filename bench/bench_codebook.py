@@ -1,15 +1,17 @@
-"""Compact codebooks (``active.codebook_dims``): what fewer dimensions a row cost and save.
+"""Compact codebooks (``active.codebook_dims``, ``active.codebook_dtype``): what they cost and save.
 
 For every group given, on every recorded frame of its ``test_active`` split, each frame the first
 view of an object: the decision of ``ActiveClassifier.step`` with the codebooks as the codebook
-stage wrote them, and with their rows in ``--dims`` principal directions of the group's rows
-(:mod:`aoc_core.perception.compact`). Prints, per group and dims: the bytes a row holds per
-object, how often the decision is the same (kind, label, next pose), the largest change of the
-confidence and of the view's ambiguity, how often the best hypothesis is the same codebook entry,
-the step's median latency on one core, and the time the basis takes to fit at load.
+stage wrote them, and with their rows in fewer principal directions of the group's rows, in
+float32 or float16 (``--variants``, :mod:`aoc_core.perception.compact`). Prints, per group and
+variant: the bytes of one object's rows, how often the decision is the same (kind, label, next
+pose), the largest change of the confidence and of the view's ambiguity, how often the best
+hypothesis is the same codebook entry, the step's median latency on one core (over ``--timed``
+frames, three turns), and the time a classifier takes to load (the basis is fitted then).
 
 Needs the groups' artifacts up to ``validate`` (built if missing). The active figures themselves
-(``make active ARGS='active.codebook_dims=512'``) are compared in docs/benchmarks.md. Asserts nothing.
+come from ``make active ARGS='active.codebook_dims=1024 active.codebook_dtype=float16'`` and
+``make results`` with the same ARGS. Asserts nothing.
 """
 
 import argparse
@@ -23,6 +25,7 @@ from aoc_core.runner.pipeline import run_pipeline
 from aoc_core.sim import geometry, render
 from bench.common import ROOT, config, record
 
+FULL = (None, "float32")  # the codebooks as the codebook stage wrote them
 STAGES = ("cleanup", "render", "encoder", "codebook", "rank", "classifier")
 
 
@@ -54,6 +57,12 @@ def decisions(clf, frames) -> tuple[list, list]:
     return out, secs
 
 
+def parse(text: str) -> tuple:
+    """``"512"`` -> (512, "float32"); ``"none/float16"`` -> (None, "float16")."""
+    dims, _, dtype = text.partition("/")
+    return (None if dims == "none" else int(dims), dtype or "float32")
+
+
 def best(d) -> tuple:
     return max(d.hypotheses, key=lambda h: h[2])
 
@@ -76,11 +85,14 @@ def main():
     ap.add_argument("--groups", default="foodboxes,bottles")
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--artifacts", default=str(ROOT / "artifacts"))
-    ap.add_argument("--dims", default="1024,512,256,128")
+    ap.add_argument(
+        "--variants", default="1024/float16,512,none/float16,256/float16", help="dims[/dtype], comma-separated"
+    )
+    ap.add_argument("--timed", type=int, default=60, help="frames whose steps are timed")
     ap.add_argument("overrides", nargs="*", help="Hydra overrides")
     args = ap.parse_args()
     render.choose_gl_platform("auto")
-    dims = [int(d) for d in args.dims.split(",")]
+    variants = [parse(v) for v in args.variants.split(",")]
     print(f"machine speed: a pure-Python loop of 10^7 additions took {loop_seconds():.2f} s")
     figures = {}
     for group in args.groups.split(","):
@@ -92,40 +104,38 @@ def main():
             )
         }
         paths = {k: out[k].path for k in STAGES}
-        options = inference.options_from_config(cfg.active, cfg.split.threshold) | {"codebook_dims": None}
+        options = inference.options_from_config(cfg.active, cfg.split.threshold)
         frames = frames_of(out["record"].path)
         clfs, fit_s = {}, {}
-        for d in [None, *dims]:
+        for d in [FULL, *variants]:
             t0 = time.perf_counter()
-            clfs[d] = inference.ActiveClassifier.from_artifacts(paths, verify=False, **(options | {"codebook_dims": d}))
+            clfs[d] = inference.ActiveClassifier.from_artifacts(
+                paths, verify=False, **(options | {"codebook_dims": d[0], "codebook_dtype": d[1]})
+            )
             fit_s[d] = time.perf_counter() - t0
             decisions(clfs[d], frames[:3])  # warm-up: TorchScript's optimising runs, the rows paged in
-        full, secs = decisions(clfs[None], frames)
-        step_ms = {None: [1000 * np.median(secs)]}
-        rows = {}
-        for d in dims:
-            got, secs = decisions(clfs[d], frames)
-            step_ms[d] = [1000 * np.median(secs)]
-            rows[d] = compare(full, got)
-        for _ in range(2):  # more turns, so that the machine's changes of speed hit every variant alike
-            for d in [None, *dims]:
-                step_ms[d].append(1000 * np.median(decisions(clfs[d], frames)[1]))
-        row_bytes = {d: int(np.mean([b.embeddings.nbytes for b in clfs[d].codebooks])) for d in [None, *dims]}
-        encoder_dims = clfs[None].codebooks[0].embeddings.shape[1]
+        full = decisions(clfs[FULL], frames)[0]
+        rows = {d: compare(full, decisions(clfs[d], frames)[0]) for d in variants}
+        step_ms = {d: [] for d in [FULL, *variants]}
+        for _ in range(3):  # turns on the first frames, so that the machine's changes of speed hit every variant alike
+            for d in [FULL, *variants]:
+                step_ms[d].append(1000 * np.median(decisions(clfs[d], frames[: args.timed])[1]))
+        row_bytes = {d: int(np.mean([b.embeddings.nbytes for b in clfs[d].codebooks])) for d in [FULL, *variants]}
+        encoder_dims = clfs[FULL].codebooks[0].embeddings.shape[1]
         print(
-            f"\n{group}: {len(frames)} recorded frames, {len(clfs[None].names)} objects, encoder rows of {encoder_dims}"
+            f"\n{group}: {len(frames)} recorded frames, {len(clfs[FULL].names)} objects, encoder rows of {encoder_dims}"
         )
-        print(f"{'dims':>6}{'MB/object':>11}{'smaller':>9}{'same decision':>15}{'same best':>11}"
+        print(f"{'dims':>6}{'type':>8}{'MB/object':>11}{'smaller':>9}{'same decision':>15}{'same best':>11}"
               f"{'max d conf':>12}{'max d amb':>11}{'step ms':>9}{'load s':>8}")  # fmt: skip
-        for d in [None, *dims]:
+        for d in [FULL, *variants]:
             r = rows.get(d, {"same_decision": 1.0, "same_best_entry": 1.0, "max_confidence_change": 0.0,
                              "max_ambiguity_change": 0.0})  # fmt: skip
             print(
-                f"{d or encoder_dims:>6}{row_bytes[d] / 1e6:>11.1f}{row_bytes[None] / row_bytes[d]:>8.0f}x"
+                f"{d[0] or encoder_dims:>6}{d[1]:>8}{row_bytes[d] / 1e6:>11.1f}{row_bytes[FULL] / row_bytes[d]:>8.0f}x"
                 f"{r['same_decision']:>15.3f}{r['same_best_entry']:>11.3f}{r['max_confidence_change']:>12.4f}"
                 f"{r['max_ambiguity_change']:>11.4f}{np.median(step_ms[d]):>9.1f}{fit_s[d]:>8.1f}"
             )
-            figures[f"{group}_{d or encoder_dims}"] = {
+            figures[f"{group}_{d[0] or encoder_dims}_{d[1]}"] = {
                 "row_bytes_per_object": row_bytes[d],
                 "step_ms": round(float(np.median(step_ms[d])), 1),
                 "load_s": round(fit_s[d], 1),

@@ -139,7 +139,8 @@ active:                # active classification (inference loop, next best view, 
                        #   codebooks say on the objects counts times 1 - the view's ambiguity, as the classifier's does
   plan: posterior      # belief: the next view's expected gain under the whole posterior | top_k: each object's top_k hypotheses, equally
   top_k: 3             # orientation hypotheses per object's codebook
-  codebook_dims: null  # hold the codebooks' rows in this many principal directions of the group's rows (null: all the encoder's; 512: 4x fewer bytes)
+  codebook_dims: null  # hold the codebooks' rows in this many principal directions of the group's rows (null: all the encoder's)
+  codebook_dtype: float32   # the rows' type in memory: float32 | float16 (half the bytes; the similarities are still float32)
   aggregate: mean      # expected ambiguity over hypotheses: mean (paper) | max (reference code)
   motion_cost: 0.0     # added to a candidate's expected ambiguity per metre of camera motion
   memory: false        # online: check the hypotheses against every view of the object so far (false: the paper, the current view alone)

@@ -847,6 +847,13 @@ def test_a_compact_codebook_keeps_the_similarities_its_basis_spans():
     residual = [np.linalg.norm(b.embeddings - c.embeddings @ P[:, :2].T, axis=1).max() for b, c in zip(books, two)]
     assert all(0 < e <= r * np.linalg.norm(z, axis=1).max() for e, r in zip(lost, residual))
     assert compact(books, None) is books and compact(books, 64) is books
+    for half in (compact(books, None, "float16"), compact(books, 6, "float16")):  # half the bytes again
+        assert all(c.embeddings.dtype == np.float16 for c in half)
+        for b, c in zip(books, half):
+            sims = project(half, z) @ c.embeddings.T
+            assert sims.dtype == np.float32 and np.allclose(sims, z @ b.embeddings.T, atol=2e-2 * np.abs(sims).max())
+    with pytest.raises(ValueError, match="float32 or float16"):
+        compact(books, 6, "int8")
     with pytest.raises(ValueError, match="between 1 and"):
         compact(books, 65)
     with pytest.raises(ValueError, match="compact already"):
@@ -876,6 +883,16 @@ def test_a_compact_codebook_that_spans_the_rows_steps_as_the_full_one(tiny_activ
         assert a.ambiguity == pytest.approx(b.ambiguity, abs=1e-4)
         assert np.allclose([h[2] for h in a.hypotheses], [h[2] for h in b.hypotheses], atol=1e-4)
         assert np.allclose(a.expected_gain, b.expected_gain, atol=1e-3) if a.expected_gain is not None else True
+    half = inference.ActiveClassifier.from_artifacts(
+        paths, policy="belief", codebook_dims=rows, codebook_dtype="float16"
+    )
+    assert half.codebooks[0].embeddings.nbytes * 2 == small.codebooks[0].embeddings.nbytes
+    full.reset()
+    for i in sc.im_ids[:4]:  # float16 rows: the searches in float16, the similarities still float32
+        f = sc.frame(i)
+        a, b = (c.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), cands) for c in (full, half))
+        assert (a.kind, a.label) == (b.kind, b.label) and a.ambiguity == pytest.approx(b.ambiguity, abs=0.02)
+        assert np.allclose(sorted(h[2] for h in a.hypotheses), sorted(h[2] for h in b.hypotheses), atol=2e-3)
     fewer = inference.ActiveClassifier.from_artifacts(paths, policy="belief", codebook_dims=8)
     f = sc.frame(sc.im_ids[0])
     assert fewer.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), cands).kind in ("classify", "move")

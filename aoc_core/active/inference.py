@@ -132,7 +132,7 @@ def policy_options(active, trusted_below: float) -> dict:
 def options_from_config(active, trusted_below: float) -> dict:
     """The options of :meth:`ActiveClassifier.from_artifacts` that an ``active`` config gives:
     the classifier ``make active`` evaluates and ``make serve`` serves."""
-    keys = ("top_k", "memory", "policy", "codebook_dims")
+    keys = ("top_k", "memory", "policy", "codebook_dims", "codebook_dtype")
     return {k: active[k] for k in keys} | policy_options(active, trusted_below)
 
 
@@ -140,8 +140,9 @@ class ActiveClassifier:
     """``policy``: ``"paper"`` (default), ``"belief"``, or a policy object of :mod:`aoc_core.active.policy`;
     ``threshold``, ``aggregate``, ``fuse``, ``confidence``, ``min_gain``, ``max_moves``,
     ``motion_cost`` ... are handed to the policy made by name (each takes its own).
-    ``codebook_dims``: hold the codebooks' rows in that many principal directions of the group's
-    rows (:mod:`aoc_core.perception.compact`; None: as the codebook stage wrote them)."""
+    ``codebook_dims``, ``codebook_dtype``: hold the codebooks' rows in that many principal
+    directions of the group's rows, as float32 or float16 (:mod:`aoc_core.perception.compact`;
+    None and float32: as the codebook stage wrote them)."""
 
     def __init__(
         self,
@@ -161,6 +162,7 @@ class ActiveClassifier:
         threads: int | None = 1,
         coarse: list[np.ndarray] | None = None,
         codebook_dims: int | None = None,
+        codebook_dtype: str = "float32",
         **policy_options,
     ):
         import torch
@@ -171,14 +173,14 @@ class ActiveClassifier:
         checks.number(temperature, "temperature", lo=0, open_lo=True)
         if codebook_dims is not None:
             checks.number(codebook_dims, "codebook_dims", lo=1, integer=True)
-        codebooks = compact(codebooks, codebook_dims)  # the rows a step multiplies: fewer bytes, less time
+        codebooks = compact(codebooks, codebook_dims, codebook_dtype)  # the rows a step multiplies: fewer bytes
         self.names, self.encoder, self.codebooks, self.labels, self.net = names, encoder, codebooks, labels, net
         self.hulls, self.size, self.crop_scale, self.detector = hulls, size, crop_scale, detector
         self.top_k, self.memory, self.temperature, self.threads = top_k, memory, temperature, threads
         # the codebooks' rows, for torch's matrix-vector products (on the networks' one thread) and as
         # numpy views of the same memory, and the entries the first, rough crop is matched against
         # (every entry when None)
-        self._rows = [torch.from_numpy(np.ascontiguousarray(b.embeddings, np.float32)) for b in codebooks]
+        self._rows = [torch.from_numpy(np.ascontiguousarray(b.embeddings)) for b in codebooks]  # float32 or 16
         self._rows_np = [r.numpy() for r in self._rows]
         self.coarse = coarse
         self._coarse_rows = (
@@ -301,17 +303,18 @@ class ActiveClassifier:
 
         z = project(self.codebooks, self.step_encoder.encode(crop[None])) if z is None else z
         z = torch.from_numpy(np.asarray(z, np.float32)[0])
+        zq = z.to(self._rows[0].dtype)  # the searches in the rows' type; the similarities returned in float32
         fix = axis_correction(t_obj_cam)
         out = []
         for j, (n, book) in enumerate(zip(self.names, self.codebooks)):
             idx = np.arange(len(book.R)) if self.coarse is None else self.coarse[j]
-            sims = torch.mv(self._rows[j] if self.coarse is None else self._coarse_rows[j], z).numpy()
+            sims = torch.mv(self._rows[j] if self.coarse is None else self._coarse_rows[j], zq).numpy()
             fine = not coarse and self.coarse is not None
             best = idx[_top(sims, FINE_SEEDS if fine else self.top_k)]
             if fine:  # the fine pass: every entry whose direction is near one of the coarse pass's best
                 idx = np.flatnonzero(self._near[j][self._dir_of[j][best]].any(0)[self._dir_of[j]])
                 best = idx[
-                    _top(torch.mv(torch.index_select(self._rows[j], 0, torch.from_numpy(idx)), z).numpy(), self.top_k)
+                    _top(torch.mv(torch.index_select(self._rows[j], 0, torch.from_numpy(idx)), zq).numpy(), self.top_k)
                 ]
             sims = self._rows_np[j][best] @ z.numpy()
             out += [(n, fix @ book.R[i], float(s)) for i, s in zip(best, sims)]  # best first

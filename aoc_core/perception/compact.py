@@ -20,14 +20,16 @@ from aoc_core.perception.codebook import Codebook
 
 @dataclass
 class CompactCodebook(Codebook):
-    """A codebook whose ``embeddings (N, d)`` are the rows in the basis ``projection (D, d)``; a query
-    of the encoder's ``D`` values is projected on the basis first (:meth:`project`)."""
+    """A codebook whose ``embeddings (N, d)`` are the rows in the basis ``projection (D, d)`` (None:
+    the encoder's own axes), perhaps in float16; a query of the encoder's ``D`` values is projected
+    on the basis first (:meth:`project`) and stays float32."""
 
     projection: np.ndarray | None = None
 
     def project(self, z: np.ndarray) -> np.ndarray:
         """Query embeddings ``(B, D)`` in the rows' space ``(B, d)``."""
-        return np.asarray(z, np.float32) @ self.projection
+        z = np.asarray(z, np.float32)
+        return z if self.projection is None else z @ self.projection
 
     def topk(self, z: np.ndarray, k: int = 1):
         return super().topk(self.project(z), k)
@@ -46,17 +48,24 @@ def principal_basis(books: list[Codebook], dims: int) -> np.ndarray:
     return np.ascontiguousarray(V, np.float32)
 
 
-def compact(books: list[Codebook], dims: int | None) -> list[Codebook]:
+def compact(books: list[Codebook], dims: int | None, dtype: str = "float32") -> list[Codebook]:
     """The group's codebooks with their rows in the ``dims`` principal directions of all their rows
-    (one basis for the group, so that similarities to different objects stay comparable): ``D / dims``
-    times fewer bytes a row, the same entries and rotations. ``dims`` None or the rows' own size:
-    ``books`` as they are."""
-    if dims is None or dims == books[0].embeddings.shape[1]:
+    (one basis for the group, so that similarities to different objects stay comparable) and stored
+    as ``dtype`` (float32 or float16): ``D / dims`` (twice that in float16) times fewer bytes a
+    row, the same entries and rotations. ``dims`` None: every one of the encoder's values. ``dims``
+    None and float32: ``books`` as they are."""
+    if dtype not in ("float32", "float16"):
+        raise ValueError(f"codebook_dtype must be float32 or float16, not {dtype!r}")
+    width = books[0].embeddings.shape[1]
+    if (dims is None or dims == width) and dtype == "float32":
         return books
     if any(isinstance(b, CompactCodebook) for b in books):
         raise ValueError("these codebooks are compact already")
-    P = principal_basis(books, int(dims))
-    return [CompactCodebook(np.ascontiguousarray(b.embeddings @ P), b.R, P) for b in books]
+    P = None if dims is None or dims == width else principal_basis(books, int(dims))
+    return [
+        CompactCodebook(np.ascontiguousarray(b.embeddings if P is None else b.embeddings @ P, dtype), b.R, P)
+        for b in books
+    ]
 
 
 def project(books: list[Codebook], z: np.ndarray) -> np.ndarray:

@@ -1,0 +1,180 @@
+"""The cost of a catalogue: one step's latency and the process's memory against the groups it knows.
+
+For the first 1, 2, ... of ``--groups`` (``--counts``), with the codebooks as written and compact
+(``--dims``), a fresh process pinned to one core loads what a robot program loads
+(:func:`aoc.groups.grouped_active_classifier`; one group: :func:`aoc.app.active_classifier`) and
+steps through recorded frames of every group it knows, each frame the first view of an object.
+Prints, per point: the median and p90 step, the resident memory after loading (and its peak), and
+how often the step took the object for its own group; then the fitted exponents of step and memory
+against the number of objects, and a log-log plot (``<artifacts>/_bench/scale.png``).
+
+Needs each group's artifacts up to ``classifier`` and their recordings (``make classifier record
+GROUP=<g>``); the group classifiers it trains when missing (``make groups``). Asserts nothing.
+"""
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench.common import ROOT, record
+
+FRAMES_PER_GROUP = 30  # recorded frames of each group, round robin
+WARM_UP = 5
+
+
+def _rss_mb() -> tuple[float, float]:
+    """(resident, peak resident) of this process, MB."""
+    status = dict(line.split(":", 1) for line in Path("/proc/self/status").read_text().splitlines() if ":" in line)
+    return int(status["VmRSS"].split()[0]) / 1024, int(status["VmHWM"].split()[0]) / 1024
+
+
+def child(groups: list[str], preset: str, artifacts: str, dims: int | None) -> dict:
+    """One point, in this process: load, then step through every group's frames on one core."""
+    os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    from aoc.app import active_classifier, artifact_paths
+    from aoc.groups import grouped_active_classifier
+    from aoc_core.active import nbv
+    from aoc_core.data import bop
+    from aoc_core.sim import render
+
+    render.choose_gl_platform("auto")
+    overrides = (f"artifacts_dir={artifacts}",)
+    t0 = time.perf_counter()
+    if len(groups) > 1:
+        clf = grouped_active_classifier(groups, preset, overrides, codebook_dims=dims)
+    else:
+        clf = active_classifier(groups[0], preset, overrides, codebook_dims=dims)
+    load_s = time.perf_counter() - t0
+    rss_loaded = _rss_mb()
+    frames = []
+    for g in groups:
+        rec = artifact_paths(g, preset, "record", list(overrides))["record"][0]
+        scenes = bop.scenes(rec / "bop" / "test_active")
+        per = [(g, sc.frame(i), nbv.Candidates.from_scene(sc)) for sc in scenes for i in sc.im_ids]
+        frames.append([per[i] for i in np.linspace(0, len(per) - 1, FRAMES_PER_GROUP).astype(int)])
+    frames = [f for tup in zip(*frames) for f in tup]  # round robin over the groups
+    secs, right = [], []
+    for n, (g, f, cands) in enumerate(frames[:WARM_UP] + frames):
+        clf.reset()
+        t0 = time.perf_counter()
+        d = clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), cands)
+        if n >= WARM_UP:
+            secs.append(time.perf_counter() - t0)
+            right.append(d.group == g if len(groups) > 1 else True)
+    objects = sum(len(m.names) for m in clf.members.values()) if len(groups) > 1 else len(clf.names)
+    return {
+        "groups": len(groups),
+        "objects": objects,
+        "codebook_dims": dims,
+        "step_ms": 1000 * float(np.median(secs)),
+        "step_p90_ms": 1000 * float(np.percentile(secs, 90)),
+        "rss_mb": rss_loaded[0],
+        "peak_rss_mb": _rss_mb()[1],
+        "load_s": load_s,
+        "group_accuracy": float(np.mean(right)),
+        "frames": len(secs),
+    }
+
+
+def ensure_group_classifier(names: list[str], preset: str, artifacts: str) -> None:
+    from aoc.groups import locate
+
+    if not locate(names, preset, [f"artifacts_dir={artifacts}"])[1]:
+        subprocess.run(
+            [sys.executable, "-m", "aoc.groups", f"preset={preset}", f"groups=[{','.join(names)}]",
+             f"artifacts_dir={artifacts}"],
+            check=True, cwd=ROOT,
+        )  # fmt: skip
+
+
+def plot(points: list[dict], path: Path) -> None:
+    from aoc_core.data.report import pyplot
+
+    plt = pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
+    for dims in sorted({p["codebook_dims"] or 0 for p in points}):
+        mine = [p for p in points if (p["codebook_dims"] or 0) == dims]
+        label = f"codebook_dims={dims}" if dims else "codebooks as written"
+        for ax, key in zip(axes, ("step_ms", "rss_mb")):
+            ax.loglog([p["objects"] for p in mine], [p[key] for p in mine], "o-", label=label)
+    for ax, title in zip(axes, ("median step, one core (ms)", "resident memory after loading (MB)")):
+        ax.set_xlabel("objects the robot knows")
+        ax.set_title(title)
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def loop_seconds() -> float:
+    t0, x = time.perf_counter(), 0
+    for i in range(10**7):  # how fast this machine is right now
+        x += i
+    return time.perf_counter() - t0
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--groups", default="foodboxes,bottles,mustard_ideal,three_boxes,example_files,rescanned")
+    ap.add_argument("--counts", default="1,2,6")
+    ap.add_argument("--dims", default="none,512")
+    ap.add_argument("--preset", default="cpu")
+    ap.add_argument("--artifacts", default=str(ROOT / "artifacts"))
+    ap.add_argument("--child", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        spec = json.loads(args.child)
+        print(json.dumps(child(spec["groups"], args.preset, args.artifacts, spec["dims"])))
+        return
+    names = args.groups.split(",")
+    counts = [int(c) for c in args.counts.split(",")]
+    dims = [None if d == "none" else int(d) for d in args.dims.split(",")]
+    print(f"machine speed: a pure-Python loop of 10^7 additions took {loop_seconds():.2f} s")
+    points = []
+    for n in counts:
+        if n > 1:
+            ensure_group_classifier(names[:n], args.preset, args.artifacts)
+        for d in dims:
+            spec = json.dumps({"groups": names[:n], "dims": d})
+            out = subprocess.run(
+                [sys.executable, "-m", "bench.bench_scale", "--preset", args.preset, "--artifacts", args.artifacts,
+                 "--child", spec],
+                check=True, cwd=ROOT, capture_output=True, text=True,
+                env=os.environ | {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"},
+            )  # fmt: skip
+            points.append(json.loads(out.stdout.strip().splitlines()[-1]))
+            p = points[-1]
+            print(
+                f"{n:>2} groups, {p['objects']:>2} objects, codebook_dims={d}: step {p['step_ms']:.1f} ms "
+                f"(p90 {p['step_p90_ms']:.1f}), {p['rss_mb']:.0f} MB resident (peak {p['peak_rss_mb']:.0f}), "
+                f"group right on {p['group_accuracy']:.3f} of {p['frames']} frames, loaded in {p['load_s']:.1f} s"
+            )
+    print(f"\n{'dims':>6}{'objects':>9}{'step ms':>9}{'p90 ms':>8}{'MB':>7}{'group acc':>11}")
+    for p in points:
+        print(
+            f"{p['codebook_dims'] or 'all':>6}{p['objects']:>9}{p['step_ms']:>9.1f}{p['step_p90_ms']:>8.1f}"
+            f"{p['rss_mb']:>7.0f}{p['group_accuracy']:>11.3f}"
+        )
+    for d in dims:
+        mine = [p for p in points if p["codebook_dims"] == d]
+        if len(mine) > 1:
+            x = np.log([p["objects"] for p in mine])
+            fit = {k: float(np.polyfit(x, np.log([p[k] for p in mine]), 1)[0]) for k in ("step_ms", "rss_mb")}
+            print(f"codebook_dims={d}: step ~ objects^{fit['step_ms']:.2f}, memory ~ objects^{fit['rss_mb']:.2f}")
+    path = Path(args.artifacts) / "_bench" / "scale.png"
+    plot(points, path)
+    print(f"plot: {path}")
+    print(f"machine speed: a pure-Python loop of 10^7 additions took {loop_seconds():.2f} s")
+    record({"scale": points})
+
+
+if __name__ == "__main__":
+    main()
