@@ -184,6 +184,7 @@ def metadata_of(cfg: DictConfig, clf, groups: list[str]) -> dict:
     enc = clf.members[groups[0]].encoder if len(groups) > 1 else clf.encoder
     names = {g: m.names for g, m in clf.members.items()} if len(groups) > 1 else {groups[0]: clf.names}
     pol = clf.members[groups[0]].policy if len(groups) > 1 else clf.policy
+    books = [b for m in (clf.members.values() if len(groups) > 1 else [clf]) for b in m.codebooks]
     return {
         "protocol": wire.PROTOCOL,
         "groups": groups,
@@ -191,6 +192,8 @@ def metadata_of(cfg: DictConfig, clf, groups: list[str]) -> dict:
         "encoder": type(enc).__name__,
         "policy": getattr(pol, "name", type(pol).__name__),
         "crop_px": int(clf.size),
+        "codebook_row_values": int(books[0].embeddings.shape[1]),  # fewer than the encoder's with active.codebook_dims
+        "codebook_mb": round(sum(b.embeddings.nbytes for b in books) / 2**20, 1),
         "max_message_mb": float(cfg.serve.max_message_mb),
         "shared_memory": os.path.isdir(wire.SHARED_DIR),  # frames of this machine's clients, without their bytes
     }

@@ -293,7 +293,13 @@ def test_other_machines_need_an_api_key_and_every_client_sends_it(shared):
         env={k: v for k, v in os.environ.items() if k != "AOC_API_KEY"},
     )
     assert r.returncode == 1 and r.stderr.strip().startswith("error: serve.host: 0.0.0.0 lets other machines in")
-    p, port = start(shared.artifacts, "serve.host=0.0.0.0", "serve.workers=1", env={"AOC_API_KEY": "s3cret"})
+    p, port = start(  # compact codebooks too: the server's config reaches the classifier it loads
+        shared.artifacts,
+        "serve.host=0.0.0.0",
+        "serve.workers=1",
+        "active.codebook_dims=8",
+        env={"AOC_API_KEY": "s3cret"},
+    )
     try:
         from websockets.exceptions import InvalidStatus
 
@@ -301,7 +307,8 @@ def test_other_machines_need_an_api_key_and_every_client_sends_it(shared):
             Client(f"ws://127.0.0.1:{port}")
         assert e.value.response.status_code == 401
         with Client(f"ws://127.0.0.1:{port}", api_key="s3cret") as c:
-            assert c.metadata()["objects"] == {"foodboxes": ["strawberry", "blueberry"]}
+            meta = c.metadata()
+            assert meta["objects"] == {"foodboxes": ["strawberry", "blueberry"]} and meta["codebook_row_values"] == 8
         ip = _own_address()
         if ip is not None:  # a client from another machine, as this machine's own network address
             _, sc = recorded(shared)
