@@ -19,7 +19,7 @@ from aoc_core.data import artifacts, bop, store
 from aoc_core.perception import classifier, encoders, training
 from aoc_core.runner.pipeline import run_pipeline
 from aoc_core.sim import render
-from bench.common import ROOT, config, record
+from bench.common import ROOT, config, python_loop_s, record
 
 WARM_UP = 5  # steps run before the timed ones, by each classifier
 REPEATS = 3  # turns of every run through the frames
@@ -149,11 +149,7 @@ def main():
         parts[label] = 1000 * float(np.median(ts))
 
     walls = {name: store.read_manifest(o.path)["wall_s"] for name, o in out.items()}
-    t0 = time.perf_counter()
-    x = 0
-    for i in range(10**7):  # how fast this machine is right now: timings of other runs compare through it
-        x += i
-    loop_s = time.perf_counter() - t0
+    loop_s = python_loop_s()
     print(f"active benchmark: group {args.group}, preset {args.preset}")
     print(
         f"classifier training: {stats['images_per_s']:.1f} images/s "

@@ -23,17 +23,10 @@ from aoc_core.active import inference, nbv
 from aoc_core.data import bop
 from aoc_core.runner.pipeline import run_pipeline
 from aoc_core.sim import geometry, render
-from bench.common import ROOT, config, record
+from bench.common import ROOT, config, python_loop_s, record
 
 FULL = (None, "float32")  # the codebooks as the codebook stage wrote them
 STAGES = ("cleanup", "render", "encoder", "codebook", "rank", "classifier")
-
-
-def loop_seconds() -> float:
-    t0, x = time.perf_counter(), 0
-    for i in range(10**7):  # how fast this machine is right now
-        x += i
-    return time.perf_counter() - t0
 
 
 def frames_of(record_path) -> list:
@@ -93,7 +86,7 @@ def main():
     args = ap.parse_args()
     render.choose_gl_platform("auto")
     variants = [parse(v) for v in args.variants.split(",")]
-    print(f"machine speed: a pure-Python loop of 10^7 additions took {loop_seconds():.2f} s")
+    print(f"machine speed: a pure-Python loop of 10^7 additions took {python_loop_s():.2f} s")
     figures = {}
     for group in args.groups.split(","):
         cfg = config(f"group={group}", f"preset={args.preset}", f"artifacts_dir={args.artifacts}", *args.overrides)
@@ -141,7 +134,7 @@ def main():
                 "load_s": round(fit_s[d], 1),
                 **{k: round(v, 4) for k, v in r.items()},
             }
-    print(f"\nmachine speed: a pure-Python loop of 10^7 additions took {loop_seconds():.2f} s")
+    print(f"\nmachine speed: a pure-Python loop of 10^7 additions took {python_loop_s():.2f} s")
     record({"codebook_dims": figures})
 
 

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.common import ROOT, record
+from bench.common import ROOT, python_loop_s, record
 
 FRAMES_PER_GROUP = 30  # recorded frames of each group, round robin
 WARM_UP = 5
@@ -114,13 +114,6 @@ def plot(points: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
-def loop_seconds() -> float:
-    t0, x = time.perf_counter(), 0
-    for i in range(10**7):  # how fast this machine is right now
-        x += i
-    return time.perf_counter() - t0
-
-
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--groups", default="foodboxes,bottles,mustard_ideal,three_boxes,example_files,rescanned")
@@ -137,7 +130,7 @@ def main():
     names = args.groups.split(",")
     counts = [int(c) for c in args.counts.split(",")]
     dims = [None if d == "none" else int(d) for d in args.dims.split(",")]
-    print(f"machine speed: a pure-Python loop of 10^7 additions took {loop_seconds():.2f} s")
+    print(f"machine speed: a pure-Python loop of 10^7 additions took {python_loop_s():.2f} s")
     points = []
     for n in counts:
         if n > 1:
@@ -172,7 +165,7 @@ def main():
     path = Path(args.artifacts) / "_bench" / "scale.png"
     plot(points, path)
     print(f"plot: {path}")
-    print(f"machine speed: a pure-Python loop of 10^7 additions took {loop_seconds():.2f} s")
+    print(f"machine speed: a pure-Python loop of 10^7 additions took {python_loop_s():.2f} s")
     record({"scale": points})
 
 

@@ -28,7 +28,7 @@ from aoc_core.active import inference, nbv
 from aoc_core.data import artifacts, bop
 from aoc_core.runner.pipeline import run_pipeline
 from aoc_core.sim import render
-from bench.common import ROOT, config, record
+from bench.common import ROOT, config, python_loop_s, record
 
 WARM_UP = 5
 CLIENT = """
@@ -64,14 +64,6 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def python_loop_s() -> float:
-    t0 = time.perf_counter()
-    x = 0
-    for i in range(10**7):
-        x += i
-    return time.perf_counter() - t0
 
 
 def ms(x, q=50) -> float:
