@@ -94,9 +94,11 @@ def ensure_group_classifier(names: list[str], preset: str, artifacts: str) -> No
 
 
 def plot(points: list[dict], path: Path) -> None:
-    from aoc_core.data.report import pyplot
+    import matplotlib
 
-    plt = pyplot()
+    matplotlib.use("Agg")  # files only: no screen on a robot PC or in CI
+    import matplotlib.pyplot as plt
+
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
     for dims in sorted({p["codebook_dims"] or 0 for p in points}):
         mine = [p for p in points if (p["codebook_dims"] or 0) == dims]
