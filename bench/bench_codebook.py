@@ -19,23 +19,13 @@ import time
 
 import numpy as np
 
-from aoc_core.active import inference, nbv
-from aoc_core.data import bop
+from aoc_core.active import inference
 from aoc_core.runner.pipeline import run_pipeline
 from aoc_core.sim import geometry, render
-from bench.common import ROOT, config, python_loop_s, record
+from bench.common import ROOT, config, python_loop_s, record, recorded_frames
 
 FULL = (None, "float32")  # the codebooks as the codebook stage wrote them
 STAGES = ("cleanup", "render", "encoder", "codebook", "rank", "classifier")
-
-
-def frames_of(record_path) -> list:
-    """Every recorded test_active frame, with its scene's candidates."""
-    out = []
-    for sc in bop.scenes(record_path / "bop" / "test_active"):
-        cands = nbv.Candidates.from_scene(sc)
-        out += [(sc.frame(i), cands) for i in sc.im_ids]
-    return out
 
 
 def decisions(clf, frames) -> tuple[list, list]:
@@ -98,7 +88,7 @@ def main():
         }
         paths = {k: out[k].path for k in STAGES}
         options = inference.options_from_config(cfg.active, cfg.split.threshold)
-        frames = frames_of(out["record"].path)
+        frames = recorded_frames(out["record"].path)
         clfs, fit_s = {}, {}
         for d in [FULL, *variants]:
             t0 = time.perf_counter()

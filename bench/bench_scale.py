@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.common import ROOT, python_loop_s, record
+from bench.common import ROOT, python_loop_s, record, recorded_frames
 
 FRAMES_PER_GROUP = 30  # recorded frames of each group, round robin
 WARM_UP = 5
@@ -39,8 +39,6 @@ def child(groups: list[str], preset: str, artifacts: str, dims: int | None) -> d
     os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
     from aoc.app import active_classifier, artifact_paths
     from aoc.groups import grouped_active_classifier
-    from aoc_core.active import nbv
-    from aoc_core.data import bop
     from aoc_core.sim import render
 
     render.choose_gl_platform("auto")
@@ -55,9 +53,7 @@ def child(groups: list[str], preset: str, artifacts: str, dims: int | None) -> d
     frames = []
     for g in groups:
         rec = artifact_paths(g, preset, "record", list(overrides))["record"][0]
-        scenes = bop.scenes(rec / "bop" / "test_active")
-        per = [(g, sc.frame(i), nbv.Candidates.from_scene(sc)) for sc in scenes for i in sc.im_ids]
-        frames.append([per[i] for i in np.linspace(0, len(per) - 1, FRAMES_PER_GROUP).astype(int)])
+        frames.append([(g, f, c) for f, c in recorded_frames(rec, FRAMES_PER_GROUP)])
     frames = [f for tup in zip(*frames) for f in tup]  # round robin over the groups
     secs, right = [], []
     for n, (g, f, cands) in enumerate(frames[:WARM_UP] + frames):

@@ -27,3 +27,22 @@ def python_loop_s() -> float:
     for i in range(10**7):
         x += i
     return time.perf_counter() - t0
+
+
+def recorded_frames(record: Path, count: int | None = None) -> list:
+    """``(frame, candidates)`` of the recorded test_active frames of a record artifact, the
+    candidates made once per scene. ``count``: that many frames spread evenly over them, and only
+    those read from disk."""
+    import numpy as np
+
+    from aoc_core.active import nbv
+    from aoc_core.data import bop
+
+    ids = [(sc, i) for sc in bop.scenes(Path(record) / "bop" / "test_active") for i in sc.im_ids]
+    if count is not None:
+        ids = [ids[k] for k in np.linspace(0, len(ids) - 1, count).astype(int)]
+    cands = {}
+    for sc, _ in ids:
+        if id(sc) not in cands:
+            cands[id(sc)] = nbv.Candidates.from_scene(sc)
+    return [(sc.frame(i), cands[id(sc)]) for sc, i in ids]
