@@ -127,19 +127,43 @@ class Service:
         return here if here_only else here + self.elsewhere
 
     def handle(self, cid: int, raw) -> bytes:
-        """The reply to one message; ``server_ms``: how long this took, to tell the step from the network."""
-        rid, t0 = None, time.perf_counter()
-        try:
-            req = wire.unpack(raw, shared=shared_reader(cid in self.local, self.max_bytes))
-            rid = req.get("id")
-            reply = self._dispatch(cid, req)
-            return wire.pack({"ok": True, "id": rid, **reply, "server_ms": 1000 * (time.perf_counter() - t0)})
-        except (RequestError, wire.WireError, NoObjectFound, ValueError, TypeError) as e:
-            return error_reply(str(e).splitlines()[0] if str(e) else type(e).__name__, rid)
-        except Exception as e:  # a fault of this request alone: say so and serve on
-            return error_reply(f"internal error: {type(e).__name__}: {e}", rid)
+        """The reply to one message (see :meth:`handle_many`)."""
+        return self.handle_many([(cid, raw)])[0]
 
-    def _dispatch(self, cid: int, req: dict) -> dict:
+    def handle_many(self, messages: list) -> list[bytes]:
+        """The replies to messages ``(connection id, raw bytes)`` that waited together: their steps
+        run together (:func:`~aoc_core.active.inference.step_together`, one pass of the networks
+        for all), each on its own session. ``server_ms``: how long this took, to tell the step from
+        the network."""
+        t0 = time.perf_counter()
+        replies: list = [None] * len(messages)
+        steps = []  # (index, request id, _Step)
+        for k, (cid, raw) in enumerate(messages):
+            rid = None
+            try:
+                req = wire.unpack(raw, shared=shared_reader(cid in self.local, self.max_bytes))
+                rid = req.get("id")
+                got = self._dispatch(cid, req)
+                if isinstance(got, _Step):
+                    steps.append((k, rid, got))
+                else:
+                    replies[k] = self._ok(rid, got, t0)
+            except Exception as e:
+                replies[k] = failure_reply(e, rid)
+        for (k, rid, st), d in zip(steps, self._run_steps([st for _, _, st in steps])):
+            if isinstance(d, Exception):
+                replies[k] = failure_reply(d, rid)
+                continue
+            st.session.steps.append(d)
+            self.live.update(st.key, st.req, st.candidates, d, list(st.session.steps), st.session.clf)
+            replies[k] = self._ok(rid, {"decision": decision_fields(d), "together": len(steps)}, t0)
+        return replies
+
+    @staticmethod
+    def _ok(rid, reply: dict, t0: float) -> bytes:
+        return wire.pack({"ok": True, "id": rid, **reply, "server_ms": 1000 * (time.perf_counter() - t0)})
+
+    def _dispatch(self, cid: int, req: dict):
         op = req.get("op")
         if op == "metadata":
             return {"metadata": self.meta | {"sessions": self.sessions()}}
@@ -160,10 +184,11 @@ class Service:
         if op == "step":
             if name not in mine:
                 raise RequestError(f"unknown session {name!r}; call reset with it first")
-            return {"decision": self._step(cid, name, mine[name], req)}
+            return self._step(cid, name, mine[name], req)
         raise RequestError(f"op: one of metadata, reset, step; got {op!r}")
 
-    def _step(self, cid: int, name: str, s: Session, req: dict) -> dict:
+    def _step(self, cid: int, name: str, s: Session, req: dict) -> _Step:
+        """A step request, checked as far as the server can (the classifier checks the rest)."""
         from aoc_core.active import inference  # loaded already: this runs where the classifier is
 
         missing = [k for k in STEP_NEEDS if k not in req]
@@ -173,11 +198,44 @@ class Service:
         extra = {k: req[k] for k in ("box", "depth") if req.get(k) is not None}
         if extra and not isinstance(s.clf, inference.ActiveClassifier):
             raise RequestError(f"{', '.join(extra)}: not taken with several groups")
-        position = req.get("object_position")
-        d = s.clf.step(req["rgb"], req["K"], req["R_w2c"], req["t_w2c"], position, cands, **extra)
-        s.steps.append(d)
-        self.live.update(f"{cid}/{name}", req, cands, d, list(s.steps), s.clf)
-        return decision_fields(d)
+        args = (req["rgb"], req["K"], req["R_w2c"], req["t_w2c"], req.get("object_position"), cands)
+        return _Step(f"{cid}/{name}", s, req, cands, args, extra)
+
+    @staticmethod
+    def _run_steps(steps: list[_Step]) -> list:
+        """Each step's Decision, or its exception: together when the sessions are of one group's
+        classifier, one after another with several groups."""
+        from aoc_core.active import inference
+
+        if all(isinstance(st.session.clf, inference.ActiveClassifier) for st in steps):
+            calls = [(st.session.clf, (*st.args, st.extra.get("box"), st.extra.get("depth"))) for st in steps]
+            return inference.step_together(calls)
+        out = []
+        for st in steps:
+            try:
+                out.append(st.session.clf.step(*st.args, **st.extra))
+            except Exception as e:
+                out.append(e)
+        return out
+
+
+@dataclass
+class _Step:
+    """A step request that passed the server's own checks, waiting to run."""
+
+    key: str  # connection/session, as the live view names it
+    session: Session
+    req: dict
+    candidates: object
+    args: tuple  # rgb, K, R_w2c, t_w2c, object_position, candidates
+    extra: dict  # box, depth
+
+
+def failure_reply(e: Exception, rid=None) -> bytes:
+    """The one-line reply to a request that failed: what was wrong with it, or an internal error."""
+    if isinstance(e, (RequestError, wire.WireError, NoObjectFound, ValueError, TypeError)):
+        return error_reply(str(e).splitlines()[0] if str(e) else type(e).__name__, rid)
+    return error_reply(f"internal error: {type(e).__name__}: {e}", rid)
 
 
 def metadata_of(cfg: DictConfig, clf, groups: list[str]) -> dict:
@@ -236,15 +294,18 @@ def _serve_steps(conn, job: dict) -> None:
             service.open(cid, local)
         elif op == "close":
             service.close(cid)
-        if op != "message":
+        if op != "messages":
             conn.send(service.sessions(here_only=True))
             continue
-        raw = conn.recv_bytes()
+        messages = [(c, conn.recv_bytes()) for c in cid]  # several connections' messages that waited together
         step = service.live.step
-        reply = service.handle(cid, raw)
+        replies = service.handle_many(messages)
+        for reply in replies:
+            conn.send_bytes(reply)
+        # the live view's last step, and which message it came from: its frame stays in the main process
         live = service.live.entry(with_rgb=False) if service.live.step != step else None
-        conn.send_bytes(reply)
-        conn.send((service.sessions(here_only=True), live))
+        which = None if live is None else [c for c, _ in messages].index(int(live["session"].split("/")[0]))
+        conn.send((service.sessions(here_only=True), live, which))
 
 
 class StepProcess:
@@ -256,6 +317,9 @@ class StepProcess:
         self.thread = ThreadPoolExecutor(1, thread_name_prefix=f"step{index}")
         self.connections = 0  # open connections it serves
         self.sessions = 0  # sessions it holds, as it said after its last call
+        self.lock = threading.Lock()
+        self.waiting = []  # (cid, raw, future) of messages not yet sent to the process
+        self.last_seen = {}  # cid -> when its last message came
         self._start()
 
     def _start(self) -> None:
@@ -278,19 +342,21 @@ class StepProcess:
             raise RuntimeError(payload)
         return payload
 
-    def call(self, op: str, cid: int, elsewhere: int, raw: bytes | None = None, local: bool = False):
-        """``open``/``close``: None. ``message``: (reply bytes, live-view entry or None). A step
-        process that died answers an error and is started again (its connections' beliefs are lost).
-        ``local``: the connection opened comes from this machine."""
+    def call(self, op: str, cid, elsewhere: int, raws: list | None = None, local: bool = False):
+        """``open``/``close`` a connection ``cid``: None. ``messages``: ``raws`` of the connections
+        ``cid`` (a list), stepped together; (their replies, the live view's entry or None, which
+        message that entry came from). A step process that died answers an error and is started
+        again (its connections' beliefs are lost). ``local``: the connection opened comes from this machine."""
         try:
             self.conn.send((op, cid, elsewhere, local))
-            if raw is None:
+            if raws is None:
                 self.sessions = self.conn.recv()
                 return None
-            self.conn.send_bytes(raw)
-            reply = self.conn.recv_bytes()
-            self.sessions, live = self.conn.recv()
-            return reply, live
+            for raw in raws:
+                self.conn.send_bytes(raw)
+            replies = [self.conn.recv_bytes() for _ in raws]
+            self.sessions, live, which = self.conn.recv()
+            return replies, live, which
         except (EOFError, OSError):
             self.proc.join(5)
             code = self.proc.exitcode
@@ -302,7 +368,20 @@ class StepProcess:
             if op == "close":
                 return None
             error = f"internal error: the step process ended (exit code {code}); connect again"
-            return error_reply(error), None
+            return [error_reply(error)] * len(raws), None, None
+
+    def take(self) -> list:
+        """The messages waiting for this process, taken off its queue."""
+        with self.lock:
+            batch, self.waiting = self.waiting, []
+        return batch
+
+    def expected(self, batch: list) -> int:
+        """How many of this process's other connections sent a message within the last second: a
+        robot that steps in a loop, whose next message is on its way."""
+        now, have = time.monotonic(), {cid for cid, _, _ in batch}
+        with self.lock:
+            return sum(1 for cid, t in self.last_seen.items() if cid not in have and now - t < 1.0)
 
     def stop(self) -> None:
         self.conn.close()
@@ -315,7 +394,8 @@ class StepProcess:
 class StepPool:
     """The server's step processes and which connection each serves."""
 
-    def __init__(self, job: dict, n: int):
+    def __init__(self, job: dict, n: int, batch_wait_ms: float = 0.0):
+        self.batch_wait_s = batch_wait_ms / 1000.0
         self.procs = [StepProcess(job, i) for i in range(n)]
         try:
             metas = [p.ready() for p in self.procs]
@@ -343,6 +423,8 @@ class StepPool:
     async def close(self, cid: int, proc: StepProcess) -> None:
         proc.connections -= 1
         self.local.discard(cid)
+        with proc.lock:
+            proc.last_seen.pop(cid, None)
         await self._run(proc, "close", cid)
 
     async def message(self, cid: int, proc: StepProcess, raw) -> bytes:
@@ -351,17 +433,40 @@ class StepPool:
                 wire.unpack(raw)
             except wire.WireError as e:
                 return error_reply(str(e))
-        raw = bytes(raw)
-        reply, live = await self._run(proc, "message", cid, raw)
+        loop = asyncio.get_running_loop()
+        done = loop.create_future()
+        with proc.lock:
+            proc.waiting.append((cid, bytes(raw), done))
+            proc.last_seen[cid] = time.monotonic()
+        loop.run_in_executor(proc.thread, self._drain, proc, loop)
+        return await done
+
+    def _drain(self, proc: StepProcess, loop) -> None:
+        """In the process's thread: send every message waiting for it as one batch (the steps of
+        several robots run together, one pass of the networks for all). When other connections of
+        the process are stepping in a loop, wait up to ``batch_wait_ms`` for their next messages:
+        otherwise the robots would take turns, each waiting a whole step for the other's."""
+        batch = proc.take()
+        if not batch:  # an earlier drain took this message
+            return
+        deadline = time.monotonic() + self.batch_wait_s
+        while self.batch_wait_s > 0 and proc.expected(batch) and time.monotonic() < deadline:
+            time.sleep(0.0002)
+            batch += proc.take()
+        replies, live, which = proc.call(
+            "messages", [c for c, _, _ in batch], self.elsewhere(proc), [r for _, r, _ in batch]
+        )
         if live is not None:  # the frame stays in the request (or shared memory) until a browser asks for it
+            cid, raw = batch[which][:2]
             shared = shared_reader(cid in self.local, self.max_bytes)
             live["rgb"] = lambda: wire.unpack(raw, shared=shared)["rgb"]
             self.live.record(live)
-        return reply
+        for (_, _, done), reply in zip(batch, replies):
+            loop.call_soon_threadsafe(lambda d=done, r=reply: d.done() or d.set_result(r))
 
-    def _run(self, proc: StepProcess, op: str, cid: int, raw: bytes | None = None, local: bool = False):
+    def _run(self, proc: StepProcess, op: str, cid: int, local: bool = False):
         loop = asyncio.get_running_loop()
-        return loop.run_in_executor(proc.thread, lambda: proc.call(op, cid, self.elsewhere(proc), raw, local))
+        return loop.run_in_executor(proc.thread, lambda: proc.call(op, cid, self.elsewhere(proc), local=local))
 
     def stop(self) -> None:
         for p in self.procs:
@@ -430,7 +535,7 @@ def main(cfg: DictConfig) -> None:
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     job = {"cfg": OmegaConf.to_container(cfg, resolve=True), "preset": preset, "overrides": overrides}
     try:
-        pool = StepPool(job | {"sessions": s.sessions}, s.workers or cores)
+        pool = StepPool(job | {"sessions": s.sessions}, s.workers or cores, s.batch_wait_ms)
     except RuntimeError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(1)

@@ -54,7 +54,7 @@ for _ in range(repeats):
             clf.reset()
         t0 = time.perf_counter()
         clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), c)
-        out.append([time.perf_counter() - t0, clf.last_timing["server_ms"] / 1000])
+        out.append([time.perf_counter() - t0, clf.last_timing["server_ms"] / 1000, clf.last_timing["together"]])
 clf.close()  # and its shared-memory segment with it
 print(json.dumps(out))
 """
@@ -81,6 +81,7 @@ def main():
     ap.add_argument(
         "--sent-clients", default="1,4", help="clients at once, frames sent in the message (another machine)"
     )
+    ap.add_argument("--batch-wait-ms", type=float, default=None, help="serve.batch_wait_ms (default: the config's)")
     args = ap.parse_args()
     render.choose_gl_platform("auto")
     common = [f"group={args.group}", f"preset={args.preset}", f"artifacts_dir={args.artifacts}"]
@@ -124,13 +125,16 @@ def main():
         return out
 
     port = free_port()
+    wait = [] if args.batch_wait_ms is None else [f"serve.batch_wait_ms={args.batch_wait_ms}"]
     server = subprocess.Popen(
-        [sys.executable, "-m", "aoc.serve", *common, f"serve.port={port}"],
+        [sys.executable, "-m", "aoc.serve", *common, f"serve.port={port}", *wait],
         cwd=ROOT,
         stdout=subprocess.PIPE,
         text=True,
     )
     print(server.stdout.readline().strip())
+    waits = cfg.serve.batch_wait_ms if args.batch_wait_ms is None else args.batch_wait_ms
+    print(f"serve.batch_wait_ms={waits}: robots stepping in a loop on one step process are stepped together")
     # Rounds run in this order: 1 client, 4, 1, 8, 1 (per way of sending the frames). This machine's speed
     # drifts over minutes, so each round of several clients is compared with the single-client rounds just
     # before and after it, and each single-client round follows an in-process round of its own.
@@ -158,7 +162,7 @@ def main():
                 for _ in range(n)
             ]
             got = [np.array(json.loads(p.communicate()[0])) for p in procs]
-            rounds.append((mode, n, [g[:, 0] for g in got], [g[:, 1] for g in got]))
+            rounds.append((mode, n, [g[:, 0] for g in got], [g[:, 1] for g in got], [g[:, 2] for g in got]))
     finally:
         server.send_signal(signal.SIGTERM)
         server.wait(60)
@@ -176,10 +180,12 @@ def main():
     figures["serve_inprocess_median_ms"] = round(ms(local), 2)
     figures["serve_inprocess_p99_ms"] = round(ms(local, 99), 2)
     how = {"shared": "frames in shared memory", "sent": "frames in the message"}
-    for mode, n, per, _ in rounds:
+    for mode, n, per, _, together in rounds:
         allt = np.concatenate(per)
         name = f"server, {n} client{'s' if n > 1 else ''}, {how[mode]}"
         print(f"{name:<46} {ms(allt):>10.1f} {ms(allt, 99):>8.1f}   {' '.join(f'{ms(x, 99):.0f}' for x in per)}")
+        if n > 1:  # how many steps the step process ran at once, on average over the steps
+            print(f"  steps run together with others: {np.concatenate(together).mean():.2f} on average")
     for mode in how:
         ones = [r for r in rounds if r[0] == mode and r[1] == 1]
         if not ones:
@@ -193,7 +199,7 @@ def main():
         figures[f"serve_{mode}_1_clients_median_ms"] = round(ms(one), 2)
         figures[f"serve_{mode}_1_client_server_median_ms"] = round(ms(inside), 2)
         figures[f"serve_{mode}_1_client_outside_median_ms"] = round(ms(one - inside), 2)
-        for i, (m, n, per, _) in enumerate(rounds):
+        for i, (m, n, per, _, _) in enumerate(rounds):
             if m != mode or n == 1:
                 continue
             single = np.mean([ms(rounds[j][2][0], 99) for j in (i - 1, i + 1)])

@@ -182,6 +182,7 @@ serve:                 # `make serve`: the classifier of this config over a webs
   max_message_mb: 16   # a request larger than this is refused (a 640 x 480 frame with depth is about 2.2 MB)
   workers: null        # step processes, each with its own classifier and one torch thread; null: the usable cores
   sessions: 8          # independent beliefs one connection may hold
+  batch_wait_ms: 5     # a step process waits up to this for the next message of robots stepping in a loop, to step them together (0: never waits)
 record:                # simulated robot-camera recordings in the BOP format
   camera:              # RealSense D415-like colour camera at 640 x 480
     width: 640

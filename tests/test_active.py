@@ -898,3 +898,48 @@ def test_a_compact_codebook_that_spans_the_rows_steps_as_the_full_one(tiny_activ
     assert fewer.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), cands).kind in ("classify", "move")
     with pytest.raises(ValueError, match="codebook_dims"):
         inference.ActiveClassifier.from_artifacts(paths, codebook_dims=0)
+
+
+def test_steps_taken_together_decide_as_each_alone_and_a_bad_one_fails_alone(tiny_active):
+    """step_together (what the server does with robots that wait together): one pass of the networks
+    for all, each step's decision that of its classifier stepping alone, to the bit; a step with a
+    bad pose gets its own error, and a repeated view its last answer."""
+    from aoc_core.data import bop
+
+    _, out = tiny_active
+    paths = {k: out[k].path for k in ("cleanup", "render", "encoder", "codebook", "rank", "classifier")}
+    base = inference.ActiveClassifier.from_artifacts(paths, policy="belief")
+    sc = bop.scenes(out["record"].path / "bop" / "test_active")[0]
+    cands = nbv.Candidates.from_scene(sc)
+    frames = [sc.frame(i) for i in sc.im_ids[:6]]
+
+    def args(f, R=None):
+        return (f.rgb, f.K, f.R_w2c if R is None else R, f.t_w2c, f.object_position(), cands, None, None)
+
+    alone, together = [base.fork() for _ in range(3)], [base.fork() for _ in range(3)]
+    passes = []
+    trunk = base.step_encoder.trunk_map
+    base.step_encoder.trunk_map = lambda crops: passes.append(len(crops)) or trunk(crops)
+    for rnd in range(2):  # two views of each robot's object: the second decides on both
+        got = inference.step_together([(c, args(frames[3 * rnd + k])) for k, c in enumerate(together)])
+        for k, c in enumerate(alone):
+            want = c.step(*args(frames[3 * rnd + k])[:6])
+            d = got[k]
+            assert (d.kind, d.label, d.next_index) == (want.kind, want.label, want.next_index)
+            np.testing.assert_array_equal(d.probs, want.probs)
+            assert d.ambiguity == want.ambiguity and d.expected_gain.tolist() == want.expected_gain.tolist()
+            assert [(n, R.tolist(), s) for n, R, s in d.hypotheses] == [
+                (n, R.tolist(), s) for n, R, s in want.hypotheses
+            ]
+    assert passes[:2] == [3, 3]  # three robots' first crops in one pass, then their final crops in one
+    bad = frames[0].R_w2c.copy()
+    bad[0, 0] = np.nan
+    fresh = base.fork()
+    got = inference.step_together(
+        [(fresh, args(frames[1], bad)), (together[0], args(frames[3])), (together[1], args(frames[0]))]
+    )
+    assert isinstance(got[0], ValueError) and "R_w2c" in str(got[0])
+    assert got[1].repeated and got[1].label == together[0]._last.label  # frames[3] was its last view
+    assert not isinstance(got[2], Exception) and not got[2].repeated
+    with pytest.raises(ValueError, match="one step per classifier"):
+        inference.step_together([(fresh, args(frames[0])), (fresh, args(frames[1]))])

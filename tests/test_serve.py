@@ -50,7 +50,7 @@ def start(artifacts_dir, *overrides, env=None):
 
 @pytest.fixture(scope="module")
 def server(shared):
-    p, port = start(shared.artifacts)
+    p, port = start(shared.artifacts, "serve.workers=1")  # one step process: robots at once share it
     yield p, port, shared
     if p.poll() is None:
         p.send_signal(signal.SIGTERM)
@@ -78,13 +78,17 @@ def in_process(cfg, shared):
 
 
 CLIENT = """
-import json, sys
+import json, os, sys, time
+from pathlib import Path
 import numpy as np
 from aoc_client import Client
 from aoc_core.data import bop
-port, folder = sys.argv[1], sys.argv[2]
-sc = bop.BopScene(__import__("pathlib").Path(folder))
+port, folder, ready, n = sys.argv[1], sys.argv[2], Path(sys.argv[3]), int(sys.argv[4])
+sc = bop.BopScene(Path(folder))
 clf = Client(f"ws://127.0.0.1:{port}")
+(ready / str(os.getpid())).touch()  # the robots start together, once each has connected
+while len(list(ready.iterdir())) < n:
+    time.sleep(0.005)
 assert clf.shared is not None, "a client on the server's machine leaves its frames in shared memory"
 cands = {"R_w2c": np.stack([sc.camera[i]["R_w2c"] for i in sc.im_ids]),
          "t_w2c": np.stack([sc.camera[i]["t_w2c"] for i in sc.im_ids])}
@@ -95,7 +99,7 @@ for start in sc.im_ids[:4]:
     for _ in range(4):
         f = sc.frame(i)
         d = clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), cands)
-        path.append([d.kind, d.label, d.next_index, d.probs.tolist(), d.ambiguity])
+        path.append([d.kind, d.label, d.next_index, d.probs.tolist(), d.ambiguity, clf.last_timing["together"]])
         if d.kind == "classify":
             break
         i = sc.im_ids[d.next_index]
@@ -104,21 +108,43 @@ print(json.dumps(out))
 """
 
 
-def test_the_client_in_another_process_decides_as_the_in_process_classifier(server):
+def clients(port: int, sc, n: int, ready: Path) -> list:
+    """What ``n`` robots' client processes, stepping at once, decided on the scene's frames."""
+    ready.mkdir()
+    cmd = [sys.executable, "-c", CLIENT, str(port), str(sc.folder), str(ready), str(n)]
+    procs = [subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True) for _ in range(n)]
+    outs = [p.communicate(timeout=300)[0] for p in procs]
+    assert all(p.returncode == 0 for p in procs)
+    return [json.loads(o) for o in outs]
+
+
+def test_the_client_in_another_process_decides_as_the_in_process_classifier(server, tmp_path):
     p, port, shared = server
     cfg, sc = recorded(shared)
-    r = subprocess.run(
-        [sys.executable, "-c", CLIENT, str(port), str(sc.folder)], cwd=ROOT, capture_output=True, text=True
-    )
-    assert r.returncode == 0, r.stderr[-2000:]
-    remote = json.loads(r.stdout)
+    (remote,) = clients(port, sc, 1, tmp_path / "ready")
+    assert_decides_as_in_process(remote, cfg, shared, sc)
+
+
+def test_robots_stepping_at_once_are_stepped_together_and_each_decides_as_alone(server, tmp_path):
+    """Three robots in a loop on one step process: the server steps them together (one pass of the
+    networks for all), and each robot's decisions are those of the in-process classifier."""
+    p, port, shared = server
+    cfg, sc = recorded(shared)
+    paths = clients(port, sc, 3, tmp_path / "ready")
+    for remote in paths:
+        assert_decides_as_in_process(remote, cfg, shared, sc)
+    together = [view[5] for remote in paths for path in remote for view in path]
+    assert max(together) > 1, together
+
+
+def assert_decides_as_in_process(remote: list, cfg, shared, sc) -> None:
     clf = in_process(cfg, shared)
     cands = nbv.Candidates.from_scene(sc)
     moved = 0
     for start, path in zip(sc.im_ids[:4], remote):
         clf.reset()
         i = start
-        for kind, label, nxt, probs, amb in path:
+        for kind, label, nxt, probs, amb, _ in path:
             f = sc.frame(i)
             d = clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), cands)
             assert (d.kind, d.label, d.next_index) == (kind, label, nxt)

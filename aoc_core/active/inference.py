@@ -116,6 +116,21 @@ def _compiled(encoder, net):
     return enc, head
 
 
+def _posteriors_each(net, trunk) -> np.ndarray:
+    """:func:`~aoc_core.perception.classifier.predict_trunk` of several crops' trunk maps, each row
+    to the bit what its crop gets alone: the head in one pass (its arithmetic is per crop), the last
+    linear layer row by row (a matrix product of several rows rounds otherwise than one row's), so
+    that a robot's answer never depends on whose steps ran with its own."""
+    import torch
+
+    if net.training:
+        net.eval()
+    F = torch.nn.functional
+    with torch.no_grad():
+        pooled = F.adaptive_avg_pool2d(net.head(trunk), 1).flatten(1)
+        return F.softmax(torch.cat([net.fc(pooled[i : i + 1]) for i in range(len(pooled))]), 1).numpy()
+
+
 POLICY_KEYS = ("threshold", "aggregate", "confidence", "min_gain", "classifier_weight", "max_moves", "motion_cost")
 
 
@@ -288,7 +303,19 @@ class ActiveClassifier:
         first = bop.crop_square(rgb, self.last_box, self.size)
         if self.detector is not None or box is not None:
             return first
-        j, R, _ = max(self.hypotheses(first, t_obj_cam, coarse=True), key=lambda h: h[2])
+        return self._hull_crop(rgb, K, t_obj_cam, first, self._embed(first[None]))
+
+    def _embed(self, crops: np.ndarray) -> np.ndarray:
+        """Query rows ``(N, D)`` of crops in the codebooks' space (a compact codebook's basis). The
+        feature-map encoder's arithmetic is per crop, so its crops go through in one pass; others
+        (the AAE's last linear layer) one at a time, so that each row is what its crop gets alone."""
+        if self.step_encoder.kind == "mobilenet":
+            return project(self.codebooks, self.step_encoder.encode(crops))
+        return project(self.codebooks, np.concatenate([self.step_encoder.encode(c[None]) for c in crops]))
+
+    def _hull_crop(self, rgb, K, t_obj_cam, first: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """The crop of the hull's box under the best coarse hypothesis of the first crop (embedding ``z (1, D)``)."""
+        j, R, _ = max(self.hypotheses(first, t_obj_cam, z, coarse=True), key=lambda h: h[2])
         self.last_box = bop.box_from_pose(K, R, t_obj_cam, self.hulls[self.names.index(j)], self.crop_scale)
         return bop.crop_square(rgb, self.last_box, self.size)
 
@@ -301,7 +328,7 @@ class ActiveClassifier:
         coarse pass only)."""
         import torch
 
-        z = project(self.codebooks, self.step_encoder.encode(crop[None])) if z is None else z
+        z = self._embed(crop[None]) if z is None else z
         z = torch.from_numpy(np.asarray(z, np.float32)[0])
         zq = z.to(self._rows[0].dtype)  # the searches in the rows' type; the similarities returned in float32
         fix = axis_correction(t_obj_cam)
@@ -390,41 +417,57 @@ class ActiveClassifier:
         R_m2c, similarity), the view's ambiguity and the classifier's posteriors, with the pose.
         Without ``memory`` it depends on the picture and the pose alone. ``object_position`` None:
         found in ``depth (H, W)`` metres (:meth:`locate`), unless a detector gives the box."""
-        with self._threads():
-            return self._observe(rgb, K, R_w2c, t_w2c, object_position, box, depth)
+        (obs,) = observe_together([(self, (rgb, K, R_w2c, t_w2c, object_position, box, depth))])
+        if isinstance(obs, Exception):
+            raise obs
+        return obs
 
-    def _observe(self, rgb, K, R_w2c, t_w2c, object_position, box, depth) -> dict:
+    def _place(self, rgb, K, R_w2c, t_w2c, object_position, box, depth) -> dict:
+        """A view before any network: where the object is, and its first crop (``rough``: from the
+        bounding sphere, to be refined by the hull's box)."""
         if object_position is None:
             if depth is None:
                 raise ValueError("give the object's position (world, metres) or a depth image to find it in")
             object_position, found_box = self.locate(np.asarray(depth, np.float32), K, R_w2c, t_w2c)
             box = found_box if box is None and self.detector is None else box
-        R_c2w, centre = R_w2c.T, -R_w2c.T @ t_w2c
         t_obj = R_w2c @ object_position + t_w2c
-        fix = axis_correction(t_obj)
-        crop = self.crop(rgb, K, t_obj, box)
-        if self.shared:
-            trunk = self.step_encoder.trunk_map(crop[None])
-            z, probs = self.step_encoder.query_rows(trunk), classifier.predict_trunk(self.step_net, trunk)[0]
-        else:
-            z, probs = self.step_encoder.encode(crop[None]), classifier.predict(self.step_net, crop[None])[0]
-        z = project(self.codebooks, z)  # in the codebooks' space (a compact codebook's basis)
-        hyps = self.hypotheses(crop, t_obj, z)
-        if self.memory:
-            self._views.append((z[0], R_w2c, fix))
-            self._pool += [(n, R_c2w @ R) for n, R, _ in hyps]
-            hyps = self.verified_hypotheses(R_w2c)
+        self.last_box = self.first_box(rgb, K, t_obj, box)
         return {
-            "crop": crop,
+            "rgb": rgb,
+            "K": K,
+            "t_obj": t_obj,
+            "crop": bop.crop_square(rgb, self.last_box, self.size),
+            "rough": self.detector is None and box is None,
+            "R_c2w": R_w2c.T,
+            "R_w2c": R_w2c,
+            "centre": -R_w2c.T @ t_w2c,
+            "target": np.asarray(object_position, float),
+            "fix": axis_correction(t_obj),
+        }
+
+    def _encode(self, crops: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Query rows in the codebooks' space and the classifier's posteriors of ``(N, S, S, 3)``
+        crops: one trunk pass for both when they share it."""
+        if self.shared:
+            trunk = self.step_encoder.trunk_map(crops)
+            z, probs = self.step_encoder.query_rows(trunk), _posteriors_each(self.step_net, trunk)
+            return project(self.codebooks, z), probs
+        probs = np.concatenate([classifier.predict(self.step_net, c[None]) for c in crops])  # one at a time, as _embed
+        return self._embed(crops), probs
+
+    def _finish(self, v: dict, z: np.ndarray, probs: np.ndarray) -> dict:
+        """What :meth:`observe` says of a placed view whose final crop has embedding ``z (1, D)``."""
+        hyps = self.hypotheses(v["crop"], v["t_obj"], z)
+        if self.memory:
+            self._views.append((z[0], v["R_w2c"], v["fix"]))
+            self._pool += [(n, v["R_c2w"] @ R) for n, R, _ in hyps]
+            hyps = self.verified_hypotheses(v["R_w2c"])
+        keys = ("crop", "R_c2w", "R_w2c", "centre", "target", "fix")
+        return {k: v[k] for k in keys} | {
             "z": z[0],
             "hypotheses": hyps,
-            "ambiguity": self.view_ambiguity(hyps, R_c2w, centre, object_position),
+            "ambiguity": self.view_ambiguity(hyps, v["R_c2w"], v["centre"], v["target"]),
             "probs": probs,
-            "R_c2w": R_c2w,
-            "R_w2c": R_w2c,
-            "centre": centre,
-            "target": np.asarray(object_position, float),
-            "fix": fix,
         }
 
     def step(
@@ -446,6 +489,13 @@ class ActiveClassifier:
         Every argument is checked first (:mod:`aoc_core.active.checks`: one line naming what is wrong). A
         view already seen since :meth:`reset` (the same picture, or a pose within 5 mm and 1 degree
         of one) adds no evidence: the last decision comes back again, with ``repeated=True``."""
+        (d,) = step_together([(self, (rgb, K, R_w2c, t_w2c, object_position, candidates, box, depth))])
+        if isinstance(d, Exception):
+            raise d
+        return d
+
+    def _checked(self, rgb, K, R_w2c, t_w2c, object_position, candidates, box, depth) -> tuple:
+        """A step's arguments, each checked (one line naming what is wrong)."""
         rgb = checks.image(rgb)
         K = checks.intrinsics(K)
         R_w2c = checks.rotation(R_w2c)
@@ -459,13 +509,14 @@ class ActiveClassifier:
                 "object_position: give the object's position (world, metres) or a depth image to find it in"
             )
         box = checks.box(box, rgb.shape[:2])
-        centre, digest = -R_w2c.T @ t_w2c, picture_digest(rgb)
+        return rgb, K, R_w2c, t_w2c, object_position, candidates, box, depth
+
+    def _repeat(self, R_w2c: np.ndarray, t_w2c: np.ndarray, digest: bytes) -> Decision | None:
+        """The last decision again when this view was seen since :meth:`reset`, else None."""
+        centre = -R_w2c.T @ t_w2c
         if self._last is not None and any(self._same_view(R_w2c, centre, digest, *seen) for seen in self._seen):
             return replace(self._last, repeated=True)
-        obs = self.observe(rgb, K, R_w2c, t_w2c, object_position, box, depth)
-        self._last = self.decide(obs, candidates, obs["target"])
-        self._seen.append((R_w2c, centre, digest))
-        return self._last
+        return None
 
     @staticmethod
     def _same_view(R, centre, digest, R0, centre0, digest0) -> bool:
@@ -498,3 +549,75 @@ class ActiveClassifier:
         k = int(np.argmax(d.probs))
         d.label, d.confidence = self.names[k], float(d.probs[k])
         return d
+
+
+# ---------------------------------------------------------------------- several views at once
+def observe_together(views: list[tuple[ActiveClassifier, tuple]]) -> list:
+    """:meth:`ActiveClassifier.observe` of several views, each ``(classifier, its arguments)``, the
+    classifiers forks of one (the same networks and tables, beliefs of their own). The networks run
+    once for all of them: one trunk pass over the first crops, one over the final crops. Each
+    view's result is the one it gets alone, to the bit (a sample's arithmetic does not depend on
+    the batch); a view that cannot be observed gets its exception in its place."""
+    if not views:
+        return []
+    lead = views[0][0]
+    if any(c.step_encoder is not lead.step_encoder or c.step_net is not lead.step_net for c, _ in views):
+        raise ValueError("observe_together: the classifiers must be forks of one")
+    out: list = [None] * len(views)
+    placed = []
+    with lead._threads():
+        for k, (clf, args) in enumerate(views):
+            try:
+                placed.append((k, clf, clf._place(*args)))
+            except Exception as e:  # this view's alone
+                out[k] = e
+        rough = [(k, clf, v) for k, clf, v in placed if v["rough"]]
+        if rough:  # the hull's box under the first crop's best coarse hypothesis
+            z = lead._embed(np.stack([v["crop"] for _, _, v in rough]))
+            for i, (k, clf, v) in enumerate(rough):
+                try:
+                    v["crop"] = clf._hull_crop(v["rgb"], v["K"], v["t_obj"], v["crop"], z[i : i + 1])
+                except Exception as e:
+                    out[k] = e
+        placed = [(k, clf, v) for k, clf, v in placed if out[k] is None]
+        if placed:
+            z, probs = lead._encode(np.stack([v["crop"] for _, _, v in placed]))
+            for i, (k, clf, v) in enumerate(placed):
+                try:
+                    out[k] = clf._finish(v, z[i : i + 1], probs[i])
+                except Exception as e:
+                    out[k] = e
+    return out
+
+
+def step_together(steps: list[tuple[ActiveClassifier, tuple]]) -> list:
+    """:meth:`ActiveClassifier.step` of several classifiers at once, each ``(classifier, (rgb, K,
+    R_w2c, t_w2c, object_position, candidates, box, depth))``: what a server does with the
+    requests of several robots that wait together. Their views are observed together
+    (:func:`observe_together`); each decides alone. Each result is a
+    :class:`Decision`, or the exception of that step alone."""
+    if len({id(clf) for clf, _ in steps}) < len(steps):
+        raise ValueError("step_together: one step per classifier (a classifier's steps follow each other)")
+    out: list = [None] * len(steps)
+    todo = []
+    for k, (clf, args) in enumerate(steps):
+        try:
+            args = clf._checked(*args)
+            digest = picture_digest(args[0])
+            out[k] = clf._repeat(args[2], args[3], digest)
+            if out[k] is None:
+                todo.append((k, clf, args, digest))
+        except Exception as e:
+            out[k] = e
+    seen = observe_together([(clf, args[:5] + args[6:]) for _, clf, args, _ in todo])
+    for (k, clf, args, digest), obs in zip(todo, seen):
+        if isinstance(obs, Exception):
+            out[k] = obs
+            continue
+        try:
+            clf._last = clf.decide(obs, args[5], obs["target"])
+            clf._seen.append((args[2], -args[2].T @ args[3], digest))
+            out[k] = clf._last
+        except Exception as e:
+            out[k] = e
+    return out

@@ -198,6 +198,7 @@ RULES: dict[str, object] = {
     "serve.max_message_mb": Number(float, 0.1, 1024.0),
     "serve.workers": Number(int, 1, 256, null=True),
     "serve.sessions": Number(int, 1, 1024),
+    "serve.batch_wait_ms": Number(float, 0.0, 1000.0),
 }
 
 _MISSING = object()

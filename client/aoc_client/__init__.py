@@ -73,7 +73,8 @@ class Client:
     independent belief on the same connection. ``shared_memory``: leave frames in shared memory
     instead of sending their bytes; by default, when the server is on this machine (a loopback
     URL) and takes them. ``last_timing``: the last call's round trip and the server's time in it
-    (ms); the rest is the network's and the messages'."""
+    (ms), the rest the network's and the messages', and after a step how many robots' steps the server
+    ran together with it (``together``)."""
 
     def __init__(
         self, url: str = "ws://127.0.0.1:8765", api_key=None, session=None, timeout: float = 60.0, shared_memory=None
@@ -92,7 +93,7 @@ class Client:
         self.session, self.timeout = session, timeout
         self._ids = itertools.count(1)
         # of the last call: its round trip and the server's share of it, in milliseconds
-        self.last_timing = {"round_trip_ms": None, "server_ms": None}
+        self.last_timing = {"round_trip_ms": None, "server_ms": None, "together": None}
         self.shared = None
         if shared_memory is None:  # on the server's own machine, when the server takes it
             shared_memory = _loopback(url) and os.path.isdir(wire.SHARED_DIR)
@@ -107,7 +108,11 @@ class Client:
         t0 = time.perf_counter()
         self.ws.send(pack(request if self.shared is None else self.shared.put(request)))
         reply = unpack(self.ws.recv(timeout=self.timeout))
-        self.last_timing = {"round_trip_ms": 1000 * (time.perf_counter() - t0), "server_ms": reply.get("server_ms")}
+        self.last_timing = {
+            "round_trip_ms": 1000 * (time.perf_counter() - t0),
+            "server_ms": reply.get("server_ms"),
+            "together": reply.get("together"),  # a step: how many robots' steps the server ran at once
+        }
         if not reply.get("ok") and self.shared is not None and reply.get("error", "").startswith("shared memory:"):
             self.shared.close()  # e.g. a server in a container of its own: send the bytes from now on
             self.shared = None
