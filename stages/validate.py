@@ -20,6 +20,7 @@ from tqdm import tqdm
 
 from aoc_core.data import artifacts, bop, report, store
 from aoc_core.perception import validation
+from aoc_core.runner import shards
 from aoc_core.sim import render
 
 # the classifier (torch, Lightning) is imported where the stage runs: the runner imports every stage to read
@@ -68,9 +69,13 @@ def run(ctx) -> dict:
             "map to an object; map them, or list them in validate.ignore_obj_ids to leave them out"
         )
     total = sum(len(s.im_ids) for s in scenes)
+
+    def mapper(fn, units):  # the scenes in the stage's worker processes (the tabletop detector is most of the time)
+        return shards.map_units(fn, units, ctx.workers)
+
     with tqdm(total=total, desc="validate", unit="frame", disable=not ctx.progress) as bar:
         got = validation.recorded_crops(
-            scenes, obj_ids, names, labels, hulls, c, model_info["size"], settings.crop_scale, bar=bar
+            scenes, obj_ids, names, labels, hulls, c, model_info["size"], settings.crop_scale, bar=bar, mapper=mapper
         )
     if not got.crops:
         raise ValueError(f"{split}: no annotated object of the group ({sorted(obj_ids)}) in any frame")

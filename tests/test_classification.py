@@ -141,6 +141,27 @@ def test_validate_reports_buckets_and_confusion(tiny):
     assert det["n"] == 16 and det["missed"] == 0 and det["median_iou"] > 0.7 and det["median_position_error_m"] < 0.05
 
 
+def test_validate_crops_the_same_in_one_process_or_two(tiny):
+    """The validate stage computes its scenes in its worker processes: the crops, their truth,
+    ambiguity and rows, and the tabletop detector's figures are those of one process, in order."""
+    from aoc_core.data import artifacts
+    from aoc_core.perception import validation
+    from aoc_core.runner import shards
+
+    runner, out = tiny
+    c = OmegaConf.create({"crop": "pose", "detector": True, "ignore_obj_ids": []})
+    names = ["strawberry", "blueberry"]
+    labels = {n: (g["direction"][:], g["ambiguity"][:]) for n in names for g in [artifacts.rank(out["rank"].path, n)]}
+    hulls = {k + 1: artifacts.hull(out["cleanup"].path, n) for k, n in enumerate(names)}
+    scenes = bop.scenes(out["record"].path / "bop" / "test_classification")
+    args = (scenes, {1: names[0], 2: names[1]}, names, labels, hulls, c, 64, 1.2)
+    one = validation.recorded_crops(*args)
+    two = validation.recorded_crops(*args, mapper=lambda fn, units: shards.map_units(fn, units, 2))
+    assert len(one.crops) == 16 and len(one.found) == 16
+    np.testing.assert_array_equal(np.stack(one.crops), np.stack(two.crops))
+    assert (one.truth, one.ambiguity, one.rows, one.found) == (two.truth, two.ambiguity, two.rows, two.found)
+
+
 def test_validate_reads_the_users_own_recordings(tiny, tmp_path):
     """Recordings from elsewhere: a BOP split folder and an obj_id -> object map."""
     import shutil

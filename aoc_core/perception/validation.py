@@ -35,35 +35,59 @@ def unmapped_ids(scenes, obj_ids: dict, ignored: set) -> list[int]:
 
 
 def recorded_crops(
-    scenes, obj_ids: dict, names: list, labels: dict, hulls: dict, c, size: int, crop_scale: float, bar=None
+    scenes, obj_ids: dict, names: list, labels: dict, hulls: dict, c, size: int, crop_scale: float, bar=None, mapper=map
 ):
     """The :class:`Crops` of every annotated object in ``scenes`` (:class:`~aoc_core.data.bop.BopScene`),
     ``c`` the ``validate`` config (``crop``, ``detector``, ``ignore_obj_ids``), ``labels[name]`` the
-    rank's ``(directions, ambiguity)``, ``hulls[obj_id]`` the cleaned hulls."""
+    rank's ``(directions, ambiguity)``, ``hulls[obj_id]`` the cleaned hulls. ``mapper(fn, units)``:
+    how the scenes are computed, e.g. in several processes (the result is the same: each scene's
+    crops depend on that scene alone, and they are put together in the scenes' order)."""
     if c.crop not in ("pose", "mask"):
         raise ValueError(f"validate.crop must be 'pose' or 'mask', got {c.crop!r}")
-    detect = bop.known_pose_detector(hulls, crop_scale)
-    ignored = {int(i) for i in (c.get("ignore_obj_ids") or [])}
+    job = {
+        "obj_ids": dict(obj_ids),
+        "names": list(names),
+        "labels": labels,
+        "hulls": hulls,
+        "crop": c.crop,
+        "detector": bool(c.detector),
+        "ignored": sorted(int(i) for i in (c.get("ignore_obj_ids") or [])),
+        "size": size,
+        "crop_scale": crop_scale,
+    }
     out = Crops()
-    for sc in scenes:
-        check = bool(c.detector) and (sc.folder / "depth").is_dir() and (sc.folder / "mask_visib").is_dir()
-        for frame in sc.frames(depth=check):
-            if check and len(frame.gt) == 1:
-                out.found.append(detector_check(sc, frame))
-            for j, ann in enumerate(frame.gt):
-                if ann.obj_id in ignored:
-                    continue
-                if c.crop == "pose":
-                    box = detect(frame, ann)
-                else:
-                    box = bop.box_from_mask(np.asarray(_mask(sc, frame.im_id, j)), crop_scale)
-                name = obj_ids[ann.obj_id]
-                out.crops.append(bop.crop_square(frame.rgb, box, size))
-                out.truth.append(names.index(name))
-                out.ambiguity.append(float(nbv.view_ambiguity(*labels[name], bop.view_direction(ann.R_m2c, ann.t_m2c))))
-                out.rows.append({"scene": sc.folder.name, "im_id": frame.im_id, "object": name})
-            if bar is not None:
-                bar.update(1)
+    for sc, part in zip(scenes, mapper(scene_crops, [job | {"folder": str(sc.folder)} for sc in scenes])):
+        for key in ("crops", "truth", "ambiguity", "rows", "found"):
+            getattr(out, key).extend(getattr(part, key))
+        if bar is not None:
+            bar.update(len(sc.im_ids))
+    return out
+
+
+def scene_crops(unit: dict) -> Crops:
+    """The :class:`Crops` of one scene folder (a unit of :func:`recorded_crops`, plain data)."""
+    from pathlib import Path
+
+    sc = bop.BopScene(Path(unit["folder"]))
+    detect = bop.known_pose_detector(unit["hulls"], unit["crop_scale"])
+    names, obj_ids, labels = unit["names"], unit["obj_ids"], unit["labels"]
+    out = Crops()
+    check = unit["detector"] and (sc.folder / "depth").is_dir() and (sc.folder / "mask_visib").is_dir()
+    for frame in sc.frames(depth=check):
+        if check and len(frame.gt) == 1:
+            out.found.append(detector_check(sc, frame))
+        for j, ann in enumerate(frame.gt):
+            if ann.obj_id in unit["ignored"]:
+                continue
+            if unit["crop"] == "pose":
+                box = detect(frame, ann)
+            else:
+                box = bop.box_from_mask(np.asarray(_mask(sc, frame.im_id, j)), unit["crop_scale"])
+            name = obj_ids[ann.obj_id]
+            out.crops.append(bop.crop_square(frame.rgb, box, unit["size"]))
+            out.truth.append(names.index(name))
+            out.ambiguity.append(float(nbv.view_ambiguity(*labels[name], bop.view_direction(ann.R_m2c, ann.t_m2c))))
+            out.rows.append({"scene": sc.folder.name, "im_id": frame.im_id, "object": name})
     return out
 
 
