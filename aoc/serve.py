@@ -453,9 +453,12 @@ class StepPool:
         while self.batch_wait_s > 0 and proc.expected(batch) and time.monotonic() < deadline:
             time.sleep(0.0002)
             batch += proc.take()
-        replies, live, which = proc.call(
-            "messages", [c for c, _, _ in batch], self.elsewhere(proc), [r for _, r, _ in batch]
-        )
+        try:
+            replies, live, which = proc.call(
+                "messages", [c for c, _, _ in batch], self.elsewhere(proc), [r for _, r, _ in batch]
+            )
+        except Exception as e:  # never leave a robot waiting for a reply that will not come
+            replies, live = [failure_reply(RuntimeError(f"{type(e).__name__}: {e}"))] * len(batch), None
         if live is not None:  # the frame stays in the request (or shared memory) until a browser asks for it
             cid, raw = batch[which][:2]
             shared = shared_reader(cid in self.local, self.max_bytes)
