@@ -109,6 +109,7 @@ class Service:
         self.lock = threading.Lock()
         self.live = liveview.LiveState()
         self.elsewhere = 0  # sessions held by the server's other step processes
+        self.live_cid = None  # the connection of the live view's last step
 
     def open(self, cid: int, local: bool = False) -> None:
         with self.lock:
@@ -155,7 +156,8 @@ class Service:
                 replies[k] = failure_reply(d, rid)
                 continue
             st.session.steps.append(d)
-            self.live.update(st.key, st.req, st.candidates, d, list(st.session.steps), st.session.clf)
+            self.live.update(f"{st.cid}/{st.name}", st.req, st.args[5], d, list(st.session.steps), st.session.clf)
+            self.live_cid = st.cid  # the connection whose step the live view shows
             replies[k] = self._ok(rid, {"decision": decision_fields(d), "together": len(steps)}, t0)
         return replies
 
@@ -199,7 +201,7 @@ class Service:
         if extra and not isinstance(s.clf, inference.ActiveClassifier):
             raise RequestError(f"{', '.join(extra)}: not taken with several groups")
         args = (req["rgb"], req["K"], req["R_w2c"], req["t_w2c"], req.get("object_position"), cands)
-        return _Step(f"{cid}/{name}", s, req, cands, args, extra)
+        return _Step(cid, name, s, req, args, extra)
 
     @staticmethod
     def _run_steps(steps: list[_Step]) -> list:
@@ -223,10 +225,10 @@ class Service:
 class _Step:
     """A step request that passed the server's own checks, waiting to run."""
 
-    key: str  # connection/session, as the live view names it
+    cid: int  # the connection
+    name: str  # its session
     session: Session
     req: dict
-    candidates: object
     args: tuple  # rgb, K, R_w2c, t_w2c, object_position, candidates
     extra: dict  # box, depth
 
@@ -304,7 +306,7 @@ def _serve_steps(conn, job: dict) -> None:
             conn.send_bytes(reply)
         # the live view's last step, and which message it came from: its frame stays in the main process
         live = service.live.entry(with_rgb=False) if service.live.step != step else None
-        which = None if live is None else [c for c, _ in messages].index(int(live["session"].split("/")[0]))
+        which = None if live is None else [c for c, _ in messages].index(service.live_cid)
         conn.send((service.sessions(here_only=True), live, which))
 
 
