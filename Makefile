@@ -25,7 +25,7 @@ RUN_ARGS = $(CONF) workers=$(WORKERS) $(if $(FORCE),force=$(FORCE))
 export AOC_ARGS = $(ARGS)
 RUN = $(PY) -m aoc.run $(RUN_ARGS)
 
-.PHONY: help serve bench-serve setup demo test test-fast lint format docs picture reference all dry-run sweep summary groups report results hypotheses train_aae bench bench-render bench-rank bench-encoder bench-active bench-codebook bench-scale clean $(STAGES)
+.PHONY: help serve bench-serve setup demo test test-fast lint format docs picture reference all dry-run sweep summary groups report results hypotheses train_aae bench bench-render bench-rank bench-encoder bench-active bench-codebook bench-plan bench-scale clean $(STAGES)
 
 help:  ## list the targets
 	@echo "make setup                 create .venv and install the project (idempotent)"
@@ -53,6 +53,7 @@ help:  ## list the targets
 	@echo "make bench-encoder         encoders side by side: same-pose gap and margin on mustard_ideal, bottles, foodboxes; encode time"
 	@echo "make bench-active          classifier training images/s, inference step latency, wall time of every stage"
 	@echo "make bench-codebook        compact codebooks (active.codebook_dims): bytes, same decisions, step latency over GROUPS"
+	@echo "make bench-plan            how the belief plans its next view (active.plan): offline replays over GROUPS"
 	@echo "make bench-scale           step latency and memory against the groups loaded (SCALE_GROUPS, first 1, 2, 6), log-log plot"
 	@echo "make bench                 every benchmark"
 	@echo "make clean                 remove ARTIFACTS (default: artifacts/)"
@@ -169,10 +170,13 @@ bench-serve: setup
 bench-codebook: setup
 	$(PY) -m bench.bench_codebook --groups $(GROUPS) --preset $(PRESET) --artifacts "$(ART)" $(ARGS)
 
+bench-plan: setup
+	$(PY) -m bench.bench_plan --groups $(GROUPS) --preset $(PRESET) --artifacts "$(ART)" $(ARGS)
+
 bench-scale: setup
 	$(PY) -m bench.bench_scale --preset $(PRESET) --artifacts "$(ART)" $(if $(SCALE_GROUPS),--groups $(SCALE_GROUPS))
 
-bench: bench-render bench-rank bench-encoder bench-active bench-serve bench-codebook bench-scale
+bench: bench-render bench-rank bench-encoder bench-active bench-serve bench-codebook bench-plan bench-scale
 
 clean:
 	rm -rf "$(ART)"/*/

@@ -137,7 +137,9 @@ active:                # active classification (inference loop, next best view, 
   evidence: joint      # belief: joint: the codebooks' likelihoods weigh the objects as well as the orientations | classifier: only the
                        #   classifier weighs the objects, the codebooks rank each object's orientations | weighted: what the
                        #   codebooks say on the objects counts times 1 - the view's ambiguity, as the classifier's does
-  plan: posterior      # belief: the next view's expected gain under the whole posterior | top_k: each object's top_k hypotheses, equally
+  plan: posterior      # belief: the next view's expected gain under the whole posterior | top_k: each object's top_k hypotheses,
+                       #   equally | mixture: half each | tempered: the posterior to the power 1 / plan_temperature
+  plan_temperature: 2.0   # belief, plan=tempered: > 1 flattens a sharp orientation posterior before the next view is chosen
   top_k: 3             # orientation hypotheses per object's codebook
   codebook_dims: null  # hold the codebooks' rows in this many principal directions of the group's rows (null: all the encoder's)
   codebook_dtype: float32   # the rows' type in memory: float32 | float16 (half the bytes; the similarities are still float32)

@@ -84,6 +84,7 @@ class Toy:
             Codebook(np.eye(len(R), 8, dtype=np.float32), R),
         ]
         self.temperature = 0.05
+        self.top_k = 3
 
     def world_hypotheses(self, hyps, R_c2w):
         return np.array([self.names.index(h[0]) for h in hyps]), np.stack([R_c2w @ h[1] for h in hyps])
@@ -777,6 +778,37 @@ def test_belief_evidence_classifier_leaves_the_objects_to_the_classifier():
         pol.reset()
         pol.update(toy, toy.view(cands, i, [0.5, 0.5], 0.9) | {"z": view["z"]})
         assert pol.probs_of(toy)[0] == pytest.approx(expected, abs=1e-6)
+
+
+def test_belief_plans_under_flattened_orientations_but_keeps_each_objects_share():
+    """plan=tempered: each object's orientations to the power 1 / plan_temperature, its share of the
+    posterior kept; mixture: half its orientation posterior, half its top_k equally; top_k: every
+    object's top_k equally; posterior: the posterior itself (the same as tempered at 1)."""
+    toy, cands = Toy(), nbv.sphere_candidates([0, 0, 0], 0.5, [0.0], 8)
+    R, dirs = toy.codebooks[0].R, toy.labels[0][0]
+    toy.labels = [(dirs, np.full(len(dirs), 0.3))] * 2  # every view: the classifier's word counts 0.7
+    view = toy.view(cands, 0, [0.9, 0.1], 0.3) | {"z": toy.codebooks[0].embeddings[0]}  # entry 0 matches
+    view["R_c2w"], view["R_w2c"] = np.eye(3), np.eye(3)
+    view["hypotheses"] = [(n, R[i], 0.9) for n in ("a", "b") for i in (0, 5)]  # per object: entry 0, entry 5
+    weights = {}
+    for plan, t in (("posterior", 4.0), ("tempered", 1.0), ("tempered", 4.0), ("mixture", 4.0), ("top_k", 4.0)):
+        pol = policy.BeliefPolicy(plan=plan, plan_temperature=t, trusted_below=1.0)
+        pol.reset()
+        pol.update(toy, view)
+        weights[plan, t] = pol.planning_weights(toy)
+    post = weights["posterior", 4.0]
+    mass = np.array([post[:2].sum(), post[2:].sum()])
+    assert mass[0] > 0.75 and post[0] / post[1] == pytest.approx(np.exp(1 / toy.temperature), rel=1e-6)
+    np.testing.assert_allclose(weights["tempered", 1.0], post, rtol=1e-9)
+    tempered = weights["tempered", 4.0]
+    np.testing.assert_allclose([tempered[:2].sum(), tempered[2:].sum()], mass, rtol=1e-9)
+    assert tempered[0] / tempered[1] == pytest.approx(np.exp(1 / toy.temperature / 4.0), rel=1e-6)
+    mixture = weights["mixture", 4.0]
+    np.testing.assert_allclose(mixture[:2], mass[0] * 0.5 * (post[:2] / mass[0] + 0.5), rtol=1e-9)
+    np.testing.assert_allclose(weights["top_k", 4.0], 0.25)  # top_k 3 >= 2 hypotheses per object
+    for bad in (0.0, -1.0):
+        with pytest.raises(ValueError, match="plan_temperature"):
+            policy.make("belief", plan="tempered", plan_temperature=bad)
 
 
 def test_belief_trusts_the_classifier_only_on_views_like_its_training_views():

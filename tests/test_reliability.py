@@ -368,6 +368,8 @@ def test_number_rule_names_the_argument():
         ("record.trajectories.active.azimuths=0", "record.trajectories.active.azimuths: must be an integer >= 1"),
         ("seed=1e20", "seed: must be an integer >= 0 and <= 4.29497e+09, got 1e+20"),
         ("active.candidates.elevations_deg=[]", "active.candidates.elevations_deg: must be a non-empty list"),
+        ("active.plan_temperature=0", "active.plan_temperature: must be a number >= 1e-12, got 0"),
+        ("active.plan=flat", "active.plan: must be one of posterior, top_k, mixture, tempered, got 'flat'"),
     ],
 )
 def test_values_the_schema_used_to_let_through_are_one_line_naming_the_key(override, message):

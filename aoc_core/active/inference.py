@@ -141,6 +141,7 @@ def policy_options(active, trusted_below: float) -> dict:
         "trusted_below": trusted_below,
         "evidence": active["evidence"],
         "plan": active["plan"],
+        "plan_temperature": active["plan_temperature"],
     }
 
 

@@ -19,7 +19,9 @@ loop's limits (moves, revisits, motion cost, when to stop) are the policy's own 
   was trained). It classifies when the top class reaches ``confidence``; otherwise it moves
   to the candidate with the largest expected gain in the probability of a correct decision (the
   chance that the view is discriminative under the belief, times what is still uncertain), less
-  ``motion_cost`` per metre, and stops when no candidate's gain reaches ``min_gain``.
+  ``motion_cost`` per metre, and stops when no candidate's gain reaches ``min_gain``. The gain is
+  taken under the posterior itself (``plan="posterior"``) or under flatter weights of each
+  object's orientations (``tempered``, ``mixture``, ``top_k``: :meth:`BeliefPolicy.planning_weights`).
 - :class:`RandomPolicy`: another policy's evidence and stop rule, a seeded random next view (the
   baseline every next-view choice is measured against); :class:`GivenNextView`: the same with the
   next views given in order (the truly least ambiguous first: a next-view choice that knew the truth).
@@ -152,7 +154,10 @@ class BeliefPolicy:
     # joint: the codebooks' likelihoods weigh the objects too | classifier: they rank each object's orientations
     # only | weighted: they weigh the objects by 1 - the view's ambiguity, as the classifier's posteriors are
     evidence: str = "joint"
-    plan: str = "posterior"  # the next view under: the whole posterior | top_k: each object's top_k hypotheses, equally
+    # the next view under: the whole posterior | top_k: each object's top_k hypotheses, equally |
+    # mixture: half each | tempered: the posterior to the power 1 / plan_temperature
+    plan: str = "posterior"
+    plan_temperature: float = 2.0
     name = "belief"
 
     def reset(self) -> None:
@@ -254,6 +259,31 @@ class BeliefPolicy:
             logp = logp + self._class_log_evidence(J)[self.objs]
         return _softmax(logp)
 
+    def planning_weights(self, tables) -> np.ndarray:
+        """``(H,)``: the weights of the pooled hypotheses that the next view is planned under.
+        ``tempered`` and ``mixture`` keep each object's share of the posterior and flatten only
+        its orientations: a few views of a shared side make the codebooks sure of a wrong
+        orientation (a box turned half round looks the same there), and a next view chosen for
+        that orientation alone shows the shared side again."""
+        post = self.hypothesis_posterior(tables)
+        if self.plan == "posterior":
+            return post
+        out = np.zeros_like(post)
+        for j in range(len(tables.names)):
+            sel = np.flatnonzero(self.objs == j)
+            if not len(sel):
+                continue
+            mass, within = post[sel].sum(), post[sel] / max(post[sel].sum(), 1e-300)
+            top = np.zeros(len(sel))  # its top_k hypotheses, equally
+            top[np.argsort(-within, kind="stable")[: tables.top_k]] = 1.0 / min(tables.top_k, len(sel))
+            if self.plan == "top_k":  # every object's top_k equally, whatever its posterior
+                out[sel] = top
+            elif self.plan == "mixture":
+                out[sel] = mass * 0.5 * (within + top)
+            else:  # tempered
+                out[sel] = mass * _softmax(np.log(np.maximum(within, 1e-300)) / self.plan_temperature)
+        return out / out.sum()
+
     def probs_of(self, tables) -> np.ndarray:
         return np.bincount(self.objs, weights=self.hypothesis_posterior(tables), minlength=len(tables.names))
 
@@ -266,13 +296,7 @@ class BeliefPolicy:
             or len(self.views) > self.max_moves
         ):
             return Choice("classify", probs)
-        post = self.hypothesis_posterior(tables)
-        if self.plan == "top_k":  # each object's top_k hypotheses, equally: robust to a confident wrong orientation
-            w = np.zeros_like(post)
-            for j in range(len(tables.names)):
-                sel = np.flatnonzero(self.objs == j)
-                w[sel[np.argsort(-post[sel], kind="stable")[: tables.top_k]]] = 1.0
-            post = w / w.sum()
+        post = self.planning_weights(tables)
         discriminative = post @ (1.0 - self._label_ambiguity(tables, candidates.centres, target))
         gain = discriminative * (1.0 - probs.max())
         value = gain - self.motion_cost * np.linalg.norm(candidates.centres - self.views[-1]["centre"], axis=1)
@@ -342,7 +366,8 @@ OPTION_RULES = {
     "confidence": (0.0, 1.0, False, None), "min_gain": (None, None, False, None),
     "classifier_weight": (0.0, None, False, None), "max_moves": (0, None, True, None),
     "motion_cost": (0.0, None, False, None), "temperature": (0.0, None, False, None),
-    "aggregate": (None, None, False, ("mean", "max")), "plan": (None, None, False, ("posterior", "top_k")),
+    "aggregate": (None, None, False, ("mean", "max")), "plan_temperature": (0.0, None, False, None),
+    "plan": (None, None, False, ("posterior", "top_k", "mixture", "tempered")),
     "evidence": (None, None, False, ("joint", "classifier", "weighted")), "fuse": (None, None, False, (True, False)),
 }  # fmt: skip
 
@@ -357,7 +382,7 @@ def check_options(options: dict) -> None:
         if words is not None:
             checks.choice(v, k, words)
         elif not (k == "temperature" and v is None):
-            checks.number(v, k, lo, hi, integer=integer, open_lo=k in ("confidence", "temperature"))
+            checks.number(v, k, lo, hi, integer=integer, open_lo=k in ("confidence", "temperature", "plan_temperature"))
 
 
 def make(name: str, **options) -> PaperPolicy | BeliefPolicy:
