@@ -20,9 +20,8 @@ import time
 import numpy as np
 
 from aoc_core.active import inference
-from aoc_core.runner.pipeline import run_pipeline
 from aoc_core.sim import geometry, render
-from bench.common import ROOT, config, python_loop_s, record, recorded_frames
+from bench.common import ROOT, built, config, python_loop_s, record, recorded_frames
 
 FULL = (None, "float32")  # the codebooks as the codebook stage wrote them
 STAGES = ("cleanup", "render", "encoder", "codebook", "rank", "classifier")
@@ -80,15 +79,10 @@ def main():
     figures = {}
     for group in args.groups.split(","):
         cfg = config(f"group={group}", f"preset={args.preset}", f"artifacts_dir={args.artifacts}", *args.overrides)
-        out = {
-            o.stage: o
-            for o in run_pipeline(
-                cfg, ROOT / "pipeline.yaml", target="validate", progress=True, trainer=dict(cfg.trainer)
-            )
-        }
-        paths = {k: out[k].path for k in STAGES}
+        out = built(cfg, "validate")
+        paths = {k: out[k] for k in STAGES}
         options = inference.options_from_config(cfg.active, cfg.split.threshold)
-        frames = recorded_frames(out["record"].path)
+        frames = recorded_frames(out["record"])
         clfs, fit_s = {}, {}
         for d in [FULL, *variants]:
             t0 = time.perf_counter()

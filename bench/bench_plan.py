@@ -25,9 +25,8 @@ import numpy as np
 
 from aoc_core.active import evaluation, jobs, policy
 from aoc_core.data import artifacts, store
-from aoc_core.runner.pipeline import run_pipeline
 from aoc_core.sim import render
-from bench.common import ROOT, config, python_loop_s, record
+from bench.common import ROOT, built, config, python_loop_s, record
 
 ACTIVE_INPUTS = ("objects", "cleanup", "render", "encoder", "codebook", "rank", "classifier", "record", "reachability")
 
@@ -99,15 +98,9 @@ def main():
     figures = {}
     for group in args.groups.split(","):
         cfg = config(f"group={group}", f"preset={args.preset}", f"artifacts_dir={args.artifacts}", *args.overrides)
-        out = {
-            o.stage: o
-            for o in run_pipeline(
-                cfg, ROOT / "pipeline.yaml", target="reachability", progress=True, trainer=dict(cfg.trainer)
-            )
-        }
-        out |= {o.stage: o for o in run_pipeline(cfg, ROOT / "pipeline.yaml", target="classifier", progress=True)}
+        out = built(cfg, "reachability", "classifier")
         t0 = time.perf_counter()
-        spec, clf, belief, recs = observed(cfg, {k: out[k].path for k in ACTIVE_INPUTS})
+        spec, clf, belief, recs = observed(cfg, {k: out[k] for k in ACTIVE_INPUTS})
         a, seed = spec["active"], spec["seed"]
         budgets, runs = list(range(a["max_moves"] + 1)), a["offline"]["random_runs"]
 

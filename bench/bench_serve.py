@@ -26,9 +26,8 @@ import numpy as np
 from aoc_client import wire
 from aoc_core.active import inference, nbv
 from aoc_core.data import artifacts, bop
-from aoc_core.runner.pipeline import run_pipeline
 from aoc_core.sim import render
-from bench.common import ROOT, config, python_loop_s, record
+from bench.common import ROOT, built, config, python_loop_s, record
 
 WARM_UP = 5
 CLIENT = """
@@ -86,10 +85,8 @@ def main():
     render.choose_gl_platform("auto")
     common = [f"group={args.group}", f"preset={args.preset}", f"artifacts_dir={args.artifacts}"]
     cfg = config(*common)
-    out = {}
-    for target in ("classifier", "record"):
-        out |= {o.stage: o for o in run_pipeline(cfg, ROOT / "pipeline.yaml", target=target, progress=True)}
-    root = artifacts.bop_root(out["record"].path)
+    out = built(cfg, "classifier", "record")
+    root = artifacts.bop_root(out["record"])
     folders = [bop.scene_folder(root, "test_active", s + 1) for s in range(args.scenes)]
     scenes = [bop.BopScene(f) for f in folders]
     frames = [(sc.frame(i), nbv.Candidates.from_scene(sc)) for sc in scenes for i in sc.im_ids]
@@ -106,7 +103,7 @@ def main():
     import torch
 
     torch.set_num_threads(1)
-    paths = {s: out[s].path for s in ("cleanup", "render", "encoder", "codebook", "rank", "classifier")}
+    paths = {s: out[s] for s in ("cleanup", "render", "encoder", "codebook", "rank", "classifier")}
     clf = inference.ActiveClassifier.from_artifacts(
         paths, **inference.options_from_config(cfg.active, cfg.split.threshold)
     )

@@ -14,6 +14,23 @@ def config(*overrides: str):
     return compose(overrides=list(overrides))
 
 
+def built(cfg, *targets: str) -> dict:
+    """Each stage's artifact folder after running ``targets`` under ``cfg`` (what is complete is
+    skipped), with the config's Lightning settings, as ``make <target>`` runs them."""
+    from omegaconf import OmegaConf
+
+    from aoc_core.runner.pipeline import run_pipeline
+
+    trainer = OmegaConf.to_container(cfg.trainer, resolve=True)
+    out = {}
+    for target in targets:
+        out |= {
+            o.stage: o.path
+            for o in run_pipeline(cfg, ROOT / "pipeline.yaml", target=target, progress=True, trainer=trainer)
+        }
+    return out
+
+
 def record(figures: dict, path: Path = ROOT / "bench.json") -> None:
     data = json.loads(path.read_text()) if path.is_file() else {}
     data.update(figures)
