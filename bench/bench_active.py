@@ -49,7 +49,7 @@ def main():
         rgb, mask, labels, _ = classifier.training_views(
             out["render"].path, out["split"].path, out["cleanup"].path, listing, c, settings, cfg.seed
         )
-        module = training.classifier_from_config(c, len(listing), settings.size, cfg.seed)
+        module = training.classifier_from_config(c, len(listing), classifier.view_size(c, settings), cfg.seed)
         stats = training.train_classifier(
             module,
             classifier.LabelledViews(rgb, mask, labels),

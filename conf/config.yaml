@@ -104,6 +104,7 @@ classifier:            # fine-tuned with Lightning
   mobilenet:           # classifier.arch=mobilenet (one trunk pass per view serves the encoder and the classifier
     frozen: 7          # when these equal encoder.blocks and encoder.input_px)
     input_px: 128      #   blocks kept frozen; the input size
+  view_px: null        # side of its views, trained and seen at run time: null = render.size; e.g. 128 for small print
   lr: 1.0e-3           # AdamW with a one-cycle schedule
   weight_decay: 1.0e-4
   batch_size: 32

@@ -6,7 +6,8 @@ clean render) and augmented like the AAE's inputs; classes are drawn equally oft
 ``classifier.val_fraction`` of the kept views, augmented once, gives the per-class validation
 accuracy. Writes ``classifier.pt`` (ResNet state dict, ``weights_only`` safe), ``classifier.ckpt``
 (Lightning), ``model.json`` (classes, input size), ``logs/`` (CSV) and ``inputs.png`` (augmented
-training inputs with their labels).
+training inputs with their labels). ``classifier.view_px`` renders its views finer than the render
+stage's (a difference of a few pixels, such as small print); the run-time crops follow ``model.json``.
 """
 
 import numpy as np
@@ -42,7 +43,8 @@ def run(ctx) -> dict:
         ctx.cfg.seed,
         ctx.workers,
     )
-    module = training.classifier_from_config(c, len(names), settings.size, ctx.cfg.seed)
+    size = classifier.view_size(c, settings)
+    module = training.classifier_from_config(c, len(names), size, ctx.cfg.seed)
     train = classifier.LabelledViews(rgb[~held], mask[~held], labels[~held])
     stats = training.train_classifier(
         module,
@@ -57,7 +59,7 @@ def run(ctx) -> dict:
         ctx.progress,
     )
     module.trainer.save_checkpoint(str(ctx.out / "classifier.ckpt"))
-    classifier.save(module, ctx.out, names, settings.size)
+    classifier.save(module, ctx.out, names, size)
     artifacts.write_objects(ctx.out, listing)
     val = classifier.validation(module, rgb[held], mask[held], labels[held], names, ctx.cfg.seed)
     _inputs_sheet(module, train, names, ctx.out / "inputs.png", ctx.cfg.seed)

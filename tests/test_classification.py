@@ -235,3 +235,26 @@ def test_group_classifier_over_two_groups(shared):
     assert summary["views"] == 2 * 2 * 24 and set(summary["val_per_group"]) == {"foodboxes", "bottles"}
     assert torch.load(folder.parent / "classifier.pt", weights_only=True)["fc.1.weight"].shape == (2, 1280)
     assert "skipped (up to date)" in run("groups=[foodboxes,bottles]").stdout
+
+
+def test_classifier_at_its_own_view_px_sees_finer_crops_in_validate_and_in_a_step(tiny):
+    from aoc_core.active import inference
+    from aoc_core.perception import classifier
+
+    runner, out = tiny
+    fine = {o.stage: o for o in runner("validate", "classifier.view_px=48")}
+    assert fine["render"].key == out["render"].key and fine["classifier"].key != out["classifier"].key
+    assert json.loads((fine["classifier"].path / "model.json").read_text())["size"] == 48
+    with Image.open(fine["classifier"].path / "inputs.png") as sheet:
+        assert sheet.size[0] > 0
+    assert json.loads((fine["validate"].path / "metrics.json").read_text())["n"]["all"] > 0
+    paths = {k: fine[k].path for k in ("cleanup", "render", "encoder", "codebook", "rank", "classifier")}
+    clf = inference.ActiveClassifier.from_artifacts(paths)
+    assert (clf.size, clf.net_size, clf.shared) == (32, 48, False)
+    f = bop.scenes(out["record"].path / "bop" / "test_active")[0]
+    frame = f.frame(f.im_ids[0])
+    d = clf.step(frame.rgb, frame.K, frame.R_w2c, frame.t_w2c, frame.object_position())
+    seen = bop.crop_square(frame.rgb, clf.last_box, 48)  # the final box, at the classifier's own side
+    assert np.allclose(d.probs, classifier.predict(clf.net, seen[None])[0], atol=1e-6)
+    with pytest.raises(ValueError, match="net_size"):
+        inference.ActiveClassifier.from_artifacts(paths, net_size=4)

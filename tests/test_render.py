@@ -81,3 +81,26 @@ def test_one_and_two_workers_give_identical_arrays(tmp_path):
     for p, q in zip(one, two):
         for key in ("rgb", "mask", "diff_fraction", "K"):
             np.testing.assert_array_equal(p[key], q[key])
+
+
+def test_printbox_variants_differ_only_in_a_line_of_small_print_on_the_front(tmp_path):
+    meshes, masks = objects.make_group("printbox", ["original", "reduced"], tex_px=512)
+    a, b = (m.texture.astype(int) for m in meshes)
+    differ = np.abs(a - b).max(-1) > 0
+    ys, xs = np.nonzero(differ)
+    layout = objects._box_layout((0.19, 0.07, 0.26), 512)
+    x0, y0, w, h = layout["front"]
+    assert differ.any() and (x0 <= xs).all() and (xs < x0 + w).all()  # on the front face alone
+    assert (np.ptp(ys) + 1) / h <= 0.06  # one line: about print_height = 0.04 of the box's height
+    assert masks[0][differ].all() and masks[0].mean() < 0.01  # the difference mask covers it, and little else
+    with pytest.raises(ValueError, match="print_height"):
+        objects.printbox("original", tex_px=256, print_height=0.5)
+    path = objects.write_obj(meshes[0], tmp_path)
+    Image.fromarray(masks[0]).save(tmp_path / "diff_mask.png")
+    r = render.Renderer(path, tmp_path / "diff_mask.png", render.RenderSettings(size=64))
+    try:  # seen from the front the difference is a sliver of the object: a few pixels
+        front = r.render(geometry.look_at_rotation(np.array([0.0, -1.0, 0.0])))
+        assert 0 < front.diff_fraction < 0.05
+        assert r.render(geometry.look_at_rotation(np.array([0.0, 1.0, 0.0]))).diff_fraction == 0.0
+    finally:
+        r.close()

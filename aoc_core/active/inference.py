@@ -179,6 +179,7 @@ class ActiveClassifier:
         coarse: list[np.ndarray] | None = None,
         codebook_dims: int | None = None,
         codebook_dtype: str = "float32",
+        net_size: int | None = None,
         **policy_options,
     ):
         import torch
@@ -192,6 +193,8 @@ class ActiveClassifier:
         codebooks = compact(codebooks, codebook_dims, codebook_dtype)  # the rows a step multiplies: fewer bytes
         self.names, self.encoder, self.codebooks, self.labels, self.net = names, encoder, codebooks, labels, net
         self.hulls, self.size, self.crop_scale, self.detector = hulls, size, crop_scale, detector
+        # the classifier's own crop side (model.json's size) when it sees finer views than the encoder
+        self.net_size = size if net_size is None else int(checks.number(net_size, "net_size", lo=16, integer=True))
         self.top_k, self.memory, self.temperature, self.threads = top_k, memory, temperature, threads
         # the codebooks' rows, for torch's matrix-vector products (on the networks' one thread) and as
         # numpy views of the same memory, and the entries the first, rough crop is matched against
@@ -212,7 +215,8 @@ class ActiveClassifier:
         self._R9 = [
             np.ascontiguousarray(b.R.reshape(len(b.R), 9).T) for b in codebooks
         ]  # (9, N): nearest entry by one product
-        self.shared = classifier.shares_trunk(net, encoder)  # one trunk pass a view for the encoder and the classifier
+        # one trunk pass a view for the encoder and the classifier, when both see the same crop
+        self.shared = classifier.shares_trunk(net, encoder) and self.net_size == self.size
         # what a step runs: with a shared trunk, compiled copies (the same function, to float
         # rounding); encoder and net stay as given
         self.step_encoder, self.step_net = _compiled(encoder, net) if self.shared else (encoder, net)
@@ -232,6 +236,7 @@ class ActiveClassifier:
                 store.check_intact(Path(paths[stage]))
 
         names, net = classifier.load_model(paths["classifier"])
+        net_size = artifacts.model_info(paths["classifier"])["size"]
         encoder = encoders.load(paths["encoder"])
         settings = render.settings_of(paths["render"])
         books, labels, hulls = [], [], []
@@ -257,7 +262,7 @@ class ActiveClassifier:
             hulls,
             settings.size,
             settings.crop_scale,
-            **({"coarse": coarse} | options),
+            **({"coarse": coarse, "net_size": net_size} | options),
         )
 
     def fork(self) -> ActiveClassifier:
@@ -446,14 +451,16 @@ class ActiveClassifier:
             "fix": axis_correction(t_obj),
         }
 
-    def _encode(self, crops: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _encode(self, crops: np.ndarray, net_crops: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Query rows in the codebooks' space and the classifier's posteriors of ``(N, S, S, 3)``
-        crops: one trunk pass for both when they share it."""
+        crops (``net_crops``: the same boxes at the classifier's :attr:`net_size`, when it differs):
+        one trunk pass for both when they share it."""
         if self.shared:
             trunk = self.step_encoder.trunk_map(crops)
             z, probs = self.step_encoder.query_rows(trunk), _posteriors_each(self.step_net, trunk)
             return project(self.codebooks, z), probs
-        probs = np.concatenate([classifier.predict(self.step_net, c[None]) for c in crops])  # one at a time, as _embed
+        seen = crops if net_crops is None else net_crops
+        probs = np.concatenate([classifier.predict(self.step_net, c[None]) for c in seen])  # one at a time, as _embed
         return self._embed(crops), probs
 
     def _finish(self, v: dict, z: np.ndarray, probs: np.ndarray) -> dict:
@@ -582,7 +589,10 @@ def observe_together(views: list[tuple[ActiveClassifier, tuple]]) -> list:
                     out[k] = e
         placed = [(k, clf, v) for k, clf, v in placed if out[k] is None]
         if placed:
-            z, probs = lead._encode(np.stack([v["crop"] for _, _, v in placed]))
+            net_crops = None
+            if lead.net_size != lead.size:  # the classifier's finer crop of the same final box
+                net_crops = np.stack([bop.crop_square(v["rgb"], clf.last_box, lead.net_size) for _, clf, v in placed])
+            z, probs = lead._encode(np.stack([v["crop"] for _, _, v in placed]), net_crops)
             for i, (k, clf, v) in enumerate(placed):
                 try:
                     out[k] = clf._finish(v, z[i : i + 1], probs[i])

@@ -201,21 +201,37 @@ def load_model(folder) -> tuple[list[str], torch.nn.Module]:
     )
 
 
+def view_size(c, settings) -> int:
+    """The side of the classifier's views, in training and at run time: ``classifier.view_px``, or
+    the render stage's crops (``render.size``) when that is null."""
+    return int(c.get("view_px") or settings.size)
+
+
 def training_views(render_dir, split_dir, cleanup_dir, listing, c, settings, seed: int, workers: int = 1):
-    """The classifier's training set, the one recipe of the classifier stage, the group classifier
-    and the benchmark: rgb ``(N, 1 + light_variants, S, S, 3)`` of the views the split keeps (the
-    clean render and ``c.light_variants`` re-renders under random lights), masks, labels and
-    seeded held-out flags (``c.val_fraction``)."""
+    """The classifier's training set, the one recipe of the classifier stage and the benchmark: rgb
+    ``(N, 1 + light_variants, S, S, 3)`` of the views the split keeps (the clean view and
+    ``c.light_variants`` re-renders under random lights, at :func:`view_size`: the render stage's
+    views when it is theirs, else rendered again at that size), masks, labels and seeded held-out
+    flags (``c.val_fraction``)."""
+    from dataclasses import replace
+
     rgbs, masks, labels, held = [], [], [], []
     rng = np.random.default_rng(seed)
+    own = view_size(c, settings) != settings.size  # a finer view than the encoder's: small print
+    settings = replace(settings, size=view_size(c, settings))
     for k, obj in enumerate(listing):
         views = artifacts.views(render_dir, obj["name"])
         index = artifacts.split(split_dir, obj["name"])["index"][:]
         R = views["R"][:][index]
-        rgb, mask = (
-            [views["rgb"].get_orthogonal_selection((index,))],
-            [views["mask"].get_orthogonal_selection((index,))],
-        )
+        mesh = artifacts.mesh_file(cleanup_dir, obj["name"])
+        if own:
+            parts = list(render.render_views(mesh, None, settings, R, workers, 256))
+            rgb, mask = [np.concatenate([p["rgb"] for p in parts])], [np.concatenate([p["mask"] for p in parts])]
+        else:
+            rgb, mask = (
+                [views["rgb"].get_orthogonal_selection((index,))],
+                [views["mask"].get_orthogonal_selection((index,))],
+            )
         for v in range(c.light_variants):
             lights = render.random_lights(
                 len(R),
@@ -223,11 +239,7 @@ def training_views(render_dir, split_dir, cleanup_dir, listing, c, settings, see
                 intensity=tuple(c.light_intensity),
                 max_tilt_deg=c.light_max_tilt_deg,
             )
-            parts = list(
-                render.render_views(
-                    artifacts.mesh_file(cleanup_dir, obj["name"]), None, settings, R, workers, 256, lights
-                )
-            )
+            parts = list(render.render_views(mesh, None, settings, R, workers, 256, lights))
             rgb.append(np.concatenate([p["rgb"] for p in parts]))
             mask.append(np.concatenate([p["mask"] for p in parts]))
         rgbs.append(np.stack(rgb, 1))

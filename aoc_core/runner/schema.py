@@ -145,6 +145,7 @@ RULES: dict[str, object] = {
     "classifier.arch": OneOf(("resnet18", "mobilenet")),
     "classifier.mobilenet.frozen": NONNEG_INT,
     "classifier.mobilenet.input_px": Number(int, 32),
+    "classifier.view_px": Number(int, 16, 1024, null=True),
     "classifier.lr": POS,
     "classifier.weight_decay": Number(float, 0.0),
     "classifier.batch_size": POS_INT,
