@@ -207,6 +207,12 @@ def view_size(c, settings) -> int:
     return int(c.get("view_px") or settings.size)
 
 
+def _rendered(mesh, settings, R, workers: int, lights=None) -> tuple[np.ndarray, np.ndarray]:
+    """rgb and masks of the views ``R`` of one mesh, in index order."""
+    parts = list(render.render_views(mesh, None, settings, R, workers, 256, lights))
+    return np.concatenate([p["rgb"] for p in parts]), np.concatenate([p["mask"] for p in parts])
+
+
 def training_views(render_dir, split_dir, cleanup_dir, listing, c, settings, seed: int, workers: int = 1):
     """The classifier's training set, the one recipe of the classifier stage and the benchmark: rgb
     ``(N, 1 + light_variants, S, S, 3)`` of the views the split keeps (the clean view and
@@ -217,16 +223,17 @@ def training_views(render_dir, split_dir, cleanup_dir, listing, c, settings, see
 
     rgbs, masks, labels, held = [], [], [], []
     rng = np.random.default_rng(seed)
-    own = view_size(c, settings) != settings.size  # a finer view than the encoder's: small print
-    settings = replace(settings, size=view_size(c, settings))
+    size = view_size(c, settings)
+    own = size != settings.size  # a finer view than the encoder's: small print
+    settings = replace(settings, size=size)
     for k, obj in enumerate(listing):
         views = artifacts.views(render_dir, obj["name"])
         index = artifacts.split(split_dir, obj["name"])["index"][:]
         R = views["R"][:][index]
         mesh = artifacts.mesh_file(cleanup_dir, obj["name"])
         if own:
-            parts = list(render.render_views(mesh, None, settings, R, workers, 256))
-            rgb, mask = [np.concatenate([p["rgb"] for p in parts])], [np.concatenate([p["mask"] for p in parts])]
+            r, m = _rendered(mesh, settings, R, workers)
+            rgb, mask = [r], [m]
         else:
             rgb, mask = (
                 [views["rgb"].get_orthogonal_selection((index,))],
@@ -239,9 +246,9 @@ def training_views(render_dir, split_dir, cleanup_dir, listing, c, settings, see
                 intensity=tuple(c.light_intensity),
                 max_tilt_deg=c.light_max_tilt_deg,
             )
-            parts = list(render.render_views(mesh, None, settings, R, workers, 256, lights))
-            rgb.append(np.concatenate([p["rgb"] for p in parts]))
-            mask.append(np.concatenate([p["mask"] for p in parts]))
+            r, m = _rendered(mesh, settings, R, workers, lights)
+            rgb.append(r)
+            mask.append(m)
         rgbs.append(np.stack(rgb, 1))
         masks.append(np.stack(mask, 1))
         labels.append(np.full(len(R), k))
