@@ -46,13 +46,13 @@ def main():
     listing = artifacts.objects(out["split"].path)
     settings = render.settings_of(out["render"].path)
     with tempfile.TemporaryDirectory() as tmp:
-        rgb, mask, labels, _ = classifier.training_views(
+        rgb, mask, labels, _, pose = classifier.training_views(
             out["render"].path, out["split"].path, out["cleanup"].path, listing, c, settings, cfg.seed
         )
         module = training.classifier_from_config(c, len(listing), classifier.view_size(c, settings), cfg.seed)
         stats = training.train_classifier(
             module,
-            classifier.LabelledViews(rgb, mask, labels),
+            classifier.training_data(rgb, mask, labels, pose, c.get("twins", False)),
             Path(tmp) / "work",
             Path(tmp),
             args.steps,

@@ -105,6 +105,7 @@ classifier:            # fine-tuned with Lightning
     frozen: 7          # when these equal encoder.blocks and encoder.input_px)
     input_px: 128      #   blocks kept frozen; the input size
   view_px: null        # side of its views, trained and seen at run time: null = render.size; e.g. 128 for small print
+  twins: false         # batches of twin sets: every object at one pose under one light and augmentation (small print)
   lr: 1.0e-3           # AdamW with a one-cycle schedule
   weight_decay: 1.0e-4
   batch_size: 32

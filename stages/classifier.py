@@ -33,7 +33,7 @@ def run(ctx) -> dict:
     listing = artifacts.objects(ctx.inputs["split"])
     names = [o["name"] for o in listing]
     settings = render.settings_of(ctx.inputs["render"])
-    rgb, mask, labels, held = classifier.training_views(
+    rgb, mask, labels, held, pose = classifier.training_views(
         ctx.inputs["render"],
         ctx.inputs["split"],
         ctx.inputs["cleanup"],
@@ -45,7 +45,7 @@ def run(ctx) -> dict:
     )
     size = classifier.view_size(c, settings)
     module = training.classifier_from_config(c, len(names), size, ctx.cfg.seed)
-    train = classifier.LabelledViews(rgb[~held], mask[~held], labels[~held])
+    train = classifier.training_data(rgb[~held], mask[~held], labels[~held], pose[~held], c.get("twins", False))
     stats = training.train_classifier(
         module,
         train,
@@ -65,21 +65,29 @@ def run(ctx) -> dict:
     _inputs_sheet(module, train, names, ctx.out / "inputs.png", ctx.cfg.seed)
     return {k: (round(v, 5) if isinstance(v, float) else v) for k, v in stats.items()} | {
         "train_views": int((~held).sum()),
+        **({"twin_sets": len(train), "views_in_no_twin_set": int((~held).sum()) - train.table.size} if c.get("twins") else {}),
         "val_views": int(held.sum()),
         "val": val,
     }
 
 
 def _inputs_sheet(module, data, names, path, seed: int, n: int = 8) -> None:
+    """Augmented training inputs, two rows of single views, or one row per object of twin sets."""
     import torch
 
+    from aoc_core.perception import classifier
+
     torch.manual_seed(seed)
-    idx = np.random.default_rng(seed).choice(len(data), size=min(2 * n, len(data)), replace=False)
+    twins = isinstance(data, classifier.TwinViews)
+    count = min(n if twins else 2 * n, len(data))
+    idx = np.random.default_rng(seed).choice(len(data), size=count, replace=False)
     batch = torch.utils.data.default_collate([data[int(i)] for i in idx])
     with torch.no_grad():
         x = module.make_input(batch).clamp(0, 1).permute(0, 2, 3, 1).numpy()
-    x = (x * 255).astype(np.uint8)
-    rows = [list(x[:n]), list(x[n : 2 * n])]
-    caps = [[names[int(batch["label"][i])] for i in range(r * n, min((r + 1) * n, len(x)))] for r in range(2)]
-    rows = [r for r in rows if r]
-    report.contact_sheet(rows, ["inputs", ""][: len(rows)], caps[: len(rows)], scale_to=96).save(path)
+    x, y = (x * 255).astype(np.uint8), module.labels_of(batch).tolist()
+    width = count if twins else n
+    rows = [list(x[s : s + width]) for s in range(0, len(x), width)][: 4 if twins else 2]
+    caps = [[names[y[i]] for i in range(r * width, r * width + len(row))] for r, row in enumerate(rows)]
+    titles = ["twins" if twins else "inputs"] + [""] * (len(rows) - 1)
+    report.contact_sheet(rows, titles, caps, scale_to=96).save(path)
+

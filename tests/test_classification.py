@@ -14,7 +14,7 @@ from PIL import Image
 from aoc_core.data import bop, store
 from aoc_core.runner.pipeline import Context
 from stages import split as split_stage
-from tests.conftest import ROOT
+from tests.conftest import ROOT, make_cfg
 from tests.helpers import copy_of_shared
 
 
@@ -258,3 +258,38 @@ def test_classifier_at_its_own_view_px_sees_finer_crops_in_validate_and_in_a_ste
     assert np.allclose(d.probs, classifier.predict(clf.net, seen[None])[0], atol=1e-6)
     with pytest.raises(ValueError, match="net_size"):
         inference.ActiveClassifier.from_artifacts(paths, net_size=4)
+
+
+def test_twin_batches_show_every_object_at_one_pose_under_one_augmentation(tiny):
+    from aoc_core.perception import classifier, training
+    from aoc_core.sim import render
+
+    runner, out = tiny
+    twin = {o.stage: o for o in runner("classifier", "classifier.twins=true", "split.threshold=1.0")}
+    summary = store.read_manifest(twin["classifier"].path)["summary"]
+    assert summary["steps"] == 3 and summary["twin_sets"] > 0 and summary["views_in_no_twin_set"] == 0
+    with Image.open(twin["classifier"].path / "inputs.png") as sheet:
+        assert sheet.size[0] > 0
+    c = make_cfg(runner.artifacts, "classifier.twins=true").classifier
+    paths = {k: twin[k].path for k in ("render", "split", "cleanup")}
+    listing = [{"name": n} for n in ("strawberry", "blueberry")]
+    settings = render.settings_of(paths["render"])
+    views = classifier.training_views(paths["render"], paths["split"], paths["cleanup"], listing, c, settings, 0)
+    # a pose is held out for both objects or for neither
+    for p in np.unique(views.pose):
+        at = views.pose == p
+        assert at.sum() == 2 and len(set(views.held[at])) == 1
+    data = classifier.training_data(views.rgb, views.mask, views.labels, views.pose, True)
+    assert len(data) == len(np.unique(views.pose)) and all(np.ptp(views.pose[r]) == 0 for r in data.table)
+    # one augmentation per twin set: two identical objects come out identical, and the labels follow
+    module = training.classifier_from_config(c, 2, settings.size, 0)
+    item = data[0]
+    same = {"rgb": item["rgb"][None, [0, 0]], "mask": item["mask"][None, [0, 0]], "label": item["label"][None]}
+    torch.manual_seed(3)
+    x = module.make_input(same)
+    assert x.shape[0] == 2 and torch.equal(x[0], x[1]) and not torch.equal(x[0], same["rgb"][0, 0])
+    assert module.labels_of(same).tolist() == [0, 1]
+    batch = torch.utils.data.default_collate([data[0], data[1]])
+    assert module.labels_of(batch).tolist() == [0, 0, 1, 1] and module.make_input(batch).shape[0] == 4
+    with pytest.raises(ValueError, match="no pose is kept for every object"):
+        classifier.training_data(views.rgb[:2], views.mask[:2], np.array([0, 1]), np.array([0, 1]), True)

@@ -18,6 +18,7 @@ This module holds the network, its training set and its inference; the Lightning
 from __future__ import annotations
 
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -153,6 +154,42 @@ class LabelledViews(torch.utils.data.Dataset):
         }
 
 
+class TwinViews(torch.utils.data.Dataset):
+    """Twin sets: the views of every object at one pose, under one light variant, for the poses the
+    split keeps for every object (``classifier.twins``). Trained on whole sets under one augmentation
+    (:meth:`aoc_core.perception.training.ClassifierModule.make_input`), the network meets views that
+    differ only where the objects do, so it cannot tell them apart by pose, light or occlusion."""
+
+    def __init__(self, rgb: np.ndarray, mask: np.ndarray, labels: np.ndarray, pose: np.ndarray):
+        # as LabelledViews, and pose (N,): each view's index among the render stage's views
+        self.rgb, self.mask, n = rgb, mask, int(labels.max()) + 1 if len(labels) else 0
+        at = {(int(k), int(p)): i for i, (k, p) in enumerate(zip(labels, pose))}
+        common = sorted(set.intersection(*(set(pose[labels == k].tolist()) for k in range(n)))) if n else []
+        if not common:
+            raise ValueError(
+                "classifier.twins: no pose is kept for every object by the split, so there are no twin sets "
+                "(raise split.threshold, or set classifier.twins=false)"
+            )
+        self.table = np.array([[at[(k, p)] for k in range(n)] for p in common])  # (P, C) view rows
+        self.labels = np.arange(n)
+
+    def __len__(self) -> int:
+        return len(self.table)
+
+    def __getitem__(self, i: int) -> dict:
+        v, rows = int(torch.randint(self.rgb.shape[1], ())), self.table[i]
+        return {
+            "rgb": torch.from_numpy(self.rgb[rows, v]).permute(0, 3, 1, 2).float() / 255.0,
+            "mask": torch.from_numpy(self.mask[rows, v]),
+            "label": torch.from_numpy(self.labels),
+        }
+
+
+def training_data(rgb, mask, labels, pose, twins: bool) -> torch.utils.data.Dataset:
+    """The classifier's training set: twin sets (:class:`TwinViews`) or single views."""
+    return TwinViews(rgb, mask, labels, pose) if twins else LabelledViews(rgb, mask, labels)
+
+
 @torch.no_grad()
 def predict(model: torch.nn.Module, images: np.ndarray, batch: int = 128) -> np.ndarray:
     """Class probabilities ``(N, C)`` of ``(N, S, S, 3) uint8`` crops; ``model``: the ResNet
@@ -213,22 +250,41 @@ def _rendered(mesh, settings, R, workers: int, lights=None) -> tuple[np.ndarray,
     return np.concatenate([p["rgb"] for p in parts]), np.concatenate([p["mask"] for p in parts])
 
 
-def training_views(render_dir, split_dir, cleanup_dir, listing, c, settings, seed: int, workers: int = 1):
-    """The classifier's training set, the one recipe of the classifier stage and the benchmark: rgb
-    ``(N, 1 + light_variants, S, S, 3)`` of the views the split keeps (the clean view and
-    ``c.light_variants`` re-renders under random lights, at :func:`view_size`: the render stage's
-    views when it is theirs, else rendered again at that size), masks, labels and seeded held-out
-    flags (``c.val_fraction``)."""
+class TrainingViews(NamedTuple):
+    """The classifier's views (:func:`training_views`)."""
+
+    rgb: np.ndarray  # (N, 1 + light_variants, S, S, 3) uint8
+    mask: np.ndarray  # (N, 1 + light_variants, S, S) bool
+    labels: np.ndarray  # (N,) object index
+    held: np.ndarray  # (N,) held out for validation
+    pose: np.ndarray  # (N,) index among the render stage's views
+
+
+def training_views(
+    render_dir, split_dir, cleanup_dir, listing, c, settings, seed: int, workers: int = 1
+) -> TrainingViews:
+    """The classifier's training set, the one recipe of the classifier stage and the benchmark: the
+    views the split keeps, each as the clean view and ``c.light_variants`` re-renders under random
+    lights, at :func:`view_size` (the render stage's views when it is theirs, else rendered again
+    at that size), with seeded held-out flags (``c.val_fraction``). With ``c.twins`` every object
+    gets the same light at one pose and a pose is held out for all objects or none, so that no
+    held-out view has its twin in training."""
     from dataclasses import replace
 
-    rgbs, masks, labels, held = [], [], [], []
+    rgbs, masks, labels, held, poses = [], [], [], [], []
     rng = np.random.default_rng(seed)
-    size = view_size(c, settings)
+    size, twins = view_size(c, settings), bool(c.get("twins"))
     own = size != settings.size  # a finer view than the encoder's: small print
     settings = replace(settings, size=size)
+    kept = [artifacts.split(split_dir, obj["name"])["index"][:] for obj in listing]
+    if twins:
+        n_views = artifacts.views(render_dir, listing[0]["name"])["R"].shape[0]
+        common = np.array(sorted(set.intersection(*(set(i.tolist()) for i in kept)))) if kept else np.zeros(0, int)
+        n_val = int(round(c.val_fraction * len(common))) if len(common) > 1 else 0
+        held_poses = set(rng.choice(common, size=n_val, replace=False).tolist()) if n_val else set()
     for k, obj in enumerate(listing):
         views = artifacts.views(render_dir, obj["name"])
-        index = artifacts.split(split_dir, obj["name"])["index"][:]
+        index = kept[k]
         R = views["R"][:][index]
         mesh = artifacts.mesh_file(cleanup_dir, obj["name"])
         if own:
@@ -240,23 +296,27 @@ def training_views(render_dir, split_dir, cleanup_dir, listing, c, settings, see
                 [views["mask"].get_orthogonal_selection((index,))],
             )
         for v in range(c.light_variants):
-            lights = render.random_lights(
-                len(R),
-                seed=seed * 1000 + k * 100 + v + 50,
-                intensity=tuple(c.light_intensity),
-                max_tilt_deg=c.light_max_tilt_deg,
-            )
+            light = dict(intensity=tuple(c.light_intensity), max_tilt_deg=c.light_max_tilt_deg)
+            if twins:  # drawn per pose of the render stage, the same for every object
+                power, tilt = render.random_lights(n_views, seed=seed * 1000 + v + 50, **light)
+                lights = power[index], tilt[index]
+            else:
+                lights = render.random_lights(len(R), seed=seed * 1000 + k * 100 + v + 50, **light)
             r, m = _rendered(mesh, settings, R, workers, lights)
             rgb.append(r)
             mask.append(m)
         rgbs.append(np.stack(rgb, 1))
         masks.append(np.stack(mask, 1))
         labels.append(np.full(len(R), k))
-        n_val = int(round(c.val_fraction * len(R))) if len(R) > 1 else 0
-        flag = np.zeros(len(R), bool)
-        flag[rng.choice(len(R), size=n_val, replace=False)] = True
+        poses.append(np.asarray(index))
+        if twins:
+            flag = np.isin(index, list(held_poses))
+        else:
+            n_val = int(round(c.val_fraction * len(R))) if len(R) > 1 else 0
+            flag = np.zeros(len(R), bool)
+            flag[rng.choice(len(R), size=n_val, replace=False)] = True
         held.append(flag)
-    return np.concatenate(rgbs), np.concatenate(masks), np.concatenate(labels), np.concatenate(held)
+    return TrainingViews(*(np.concatenate(a) for a in (rgbs, masks, labels, held, poses)))
 
 
 @torch.no_grad()

@@ -187,15 +187,33 @@ class ClassifierModule(CountsImages, pl.LightningModule):
         return self.model(to_input(rgb))
 
     def make_input(self, batch) -> torch.Tensor:
-        return self.augment(batch["rgb"], batch["mask"]) if self.augment is not None else batch["rgb"]
+        """The augmented inputs of a batch: ``(B, 3, S, S)`` views, or ``(B, C, 3, S, S)`` twin sets
+        (:class:`aoc_core.perception.classifier.TwinViews`), flattened object by object."""
+        rgb, mask = batch["rgb"], batch["mask"]
+        if rgb.ndim == 4:
+            return self.augment(rgb, mask) if self.augment is not None else rgb
+        if self.augment is None:
+            return rgb.transpose(0, 1).flatten(0, 1)
+        state, out = torch.get_rng_state(), []
+        for k in range(rgb.shape[1]):  # torch's generator replayed: every object gets the same draw
+            torch.set_rng_state(state)
+            out.append(self.augment(rgb[:, k], mask[:, k]))
+        return torch.cat(out)
+
+    @staticmethod
+    def labels_of(batch) -> torch.Tensor:
+        """The labels in the order of :meth:`make_input`."""
+        y = batch["label"]
+        return y.transpose(0, 1).flatten() if y.ndim == 2 else y
 
     def training_step(self, batch, batch_idx):
         with torch.no_grad():
             x = self.make_input(batch)
+        y = self.labels_of(batch)
         logits = self(x)
-        loss = F.cross_entropy(logits, batch["label"])
+        loss = F.cross_entropy(logits, y)
         self.log("train/loss", loss, prog_bar=True)
-        self.log("train/acc", (logits.argmax(1) == batch["label"]).float().mean())
+        self.log("train/acc", (logits.argmax(1) == y).float().mean())
         self._images += len(x)
         return loss
 
@@ -263,13 +281,19 @@ def train_classifier(
     trainer_kwargs: dict | None = None,
     progress: bool = True,
 ) -> dict:
-    """Fit for ``max_steps`` batches drawn class-balanced; resumes from ``work_dir`` like the AAE."""
+    """Fit for ``max_steps`` batches of ``batch_size`` views drawn class-balanced (single views, or
+    twin sets of one view per class); resumes from ``work_dir`` like the AAE."""
+    from aoc_core.perception.classifier import TwinViews
+
     prepare_fit(seed)
-    counts = np.bincount(data.labels, minlength=module.hparams.n_classes).astype(float)
-    weights = torch.from_numpy(1.0 / counts[data.labels])
-    sampler = torch.utils.data.WeightedRandomSampler(
-        weights, num_samples=max_steps * batch_size, replacement=True, generator=torch.Generator().manual_seed(seed)
-    )
+    generator = torch.Generator().manual_seed(seed)
+    if isinstance(data, TwinViews):  # balanced by construction
+        batch_size = max(1, batch_size // len(data.labels))
+        sampler = torch.utils.data.RandomSampler(data, True, max_steps * batch_size, generator)
+    else:
+        counts = np.bincount(data.labels, minlength=module.hparams.n_classes).astype(float)
+        weights = torch.from_numpy(1.0 / counts[data.labels])
+        sampler = torch.utils.data.WeightedRandomSampler(weights, max_steps * batch_size, True, generator)
     loader = torch.utils.data.DataLoader(data, batch_size=batch_size, sampler=sampler, drop_last=True)
     return fit(module, loader, work_dir, out_dir, max_steps, checkpoint_every, trainer_kwargs, progress)[1]
 

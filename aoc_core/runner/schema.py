@@ -56,6 +56,15 @@ class OneOf:
 
 
 @dataclass(frozen=True)
+class Flag:
+    def allowed(self) -> str:
+        return "true or false"
+
+    def ok(self, v) -> bool:
+        return isinstance(v, bool)
+
+
+@dataclass(frozen=True)
 class Range:
     """A pair ``[low, high]`` of numbers within ``[min, max]`` with low <= high."""
 
@@ -146,6 +155,7 @@ RULES: dict[str, object] = {
     "classifier.mobilenet.frozen": NONNEG_INT,
     "classifier.mobilenet.input_px": Number(int, 32),
     "classifier.view_px": Number(int, 16, 1024, null=True),
+    "classifier.twins": Flag(),
     "classifier.lr": POS,
     "classifier.weight_decay": Number(float, 0.0),
     "classifier.batch_size": POS_INT,

@@ -2,7 +2,7 @@
 # Two boxes with the same artwork, picture and flavour word; only a line of small print on the front
 # differs ("ORIGINAL" or "REDUCED", about 1 cm tall on the 26 cm box): a difference of a few pixels.
 # A group file may also set what its objects need beyond the defaults (here: a classifier that sees
-# 128-px views); a preset or an ARGS override still wins.
+# 128-px views trained in twin sets); a preset or an ARGS override still wins.
 group:
   name: smallprint
   source: procedural
@@ -15,3 +15,4 @@ group:
     print_height: 0.04
 classifier:
   view_px: 128   # the print is a pixel or two of a 64-px view, four of a 128-px one; the codebooks stay at 64 px
+  twins: true    # the two boxes at one pose, under one augmentation: the print is all that differs
