@@ -63,9 +63,14 @@ def run(ctx) -> dict:
     artifacts.write_objects(ctx.out, listing)
     val = classifier.validation(module, rgb[held], mask[held], labels[held], names, ctx.cfg.seed)
     _inputs_sheet(module, train, names, ctx.out / "inputs.png", ctx.cfg.seed)
+    twins = (
+        {"twin_sets": len(train), "views_in_no_twin_set": int((~held).sum()) - train.table.size}
+        if isinstance(train, classifier.TwinViews)
+        else {}
+    )
     return {k: (round(v, 5) if isinstance(v, float) else v) for k, v in stats.items()} | {
         "train_views": int((~held).sum()),
-        **({"twin_sets": len(train), "views_in_no_twin_set": int((~held).sum()) - train.table.size} if c.get("twins") else {}),
+        **twins,
         "val_views": int(held.sum()),
         "val": val,
     }
