@@ -95,4 +95,3 @@ def _inputs_sheet(module, data, names, path, seed: int, n: int = 8) -> None:
     caps = [[names[y[i]] for i in range(r * width, r * width + len(row))] for r, row in enumerate(rows)]
     titles = ["twins" if twins else "inputs"] + [""] * (len(rows) - 1)
     report.contact_sheet(rows, titles, caps, scale_to=96).save(path)
-
