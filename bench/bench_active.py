@@ -16,7 +16,7 @@ import numpy as np
 
 from aoc_core.active import inference, nbv
 from aoc_core.data import artifacts, bop, store
-from aoc_core.perception import classifier, encoders, training
+from aoc_core.perception import classifier, classifier_training, encoders
 from aoc_core.runner.pipeline import run_pipeline
 from aoc_core.sim import render
 from bench.common import ROOT, config, python_loop_s, record
@@ -49,8 +49,9 @@ def main():
         rgb, mask, labels, _, pose = classifier.training_views(
             out["render"].path, out["split"].path, out["cleanup"].path, listing, c, settings, cfg.seed
         )
-        module = training.classifier_from_config(c, len(listing), classifier.view_size(c, settings), cfg.seed)
-        stats = training.train_classifier(
+        size = classifier.view_size(c, settings)
+        module = classifier_training.classifier_from_config(c, len(listing), size, cfg.seed)
+        stats = classifier_training.train_classifier(
             module,
             classifier.training_data(rgb, mask, labels, pose, c.get("twins", False)),
             Path(tmp) / "work",

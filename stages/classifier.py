@@ -26,7 +26,7 @@ OPTIONAL = ["classifier.ckpt", "logs"]  # the Lightning checkpoint and CSV log o
 
 
 def run(ctx) -> dict:
-    from aoc_core.perception import classifier, training
+    from aoc_core.perception import classifier, classifier_training
 
     render.choose_gl_platform(ctx.gl_platform)
     c = ctx.cfg.classifier
@@ -44,9 +44,9 @@ def run(ctx) -> dict:
         ctx.workers,
     )
     size = classifier.view_size(c, settings)
-    module = training.classifier_from_config(c, len(names), size, ctx.cfg.seed)
+    module = classifier_training.classifier_from_config(c, len(names), size, ctx.cfg.seed)
     train = classifier.training_data(rgb[~held], mask[~held], labels[~held], pose[~held], c.get("twins", False))
-    stats = training.train_classifier(
+    stats = classifier_training.train_classifier(
         module,
         train,
         ctx.work,

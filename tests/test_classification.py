@@ -261,7 +261,7 @@ def test_classifier_at_its_own_view_px_sees_finer_crops_in_validate_and_in_a_ste
 
 
 def test_twin_batches_show_every_object_at_one_pose_under_one_augmentation(tiny):
-    from aoc_core.perception import classifier, training
+    from aoc_core.perception import classifier, classifier_training
     from aoc_core.sim import render
 
     runner, out = tiny
@@ -282,7 +282,7 @@ def test_twin_batches_show_every_object_at_one_pose_under_one_augmentation(tiny)
     data = classifier.training_data(views.rgb, views.mask, views.labels, views.pose, True)
     assert len(data) == len(np.unique(views.pose)) and all(np.ptp(views.pose[r]) == 0 for r in data.table)
     # one augmentation per twin set: two identical objects come out identical, and the labels follow
-    module = training.classifier_from_config(c, 2, settings.size, 0)
+    module = classifier_training.classifier_from_config(c, 2, settings.size, 0)
     item = data[0]
     same = {"rgb": item["rgb"][None, [0, 0]], "mask": item["mask"][None, [0, 0]], "label": item["label"][None]}
     torch.manual_seed(3)

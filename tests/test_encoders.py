@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from aoc_core.perception import aae, encoders, training
+from aoc_core.perception import aae, classifier_training, encoders, training
 from aoc_core.perception.codebook import Codebook
 from aoc_core.sim import geometry, objects, render
 from tests.helpers import colour_box
@@ -126,11 +126,12 @@ def test_the_mobilenet_classifier_learns_on_the_encoders_frozen_trunk_and_shares
     mask = np.concatenate([views["a"]["mask"], views["b"]["mask"]])
     labels = np.repeat([0, 1], len(views["a"]["rgb"]))
     torch.manual_seed(0)
-    module = training.ClassifierModule(2, lr=3e-3, size=64, arch="mobilenet", mobilenet={"frozen": 7, "input_px": 128})
+    mobilenet = {"frozen": 7, "input_px": 128}
+    module = classifier_training.ClassifierModule(2, lr=3e-3, size=64, arch="mobilenet", mobilenet=mobilenet)
     trunk0 = {k: v.clone() for k, v in module.model.trunk.state_dict().items()}
     head0 = {k: v.clone() for k, v in module.model.head.state_dict().items()}
     data = classifier.LabelledViews(rgb[:, None], mask[:, None], labels)
-    training.train_classifier(
+    classifier_training.train_classifier(
         module, data, tmp_path / "work", tmp_path, 40, 16, 0, 10**6, {"accelerator": "cpu"}, progress=False
     )
     assert all(torch.equal(trunk0[k], v) for k, v in module.model.trunk.state_dict().items())  # frozen, statistics too

@@ -45,14 +45,14 @@ def group_views(paths: dict[str, Path]):
 
 def run(ctx) -> dict:
     """Train the group classifier on every rendered view of the groups ``ctx.inputs`` (their render folders)."""
-    from aoc_core.perception import classifier, training
+    from aoc_core.perception import classifier, classifier_training
 
     names, c, seed = list(ctx.inputs), ctx.cfg.classifier, ctx.cfg.seed
     rgb, mask, labels, size = group_views(ctx.inputs)
     rng = np.random.default_rng(seed)
     held = rng.random(len(labels)) < c.val_fraction
-    module = training.classifier_from_config(c, len(names), size, seed)
-    stats = training.train_classifier(
+    module = classifier_training.classifier_from_config(c, len(names), size, seed)
+    stats = classifier_training.train_classifier(
         module,
         classifier.LabelledViews(rgb[~held], mask[~held], labels[~held]),
         ctx.work,
