@@ -252,7 +252,9 @@ def metadata_of(cfg: DictConfig, clf, groups: list[str]) -> dict:
         "encoder": type(enc).__name__,
         "policy": getattr(pol, "name", type(pol).__name__),
         "crop_px": int(clf.size),
-        "classifier_crop_px": int(getattr(clf, "net_size", clf.size)),  # finer with classifier.view_px
+        "classifier_crop_px": (  # finer with classifier.view_px; each group's own when there are several
+            {g: int(m.net_size) for g, m in clf.members.items()} if len(groups) > 1 else int(clf.net_size)
+        ),
         "codebook_row_values": int(books[0].embeddings.shape[1]),  # fewer than the encoder's with active.codebook_dims
         "codebook_mb": round(sum(b.embeddings.nbytes for b in books) / 2**20, 1),
         "max_message_mb": float(cfg.serve.max_message_mb),

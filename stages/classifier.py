@@ -8,6 +8,8 @@ accuracy. Writes ``classifier.pt`` (ResNet state dict, ``weights_only`` safe), `
 (Lightning), ``model.json`` (classes, input size), ``logs/`` (CSV) and ``inputs.png`` (augmented
 training inputs with their labels). ``classifier.view_px`` renders its views finer than the render
 stage's (a difference of a few pixels, such as small print); the run-time crops follow ``model.json``.
+``classifier.twins`` draws twin sets instead of single views: every object at one pose, under one
+light and one augmentation, so the only thing that tells them apart is their own difference.
 """
 
 import numpy as np

@@ -580,6 +580,11 @@ def test_grouped_active_classifier_picks_a_group_from_the_evidence_of_every_view
     assert res.returncode == 0, res.stderr[-2000:]
     clf = groups.grouped_active_classifier(["foodboxes", "bottles"], preset="tiny", overrides=overrides, threshold=0.0)
     assert clf.groups == ["foodboxes", "bottles"] and clf.members["bottles"].names == ["lemon", "strawberry"]
+    from aoc.serve import metadata_of
+    from tests.conftest import make_cfg
+
+    meta = metadata_of(make_cfg(runner.artifacts), clf, clf.groups)
+    assert meta["crop_px"] == 32 and meta["classifier_crop_px"] == {"foodboxes": 32, "bottles": 32}
     sc = bop.scenes(out["record"].path / "bop" / "test_active")[0]
     frames = [sc.frame(i) for i in sc.im_ids[:2]]
     cands = nbv.Candidates.from_scene(sc)
