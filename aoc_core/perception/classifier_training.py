@@ -50,8 +50,11 @@ class ClassifierModule(CountsImages, pl.LightningModule):
         if self.augment is None:
             return rgb.transpose(0, 1).flatten(0, 1)
         state, out = torch.get_rng_state(), []
-        for k in range(rgb.shape[1]):  # torch's generator replayed: every object gets the same draw
+        cuda = torch.cuda.get_rng_state(rgb.device) if rgb.is_cuda else None
+        for k in range(rgb.shape[1]):  # torch's generators replayed: every object gets the same draw
             torch.set_rng_state(state)
+            if cuda is not None:
+                torch.cuda.set_rng_state(cuda, rgb.device)
             out.append(self.augment(rgb[:, k], mask[:, k]))
         return torch.cat(out)
 
