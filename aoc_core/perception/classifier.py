@@ -154,6 +154,11 @@ class LabelledViews(torch.utils.data.Dataset):
         }
 
 
+def shared_poses(poses: list[np.ndarray]) -> list[int]:
+    """The poses (render-stage view indices) that every object's list holds, in order."""
+    return sorted(set.intersection(*(set(p.tolist()) for p in poses))) if poses else []
+
+
 class TwinViews(torch.utils.data.Dataset):
     """Twin sets: the views of every object at one pose, under one light variant, for the poses the
     split keeps for every object (``classifier.twins``). Trained on whole sets under one augmentation
@@ -164,7 +169,7 @@ class TwinViews(torch.utils.data.Dataset):
         # as LabelledViews, and pose (N,): each view's index among the render stage's views
         self.rgb, self.mask, n = rgb, mask, int(labels.max()) + 1 if len(labels) else 0
         at = {(int(k), int(p)): i for i, (k, p) in enumerate(zip(labels, pose))}
-        common = sorted(set.intersection(*(set(pose[labels == k].tolist()) for k in range(n)))) if n else []
+        common = shared_poses([pose[labels == k] for k in range(n)])
         if not common:
             raise ValueError(
                 "classifier.twins: no pose is kept for every object by the split, so there are no twin sets "
@@ -279,7 +284,7 @@ def training_views(
     kept = [artifacts.split(split_dir, obj["name"])["index"][:] for obj in listing]
     if twins:
         n_views = artifacts.views(render_dir, listing[0]["name"])["R"].shape[0]
-        common = np.array(sorted(set.intersection(*(set(i.tolist()) for i in kept)))) if kept else np.zeros(0, int)
+        common = np.array(shared_poses(kept), dtype=int)
         n_val = int(round(c.val_fraction * len(common))) if len(common) > 1 else 0
         held_poses = set(rng.choice(common, size=n_val, replace=False).tolist()) if n_val else set()
     for k, obj in enumerate(listing):
