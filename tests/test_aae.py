@@ -104,6 +104,7 @@ def test_real_training_writes_weights_and_resumes(tmp_path):
         progress=False,
     )
     assert second["resumed_from_step"] == 4 and second["steps"] == 6
+    assert sum(second["steps_at_threads"].values()) == 2  # the steps this fit ran, on however many threads
     aae.save_weights(m, tmp_path / "aae.pt")
     state = torch.load(tmp_path / "aae.pt", weights_only=True)
     assert all(k.startswith(("encoder.", "decoder.")) for k in state)

@@ -106,6 +106,7 @@ def test_classifier_writes_weights_that_load_and_is_seeded(tiny):
     assert (
         summary["steps"] == 3
         and summary["images_per_s"] > 0
+        and sum(summary["steps_at_threads"].values()) == 3
         and set(summary["val"]["per_class"]) == set(model["classes"])
     )
     assert (folder / "inputs.png").is_file() and list((folder / "logs").rglob("metrics.csv"))

@@ -1,6 +1,7 @@
 """Faults a hostile user finds, each done for real: a huge crop under a memory limit, a killed
 runner with workers, the same picture twice, identical objects, a NaN vertex, damaged bytes,
-a wedged checkpoint, two threads, bad arguments to ``step``."""
+a wedged checkpoint, two threads, bad arguments to ``step``, a CPU-bound neighbour in another
+session."""
 
 import json
 import os
@@ -482,3 +483,40 @@ def test_unknown_units_are_refused_before_anything_runs():
         schema.ConfigError, match=r"group.objects\[0\].units: must be one of m, cm, mm, auto, got 'inch'"
     ):
         schema.check(cfg)
+
+
+# ------------------------------------------------------------------ a neighbour holds a core
+def test_threads_for_leaves_the_cores_others_hold():
+    from aoc_core.runner.threads import threads_for
+
+    assert [threads_for(2, busy) for busy in (0.0, 0.3, 0.7, 1.0, 3.0)] == [2, 2, 1, 1, 1]
+    assert threads_for(8, 2.2) == 6 and threads_for(1, 0.0) == 1
+
+
+def test_torch_gives_up_the_core_a_neighbour_in_another_session_holds():
+    """A CPU-bound process in its own session (nice would not shield this one from it): after one
+    look, torch runs one thread fewer; ``restore`` gives the threads back."""
+    import torch
+
+    from aoc_core.runner.threads import ThreadGovernor
+
+    before = torch.get_num_threads()
+    neighbour = subprocess.Popen([sys.executable, "-c", "while True: pass"], start_new_session=True)
+    try:
+        torch.set_num_threads(2)
+        time.sleep(0.3)  # the neighbour is running
+        gov = ThreadGovernor(max_threads=2, every_s=0.5)
+        assert gov.tick() == 2  # too early to look: unchanged
+        time.sleep(1.0)
+        assert gov.tick() == 1 and torch.get_num_threads() == 1
+        assert gov.steps_at == {2: 1, 1: 1}
+        gov.restore()
+        assert torch.get_num_threads() == 2
+        torch.set_num_threads(1)
+        one = ThreadGovernor(every_s=0.0)  # one thread to start with (the tests): never touched
+        time.sleep(0.2)
+        assert one.tick() == 1 and one.max_threads == 1
+    finally:
+        neighbour.kill()
+        neighbour.wait()
+        torch.set_num_threads(before)

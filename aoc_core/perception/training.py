@@ -46,6 +46,25 @@ def prepare_fit(seed: int) -> None:
     pl.seed_everything(seed, workers=True, verbose=False)
 
 
+class _FitThreads(pl.Callback):
+    """Torch's threads follow the cores that other processes leave free (see
+    :mod:`aoc_core.runner.threads`); ``steps_at`` counts the steps run on each number of threads."""
+
+    def __init__(self):
+        self.governor = None
+
+    def on_train_start(self, trainer, *args):
+        from aoc_core.runner.threads import ThreadGovernor
+
+        self.governor = ThreadGovernor()
+
+    def on_train_batch_start(self, trainer, *args):
+        self.governor.tick()
+
+    def on_train_end(self, trainer, *args):
+        self.governor.restore()
+
+
 class _FirstStep(pl.Callback):
     """Remembers the global step at which fitting started (non-zero after a resume)."""
 
@@ -69,13 +88,14 @@ def fit(
 ) -> tuple[pl.Trainer, dict]:
     """Fit ``module`` for ``max_steps`` batches of ``loader`` (call :func:`prepare_fit` before
     building the loader); returns the trainer and ``images_per_s``, ``resumed_from_step``,
-    ``steps``, ``final_loss``."""
+    ``steps``, ``final_loss``, and ``steps_at_threads`` (how many steps ran on each number of torch
+    threads: fewer while other processes held cores)."""
     from pytorch_lightning.callbacks import ModelCheckpoint
     from pytorch_lightning.loggers import CSVLogger
 
     last = Path(work_dir) / "checkpoints" / "last.ckpt"
     set_aside_if_unreadable(last)
-    first = _FirstStep()
+    first, threads = _FirstStep(), _FitThreads()
     kwargs = {"max_epochs": -1, "log_every_n_steps": max(1, min(50, max_steps // 20)), **(trainer_kwargs or {})}
     trainer = pl.Trainer(
         max_steps=max_steps,
@@ -85,6 +105,7 @@ def fit(
         callbacks=[
             ModelCheckpoint(dirpath=str(last.parent), every_n_train_steps=checkpoint_every, save_last=True),
             first,
+            threads,
         ],
         **kwargs,
     )
@@ -94,6 +115,9 @@ def fit(
         "resumed_from_step": first.step or 0,
         "steps": trainer.global_step,
         "final_loss": float(trainer.callback_metrics.get("train/loss", float("nan"))),
+        "steps_at_threads": {
+            str(k): v for k, v in sorted((threads.governor.steps_at if threads.governor else {}).items())
+        },
     }
 
 
