@@ -25,7 +25,7 @@ RUN_ARGS = $(CONF) workers=$(WORKERS) $(if $(FORCE),force=$(FORCE))
 export AOC_ARGS = $(ARGS)
 RUN = $(PY) -m aoc.run $(RUN_ARGS)
 
-.PHONY: help serve bench-serve setup demo test test-fast lint format docs picture reference all dry-run sweep summary groups report results hypotheses train_aae bench bench-render bench-rank bench-encoder bench-active bench-codebook bench-plan bench-scale clean $(STAGES)
+.PHONY: help serve bench-serve setup demo test test-fast lint format docs picture reference all dry-run sweep summary groups report results hypotheses train_aae bench bench-render bench-rank bench-encoder bench-active bench-codebook bench-plan bench-scale bench-neighbour clean $(STAGES)
 
 help:  ## list the targets
 	@echo "make setup                 create .venv and install the project (idempotent)"
@@ -48,6 +48,7 @@ help:  ## list the targets
 	@echo "make hypotheses            how good the orientation hypotheses are on the recorded active frames (a table)"
 	@echo "make dry-run               for every stage: 'skipped (up to date)' or 'would run (reason)'"
 	@echo "make bench-render          render throughput: the stage with 1 and 2 workers vs the raw pyrender loop"
+	@echo "make bench-neighbour       the classifier's training quiet and beside a CPU-bound nice -n 19 job of another session"
 	@echo "make bench-serve           step latency in-process vs through make serve with 1, 4, 8 clients; request size"
 	@echo "make bench-rank            descent search: reference schedule vs default (renders/view, similarity); AAE and codebook speed"
 	@echo "make bench-encoder         encoders side by side: same-pose gap and margin on mustard_ideal, bottles, foodboxes; encode time"
@@ -164,6 +165,9 @@ bench-active: setup
 bench-encoder: setup
 	$(PY) -m bench.bench_encoder --preset $(PRESET) --artifacts "$(ART)"
 
+bench-neighbour: setup
+	$(PY) -m bench.bench_neighbour --group $(GROUP) --preset $(PRESET) --artifacts "$(ART)" $(ARGS)
+
 bench-serve: setup
 	$(PY) -m bench.bench_serve --group $(GROUP) --preset $(PRESET) --artifacts "$(ART)"
 
@@ -176,7 +180,7 @@ bench-plan: setup
 bench-scale: setup
 	$(PY) -m bench.bench_scale --preset $(PRESET) --artifacts "$(ART)" $(if $(SCALE_GROUPS),--groups $(SCALE_GROUPS))
 
-bench: bench-render bench-rank bench-encoder bench-active bench-serve bench-codebook bench-plan bench-scale
+bench: bench-render bench-rank bench-encoder bench-active bench-serve bench-codebook bench-plan bench-scale bench-neighbour
 
 clean:
 	rm -rf "$(ART)"/*/

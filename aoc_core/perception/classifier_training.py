@@ -12,7 +12,6 @@ import torch.nn.functional as F
 from aoc_core.data import store
 from aoc_core.perception.aae import Augment
 from aoc_core.perception.classifier import TwinViews, build, to_input
-from aoc_core.perception.encoders import channels_last
 from aoc_core.perception.training import CountsImages, fit, prepare_fit
 
 
@@ -35,13 +34,12 @@ class ClassifierModule(CountsImages, pl.LightningModule):
             store.plain(mobilenet or {}),
         )  # plain data: loads with weights_only=True
         self.save_hyperparameters(ignore=["backgrounds"])
-        # channels-last weights and inputs: convolutions on a CPU train 1.45x faster so (same values)
-        self.model = build(arch, n_classes, weights_path, **mobilenet).to(memory_format=torch.channels_last)
+        self.model = build(arch, n_classes, weights_path, **mobilenet)
         bg = backgrounds if backgrounds is not None else np.full((1, size, size, 3), 127, np.uint8)
         self.augment = Augment(bg, augment) if augment else None
 
     def forward(self, rgb: torch.Tensor) -> torch.Tensor:
-        return self.model(channels_last(to_input(rgb)))
+        return self.model(to_input(rgb))
 
     def make_input(self, batch) -> torch.Tensor:
         """The augmented inputs of a batch: ``(B, 3, S, S)`` views, or ``(B, C, 3, S, S)`` twin sets
