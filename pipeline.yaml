@@ -36,7 +36,7 @@ stages:
   classifier:
     module: stages.classifier
     deps: [cleanup, render, split]
-    description: ResNet-18 fine-tuned (Lightning) on the split's views, augmented as the AAE's inputs
+    description: the classifier (MobileNetV2 on the encoder's trunk, or the paper's ResNet-18) fine-tuned with Lightning on the split's views, augmented as the AAE's inputs
   validate:
     module: stages.validate
     deps: [cleanup, render, rank, record, classifier]

@@ -96,7 +96,7 @@ def main():
     print(f"machine: {os.cpu_count()} cores; a pure-Python loop of 10^7 additions took {loop_s:.2f} s before")
     print(f"{'run':<38}{'seconds':>9}{'x quiet':>9}  steps on 1 / 2 / ... torch threads")
     for name, r in res.items():
-        at = " / ".join(f"{v} on {k}" for k, v in r["steps_at_threads"].items())
+        at = " / ".join(f"{v} on {k}" for k, v in r["steps_at_threads"].items()) or "not followed"
         print(f"{name:<38}{r['seconds']:>9.1f}{r['seconds'] / quiet:>9.2f}  {r['steps']} steps: {at}")
     record({"neighbour": {name: {k: r[k] for k in ("seconds", "steps_at_threads")} for name, r in res.items()}})
 
