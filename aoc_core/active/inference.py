@@ -112,7 +112,7 @@ def _compiled(encoder, net):
     x = torch.zeros(1, 3, encoder.input_px, encoder.input_px)
     enc.run = encoders.freeze(encoder.net, x, onednn=True)
     with torch.no_grad():
-        head.head = encoders.freeze(net.head, encoder.net(x), batches=False)
+        head.head = encoders.freeze(net.head, encoder.net(x))
     return enc, head
 
 

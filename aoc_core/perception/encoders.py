@@ -18,7 +18,6 @@ similarity of a query and a template is ``query @ template``; it is 1 for identi
 
 from __future__ import annotations
 
-import copy
 import json
 import threading
 import warnings
@@ -33,30 +32,17 @@ MOBILENET_FILE = "mobilenet_v2_features.pt"
 _TRACE = threading.Lock()  # TorchScript's tracer keeps global state: one trace at a time
 
 
-def freeze(net, example, onednn: bool = False, batches: bool = True):
+def freeze(net, example, onednn: bool = False):
     """``net`` traced on ``example`` and frozen by TorchScript: every batch norm folded into its
     convolution and the weights constants. The same function up to float rounding (about 1e-8 on an
     encoder's rows), 1.8x faster on one core for a batch of 26 crops. ``onednn``: the convolutions on
-    oneDNN as well (``optimize_for_inference``), for one crop at a time. ``batches`` (without
-    ``onednn``): the weights channels-last, and so must be the input (:func:`channels_last`), 3x
-    faster again on a batch of 26 crops; False: the weights as they are."""
+    oneDNN as well (``optimize_for_inference``), which pays for one crop at a time, not for batches."""
     import torch
 
     with _TRACE, torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")  # tracing's and optimize_for_inference's notices: nothing to act on here
-        if onednn or not batches:
-            frozen = torch.jit.freeze(torch.jit.trace(net.eval(), example))
-            return torch.jit.optimize_for_inference(frozen) if onednn else frozen
-        net = copy.deepcopy(net).eval().to(memory_format=torch.channels_last)  # the caller's net stays as it is
-        return torch.jit.freeze(torch.jit.trace(net, channels_last(example)))
-
-
-def channels_last(x):
-    """A ``(B, C, H, W)`` tensor with its channels innermost in memory (the same values): how
-    convolutions on a CPU run fastest, 2.5 to 3x faster than the default layout on a batch here."""
-    import torch
-
-    return x.contiguous(memory_format=torch.channels_last)
+        frozen = torch.jit.freeze(torch.jit.trace(net.eval(), example))
+        return torch.jit.optimize_for_inference(frozen) if onednn else frozen
 
 
 class EncoderError(ValueError):
@@ -159,7 +145,7 @@ class FeatureMapEncoder:
                 x, size=(self.input_px, self.input_px), mode="bilinear", align_corners=False
             )
         with torch.no_grad():
-            return self.trunk()(channels_last((x - self.mean) / self.std))
+            return self.trunk()((x - self.mean) / self.std)
 
     def feature_map(self, images: np.ndarray, trunk=None):
         """Per-position unit features ``(N, C, h, w)`` of ``(N, S, S, 3) uint8`` crops (or of their
