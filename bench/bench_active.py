@@ -8,18 +8,16 @@ wall time from its manifest. Prints figures; asserts nothing.
 """
 
 import argparse
-import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 
 from aoc_core.active import inference, nbv
-from aoc_core.data import artifacts, bop, store
-from aoc_core.perception import classifier, classifier_training, encoders
+from aoc_core.data import bop, store
+from aoc_core.perception import classifier, encoders
 from aoc_core.runner.pipeline import run_pipeline
 from aoc_core.sim import render
-from bench.common import ROOT, config, python_loop_s, record
+from bench.common import ROOT, config, python_loop_s, record, train_classifier
 
 WARM_UP = 5  # steps run before the timed ones, by each classifier
 REPEATS = 3  # turns of every run through the frames
@@ -43,26 +41,8 @@ def main():
 
     # classifier training images/s: a short real training on the split's views
     c = cfg.classifier
-    listing = artifacts.objects(out["split"].path)
     settings = render.settings_of(out["render"].path)
-    with tempfile.TemporaryDirectory() as tmp:
-        rgb, mask, labels, _, pose = classifier.training_views(
-            out["render"].path, out["split"].path, out["cleanup"].path, listing, c, settings, cfg.seed
-        )
-        size = classifier.view_size(c, settings)
-        module = classifier_training.classifier_from_config(c, len(listing), size, cfg.seed)
-        stats = classifier_training.train_classifier(
-            module,
-            classifier.training_data(rgb, mask, labels, pose, c.get("twins", False)),
-            Path(tmp) / "work",
-            Path(tmp),
-            args.steps,
-            c.batch_size,
-            cfg.seed,
-            10**9,
-            dict(cfg.trainer),
-            progress=False,
-        )
+    stats = train_classifier(cfg, {k: out[k].path for k in ("render", "split", "cleanup")}, args.steps)
 
     # inference step latency on recorded active frames, per policy: the whole step, and its parts
     paths = {k: out[k].path for k in ("cleanup", "render", "encoder", "codebook", "rank", "classifier")}

@@ -20,39 +20,21 @@ import json
 import os
 import subprocess
 import sys
-import tempfile
-import time
-from pathlib import Path
 
-from bench.common import ROOT, built, config, python_loop_s, record
+from bench.common import ROOT, built, config, python_loop_s, record, train_classifier
 
 
 def train(args) -> dict:
     """The child: one training run as the classifier stage does it; prints its figures as JSON."""
-    from aoc_core.data import artifacts
-    from aoc_core.perception import classifier, classifier_training, training
-    from aoc_core.sim import render
+    from aoc_core.perception import training
 
     if args.fixed:  # the baseline: torch keeps the threads it started with
         training._FitThreads.on_train_batch_start = lambda *a: None
 
     cfg = config(f"group={args.group}", f"preset={args.preset}", f"artifacts_dir={args.artifacts}")
-    out = built(cfg, "split")
-    c = cfg.classifier
-    listing = artifacts.objects(out["split"])
-    settings = render.settings_of(out["render"])
-    views = classifier.training_views(out["render"], out["split"], out["cleanup"], listing, c, settings, cfg.seed)
-    size = classifier.view_size(c, settings)
-    module = classifier_training.classifier_from_config(c, len(listing), size, cfg.seed)
-    data = classifier.training_data(views.rgb, views.mask, views.labels, views.pose, c.get("twins", False))
-    steps = args.steps or c.max_steps
-    with tempfile.TemporaryDirectory() as tmp:
-        t0 = time.perf_counter()
-        stats = classifier_training.train_classifier(
-            module, data, Path(tmp) / "work", Path(tmp), steps, c.batch_size, cfg.seed, 10**9, dict(cfg.trainer), False
-        )
-        seconds = time.perf_counter() - t0
-    return {"seconds": seconds, "steps": steps, "steps_at_threads": stats["steps_at_threads"]}
+    steps = args.steps or cfg.classifier.max_steps
+    stats = train_classifier(cfg, built(cfg, "split"), steps)
+    return {"seconds": stats["seconds"], "steps": steps, "steps_at_threads": stats["steps_at_threads"]}
 
 
 def run_child(args, neighbour: bool, fixed: bool) -> dict:

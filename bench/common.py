@@ -31,6 +31,30 @@ def built(cfg, *targets: str) -> dict:
     return out
 
 
+def train_classifier(cfg, paths: dict, steps: int) -> dict:
+    """The classifier stage's training for ``steps`` batches on the split's views (``paths``: the
+    ``render``, ``split`` and ``cleanup`` folders), into a temporary folder, so the artifacts are not
+    touched. Returns the fit's figures and ``seconds``, the fit's own wall time."""
+    import tempfile
+
+    from aoc_core.data import artifacts
+    from aoc_core.perception import classifier, classifier_training
+    from aoc_core.sim import render
+
+    c = cfg.classifier
+    listing = artifacts.objects(paths["split"])
+    settings = render.settings_of(paths["render"])
+    views = classifier.training_views(paths["render"], paths["split"], paths["cleanup"], listing, c, settings, cfg.seed)
+    module = classifier_training.classifier_from_config(c, len(listing), classifier.view_size(c, settings), cfg.seed)
+    data = classifier.training_data(views.rgb, views.mask, views.labels, views.pose, c.get("twins", False))
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        stats = classifier_training.train_classifier(
+            module, data, Path(tmp) / "work", Path(tmp), steps, c.batch_size, cfg.seed, 10**9, dict(cfg.trainer), False
+        )
+        return stats | {"seconds": time.perf_counter() - t0}
+
+
 def record(figures: dict, path: Path = ROOT / "bench.json") -> None:
     data = json.loads(path.read_text()) if path.is_file() else {}
     data.update(figures)
