@@ -346,9 +346,9 @@ class ActiveClassifier:
             best = idx[_top(sims, FINE_SEEDS if fine else self.top_k)]
             if fine:  # the fine pass: every entry whose direction is near one of the coarse pass's best
                 idx = np.flatnonzero(self._near[j][self._dir_of[j][best]].any(0)[self._dir_of[j]])
-                best = idx[
-                    _top(torch.mv(torch.index_select(self._rows[j], 0, torch.from_numpy(idx)), zq).numpy(), self.top_k)
-                ]
+                # numpy's gather: the same rows, to the byte, in a tenth of torch.index_select's worst time
+                near = torch.from_numpy(self._rows_np[j][idx])
+                best = idx[_top(torch.mv(near, zq).numpy(), self.top_k)]
             sims = self._rows_np[j][best] @ z.numpy()
             out += [(n, fix @ book.R[i], float(s)) for i, s in zip(best, sims)]  # best first
         return out
