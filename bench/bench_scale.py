@@ -8,6 +8,13 @@ Prints, per point: the median and p90 step, the resident memory after loading (a
 how often the step took the object for its own group; then the fitted exponents of step and memory
 against the number of objects, and a log-log plot (``<artifacts>/_bench/scale.png``).
 
+Then the build's cost against the grid sizes (``--build``): for ``render.n_directions``,
+``codebook.n_directions`` and ``rank.n_directions`` at ``--factors`` of the preset's value, the
+stage those directions belong to is rebuilt alone (``force``), in a fresh process, on the first
+group; its wall time is read from the artifact's manifest. Printed with the fitted exponent and
+plotted (``<artifacts>/_bench/build.png``). The other stages of a build do not change with these
+grids, except by the inputs they read.
+
 Needs each group's artifacts up to ``classifier`` and their recordings (``make classifier record
 GROUP=<g>``); the group classifiers it trains when missing (``make groups``). Asserts nothing.
 """
@@ -112,31 +119,76 @@ def plot(points: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
-def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--groups", default="foodboxes,bottles,mustard_ideal,three_boxes,example_files,rescanned")
-    ap.add_argument("--counts", default="1,2,6")
-    ap.add_argument("--dims", default="none,512")
-    ap.add_argument("--preset", default="cpu")
-    ap.add_argument("--artifacts", default=str(ROOT / "artifacts"))
-    ap.add_argument("--child", help=argparse.SUPPRESS)
-    args = ap.parse_args()
-    if args.child:
-        spec = json.loads(args.child)
-        print(json.dumps(child(spec["groups"], args.preset, args.artifacts, spec["dims"])))
-        return
-    names = args.groups.split(",")
-    counts = [int(c) for c in args.counts.split(",")]
-    dims = [None if d == "none" else int(d) for d in args.dims.split(",")]
-    print(f"machine speed: a pure-Python loop of 10^7 additions took {python_loop_s():.2f} s")
+def build_point(group: str, preset: str, artifacts: str, param: str, value: int) -> dict:
+    """Rebuild the stage that ``param`` belongs to with ``param=value``, alone, in a fresh process."""
+    from aoc.app import artifact_paths
+    from aoc_core.data import store
+
+    stage = param.split(".")[0]
+    overrides = [f"artifacts_dir={artifacts}", f"{param}={value}"]
+    subprocess.run(
+        [sys.executable, "-m", "aoc.run", f"group={group}", f"preset={preset}", f"target={stage}", f"force={stage}",
+         *overrides],
+        check=True, cwd=ROOT, stdout=subprocess.DEVNULL,
+    )  # fmt: skip
+    folder = artifact_paths(group, preset, stage, overrides)[stage][0]
+    seconds = store.read_manifest(folder)["wall_s"]
+    return {"param": param, "value": value, "stage": stage, "seconds": seconds}
+
+
+def build_curves(group: str, preset: str, artifacts: str, params: list[str], factors: list[float]) -> list[dict]:
+    from aoc.app import compose
+
+    cfg = compose(group, preset, [f"artifacts_dir={artifacts}"])
+    points = []
+    for param in params:
+        stage, key = param.split(".", 1)
+        default = int(cfg[stage][key])
+        for f in factors:
+            points.append(build_point(group, preset, artifacts, param, max(1, round(default * f))))
+            p = points[-1]
+            print(f"{group}: {param}={p['value']:<5} {p['stage']} stage {p['seconds']:.1f} s")
+    print(f"\n{'grid':<24}{'directions':>11}{'stage s':>9}")
+    for p in points:
+        print(f"{p['param']:<24}{p['value']:>11}{p['seconds']:>9.1f}")
+    for param in params:
+        mine = [p for p in points if p["param"] == param]
+        if len(mine) > 1:
+            slope = np.polyfit(np.log([p["value"] for p in mine]), np.log([p["seconds"] for p in mine]), 1)[0]
+            print(f"{param}: {mine[0]['stage']} time ~ directions^{slope:.2f}")
+    return points
+
+
+def plot_build(points: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(4.8, 3.6))
+    for param in dict.fromkeys(p["param"] for p in points):
+        mine = [p for p in points if p["param"] == param]
+        ax.loglog([p["value"] for p in mine], [p["seconds"] for p in mine], "o-", label=f"{param} ({mine[0]['stage']})")
+    ax.set_xlabel("directions")
+    ax.set_title("stage wall time (s)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def step_curves(names: list[str], counts: list[int], dims: list, preset: str, artifacts: str) -> list[dict]:
+    """The step and memory points, one fresh process each, with their table, exponents and plot."""
     points = []
     for n in counts:
         if n > 1:
-            ensure_group_classifier(names[:n], args.preset, args.artifacts)
+            ensure_group_classifier(names[:n], preset, artifacts)
         for d in dims:
             spec = json.dumps({"groups": names[:n], "dims": d})
             out = subprocess.run(
-                [sys.executable, "-m", "bench.bench_scale", "--preset", args.preset, "--artifacts", args.artifacts,
+                [sys.executable, "-m", "bench.bench_scale", "--preset", preset, "--artifacts", artifacts,
                  "--child", spec],
                 check=True, cwd=ROOT, capture_output=True, text=True,
                 env=os.environ | {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"},
@@ -160,11 +212,47 @@ def main():
             x = np.log([p["objects"] for p in mine])
             fit = {k: float(np.polyfit(x, np.log([p[k] for p in mine]), 1)[0]) for k in ("step_ms", "rss_mb")}
             print(f"codebook_dims={d}: step ~ objects^{fit['step_ms']:.2f}, memory ~ objects^{fit['rss_mb']:.2f}")
-    path = Path(args.artifacts) / "_bench" / "scale.png"
+    path = Path(artifacts) / "_bench" / "scale.png"
     plot(points, path)
     print(f"plot: {path}")
+    return points
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--groups", default="foodboxes,bottles,mustard_ideal,three_boxes,example_files,rescanned")
+    ap.add_argument("--counts", default="1,2,6")
+    ap.add_argument("--dims", default="none,512")
+    ap.add_argument("--preset", default="cpu")
+    ap.add_argument("--artifacts", default=str(ROOT / "artifacts"))
+    ap.add_argument(
+        "--build",
+        default="render.n_directions,codebook.n_directions,rank.n_directions",
+        help="grids whose stage is rebuilt at --factors of their size ('' for none)",
+    )
+    ap.add_argument("--factors", default="0.25,0.5,1")
+    ap.add_argument("--steps", default="yes", choices=("yes", "no"), help="the step and memory points")
+    ap.add_argument("--child", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        spec = json.loads(args.child)
+        print(json.dumps(child(spec["groups"], args.preset, args.artifacts, spec["dims"])))
+        return
+    names = args.groups.split(",")
     print(f"machine speed: a pure-Python loop of 10^7 additions took {python_loop_s():.2f} s")
-    record({"scale": points})
+    figures = {}
+    if args.steps == "yes":
+        counts = [int(c) for c in args.counts.split(",")]
+        dims = [None if d == "none" else int(d) for d in args.dims.split(",")]
+        figures["scale"] = step_curves(names, counts, dims, args.preset, args.artifacts)
+    if args.build:
+        factors = [float(f) for f in args.factors.split(",")]
+        figures["build"] = build_curves(names[0], args.preset, args.artifacts, args.build.split(","), factors)
+        path = Path(args.artifacts) / "_bench" / "build.png"
+        plot_build(figures["build"], path)
+        print(f"plot: {path}")
+    print(f"machine speed: a pure-Python loop of 10^7 additions took {python_loop_s():.2f} s")
+    record(figures)
 
 
 if __name__ == "__main__":
