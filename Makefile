@@ -178,7 +178,7 @@ bench-plan: setup
 	$(PY) -m bench.bench_plan --groups $(GROUPS) --preset $(PRESET) --artifacts "$(ART)" $(ARGS)
 
 bench-scale: setup
-	$(PY) -m bench.bench_scale --preset $(PRESET) --artifacts "$(ART)" $(if $(SCALE_GROUPS),--groups $(SCALE_GROUPS))
+	$(PY) -m bench.bench_scale --preset $(PRESET) --artifacts "$(ART)" $(if $(SCALE_GROUPS),--groups $(SCALE_GROUPS)) $(ARGS)
 
 bench: bench-render bench-rank bench-encoder bench-active bench-serve bench-codebook bench-plan bench-scale bench-neighbour
 
