@@ -590,6 +590,11 @@ def test_grouped_active_classifier_picks_a_group_from_the_evidence_of_every_view
     cands = nbv.Candidates.from_scene(sc)
     views = [clf.group_probs(f.rgb, f.K, f.R_w2c @ f.object_position() + f.t_w2c) for f in frames]
     assert all(p.shape == (2,) and np.isclose(p.sum(), 1.0) for p in views)
+    from aoc_core.perception import classifier
+
+    crops = np.random.default_rng(0).integers(0, 256, (2, clf.size, clf.size, 3), dtype=np.uint8)
+    eager = classifier.predict(clf.group_net, crops)  # the group net as trained, against the frozen copy a step runs
+    assert np.allclose(clf._group_posteriors(crops), eager, atol=1e-5) and not np.allclose(eager, 0.5)
     for f in frames:
         d = clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), cands)
     evidence = np.log(views[0]) + np.log(views[1])  # the group of both views together

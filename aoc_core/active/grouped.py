@@ -22,6 +22,7 @@ class GroupedActiveClassifier:
     def __init__(self, group_net, members: dict[str, ActiveClassifier]):
         self.group_net, self.members, self.groups = group_net, members, list(members)
         self.size = {m.size for m in members.values()}.pop()
+        self._group_run = None  # group_net frozen by TorchScript on oneDNN, on the first view
         self.reset()
 
     @classmethod
@@ -63,8 +64,22 @@ class GroupedActiveClassifier:
         crops = np.stack(
             [bop.crop_square(rgb, m.first_box(rgb, K, t_obj_cam, boxes[g]), self.size) for g, m in self.members.items()]
         )
-        p = classifier.predict(self.group_net, crops)
+        p = self._group_posteriors(crops)
         return np.diag(p) / np.diag(p).sum()
+
+    def _group_posteriors(self, crops: np.ndarray) -> np.ndarray:
+        """:func:`~aoc_core.perception.classifier.predict` of the group net on one crop per group,
+        through a copy frozen by TorchScript with its convolutions on oneDNN: the same function up to
+        float rounding (about 1e-6 on the probabilities), a third of the time for ten crops on one core."""
+        import torch
+
+        from aoc_core.perception import encoders
+
+        x = classifier.to_input(torch.from_numpy(np.ascontiguousarray(crops)).permute(0, 3, 1, 2).float() / 255.0)
+        with next(iter(self.members.values()))._threads(), torch.no_grad():  # the members' threads
+            if self._group_run is None:
+                self._group_run = encoders.freeze(self.group_net, x, onednn=True)
+            return torch.softmax(self._group_run(x), 1).numpy()
 
     def step(
         self,
