@@ -1,10 +1,11 @@
 """The group classifier: which group a view belongs to, when several object groups are in use.
 
 The objects of different groups are not ambiguous with each other, so every view is used: a
-ResNet-18 as in the ``classifier`` stage, trained with the same recipe and augmentation on the
-rendered views of every group. A job outside the DAG (:func:`aoc_core.runner.pipeline.run_keyed`
-runs it, ``python -m aoc.groups`` wires it): its inputs are the groups' ``render`` folders, its key
-covers their keys, the ``classifier`` config, the seed and this code; an interrupted training
+classifier as in the ``classifier`` stage (a MobileNet at ``group_input_px``), trained with the
+same recipe and augmentation on the rendered views of every group. A job outside the DAG
+(:func:`aoc_core.runner.pipeline.run_keyed` runs it, ``python -m aoc.groups`` wires it): its
+inputs are the groups' ``render`` folders, its key covers their keys, the ``classifier`` config,
+``group_input_px``, the seed and this code; an interrupted training
 resumes from its last checkpoint. Writes ``classifier.pt``, ``model.json`` (``classes`` = the group
 names), ``logs/`` and the per-group validation accuracy in the manifest.
 """
@@ -25,7 +26,21 @@ OPTIONAL = ["classifier.ckpt", "logs"]  # the Lightning checkpoint and CSV log o
 
 
 def params_of(cfg: DictConfig) -> dict:
-    return {"classifier": OmegaConf.to_container(cfg.classifier, resolve=True), "seed": cfg.seed}
+    return {
+        "classifier": OmegaConf.to_container(cfg.classifier, resolve=True),
+        "input_px": cfg.get("group_input_px"),
+        "seed": cfg.seed,
+    }
+
+
+def group_classifier_config(params: DictConfig) -> DictConfig:
+    """The ``classifier`` config the group net is trained with: a MobileNet at ``group_input_px``
+    (the crops' own side by default, not upsampled: groups do not look alike, and a step runs it on
+    one crop per group)."""
+    c = params.classifier
+    if c.arch == "mobilenet" and params.get("input_px"):
+        c = OmegaConf.merge(c, {"mobilenet": {"input_px": int(params.input_px)}})
+    return c
 
 
 def group_views(paths: dict[str, Path]):
@@ -47,7 +62,7 @@ def run(ctx) -> dict:
     """Train the group classifier on every rendered view of the groups ``ctx.inputs`` (their render folders)."""
     from aoc_core.perception import classifier, classifier_training
 
-    names, c, seed = list(ctx.inputs), ctx.cfg.classifier, ctx.cfg.seed
+    names, c, seed = list(ctx.inputs), group_classifier_config(ctx.cfg), ctx.cfg.seed
     rgb, mask, labels, size = group_views(ctx.inputs)
     rng = np.random.default_rng(seed)
     held = rng.random(len(labels)) < c.val_fraction

@@ -154,6 +154,7 @@ RULES: dict[str, object] = {
     "classifier.arch": OneOf(("resnet18", "mobilenet")),
     "classifier.mobilenet.frozen": NONNEG_INT,
     "classifier.mobilenet.input_px": Number(int, 32),
+    "group_input_px": Number(int, 16, null=True),
     "classifier.view_px": Number(int, 16, 1024, null=True),
     "classifier.twins": Flag(),
     "classifier.lr": POS,
