@@ -20,7 +20,7 @@ gl_platform: auto      # auto (EGL, else OSMesa), egl or osmesa
 root: ${aoc_root:}     # the project folder; relative paths in configs are resolved against the cwd
 artifacts_dir: ${oc.env:AOC_ARTIFACTS_DIR,${root}/artifacts}  # make sets AOC_ARTIFACTS_DIR from ARTIFACTS=
 groups: []             # aoc.groups: the groups the group classifier tells apart
-group_input_px: ${render.size}  # its MobileNet's input side: the crops as they are (groups do not look alike)
+group_input_px: null   # its MobileNet's input side; null: classifier.mobilenet.input_px (64 halves its step, but told 5 groups apart worse)
 
 # --- what the stages compute (their declared subtrees enter the cache keys) ------------------
 seed: 0

@@ -28,15 +28,16 @@ OPTIONAL = ["classifier.ckpt", "logs"]  # the Lightning checkpoint and CSV log o
 def params_of(cfg: DictConfig) -> dict:
     return {
         "classifier": OmegaConf.to_container(cfg.classifier, resolve=True),
-        "input_px": cfg.get("group_input_px"),
+        "input_px": cfg.get("group_input_px") or cfg.classifier.mobilenet.input_px,
         "seed": cfg.seed,
     }
 
 
 def group_classifier_config(params: DictConfig) -> DictConfig:
     """The ``classifier`` config the group net is trained with: a MobileNet at ``group_input_px``
-    (the crops' own side by default, not upsampled: groups do not look alike, and a step runs it on
-    one crop per group)."""
+    (by default the classifier's own input side). A step runs it on one crop per group, so a
+    smaller side is a cheaper step with many groups; measured, 64 px told five groups apart worse
+    than 128 px, so it is not the default."""
     c = params.classifier
     if c.arch == "mobilenet" and params.get("input_px"):
         c = OmegaConf.merge(c, {"mobilenet": {"input_px": int(params.input_px)}})
