@@ -128,8 +128,9 @@ def build_point(group: str, preset: str, artifacts: str, param: str, value: int)
     overrides = [f"artifacts_dir={artifacts}", f"{param}={value}"]
     subprocess.run(
         [sys.executable, "-m", "aoc.run", f"group={group}", f"preset={preset}", f"target={stage}", f"force={stage}",
-         *overrides],
+         f"workers={len(os.sched_getaffinity(0))}", "progress=false", *overrides],  # as make runs it
         check=True, cwd=ROOT, stdout=subprocess.DEVNULL,
+        env={k: v for k, v in os.environ.items() if k != "AOC_ARGS"},  # make's ARGS are this bench's, not the stage's
     )  # fmt: skip
     folder = artifact_paths(group, preset, stage, overrides)[stage][0]
     seconds = store.read_manifest(folder)["wall_s"]
