@@ -75,11 +75,11 @@ class GroupedActiveClassifier:
 
         from aoc_core.perception import encoders
 
-        x = classifier.to_input(torch.from_numpy(np.ascontiguousarray(crops)).permute(0, 3, 1, 2).float() / 255.0)
-        with next(iter(self.members.values()))._threads(), torch.no_grad():  # the members' threads
+        with next(iter(self.members.values()))._threads():  # the members' threads
             if self._group_run is None:
-                self._group_run = encoders.freeze(self.group_net, x, onednn=True)
-            return torch.softmax(self._group_run(x), 1).numpy()
+                example = classifier.to_input(torch.zeros(len(crops), 3, self.size, self.size))
+                self._group_run = encoders.freeze(self.group_net, example, onednn=True)
+            return classifier.predict(self._group_run, crops)
 
     def step(
         self,
