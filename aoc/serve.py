@@ -38,6 +38,7 @@ from aoc import liveview
 from aoc.app import active_classifier, cli
 from aoc_client import wire
 from aoc_core.active import nbv
+from aoc_core.perception import compact
 from aoc_core.perception.detection import NoObjectFound
 
 # The classifier (torch, Lightning) is imported in the step processes only: the main process that
@@ -256,7 +257,7 @@ def metadata_of(cfg: DictConfig, clf, groups: list[str]) -> dict:
             {g: int(m.net_size) for g, m in clf.members.items()} if len(groups) > 1 else int(clf.net_size)
         ),
         "codebook_row_values": int(books[0].embeddings.shape[1]),  # fewer than the encoder's with active.codebook_dims
-        "codebook_mb": round(sum(b.embeddings.nbytes for b in books) / 2**20, 1),
+        "codebook_mb": round(sum(compact.nbytes(b) for b in books) / 2**20, 1),
         "max_message_mb": float(cfg.serve.max_message_mb),
         "shared_memory": os.path.isdir(wire.SHARED_DIR),  # frames of this machine's clients, without their bytes
     }

@@ -3,13 +3,13 @@
 For every group given, on every recorded frame of its ``test_active`` split, each frame the first
 view of an object: the decision of ``ActiveClassifier.step`` with the codebooks as the codebook
 stage wrote them, and with their rows in fewer principal directions of the group's rows, in
-float32 or float16 (``--variants``, :mod:`aoc_core.perception.compact`). Prints, per group and
+float32, float16 or int8 (``--variants``, :mod:`aoc_core.perception.compact`). Prints, per group and
 variant: the bytes of one object's rows, how often the decision is the same (kind, label, next
 pose), the largest change of the confidence and of the view's ambiguity, how often the best
 hypothesis is the same codebook entry, the step's median latency on one core (over ``--timed``
 frames, three turns), and the time a classifier takes to load (the basis is fitted then).
 
-Needs the groups' artifacts up to ``validate`` (built if missing). The active figures themselves
+Needs the groups' ``classifier`` and ``record`` artifacts (built if missing). The active figures themselves
 come from ``make active ARGS='active.codebook_dims=1024 active.codebook_dtype=float16'`` and
 ``make results`` with the same ARGS. Asserts nothing.
 """
@@ -20,6 +20,7 @@ import time
 import numpy as np
 
 from aoc_core.active import inference
+from aoc_core.perception import compact
 from aoc_core.sim import geometry, render
 from bench.common import ROOT, built, config, python_loop_s, record, recorded_frames
 
@@ -68,7 +69,7 @@ def main():
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--artifacts", default=str(ROOT / "artifacts"))
     ap.add_argument(
-        "--variants", default="1024/float16,512,none/float16,256/float16", help="dims[/dtype], comma-separated"
+        "--variants", default="none/int8,1024/float16,512,none/float16", help="dims[/dtype], comma-separated"
     )
     ap.add_argument("--timed", type=int, default=60, help="frames whose steps are timed")
     ap.add_argument("overrides", nargs="*", help="Hydra overrides")
@@ -79,7 +80,7 @@ def main():
     figures = {}
     for group in args.groups.split(","):
         cfg = config(f"group={group}", f"preset={args.preset}", f"artifacts_dir={args.artifacts}", *args.overrides)
-        out = built(cfg, "validate")
+        out = built(cfg, "classifier", "record")
         paths = {k: out[k] for k in STAGES}
         options = inference.options_from_config(cfg.active, cfg.split.threshold)
         frames = recorded_frames(out["record"])
@@ -97,7 +98,7 @@ def main():
         for _ in range(3):  # turns on the first frames, so that the machine's changes of speed hit every variant alike
             for d in [FULL, *variants]:
                 step_ms[d].append(1000 * np.median(decisions(clfs[d], frames[: args.timed])[1]))
-        row_bytes = {d: int(np.mean([b.embeddings.nbytes for b in clfs[d].codebooks])) for d in [FULL, *variants]}
+        row_bytes = {d: int(np.mean([compact.nbytes(b) for b in clfs[d].codebooks])) for d in [FULL, *variants]}
         encoder_dims = clfs[FULL].codebooks[0].embeddings.shape[1]
         print(
             f"\n{group}: {len(frames)} recorded frames, {len(clfs[FULL].names)} objects, encoder rows of {encoder_dims}"

@@ -145,7 +145,7 @@ active:                # active classification (inference loop, next best view, 
   plan_temperature: 2.0   # belief, plan=tempered: > 1 flattens a sharp orientation posterior before the next view is chosen
   top_k: 3             # orientation hypotheses per object's codebook
   codebook_dims: null  # hold the codebooks' rows in this many principal directions of the group's rows (null: all the encoder's)
-  codebook_dtype: float32   # the rows' type in memory: float32 | float16 (half the bytes; the similarities are still float32)
+  codebook_dtype: float32   # the rows' type in memory: float32 | float16 (half the bytes) | int8 (a quarter, one scale a row); similarities in float32
   aggregate: mean      # expected ambiguity over hypotheses: mean (paper) | max (reference code)
   motion_cost: 0.0     # added to a candidate's expected ambiguity per metre of camera motion
   memory: false        # online: check the hypotheses against every view of the object so far (false: the paper, the current view alone)

@@ -868,7 +868,7 @@ def test_a_compact_codebook_keeps_the_similarities_its_basis_spans():
     """Rows that span few directions lose nothing in that many; a query is projected on the basis
     first; fewer dimensions than the rows span lose what the dropped ones held, no more."""
     from aoc_core.perception.codebook import Codebook
-    from aoc_core.perception.compact import CompactCodebook, compact, principal_basis, project
+    from aoc_core.perception.compact import CompactCodebook, compact, nbytes, principal_basis, project
 
     rng = np.random.default_rng(0)
     span = np.linalg.qr(rng.standard_normal((64, 6)))[0]  # 6 orthonormal directions in 64 values
@@ -894,8 +894,18 @@ def test_a_compact_codebook_keeps_the_similarities_its_basis_spans():
         for b, c in zip(books, half):
             sims = project(half, z) @ c.embeddings.T
             assert sims.dtype == np.float32 and np.allclose(sims, z @ b.embeddings.T, atol=2e-2 * np.abs(sims).max())
-    with pytest.raises(ValueError, match="float32 or float16"):
-        compact(books, 6, "int8")
+    for quarter in (compact(books, None, "int8"), compact(books, 6, "int8")):  # a quarter of the bytes
+        for b, c in zip(books, quarter):
+            assert c.embeddings.dtype == np.int8 and nbytes(c) == c.embeddings.nbytes + 4 * len(c.R)
+            rows = b.embeddings if c.projection is None else b.embeddings @ c.projection
+            step = np.abs(rows).max(1) / 127  # each value is off by at most half its row's step
+            assert np.abs(c.embeddings * c.scale[:, None] - rows).max(1).max() <= 0.5001 * step.max()
+            sims = project(quarter, z) @ (c.embeddings * c.scale[:, None]).T
+            err = np.abs(sims - project(quarter, z) @ rows.T)
+            assert (err <= 0.5001 * step * np.abs(project(quarter, z)).sum(1, keepdims=True)).all()
+            assert (c.topk(z, 1)[2] == b.topk(z, 1)[2]).all()
+    with pytest.raises(ValueError, match="float32, float16, int8"):
+        compact(books, 6, "int4")
     with pytest.raises(ValueError, match="between 1 and"):
         compact(books, 65)
     with pytest.raises(ValueError, match="compact already"):
@@ -935,6 +945,14 @@ def test_a_compact_codebook_that_spans_the_rows_steps_as_the_full_one(tiny_activ
         a, b = (c.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), cands) for c in (full, half))
         assert (a.kind, a.label) == (b.kind, b.label) and a.ambiguity == pytest.approx(b.ambiguity, abs=0.02)
         assert np.allclose(sorted(h[2] for h in a.hypotheses), sorted(h[2] for h in b.hypotheses), atol=2e-3)
+    quarter = inference.ActiveClassifier.from_artifacts(paths, policy="belief", codebook_dtype="int8")
+    assert quarter.codebooks[0].embeddings.nbytes * 4 == full.codebooks[0].embeddings.nbytes
+    full.reset()
+    for i in sc.im_ids[:4]:  # int8 rows times their scales: the similarities float32, to a step of 1/127
+        f = sc.frame(i)
+        a, b = (c.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), cands) for c in (full, quarter))
+        assert (a.kind, a.label) == (b.kind, b.label) and a.ambiguity == pytest.approx(b.ambiguity, abs=0.02)
+        assert np.allclose(sorted(h[2] for h in a.hypotheses), sorted(h[2] for h in b.hypotheses), atol=5e-3)
     fewer = inference.ActiveClassifier.from_artifacts(paths, policy="belief", codebook_dims=8)
     f = sc.frame(sc.im_ids[0])
     assert fewer.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), cands).kind in ("classify", "move")

@@ -40,7 +40,7 @@ from aoc_core.active import policy as policy_module
 from aoc_core.data import artifacts, bop, store
 from aoc_core.perception import classifier, encoders, tabletop
 from aoc_core.perception.codebook import Codebook
-from aoc_core.perception.compact import compact, project
+from aoc_core.perception.compact import compact, dot, project
 from aoc_core.perception.detection import Detector, NoObjectFound
 from aoc_core.sim import render
 
@@ -157,7 +157,7 @@ class ActiveClassifier:
     ``threshold``, ``aggregate``, ``fuse``, ``confidence``, ``min_gain``, ``max_moves``,
     ``motion_cost`` ... are handed to the policy made by name (each takes its own).
     ``codebook_dims``, ``codebook_dtype``: hold the codebooks' rows in that many principal
-    directions of the group's rows, as float32 or float16 (:mod:`aoc_core.perception.compact`;
+    directions of the group's rows, as float32, float16 or int8 (:mod:`aoc_core.perception.compact`;
     None and float32: as the codebook stage wrote them)."""
 
     def __init__(
@@ -199,12 +199,16 @@ class ActiveClassifier:
         # the codebooks' rows, for torch's matrix-vector products (on the networks' one thread) and as
         # numpy views of the same memory, and the entries the first, rough crop is matched against
         # (every entry when None)
-        self._rows = [torch.from_numpy(np.ascontiguousarray(b.embeddings)) for b in codebooks]  # float32 or 16
+        self._rows = [torch.from_numpy(np.ascontiguousarray(b.embeddings)) for b in codebooks]  # float32, 16 or int8
         self._rows_np = [r.numpy() for r in self._rows]
+        self._scale = [getattr(b, "scale", None) for b in codebooks]  # int8 rows: each row's scale
         self.coarse = coarse
         self._coarse_rows = (
             None if coarse is None else [r[c].contiguous() for r, c in zip(self._rows, coarse)]
         )  # gathered once
+        self._coarse_scale = (
+            None if coarse is None else [None if s is None else s[c] for s, c in zip(self._scale, coarse)]
+        )
         # the fine pass's neighbourhoods, once: each entry's viewing direction in the object frame
         # (in-plane turns keep it), and for every direction the directions within FINE_RADIUS grid steps
         self._dir_of, self._near = [], []
@@ -340,23 +344,37 @@ class ActiveClassifier:
         fix = axis_correction(t_obj_cam)
         out = []
         for j, (n, book) in enumerate(zip(self.names, self.codebooks)):
-            idx = np.arange(len(book.R)) if self.coarse is None else self.coarse[j]
-            sims = torch.mv(self._rows[j] if self.coarse is None else self._coarse_rows[j], zq).numpy()
+            scale = self._scale[j]
+            if self.coarse is None:
+                idx, rows, rows_scale = np.arange(len(book.R)), self._rows[j], scale
+            else:
+                idx, rows, rows_scale = self.coarse[j], self._coarse_rows[j], self._coarse_scale[j]
+            sims = self._search(rows, rows_scale, zq, z)
             fine = not coarse and self.coarse is not None
             best = idx[_top(sims, FINE_SEEDS if fine else self.top_k)]
             if fine:  # the fine pass: every entry whose direction is near one of the coarse pass's best
                 idx = np.flatnonzero(self._near[j][self._dir_of[j][best]].any(0)[self._dir_of[j]])
                 # numpy's gather: the same rows, to the byte, in a tenth of torch.index_select's worst time
                 near = torch.from_numpy(self._rows_np[j][idx])
-                best = idx[_top(torch.mv(near, zq).numpy(), self.top_k)]
-            sims = self._rows_np[j][best] @ z.numpy()
+                best = idx[_top(self._search(near, None if scale is None else scale[idx], zq, z), self.top_k)]
+            sims = dot(self._rows_np[j][best], None if scale is None else scale[best], z.numpy())
             out += [(n, fix @ book.R[i], float(s)) for i, s in zip(best, sims)]  # best first
         return out
+
+    @staticmethod
+    def _search(rows, scale, zq, z) -> np.ndarray:
+        """The similarities of ``rows (M, d)`` (a tensor) to the query: torch's product in the rows'
+        type (``zq``), or for int8 rows numpy's in float32 (``z``) times their ``scale``."""
+        import torch
+
+        return torch.mv(rows, zq).numpy() if scale is None else dot(rows.numpy(), scale, z.numpy())
 
     @property
     def tables(self) -> policy_module.Tables:
         """What the policy is handed besides the views: the group's objects, label views and codebooks."""
-        return policy_module.Tables(self.names, self.labels, self._rows_np, self._R9, self.top_k, self.temperature)
+        return policy_module.Tables(
+            self.names, self.labels, self._rows_np, self._R9, self.top_k, self.temperature, self._scale
+        )
 
     def similarity_at(self, j: int, R_m2c: np.ndarray, z: np.ndarray) -> np.ndarray:
         """The similarity of embedding ``z (D,)`` to object ``j``'s codebook entry nearest each of

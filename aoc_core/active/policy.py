@@ -39,13 +39,15 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from aoc_core.active import checks, nbv
+from aoc_core.perception import compact
 
 
 @dataclass(frozen=True)
 class Tables:
     """What a policy knows of the group besides the views: the objects, each one's label views
     (``(directions (L, 3), ambiguity (L,))``), its codebook's rows and their rotations (``R9``:
-    ``(9, N)``, the rotations flattened), the hypotheses per object, and the similarity temperature."""
+    ``(9, N)``, the rotations flattened), the hypotheses per object, the similarity temperature, and
+    each object's row scales when its rows are int8 (:mod:`aoc_core.perception.compact`)."""
 
     names: list
     labels: list
@@ -53,12 +55,14 @@ class Tables:
     R9: list
     top_k: int
     temperature: float
+    scales: list | None = None
 
     def similarity_at(self, j: int, R_m2c: np.ndarray, z: np.ndarray) -> np.ndarray:
         """The similarity of embedding ``z (D,)`` to object ``j``'s codebook entry nearest each of
         the rotations ``R_m2c (M, 3, 3)`` (the entry of the largest trace of ``R_entry^T R``)."""
         idx = np.argmax(np.asarray(R_m2c).reshape(len(R_m2c), 9) @ self.R9[j], axis=1)
-        return self.rows[j][idx] @ z
+        scale = None if self.scales is None or self.scales[j] is None else self.scales[j][idx]
+        return compact.dot(self.rows[j][idx], scale, z)
 
     def world_hypotheses(self, hyps, R_c2w):
         """Object indices ``(H,)`` and object-to-world rotations ``(H, 3, 3)`` of hypotheses in a view."""

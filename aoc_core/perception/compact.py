@@ -6,7 +6,9 @@ embedding of the current view. The rows of one group span far fewer directions t
 values, so the principal directions of the group's own rows (uncentred: the subspace where a dot
 product loses the least) keep nearly all of every similarity in a fraction of the bytes. Nothing
 is trained: the basis is an eigendecomposition of the rows' second moment, fitted when the
-classifier is loaded (``active.codebook_dims``). ``make bench-codebook`` measures what it costs.
+classifier is loaded (``active.codebook_dims``). The rows may also be held as float16, or as int8
+with one float32 scale a row (``active.codebook_dtype``): a quarter of the bytes, each value off by
+at most half its row's step. ``make bench-codebook`` measures what it costs.
 """
 
 from __future__ import annotations
@@ -21,10 +23,11 @@ from aoc_core.perception.codebook import Codebook
 @dataclass
 class CompactCodebook(Codebook):
     """A codebook whose ``embeddings (N, d)`` are the rows in the basis ``projection (D, d)`` (None:
-    the encoder's own axes), perhaps in float16; a query of the encoder's ``D`` values is projected
-    on the basis first (:meth:`project`) and stays float32."""
+    the encoder's own axes), perhaps in float16, or in int8 times ``scale (N,)``; a query of the
+    encoder's ``D`` values is projected on the basis first (:meth:`project`) and stays float32."""
 
     projection: np.ndarray | None = None
+    scale: np.ndarray | None = None  # int8 rows: row i is embeddings[i] * scale[i]
 
     def project(self, z: np.ndarray) -> np.ndarray:
         """Query embeddings ``(B, D)`` in the rows' space ``(B, d)``."""
@@ -32,7 +35,35 @@ class CompactCodebook(Codebook):
         return z if self.projection is None else z @ self.projection
 
     def topk(self, z: np.ndarray, k: int = 1):
-        return super().topk(self.project(z), k)
+        if self.scale is None:
+            return super().topk(self.project(z), k)
+        return Codebook(self.embeddings.astype(np.float32) * self.scale[:, None], self.R).topk(self.project(z), k)
+
+
+DTYPES = ("float32", "float16", "int8")
+
+
+def quantize(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``rows (N, d)`` as int8 and one float32 scale a row: the largest magnitude of a row maps to
+    127, and every value is rounded to the nearest step."""
+    rows = np.asarray(rows, np.float32)
+    top = np.abs(rows).max(axis=1)
+    scale = np.where(top > 0, top / 127.0, 1.0).astype(np.float32)  # an all-zero row stays zero
+    return np.rint(rows / scale[:, None]).astype(np.int8), scale
+
+
+def nbytes(book: Codebook) -> int:
+    """The bytes of a codebook's rows as held, an int8 codebook's scales included."""
+    scale = getattr(book, "scale", None)
+    return book.embeddings.nbytes + (0 if scale is None else scale.nbytes)
+
+
+def dot(rows: np.ndarray, scale: np.ndarray | None, z: np.ndarray) -> np.ndarray:
+    """The similarities of ``rows (M, d)`` (float32, float16, or int8 times ``scale (M,)``) to a
+    query ``z (d,)`` float32."""
+    if scale is None:
+        return rows @ z
+    return (rows.astype(np.float32) @ z) * scale
 
 
 def principal_basis(books: list[Codebook], dims: int) -> np.ndarray:
@@ -51,21 +82,23 @@ def principal_basis(books: list[Codebook], dims: int) -> np.ndarray:
 def compact(books: list[Codebook], dims: int | None, dtype: str = "float32") -> list[Codebook]:
     """The group's codebooks with their rows in the ``dims`` principal directions of all their rows
     (one basis for the group, so that similarities to different objects stay comparable) and stored
-    as ``dtype`` (float32 or float16): ``D / dims`` (twice that in float16) times fewer bytes a
-    row, the same entries and rotations. ``dims`` None: every one of the encoder's values. ``dims``
-    None and float32: ``books`` as they are."""
-    if dtype not in ("float32", "float16"):
-        raise ValueError(f"codebook_dtype must be float32 or float16, not {dtype!r}")
+    as ``dtype`` (float32, float16 or int8): ``D / dims`` (twice that in float16, four times in
+    int8) times fewer bytes a row, the same entries and rotations. ``dims`` None: every one of the
+    encoder's values. ``dims`` None and float32: ``books`` as they are."""
+    if dtype not in DTYPES:
+        raise ValueError(f"codebook_dtype must be one of {', '.join(DTYPES)}, not {dtype!r}")
     width = books[0].embeddings.shape[1]
     if (dims is None or dims == width) and dtype == "float32":
         return books
     if any(isinstance(b, CompactCodebook) for b in books):
         raise ValueError("these codebooks are compact already")
     P = None if dims is None or dims == width else principal_basis(books, int(dims))
-    return [
-        CompactCodebook(np.ascontiguousarray(b.embeddings if P is None else b.embeddings @ P, dtype), b.R, P)
-        for b in books
-    ]
+    out = []
+    for b in books:
+        rows = np.ascontiguousarray(b.embeddings if P is None else b.embeddings @ P, np.float32)
+        values, scale = quantize(rows) if dtype == "int8" else (rows.astype(dtype), None)
+        out.append(CompactCodebook(values, b.R, P, scale))
+    return out
 
 
 def project(books: list[Codebook], z: np.ndarray) -> np.ndarray:
