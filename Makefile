@@ -53,7 +53,7 @@ help:  ## list the targets
 	@echo "make bench-rank            descent search: reference schedule vs default (renders/view, similarity); AAE and codebook speed"
 	@echo "make bench-encoder         encoders side by side: same-pose gap and margin on mustard_ideal, bottles, foodboxes; encode time"
 	@echo "make bench-active          classifier training images/s, inference step latency, wall time of every stage"
-	@echo "make bench-codebook        compact codebooks (active.codebook_dims): bytes, same decisions, step latency over GROUPS"
+	@echo "make bench-codebook        compact codebooks (active.codebook_dims, _dtype): bytes, same decisions, step latency over GROUPS"
 	@echo "make bench-plan            how the belief plans its next view (active.plan): offline replays over GROUPS"
 	@echo "make bench-scale           step latency and memory against the groups loaded (SCALE_GROUPS, first 1, 2, 6), log-log plot"
 	@echo "make bench                 every benchmark"

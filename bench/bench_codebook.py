@@ -22,7 +22,7 @@ import numpy as np
 from aoc_core.active import inference
 from aoc_core.perception import compact
 from aoc_core.sim import geometry, render
-from bench.common import ROOT, built, config, python_loop_s, record, recorded_frames
+from bench.common import ROOT, built, codebook_variant, config, python_loop_s, record, recorded_frames
 
 FULL = (None, "float32")  # the codebooks as the codebook stage wrote them
 STAGES = ("cleanup", "render", "encoder", "codebook", "rank", "classifier")
@@ -38,12 +38,6 @@ def decisions(clf, frames) -> tuple[list, list]:
         secs.append(time.perf_counter() - t0)
         out.append(d)
     return out, secs
-
-
-def parse(text: str) -> tuple:
-    """``"512"`` -> (512, "float32"); ``"none/float16"`` -> (None, "float16")."""
-    dims, _, dtype = text.partition("/")
-    return (None if dims == "none" else int(dims), dtype or "float32")
 
 
 def best(d) -> tuple:
@@ -75,7 +69,7 @@ def main():
     ap.add_argument("overrides", nargs="*", help="Hydra overrides")
     args = ap.parse_args()
     render.choose_gl_platform("auto")
-    variants = [parse(v) for v in args.variants.split(",")]
+    variants = [codebook_variant(v) for v in args.variants.split(",")]
     print(f"machine speed: a pure-Python loop of 10^7 additions took {python_loop_s():.2f} s")
     figures = {}
     for group in args.groups.split(","):

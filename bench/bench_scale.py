@@ -1,12 +1,13 @@
 """The cost of a catalogue: one step's latency and the process's memory against the groups it knows.
 
 For the first 1, 2, ... of ``--groups`` (``--counts``), with the codebooks as written and compact
-(``--dims``), a fresh process pinned to one core loads what a robot program loads
-(:func:`aoc.groups.grouped_active_classifier`; one group: :func:`aoc.app.active_classifier`) and
-steps through recorded frames of every group it knows, each frame the first view of an object.
-Prints, per point: the median and p90 step, the resident memory after loading (and its peak), and
-how often the step took the object for its own group; then the fitted exponents of step and memory
-against the number of objects, and a log-log plot (``<artifacts>/_bench/scale.png``).
+(``--codebooks``: dims[/dtype], as ``make bench-codebook``), a fresh process pinned to one core
+loads what a robot program loads (:func:`aoc.groups.grouped_active_classifier`; one group:
+:func:`aoc.app.active_classifier`) and steps through recorded frames of every group it knows,
+each frame the first view of an object. Prints, per point: the median and p90 step, the resident
+memory after loading (and its peak), and how often the step took the object for its own group;
+then the fitted exponents of step and memory against the number of objects, and a log-log plot
+(``<artifacts>/_bench/scale.png``).
 
 Then the build's cost against the grid sizes (``--build``): for ``render.n_directions``,
 ``codebook.n_directions`` and ``rank.n_directions`` at ``--factors`` of the preset's value, the
@@ -29,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.common import ROOT, python_loop_s, record, recorded_frames
+from bench.common import ROOT, codebook_variant, python_loop_s, record, recorded_frames
 
 FRAMES_PER_GROUP = 30  # recorded frames of each group, round robin
 WARM_UP = 5
@@ -41,7 +42,7 @@ def _rss_mb() -> tuple[float, float]:
     return int(status["VmRSS"].split()[0]) / 1024, int(status["VmHWM"].split()[0]) / 1024
 
 
-def child(groups: list[str], preset: str, artifacts: str, dims: int | None) -> dict:
+def child(groups: list[str], preset: str, artifacts: str, dims: int | None, dtype: str) -> dict:
     """One point, in this process: load, then step through every group's frames on one core."""
     os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
     from aoc.app import active_classifier, artifact_paths
@@ -52,9 +53,9 @@ def child(groups: list[str], preset: str, artifacts: str, dims: int | None) -> d
     overrides = (f"artifacts_dir={artifacts}",)
     t0 = time.perf_counter()
     if len(groups) > 1:
-        clf = grouped_active_classifier(groups, preset, overrides, codebook_dims=dims)
+        clf = grouped_active_classifier(groups, preset, overrides, codebook_dims=dims, codebook_dtype=dtype)
     else:
-        clf = active_classifier(groups[0], preset, overrides, codebook_dims=dims)
+        clf = active_classifier(groups[0], preset, overrides, codebook_dims=dims, codebook_dtype=dtype)
     load_s = time.perf_counter() - t0
     rss_loaded = _rss_mb()
     frames = []
@@ -75,6 +76,7 @@ def child(groups: list[str], preset: str, artifacts: str, dims: int | None) -> d
         "groups": len(groups),
         "objects": objects,
         "codebook_dims": dims,
+        "codebook_dtype": dtype,
         "step_ms": 1000 * float(np.median(secs)),
         "step_p90_ms": 1000 * float(np.percentile(secs, 90)),
         "rss_mb": rss_loaded[0],
@@ -103,9 +105,9 @@ def plot(points: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
-    for dims in sorted({p["codebook_dims"] or 0 for p in points}):
-        mine = [p for p in points if (p["codebook_dims"] or 0) == dims]
-        label = f"codebook_dims={dims}" if dims else "codebooks as written"
+    for variant in dict.fromkeys(_variant(p) for p in points):
+        mine = [p for p in points if _variant(p) == variant]
+        label = variant if variant != "all/float32" else "codebooks as written"
         for ax, key in zip(axes, ("step_ms", "rss_mb")):
             ax.loglog([p["objects"] for p in mine], [p[key] for p in mine], "o-", label=label)
     for ax, title in zip(axes, ("median step, one core (ms)", "resident memory after loading (MB)")):
@@ -180,14 +182,19 @@ def plot_build(points: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
-def step_curves(names: list[str], counts: list[int], dims: list, preset: str, artifacts: str) -> list[dict]:
+def _variant(p: dict) -> str:
+    """A point's codebooks: ``dims/dtype``."""
+    return f"{p['codebook_dims'] or 'all'}/{p.get('codebook_dtype', 'float32')}"
+
+
+def step_curves(names: list[str], counts: list[int], variants: list, preset: str, artifacts: str) -> list[dict]:
     """The step and memory points, one fresh process each, with their table, exponents and plot."""
     points = []
     for n in counts:
         if n > 1:
             ensure_group_classifier(names[:n], preset, artifacts)
-        for d in dims:
-            spec = json.dumps({"groups": names[:n], "dims": d})
+        for d, dtype in variants:
+            spec = json.dumps({"groups": names[:n], "dims": d, "dtype": dtype})
             out = subprocess.run(
                 [sys.executable, "-m", "bench.bench_scale", "--preset", preset, "--artifacts", artifacts,
                  "--child", spec],
@@ -197,22 +204,22 @@ def step_curves(names: list[str], counts: list[int], dims: list, preset: str, ar
             points.append(json.loads(out.stdout.strip().splitlines()[-1]))
             p = points[-1]
             print(
-                f"{n:>2} groups, {p['objects']:>2} objects, codebook_dims={d}: step {p['step_ms']:.1f} ms "
+                f"{n:>2} groups, {p['objects']:>2} objects, codebooks {_variant(p)}: step {p['step_ms']:.1f} ms "
                 f"(p90 {p['step_p90_ms']:.1f}), {p['rss_mb']:.0f} MB resident (peak {p['peak_rss_mb']:.0f}), "
                 f"group right on {p['group_accuracy']:.3f} of {p['frames']} frames, loaded in {p['load_s']:.1f} s"
             )
-    print(f"\n{'dims':>6}{'objects':>9}{'step ms':>9}{'p90 ms':>8}{'MB':>7}{'group acc':>11}")
+    print(f"\n{'codebooks':>13}{'objects':>9}{'step ms':>9}{'p90 ms':>8}{'MB':>7}{'group acc':>11}")
     for p in points:
         print(
-            f"{p['codebook_dims'] or 'all':>6}{p['objects']:>9}{p['step_ms']:>9.1f}{p['step_p90_ms']:>8.1f}"
+            f"{_variant(p):>13}{p['objects']:>9}{p['step_ms']:>9.1f}{p['step_p90_ms']:>8.1f}"
             f"{p['rss_mb']:>7.0f}{p['group_accuracy']:>11.3f}"
         )
-    for d in dims:
-        mine = [p for p in points if p["codebook_dims"] == d]
+    for variant in dict.fromkeys(_variant(p) for p in points):
+        mine = [p for p in points if _variant(p) == variant]
         if len(mine) > 1:
             x = np.log([p["objects"] for p in mine])
             fit = {k: float(np.polyfit(x, np.log([p[k] for p in mine]), 1)[0]) for k in ("step_ms", "rss_mb")}
-            print(f"codebook_dims={d}: step ~ objects^{fit['step_ms']:.2f}, memory ~ objects^{fit['rss_mb']:.2f}")
+            print(f"codebooks {variant}: step ~ objects^{fit['step_ms']:.2f}, memory ~ objects^{fit['rss_mb']:.2f}")
     path = Path(artifacts) / "_bench" / "scale.png"
     plot(points, path)
     print(f"plot: {path}")
@@ -223,7 +230,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--groups", default="foodboxes,bottles,mustard_ideal,three_boxes,example_files,rescanned")
     ap.add_argument("--counts", default="1,2,6")
-    ap.add_argument("--dims", default="none,512")
+    ap.add_argument("--codebooks", default="none,512,none/int8", help="dims[/dtype], comma-separated")
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--artifacts", default=str(ROOT / "artifacts"))
     ap.add_argument(
@@ -237,15 +244,15 @@ def main():
     args = ap.parse_args()
     if args.child:
         spec = json.loads(args.child)
-        print(json.dumps(child(spec["groups"], args.preset, args.artifacts, spec["dims"])))
+        print(json.dumps(child(spec["groups"], args.preset, args.artifacts, spec["dims"], spec["dtype"])))
         return
     names = args.groups.split(",")
     print(f"machine speed: a pure-Python loop of 10^7 additions took {python_loop_s():.2f} s")
     figures = {}
     if args.steps == "yes":
         counts = [int(c) for c in args.counts.split(",")]
-        dims = [None if d == "none" else int(d) for d in args.dims.split(",")]
-        figures["scale"] = step_curves(names, counts, dims, args.preset, args.artifacts)
+        variants = [codebook_variant(v) for v in args.codebooks.split(",")]
+        figures["scale"] = step_curves(names, counts, variants, args.preset, args.artifacts)
     if args.build:
         factors = [float(f) for f in args.factors.split(",")]
         figures["build"] = build_curves(names[0], args.preset, args.artifacts, args.build.split(","), factors)

@@ -55,6 +55,13 @@ def train_classifier(cfg, paths: dict, steps: int) -> dict:
         return stats | {"seconds": time.perf_counter() - t0}
 
 
+def codebook_variant(text: str) -> tuple:
+    """Compact codebooks as the benches name them, ``dims[/dtype]``: ``"512"`` -> (512, "float32");
+    ``"none/int8"`` -> (None, "int8")."""
+    dims, _, dtype = text.partition("/")
+    return (None if dims == "none" else int(dims), dtype or "float32")
+
+
 def record(figures: dict, path: Path = ROOT / "bench.json") -> None:
     data = json.loads(path.read_text()) if path.is_file() else {}
     data.update(figures)
