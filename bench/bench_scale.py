@@ -184,7 +184,7 @@ def plot_build(points: list[dict], path: Path) -> None:
 
 def _variant(p: dict) -> str:
     """A point's codebooks: ``dims/dtype``."""
-    return f"{p['codebook_dims'] or 'all'}/{p.get('codebook_dtype', 'float32')}"
+    return f"{p['codebook_dims'] or 'all'}/{p['codebook_dtype']}"
 
 
 def step_curves(names: list[str], counts: list[int], variants: list, preset: str, artifacts: str) -> list[dict]:
