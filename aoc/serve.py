@@ -57,6 +57,23 @@ class Session:
     steps: list = field(default_factory=list)  # what the live view shows of the current object
 
 
+def keep_freed_memory() -> None:
+    """Let this process keep the memory it frees for its next allocations (glibc's malloc; a no-op
+    elsewhere). By default a buffer of a frame's size is new memory from the kernel every time:
+    each copy of a 1 MB request then pays 256 page faults, and a request is copied several times
+    on its way to the step (the websocket's reads, the unmasking, the pipe, the arrays)."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return
+    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+    mallopt(M_MMAP_THRESHOLD, 32 << 20)  # buffers below 32 MB come from the heap (glibc's largest allowed)
+    mallopt(M_TRIM_THRESHOLD, 256 << 20)  # and up to 256 MB freed stays with the process
+
+
 def error_reply(error: str, rid=None) -> bytes:
     """The reply to a request the server could not act on: one line saying why."""
     return wire.pack({"ok": False, "id": rid, "error": error})
@@ -281,6 +298,7 @@ def _serve_steps(conn, job: dict) -> None:
     import torch
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the main process ends us
+    keep_freed_memory()
     torch.set_num_threads(1)
     try:
         cfg = OmegaConf.create(job["cfg"])
@@ -541,6 +559,7 @@ def main(cfg: DictConfig) -> None:
     ]
     overrides = [o for o in overrides if not o.lstrip("+~").startswith("serve.")]
     s = cfg.serve
+    keep_freed_memory()
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     job = {"cfg": OmegaConf.to_container(cfg, resolve=True), "preset": preset, "overrides": overrides}
     try:

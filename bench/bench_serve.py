@@ -4,8 +4,11 @@ clients at once, on recorded frames, and the size of one request.
 Needs the group's ``classifier`` and ``record`` artifacts (built if missing, with the chosen
 preset). Each client is its own process running ``aoc_client``; the clients start together and
 step through the same frames (a new object every ``active.max_moves + 1`` views). A round of
-several clients is compared with the single-client rounds just before and after it; each
-single-client round follows a round in-process. Prints figures; asserts nothing.
+several clients is compared with the single-client rounds just before and after it. A
+single-client round is run by this process, which steps each frame in-process and through the
+server one after the other, so both see the machine at the same speed. The request's bytes are
+also timed through a bare loopback socket: what any server pays to receive them. Prints
+figures; asserts nothing.
 """
 
 import argparse
@@ -13,6 +16,7 @@ import json
 import os
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import time
@@ -23,6 +27,7 @@ os.environ.update({k: "1" for k in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "
 
 import numpy as np
 
+from aoc.serve import decision_fields
 from aoc_client import wire
 from aoc_core.active import inference, nbv
 from aoc_core.data import artifacts, bop
@@ -57,6 +62,43 @@ for _ in range(repeats):
 clf.close()  # and its shared-memory segment with it
 print(json.dumps(out))
 """
+
+
+ECHO = """
+import socket, struct, sys
+srv = socket.create_server(("127.0.0.1", 0))
+print(srv.getsockname()[1], flush=True)
+conn, _ = srv.accept()
+conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+reply = bytes(int(sys.argv[1]))
+while True:
+    head = conn.recv(4, socket.MSG_WAITALL)
+    if len(head) < 4:
+        break
+    conn.recv(struct.unpack("!I", head)[0], socket.MSG_WAITALL)
+    conn.sendall(struct.pack("!I", len(reply)) + reply)
+"""
+
+
+def loopback_ms(message: bytes, reply_bytes: int, repeats: int = 60) -> float:
+    """The median round trip of ``message`` through a bare TCP socket on this machine to a process
+    that only reads it and answers ``reply_bytes``: the part of a step through the server that the
+    bytes' own trip takes, whatever the server does."""
+    echo = subprocess.Popen([sys.executable, "-c", ECHO, str(reply_bytes)], stdout=subprocess.PIPE, text=True)
+    try:
+        s = socket.create_connection(("127.0.0.1", int(echo.stdout.readline())))
+        s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            s.sendall(struct.pack("!I", len(message)) + message)
+            n = struct.unpack("!I", s.recv(4, socket.MSG_WAITALL))[0]
+            s.recv(n, socket.MSG_WAITALL)
+            times.append(time.perf_counter() - t0)
+        s.close()
+    finally:
+        echo.wait(10)
+    return ms(times[5:])
 
 
 def free_port() -> int:
@@ -96,8 +138,8 @@ def main():
     request |= {"object_position": f.object_position(), "candidates": {"R_w2c": c.R_w2c, "t_w2c": c.t_w2c}}
     size = len(wire.pack(request))
     refs = wire.SharedArrays()
-    shared_size = len(wire.pack(refs.put(request)))
-    refs.close()
+    shared_request = refs.put(request)
+    shared_size = len(wire.pack(shared_request))
 
     # in-process: the classifier a robot program would hold, on one torch thread
     import torch
@@ -110,16 +152,27 @@ def main():
     for f, c in frames[:WARM_UP]:
         clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), c)
 
-    def in_process() -> list[float]:
-        out = []
+    def paired(mode: str) -> tuple:
+        """One client's round, run here: each frame stepped in-process and through the server one
+        after the other (which goes first alternates), so both are timed at the same speed."""
+        from aoc_client import Client
+
+        remote = Client(f"ws://127.0.0.1:{port}", shared_memory=mode == "shared")
+        for f, c in frames[:WARM_UP]:
+            remote.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), c)
+        here, there, inside = [], [], []
         for _ in range(args.repeats):
             for n, (f, c) in enumerate(frames):
                 if n % every == 0:
                     clf.reset()
-                t0 = time.perf_counter()
-                clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), c)
-                out.append(time.perf_counter() - t0)
-        return out
+                    remote.reset()
+                for k in (n % 2, 1 - n % 2):
+                    t0 = time.perf_counter()
+                    (clf if k == 0 else remote).step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), c)
+                    (here if k == 0 else there).append(time.perf_counter() - t0)
+                inside.append(remote.last_timing["server_ms"] / 1000)
+        remote.close()
+        return here, there, inside
 
     port = free_port()
     wait = [] if args.batch_wait_ms is None else [f"serve.batch_wait_ms={args.batch_wait_ms}"]
@@ -134,9 +187,9 @@ def main():
     print(f"serve.batch_wait_ms={waits}: robots stepping in a loop on one step process are stepped together")
     # Rounds run in this order: 1 client, 4, 1, 8, 1 (per way of sending the frames). This machine's speed
     # drifts over minutes, so each round of several clients is compared with the single-client rounds just
-    # before and after it, and each single-client round follows an in-process round of its own.
+    # before and after it, and a single-client round steps every frame in-process too, right beside it.
     rounds = []  # (mode, clients, each client's round trips, the server's time in each)
-    local_rounds = []  # the in-process rounds
+    local_rounds = []  # (mode, the in-process steps of a single-client round)
     try:
         plan = []
         for mode, counts in (("shared", args.clients), ("sent", args.sent_clients)):
@@ -145,7 +198,10 @@ def main():
                 plan += [(mode, 1)] + [x for n in many for x in ((mode, n), (mode, 1))]
         for mode, n in plan:
             if n == 1:
-                local_rounds.append(in_process())
+                here, there, inside = paired(mode)
+                local_rounds.append((mode, here))
+                rounds.append((mode, 1, [np.array(there)], [np.array(inside)], [np.ones(len(there))]))
+                continue
             start_at = time.time() + 15 + 2 * n  # after every client loaded its frames and warmed up
             procs = [
                 subprocess.Popen(
@@ -163,16 +219,21 @@ def main():
     finally:
         server.send_signal(signal.SIGTERM)
         server.wait(60)
-    local = [t for r in local_rounds for t in r]
+        refs.close()
+    local = [t for _, r in local_rounds for t in r]
+    f, c = frames[0]
+    d = clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), c)
+    reply = len(wire.pack({"ok": True, "decision": decision_fields(d)}))
+    bare = {"sent": loopback_ms(wire.pack(request), reply), "shared": loopback_ms(wire.pack(shared_request), reply)}
     loop = python_loop_s()
     cores = len(os.sched_getaffinity(0))
     print(f"machine: {cores} cores; speed: a pure-Python loop of 10^7 additions took {loop:.2f} s")
     print(f"request: one {f.rgb.shape[1]} x {f.rgb.shape[0]} frame with {len(c)} candidates = {size / 1e6:.2f} MB")
     print(f"  with the frame in shared memory: {shared_size / 1e3:.1f} kB in the message")
-    print(f"{len(local_rounds[0])} steps per client ({len(frames)} recorded frames x {args.repeats})")
+    print(f"{len(local_rounds[0][1])} steps per client ({len(frames)} recorded frames x {args.repeats})")
     print(f"{'where':<46} {'median ms':>10} {'p99 ms':>8}   each client's p99 (ms)")
     print(f"{'in-process, one thread':<46} {ms(local):>10.1f} {ms(local, 99):>8.1f}")
-    print(f"{'  (each round, medians)':<46} {' '.join(f'{ms(r):.1f}' for r in local_rounds)}")
+    print(f"{'  (each round, medians)':<46} {' '.join(f'{ms(r):.1f}' for _, r in local_rounds)}")
     figures = {"serve_request_mb": round(size / 1e6, 3), "serve_shared_request_kb": round(shared_size / 1e3, 1)}
     figures["serve_inprocess_median_ms"] = round(ms(local), 2)
     figures["serve_inprocess_p99_ms"] = round(ms(local, 99), 2)
@@ -189,10 +250,13 @@ def main():
             continue
         one = np.concatenate([x for r in ones for x in r[2]])
         inside = np.concatenate([x for r in ones for x in r[3]])
-        print(f"{how[mode]}, 1 client: median {ms(one) - ms(local):+.1f} ms over in-process; in the step process")
-        print(
-            f"  (unpack, step, pack) {ms(inside):.1f} ms, outside it (network, main process) {ms(one - inside):.1f} ms"
-        )
+        beside = [t for m, r in local_rounds if m == mode for t in r]  # the in-process steps paired with these
+        print(f"{how[mode]}, 1 client: median {ms(one) - ms(beside):+.1f} ms over in-process, stepped beside it")
+        print(f"  ({ms(beside):.1f} ms); in the step process (unpack, step, pack) {ms(inside):.1f} ms, outside it")
+        print(f"  (network, main process) {ms(one - inside):.1f} ms; the request's bytes alone through a bare")
+        print(f"  loopback socket: {bare[mode]:.1f} ms")
+        figures[f"serve_{mode}_1_client_over_inprocess_ms"] = round(ms(one) - ms(beside), 2)
+        figures[f"serve_{mode}_bare_socket_ms"] = round(bare[mode], 2)
         figures[f"serve_{mode}_1_clients_median_ms"] = round(ms(one), 2)
         figures[f"serve_{mode}_1_client_server_median_ms"] = round(ms(inside), 2)
         figures[f"serve_{mode}_1_client_outside_median_ms"] = round(ms(one - inside), 2)

@@ -465,3 +465,30 @@ def test_the_live_view_loads_in_headless_chromium_and_follows_the_robot(server, 
     finally:
         chrome.kill()
         chrome.wait(10)
+
+
+FAULTS = """
+import resource, sys
+if sys.argv[1] == "keep":
+    from aoc.serve import keep_freed_memory
+    keep_freed_memory()
+def frames():  # six frame-sized buffers at once, written, then freed: what a step's copies do
+    bufs = [bytearray(1 << 20) for _ in range(6)]
+    for b in bufs:
+        b[::4096] = bytes(len(b[::4096]))
+frames()
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(50):
+    frames()
+print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc")
+def test_the_server_keeps_freed_frame_buffers_instead_of_faulting_in_new_pages():
+    faults = {
+        how: int(subprocess.run([sys.executable, "-c", FAULTS, how], capture_output=True, text=True, check=True).stdout)
+        for how in ("plain", "keep")
+    }
+    assert faults["plain"] > 10_000  # without it, every round maps fresh pages (256 per MB)
+    assert faults["keep"] < faults["plain"] / 100
