@@ -205,9 +205,10 @@ def test_bad_requests_get_one_line_errors_and_the_server_serves_on(server):
     big.close()
 
 
-def test_frames_in_shared_memory_or_in_the_message_give_the_same_decision(server):
+def test_frames_in_shared_memory_or_in_the_message_give_the_same_decision(server, monkeypatch):
     p, port, shared = server
     _, sc = recorded(shared)
+    monkeypatch.setattr(wire, "FRAGMENT", 4096)  # this group's small frames go in several websocket frames too
     local, sent = Client(f"ws://127.0.0.1:{port}"), Client(f"ws://127.0.0.1:{port}", shared_memory=False)
     assert local.shared is not None and sent.shared is None  # on this machine, shared memory by default
     decisions = []
@@ -236,6 +237,10 @@ def test_an_oversized_message_is_refused_and_others_are_served(server):
     with pytest.raises(ConnectionClosed) as e:
         big.ws.recv(timeout=30)
     assert e.value.rcvd.code == 1009  # "message too big", said in the close frame
+    fragments = Client(f"ws://127.0.0.1:{port}", shared_memory=False)  # the same bytes in 64 kB frames
+    with pytest.raises(ConnectionClosed) as e:
+        fragments.step(np.zeros((3000, 3000, 3), np.uint8), np.eye(3), np.eye(3), np.zeros(3))
+    assert e.value.rcvd.code == 1009
     other.reset()
     assert good_step(other, sc).kind in ("move", "classify")
     other.close()
@@ -465,6 +470,27 @@ def test_the_live_view_loads_in_headless_chromium_and_follows_the_robot(server, 
     finally:
         chrome.kill()
         chrome.wait(10)
+
+
+def test_the_client_packs_into_one_reused_buffer_and_sends_it_in_fragments():
+    frame = np.random.default_rng(0).integers(0, 256, (480, 640, 3), np.uint8)
+    message = {"op": "step", "rgb": frame, "K": np.eye(3), "empty": np.zeros((0, 3)), "T": np.ones((3, 2)).T}
+    packer = wire.Packer()
+    chunks = packer.chunks(message)
+    assert len(chunks) > 1 and all(len(c) <= wire.FRAGMENT for c in chunks)
+    joined = b"".join(bytes(c) for c in chunks)
+    assert joined == wire.pack(message)  # the same message as one piece
+    back = wire.unpack(joined)
+    for k in ("rgb", "K", "empty", "T"):
+        np.testing.assert_array_equal(back[k], message[k])
+    first = packer._packer
+    held = packer.chunks({"op": "reset"})  # the last message's views are still held here: a new buffer
+    assert packer._packer is not first and wire.unpack(bytes(held[0])) == {"op": "reset"}
+    del chunks, held
+    packer.chunks({"op": "metadata"})
+    again = packer._packer
+    packer.chunks(message)
+    assert packer._packer is again  # once the views are dropped, the buffer is reused
 
 
 FAULTS = """

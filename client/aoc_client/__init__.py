@@ -18,7 +18,7 @@ import time
 import numpy as np
 
 from aoc_client import wire
-from aoc_client.wire import PROTOCOL, SharedArrays, WireError, pack, unpack
+from aoc_client.wire import PROTOCOL, SharedArrays, WireError, unpack
 
 __all__ = ["PROTOCOL", "Client", "Decision", "ServerError", "WireError", "sphere_candidates"]
 __version__ = "0.1.0"
@@ -92,6 +92,7 @@ class Client:
         )
         self.session, self.timeout = session, timeout
         self._ids = itertools.count(1)
+        self.packer = wire.Packer()
         # of the last call: its round trip and the server's share of it, in milliseconds
         self.last_timing = {"round_trip_ms": None, "server_ms": None, "together": None}
         self.shared = None
@@ -106,7 +107,9 @@ class Client:
         if self.session is not None:
             request["session"] = self.session
         t0 = time.perf_counter()
-        self.ws.send(pack(request if self.shared is None else self.shared.put(request)))
+        chunks = self.packer.chunks(request if self.shared is None else self.shared.put(request))
+        self.ws.send(chunks[0] if len(chunks) == 1 else chunks)  # a large message as several frames
+        del chunks
         reply = unpack(self.ws.recv(timeout=self.timeout))
         self.last_timing = {
             "round_trip_ms": 1000 * (time.perf_counter() - t0),

@@ -9,6 +9,8 @@ shared-memory segment of its own and send ``{"__shm__": True, "name", "offset", 
 costs more than the rest of the trip.
 """
 
+from __future__ import annotations
+
 import os
 import re
 import secrets
@@ -32,7 +34,8 @@ def _default(obj):
         if obj.dtype.kind not in KINDS:
             raise TypeError(f"arrays of dtype {obj.dtype} do not travel; use numbers")
         a = np.ascontiguousarray(obj)
-        return {"__nd__": True, "dtype": a.dtype.str, "shape": list(a.shape), "data": a.tobytes()}
+        data = memoryview(a).cast("B") if a.size else b""  # packed from the array's own memory, not a copy
+        return {"__nd__": True, "dtype": a.dtype.str, "shape": list(a.shape), "data": data}
     if isinstance(obj, np.generic):
         return obj.item()
     raise TypeError(f"cannot send a {type(obj).__name__}")
@@ -52,6 +55,29 @@ def _hook(d):
 
 def pack(obj) -> bytes:
     return msgpack.packb(obj, default=_default, use_bin_type=True)
+
+
+FRAGMENT = 1 << 16  # the websocket frames a large message goes in: small enough for memory malloc reuses
+
+
+class Packer:
+    """A sender's messages packed into one buffer of its own, reused for every message, and given
+    as views of :data:`FRAGMENT` bytes, each sent as a websocket frame. A frame's bytes then go out
+    without a fresh megabyte of memory per message, and fresh memory costs a page fault per 4 kB
+    (malloc maps big buffers anew each time; the websocket masks each fragment into a copy of its size)."""
+
+    def __init__(self):
+        self._packer = None
+
+    def chunks(self, obj) -> list[memoryview]:
+        """``obj`` packed, as views valid until the next call (drop them once sent)."""
+        try:
+            self._packer.reset()
+        except (AttributeError, BufferError):  # the first message, or views of the last one still held
+            self._packer = msgpack.Packer(default=_default, use_bin_type=True, autoreset=False)
+        self._packer.pack(obj)
+        view = self._packer.getbuffer()
+        return [view[k : k + FRAGMENT] for k in range(0, len(view), FRAGMENT)]
 
 
 def unpack(data, shared=None) -> dict:
