@@ -474,15 +474,22 @@ def test_the_live_view_loads_in_headless_chromium_and_follows_the_robot(server, 
 
 def test_the_client_packs_into_one_reused_buffer_and_sends_it_in_fragments():
     frame = np.random.default_rng(0).integers(0, 256, (480, 640, 3), np.uint8)
-    message = {"op": "step", "rgb": frame, "K": np.eye(3), "empty": np.zeros((0, 3)), "T": np.ones((3, 2)).T}
+    message = {
+        "op": "step",
+        "rgb": frame,
+        "K": np.eye(3),
+        "empty": np.zeros((0, 3)),
+        "T": np.arange(6.0).reshape(3, 2).T,
+    }
+    message["scalar"] = np.array(0.5)  # a 0-d array stays 0-d
     packer = wire.Packer()
     chunks = packer.chunks(message)
     assert len(chunks) > 1 and all(len(c) <= wire.FRAGMENT for c in chunks)
     joined = b"".join(bytes(c) for c in chunks)
     assert joined == wire.pack(message)  # the same message as one piece
     back = wire.unpack(joined)
-    for k in ("rgb", "K", "empty", "T"):
-        np.testing.assert_array_equal(back[k], message[k])
+    for k in ("rgb", "K", "empty", "T", "scalar"):
+        np.testing.assert_array_equal(back[k], message[k], strict=True)  # values, shapes and dtypes
     first = packer._packer
     held = packer.chunks({"op": "reset"})  # the last message's views are still held here: a new buffer
     assert packer._packer is not first and wire.unpack(bytes(held[0])) == {"op": "reset"}

@@ -33,9 +33,9 @@ def _default(obj):
     if isinstance(obj, np.ndarray):
         if obj.dtype.kind not in KINDS:
             raise TypeError(f"arrays of dtype {obj.dtype} do not travel; use numbers")
-        a = np.ascontiguousarray(obj)
+        a = obj if obj.flags.c_contiguous else np.ascontiguousarray(obj)  # which makes a 0-d array 1-d
         data = memoryview(a).cast("B") if a.size else b""  # packed from the array's own memory, not a copy
-        return {"__nd__": True, "dtype": a.dtype.str, "shape": list(a.shape), "data": data}
+        return {"__nd__": True, "dtype": a.dtype.str, "shape": list(obj.shape), "data": data}
     if isinstance(obj, np.generic):
         return obj.item()
     raise TypeError(f"cannot send a {type(obj).__name__}")
