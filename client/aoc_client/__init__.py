@@ -109,7 +109,7 @@ class Client:
         t0 = time.perf_counter()
         chunks = self.packer.chunks(request if self.shared is None else self.shared.put(request))
         self.ws.send(chunks[0] if len(chunks) == 1 else chunks)  # a large message as several frames
-        del chunks
+        del chunks  # the buffer's views: a retry below packs into the same buffer again
         reply = unpack(self.ws.recv(timeout=self.timeout))
         self.last_timing = {
             "round_trip_ms": 1000 * (time.perf_counter() - t0),
