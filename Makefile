@@ -55,7 +55,7 @@ help:  ## list the targets
 	@echo "make bench-active          classifier training images/s, inference step latency, wall time of every stage"
 	@echo "make bench-codebook        compact codebooks (active.codebook_dims, _dtype): bytes, same decisions, step latency over GROUPS"
 	@echo "make bench-plan            how the belief plans its next view (active.plan): offline replays over GROUPS"
-	@echo "make bench-scale           step latency and memory against the groups loaded (SCALE_GROUPS, first 1, 2, 6), log-log plot"
+	@echo "make bench-scale           step latency and memory against the groups loaded (SCALE_GROUPS, first 1, 2, 5, 10), log-log plot"
 	@echo "make bench                 every benchmark"
 	@echo "make clean                 remove ARTIFACTS (default: artifacts/)"
 	@echo ""

@@ -1,7 +1,7 @@
 """The group classifier: ``python -m aoc.groups 'groups=[foodboxes,bottles]' preset=cpu``.
 
 Trains (cached) :mod:`aoc_core.perception.groups` on the rendered views of every group named (their
-``render`` artifacts must exist: ``make render GROUP=<name>``) into
+``render`` artifacts must exist: ``make render GROUP=<name>``; with them their ``cleanup``) into
 ``<artifacts>/_groups/<key>/``, and gives the robot-facing
 :func:`grouped_active_classifier` over them.
 """
@@ -17,16 +17,23 @@ from aoc_core.runner.pipeline import run_keyed
 from aoc_core.sim import render
 
 
-def render_paths(names: list[str], preset: str, overrides: list[str]) -> dict[str, tuple[Path, bool]]:
-    """The render artifact of every group under the same preset and overrides, and whether it is complete."""
-    return {n: artifact_paths(n, preset, "render", overrides)["render"] for n in names}
+def render_paths(names: list[str], preset: str, overrides: list[str]) -> dict[str, dict[str, tuple[Path, bool]]]:
+    """The ``render`` and ``cleanup`` artifacts of every group under the same preset and
+    overrides, each with whether it is complete."""
+    return {n: artifact_paths(n, preset, "render", overrides) for n in names}
 
 
-def _run(cfg: DictConfig, paths: dict[str, Path], dry_run: bool = False, echo=print):
+def _inputs(paths: dict[str, dict[str, tuple[Path, bool]]]) -> dict[str, Path]:
+    return group_job.inputs_of(
+        {n: p["render"][0] for n, p in paths.items()}, {n: p["cleanup"][0] for n, p in paths.items()}
+    )
+
+
+def _run(cfg: DictConfig, paths: dict[str, dict], dry_run: bool = False, echo=print):
     return run_keyed(
         group_job,
         group_job.params_of(cfg),
-        paths,
+        _inputs(paths),
         Path(cfg.artifacts_dir) / "_groups",
         "+".join(paths),
         dry_run=dry_run,
@@ -41,9 +48,7 @@ def locate(names: list[str], preset: str, overrides: list[str]) -> tuple[Path, b
     """The group classifier's folder for ``names`` under ``preset`` and Hydra ``overrides``, and
     whether it is complete (runs nothing)."""
     cfg = compose(names[0], preset, overrides)
-    outcome = _run(
-        cfg, {n: p for n, (p, _) in render_paths(names, preset, overrides).items()}, dry_run=True, echo=lambda *a: None
-    )
+    outcome = _run(cfg, render_paths(names, preset, overrides), dry_run=True, echo=lambda *a: None)
     return outcome.path, outcome.status == "skipped"
 
 
@@ -77,15 +82,15 @@ def main(cfg: DictConfig) -> None:
     ]
     render.choose_gl_platform(cfg.gl_platform)
     paths = render_paths(names, preset, overrides)
-    for name, (_path, done) in paths.items():
-        if not done:
+    for name, found in paths.items():
+        if not found["render"][1]:
             print(
                 f"error: group {name!r} has no render artifact for preset {preset!r}; "
                 f"run `make render GROUP={name} PRESET={preset}` first",
                 file=sys.stderr,
             )
             sys.exit(1)
-    _run(cfg, {n: p for n, (p, _) in paths.items()})
+    _run(cfg, paths)
 
 
 if __name__ == "__main__":

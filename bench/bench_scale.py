@@ -32,6 +32,11 @@ import numpy as np
 
 from bench.common import ROOT, codebook_variant, python_loop_s, record, recorded_frames
 
+# the six example groups, then generated pairs (conf/group/catalogue/) up to ten groups, 21 objects
+SCALE_GROUPS = (
+    "foodboxes", "bottles", "mustard_ideal", "three_boxes", "example_files", "rescanned",
+    "catalogue/honey_boxes", "catalogue/sauce_bottles", "catalogue/tall_boxes", "catalogue/soda_bottles",
+)  # fmt: skip
 FRAMES_PER_GROUP = 30  # recorded frames of each group, round robin
 WARM_UP = 5
 
@@ -63,7 +68,7 @@ def child(groups: list[str], preset: str, artifacts: str, dims: int | None, dtyp
         rec = artifact_paths(g, preset, "record", list(overrides))["record"][0]
         frames.append([(g, f, c) for f, c in recorded_frames(rec, FRAMES_PER_GROUP)])
     frames = [f for tup in zip(*frames) for f in tup]  # round robin over the groups
-    secs, right = [], []
+    secs, right, taken = [], [], []
     for n, (g, f, cands) in enumerate(frames[:WARM_UP] + frames):
         clf.reset()
         t0 = time.perf_counter()
@@ -71,6 +76,7 @@ def child(groups: list[str], preset: str, artifacts: str, dims: int | None, dtyp
         if n >= WARM_UP:
             secs.append(time.perf_counter() - t0)
             right.append(d.group == g if len(groups) > 1 else True)
+            taken.append((g, d.group if len(groups) > 1 else g))
     objects = sum(len(m.names) for m in clf.members.values()) if len(groups) > 1 else len(clf.names)
     return {
         "groups": len(groups),
@@ -83,6 +89,8 @@ def child(groups: list[str], preset: str, artifacts: str, dims: int | None, dtyp
         "peak_rss_mb": _rss_mb()[1],
         "load_s": load_s,
         "group_accuracy": float(np.mean(right)),
+        "group_accuracy_per_group": {g: float(np.mean([t == g for s, t in taken if s == g])) for g in groups},
+        "taken_for": {g: sorted({t for s, t in taken if s == g and t != g}) for g in groups},
         "frames": len(secs),
     }
 
@@ -105,6 +113,12 @@ def plot(points: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
+    for p in points:
+        if p["groups"] > 1:
+            print(f"\n{p['groups']} groups, codebooks {_variant(p)}: group right per group")
+            for g, share in p["group_accuracy_per_group"].items():
+                wrong = ", ".join(p["taken_for"][g])
+                print(f"  {g:<28}{share:.3f}" + (f"  (else taken for {wrong})" if wrong else ""))
     for variant in dict.fromkeys(_variant(p) for p in points):
         mine = [p for p in points if _variant(p) == variant]
         label = variant if variant != "all/float32" else "codebooks as written"
@@ -214,6 +228,12 @@ def step_curves(names: list[str], counts: list[int], variants: list, preset: str
             f"{_variant(p):>13}{p['objects']:>9}{p['step_ms']:>9.1f}{p['step_p90_ms']:>8.1f}"
             f"{p['rss_mb']:>7.0f}{p['group_accuracy']:>11.3f}"
         )
+    for p in points:
+        if p["groups"] > 1:
+            print(f"\n{p['groups']} groups, codebooks {_variant(p)}: group right per group")
+            for g, share in p["group_accuracy_per_group"].items():
+                wrong = ", ".join(p["taken_for"][g])
+                print(f"  {g:<28}{share:.3f}" + (f"  (else taken for {wrong})" if wrong else ""))
     for variant in dict.fromkeys(_variant(p) for p in points):
         mine = [p for p in points if _variant(p) == variant]
         if len(mine) > 1:
@@ -228,8 +248,8 @@ def step_curves(names: list[str], counts: list[int], variants: list, preset: str
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--groups", default="foodboxes,bottles,mustard_ideal,three_boxes,example_files,rescanned")
-    ap.add_argument("--counts", default="1,2,6")
+    ap.add_argument("--groups", default=",".join(SCALE_GROUPS))
+    ap.add_argument("--counts", default="1,2,5,10")
     ap.add_argument("--codebooks", default="none,512,none/int8", help="dims[/dtype], comma-separated")
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--artifacts", default=str(ROOT / "artifacts"))

@@ -590,6 +590,13 @@ def test_grouped_active_classifier_picks_a_group_from_the_evidence_of_every_view
     cands = nbv.Candidates.from_scene(sc)
     views = [clf.group_probs(f.rgb, f.K, f.R_w2c @ f.object_position() + f.t_w2c) for f in frames]
     assert all(p.shape == (2,) and np.isclose(p.sum(), 1.0) for p in views)
+    # one crop a view, whatever the groups: the square that frames the largest object of them all
+    assert clf.crop_radius == pytest.approx(max(m.radius for m in clf.members.values()))
+    f = frames[0]
+    box = clf.group_box(f.K, f.R_w2c @ f.object_position() + f.t_w2c)
+    assert np.allclose(
+        box, bop.sphere_box(f.K, f.R_w2c @ f.object_position() + f.t_w2c, clf.crop_radius, clf.crop_scale)
+    )
     from aoc_core.perception import classifier
 
     crops = np.random.default_rng(0).integers(0, 256, (2, clf.size, clf.size, 3), dtype=np.uint8)

@@ -232,6 +232,7 @@ def test_group_classifier_over_two_groups(shared):
     [folder] = list((art / "_groups").glob("*/manifest.json"))
     model = json.loads((folder.parent / "model.json").read_text())
     assert model["classes"] == ["foodboxes", "bottles"]
+    assert model["crop"]["crop_scale"] == 1.2 and 0.05 < model["crop"]["radius_m"] < 0.5
     summary = json.loads(folder.read_text())["summary"]
     assert summary["views"] == 2 * 2 * 24 and set(summary["val_per_group"]) == {"foodboxes", "bottles"}
     assert torch.load(folder.parent / "classifier.pt", weights_only=True)["fc.1.weight"].shape == (2, 1280)

@@ -446,7 +446,11 @@ def test_every_shipped_group_and_preset_passes_the_schema():
 
     from aoc.app import compose
 
-    for group in sorted(p.stem for p in (ROOT / "conf" / "group").glob("*.yaml")):
+    shipped = sorted(
+        p.relative_to(ROOT / "conf" / "group").with_suffix("") for p in (ROOT / "conf" / "group").rglob("*.yaml")
+    )
+    assert "catalogue/honey_boxes" in map(str, shipped)  # the generated pairs of `make bench-scale` too
+    for group in map(str, shipped):
         for preset in ("tiny", "cpu", "paper"):
             schema.check(OmegaConf.to_container(compose(group, preset), resolve=True))
 

@@ -104,3 +104,37 @@ def test_printbox_variants_differ_only_in_a_line_of_small_print_on_the_front(tmp
         assert r.render(geometry.look_at_rotation(np.array([0.0, 1.0, 0.0]))).diff_fraction == 0.0
     finally:
         r.close()
+
+
+def test_a_view_resampled_into_the_group_crop_is_a_render_of_that_crop(box_renderer):
+    """The group net's training views (:func:`groups.one_crop`) are the crop a step takes: rendered
+    straight into the sphere box, the same object from the same pose looks the same."""
+    from aoc_core.data import bop
+    from aoc_core.perception import groups
+
+    r, S = box_renderer, 64
+    R = geometry.look_at_rotation(np.array([0.4, -1.0, 0.5]))
+    view = r.render(R)  # the training crop: the hull's box
+    radius = 1.6 * float(np.linalg.norm(r.hull, axis=1).max())  # a larger object in another group
+    t = np.array([0.0, 0.0, r.distance])
+    box = bop.sphere_box(r.K_full, t, radius, r.s.crop_scale)
+    scale = S / (box[2] - box[0])
+    K_box = np.array([[r.K_full[0, 0] * scale, 0, 0], [0, r.K_full[1, 1] * scale, 0], [0, 0, 1.0]])
+    K_box[:2, 2] = (r.K_full[:2, 2] + 0.5 - box[:2]) * scale - 0.5
+    original = r.crop_intrinsics
+    r.crop_intrinsics = lambda R_, t_: K_box  # render the step's crop itself
+    try:
+        step = r.render(R)
+    finally:
+        r.crop_intrinsics = original
+    rgb, mask = groups.one_crop(
+        view.rgb[None, None], view.mask[None, None], view.K[None], r.distance, radius, r.s.crop_scale
+    )
+    rgb, mask = rgb[0, 0], mask[0, 0]
+    assert step.mask.sum() < 0.5 * view.mask.sum()  # the object is smaller in the group crop
+    iou = (mask & step.mask).sum() / (mask | step.mask).sum()
+    assert iou > 0.9, iou
+    both = mask & step.mask
+    assert np.abs(rgb[both].astype(int) - step.rgb[both].astype(int)).mean() < 12
+    shifted = np.roll(step.mask, 3, axis=1)  # a crop 3 px off overlaps much less
+    assert (mask & shifted).sum() / (mask | shifted).sum() < iou - 0.1
