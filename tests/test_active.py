@@ -620,7 +620,7 @@ def test_grouped_active_classifier_picks_a_group_from_the_evidence_of_every_view
         ["foodboxes", "bottles"], preset="tiny", overrides=overrides, detector=lambda rgb: calls.append(1) or mask_box
     )
     d = shared.step(frames[0].rgb, frames[0].K, frames[0].R_w2c, frames[0].t_w2c, frames[0].object_position(), cands)
-    assert len(calls) == 1 and d.group in shared.groups  # one detector pass serves every group and the step
+    assert len(calls) == 1 and d.group in shared.groups  # the group comes from the known position: one detector pass
 
 
 def test_memory_keeps_the_hypothesis_that_explains_every_view():

@@ -52,15 +52,6 @@ class GroupedActiveClassifier:
         for m in self.members.values():
             m.reset()
 
-    def detections(self, rgb: np.ndarray) -> dict:
-        """Per group, its detector's box in this image (None without a detector); a detector that
-        several groups share runs once."""
-        found = {}
-        for m in self.members.values():
-            if m.detector is not None and id(m.detector) not in found:
-                found[id(m.detector)] = m.detect(rgb)
-        return {g: found[id(m.detector)] if m.detector is not None else None for g, m in self.members.items()}
-
     def group_box(self, K: np.ndarray, t_obj_cam: np.ndarray) -> np.ndarray:
         """The group net's crop of a view: the square of the largest bounding sphere at the object's position."""
         return bop.sphere_box(K, t_obj_cam, self.crop_radius, self.crop_scale)
@@ -93,7 +84,6 @@ class GroupedActiveClassifier:
         object_position: np.ndarray,
         candidates: nbv.Candidates | None = None,
     ) -> Decision:
-        boxes = self.detections(rgb)
         digest = picture_digest(rgb)
         if digest not in self._seen:  # the same picture again is no new evidence of the group either
             self._seen.add(digest)
@@ -101,6 +91,6 @@ class GroupedActiveClassifier:
             self._log_evidence += np.log(np.clip(p, 1e-6, 1.0))
         q = np.exp(self._log_evidence - self._log_evidence.max())
         k = int(np.argmax(q))
-        d = self.members[self.groups[k]].step(rgb, K, R_w2c, t_w2c, object_position, candidates, boxes[self.groups[k]])
+        d = self.members[self.groups[k]].step(rgb, K, R_w2c, t_w2c, object_position, candidates)
         d.group, d.group_confidence = self.groups[k], float(q[k] / q.sum())
         return d
