@@ -129,7 +129,7 @@ test: setup lint docs
 	@command -v chromium >/dev/null || timeout 120 apt-get install -y --no-install-recommends chromium >/dev/null 2>&1 \
 	  || echo "chromium could not be installed: the browser test of the report page will be skipped"
 	@mkdir -p $(dir $(TEST_TMP))
-	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup --basetemp=$(TEST_TMP)
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup --durations=15 --basetemp=$(TEST_TMP)
 	$(PY) -m aoc.reference --artifacts $(TEST_TMP)/shared/artifacts
 
 test-fast: setup  ## the library's logic alone, no pipeline built (under a minute)

@@ -30,6 +30,7 @@ ActiveClassifier do the rest.
 from __future__ import annotations
 
 import hashlib
+import threading
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -99,18 +100,38 @@ def _top(x: np.ndarray, k: int) -> np.ndarray:
     return part[np.lexsort((part, -x[part]))]
 
 
+_TRUNKS: dict = {}  # frozen trunks by their weights: the groups of one process share one
+_TRUNKS_LOCK = threading.Lock()
+
+
+def _frozen_trunk(net, x):
+    """:func:`~aoc_core.perception.encoders.freeze` of ``net`` on oneDNN for inputs shaped as ``x``,
+    once per process for the same weights (every group's encoder is the same ImageNet trunk)."""
+    digest = hashlib.sha256(repr(tuple(x.shape)).encode())
+    for name, t in net.state_dict().items():
+        digest.update(name.encode())
+        digest.update(t.detach().cpu().contiguous().numpy().tobytes())
+    with _TRUNKS_LOCK:
+        key = digest.hexdigest()
+        if key not in _TRUNKS:
+            _TRUNKS[key] = encoders.freeze(net, x, onednn=True)
+        return _TRUNKS[key]
+
+
 def _compiled(encoder, net):
     """Copies of a feature-map encoder and of the classifier head on its trunk, each frozen by
     TorchScript (:func:`~aoc_core.perception.encoders.freeze`), the trunk's convolutions on oneDNN
     (it pays for one crop; not on the head's small maps). The same function up to float rounding
-    (about 1e-5 on the class probabilities), a quarter less time a step on one core."""
+    (about 1e-5 on the class probabilities), a quarter less time a step on one core. The copies
+    share the weights they do not change with ``encoder`` and ``net``."""
     import copy
 
     import torch
 
-    enc, head = copy.copy(encoder), copy.deepcopy(net)
+    enc, head = copy.copy(encoder), copy.copy(net)
+    head._modules = dict(net._modules)  # its own table of parts: the frozen head replaces the head there alone
     x = torch.zeros(1, 3, encoder.input_px, encoder.input_px)
-    enc.run = encoders.freeze(encoder.net, x, onednn=True)
+    enc.run = _frozen_trunk(encoder.net, x)
     with torch.no_grad():
         head.head = encoders.freeze(net.head, encoder.net(x))
     return enc, head
