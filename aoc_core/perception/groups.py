@@ -15,7 +15,7 @@ aoc.groups`` wires it): its inputs are the groups' ``render`` and ``cleanup`` fo
 covers their keys, the ``classifier`` config, ``group_input_px``, the seed and this code; an
 interrupted training resumes from its last checkpoint. Writes ``classifier.pt``, ``model.json``
 (``classes`` = the group names, ``crop`` = the radius and crop scale a step crops with),
-``logs/`` and the per-group validation accuracy in the manifest.
+``logs/`` and the per-group validation accuracy in the manifest. It trains for :func:`steps`.
 """
 
 from pathlib import Path
@@ -125,6 +125,13 @@ def group_views(inputs: dict[str, Path]):
     return np.concatenate(rgbs), np.concatenate(masks), np.concatenate(labels), size, crop
 
 
+def steps(classifier_steps: int, groups: int) -> int:
+    """The group net's training steps: as many a group as the ``classifier`` stage gives an object
+    of a two-object group. Measured at ten groups, the classifier's own 300 steps left it at
+    0.56 to 0.72 of its training batches right at the end."""
+    return int(round(classifier_steps * groups / 2))
+
+
 def run(ctx) -> dict:
     """Train the group classifier on every rendered view of the groups ``ctx.inputs`` (their render folders)."""
     from aoc_core.perception import classifier, classifier_training
@@ -139,7 +146,7 @@ def run(ctx) -> dict:
         classifier.LabelledViews(rgb[~held], mask[~held], labels[~held]),
         ctx.work,
         ctx.out,
-        c.max_steps,
+        steps(c.max_steps, len(names)),
         c.batch_size,
         seed,
         c.checkpoint_every,
