@@ -672,8 +672,8 @@ def test_codebook_search_is_the_brute_force_answer_near_its_best(tiny_active):
     """The coarse-to-fine search returns, per object, entries best first with their true
     similarities, none beaten by an entry near the coarse pass's best; ``similarity_at`` is the
     similarity to the codebook's nearest entry (:meth:`Codebook.nearest`)."""
-    from aoc_core.active.inference import FINE_RADIUS, axis_correction
-    from aoc_core.data import bop
+    from aoc_core.active.inference import COARSE_STEP, FINE_RADIUS, axis_correction
+    from aoc_core.data import artifacts, bop
 
     _, out = tiny_active
     paths = {k: out[k].path for k in ("cleanup", "render", "encoder", "codebook", "rank", "classifier")}
@@ -696,6 +696,12 @@ def test_codebook_search_is_the_brute_force_answer_near_its_best(tiny_active):
         assert sims[near].max() <= sims[best[0]] + 1e-6
         R = np.stack([h[1] for h in hyps])
         assert np.allclose(clf.similarity_at(j, R, z[0]), book.embeddings[book.nearest(R)] @ z[0])
+        # the coarse entries are held once: the first rows, as written, which the rough pass multiplies in place
+        written = artifacts.codebook(paths["codebook"], clf.names[j])
+        coarse = np.flatnonzero(written["direction_index"][:] % COARSE_STEP == 0)
+        assert np.array_equal(book.embeddings[: len(coarse)], written["embeddings"][:][coarse])
+        assert np.array_equal(book.R[: len(coarse)], written["R"][:][coarse])
+        assert clf._coarse_rows[j].data_ptr() == clf._rows[j].data_ptr()
     # the compiled copies a step runs: the same embedding and class probabilities
     from aoc_core.perception import classifier, encoders
 

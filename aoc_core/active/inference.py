@@ -93,6 +93,21 @@ FINE_RADIUS = 2.5  # the fine pass: the directions within this many grid steps o
 FINE_SEEDS = 8  # around the coarse pass's best this many entries
 
 
+def _coarse_first(n: int, coarse: np.ndarray) -> np.ndarray:
+    """The entries ``0..n-1`` with ``coarse`` first, each part in its order as written."""
+    rest = np.ones(n, bool)
+    rest[coarse] = False
+    return np.concatenate([np.asarray(coarse), np.flatnonzero(rest)])
+
+
+def _reordered(book: Codebook, order: np.ndarray) -> Codebook:
+    """``book`` with its entries (rows, rotations, int8 scales) in ``order``."""
+    scale = getattr(book, "scale", None)
+    return replace(
+        book, embeddings=book.embeddings[order], R=book.R[order], **({} if scale is None else {"scale": scale[order]})
+    )
+
+
 def _top(x: np.ndarray, k: int) -> np.ndarray:
     """Indices of the ``k`` largest of ``x``, largest first (ties: the lower index first)."""
     k = min(k, len(x))
@@ -212,6 +227,14 @@ class ActiveClassifier:
         if codebook_dims is not None:
             checks.number(codebook_dims, "codebook_dims", lo=1, integer=True)
         codebooks = compact(codebooks, codebook_dims, codebook_dtype)  # the rows a step multiplies: fewer bytes
+        # the coarse entries first: the rough pass multiplies the first rows in place, no copy of a
+        # quarter of them; the fine pass looks its entries up in the order as written
+        self._written = None
+        if coarse is not None:
+            orders = [_coarse_first(len(b.R), c) for b, c in zip(codebooks, coarse)]
+            codebooks = [_reordered(b, o) for b, o in zip(codebooks, orders)]
+            self._written = [np.argsort(o) for o in orders]  # an entry as written -> its row here
+            coarse = [np.arange(len(c)) for c in coarse]
         self.names, self.encoder, self.codebooks, self.labels, self.net = names, encoder, codebooks, labels, net
         self.hulls, self.size, self.crop_scale, self.detector = hulls, size, crop_scale, detector
         # the classifier's own crop side (model.json's size) when it sees finer views than the encoder
@@ -224,11 +247,9 @@ class ActiveClassifier:
         self._rows_np = [r.numpy() for r in self._rows]
         self._scale = [getattr(b, "scale", None) for b in codebooks]  # int8 rows: each row's scale
         self.coarse = coarse
-        self._coarse_rows = (
-            None if coarse is None else [r[c].contiguous() for r, c in zip(self._rows, coarse)]
-        )  # gathered once
+        self._coarse_rows = None if coarse is None else [r[: len(c)] for r, c in zip(self._rows, coarse)]
         self._coarse_scale = (
-            None if coarse is None else [None if s is None else s[c] for s, c in zip(self._scale, coarse)]
+            None if coarse is None else [None if s is None else s[: len(c)] for s, c in zip(self._scale, coarse)]
         )
         # the fine pass's neighbourhoods, once: each entry's viewing direction in the object frame
         # (in-plane turns keep it), and for every direction the directions within FINE_RADIUS grid steps
@@ -374,7 +395,8 @@ class ActiveClassifier:
             fine = not coarse and self.coarse is not None
             best = idx[_top(sims, FINE_SEEDS if fine else self.top_k)]
             if fine:  # the fine pass: every entry whose direction is near one of the coarse pass's best
-                idx = np.flatnonzero(self._near[j][self._dir_of[j][best]].any(0)[self._dir_of[j]])
+                near_dir = self._near[j][self._dir_of[j][best]].any(0)
+                idx = self._written[j][np.flatnonzero(near_dir[self._dir_of[j][self._written[j]]])]
                 # numpy's gather: the same rows, to the byte, in a tenth of torch.index_select's worst time
                 near = torch.from_numpy(self._rows_np[j][idx])
                 best = idx[_top(self._search(near, None if scale is None else scale[idx], zq, z), self.top_k)]
