@@ -113,12 +113,6 @@ def plot(points: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
-    for p in points:
-        if p["groups"] > 1:
-            print(f"\n{p['groups']} groups, codebooks {_variant(p)}: group right per group")
-            for g, share in p["group_accuracy_per_group"].items():
-                wrong = ", ".join(p["taken_for"][g])
-                print(f"  {g:<28}{share:.3f}" + (f"  (else taken for {wrong})" if wrong else ""))
     for variant in dict.fromkeys(_variant(p) for p in points):
         mine = [p for p in points if _variant(p) == variant]
         label = variant if variant != "all/float32" else "codebooks as written"
