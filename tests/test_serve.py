@@ -304,6 +304,37 @@ def test_two_connections_hold_beliefs_of_their_own_and_a_dropped_client_leaves_n
     watcher.close()
 
 
+ENDS_WITHOUT_CLOSE = """
+import sys
+from pathlib import Path
+from aoc_client import Client
+from aoc_core.active import nbv
+from aoc_core.data import bop
+sc = bop.BopScene(Path(sys.argv[2]))
+clf = Client(f"ws://127.0.0.1:{sys.argv[1]}")
+f = sc.frame(sc.im_ids[0])
+clf.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), nbv.Candidates.from_scene(sc))
+print(clf.shared.segment.name, flush=True)
+"""  # and the program ends, close() never called
+
+
+def test_a_client_that_ends_without_close_leaves_no_shared_memory_behind(server):
+    p, port, shared = server
+    _, sc = recorded(shared)
+    r = subprocess.run(
+        [sys.executable, "-c", ENDS_WITHOUT_CLOSE, str(port), str(sc.folder)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 0, r.stderr
+    name = r.stdout.split()[-1]
+    assert name.startswith("aoc_")
+    assert not os.path.exists(os.path.join(wire.SHARED_DIR, name))
+    assert "leaked shared_memory" not in r.stderr  # removed by the client itself, not the tracker's cleanup
+
+
 def _own_address() -> str | None:
     """This machine's address on its network (not loopback), if it has one."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:

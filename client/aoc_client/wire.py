@@ -14,6 +14,7 @@ from __future__ import annotations
 import os
 import re
 import secrets
+import weakref
 
 import msgpack
 import numpy as np
@@ -141,11 +142,13 @@ def read_shared(ref: dict, max_bytes: int) -> np.ndarray:
 
 class SharedArrays:
     """The sender's side: one shared-memory segment, reused for every message and grown when an
-    array does not fit (a new segment under a new name). Removed by :meth:`close`, and by
-    Python's resource tracker if the process dies first."""
+    array does not fit (a new segment under a new name). Removed by :meth:`close`, when the client
+    is collected or the program ends without it, and by Python's resource tracker if the process
+    dies first."""
 
     def __init__(self):
         self.segment = None
+        self._remove = None  # the segment's finalizer: runs once, at close(), collection or exit
 
     def put(self, fields: dict) -> dict:
         """``fields`` with each array of :data:`SHARED_MIN_BYTES` or more written to the segment and
@@ -163,6 +166,7 @@ class SharedArrays:
 
             name = "aoc_" + secrets.token_hex(8)
             self.segment = shared_memory.SharedMemory(name=name, create=True, size=total)
+            self._remove = weakref.finalize(self, _remove_segment, self.segment)
         out = dict(fields)
         for k in big:
             a = np.ascontiguousarray(fields[k])
@@ -172,7 +176,18 @@ class SharedArrays:
         return out
 
     def close(self) -> None:
-        if self.segment is not None:
-            self.segment.close()
-            self.segment.unlink()
-            self.segment = None
+        if self._remove is not None:
+            self._remove()
+        self.segment = self._remove = None
+
+
+def _remove_segment(segment) -> None:
+    """Unmap and remove one segment (a server that read it keeps its own copy of what it needs)."""
+    try:
+        segment.close()
+    except BufferError:  # a view of its buffer is still alive: the mapping goes with the process
+        pass
+    try:
+        segment.unlink()
+    except FileNotFoundError:
+        pass
