@@ -12,15 +12,23 @@ purpose, after a change that is meant to move the figures.
 Seeded runs on one machine give the same figures to the bit for any number of workers, but not
 for any number of torch threads (the active stage's calibration figures move in the 4th decimal),
 so the guard builds with one thread, as the test processes do, and shares their artifacts. The
-tolerance is tight; another CPU or library build can move the last digits of a float, which is
-what it absorbs.
+tolerance is tight; another library build can move the last digits of a float, which is what it
+absorbs.
+
+Another kind of CPU (other vector instructions: the reference file names the one it was written
+on) moves more: the frozen encoder's floats differ in their last digits, a near-tie among the tiny
+codebook's entries then goes the other way, and the active stage's closed-loop figures move. There
+an active figure may move by :data:`OTHER_CPU` or by one of its ``n_trials`` online trials; every
+other stage's figure is held to the tight tolerance.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
+import platform
 import sys
 from pathlib import Path
 
@@ -31,6 +39,38 @@ REFERENCE = ROOT / "docs" / "reference-tiny.json"
 STAGES = ("rank", "validate", "active", "compare")  # the stages that write metrics.json
 TOLERANCE = 1e-6  # absolute, on every number; counts and strings must be equal
 GROUPS = ("foodboxes", "bottles")
+OTHER_CPU = 0.01  # how far an active figure may move on another kind of CPU (measured: 0.0053, one trial)
+
+
+def machine() -> str:
+    """The kind of CPU the figures were computed on: its architecture, torch's vector kernels and a
+    digest of its instruction flags (a virtual machine's model name says little)."""
+    import torch
+
+    flags = ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                flags = " ".join(sorted(line.split(":", 1)[1].split()))
+                break
+    except OSError:
+        pass
+    digest = hashlib.sha256(flags.encode()).hexdigest()[:12]
+    return f"{platform.machine()} {torch.backends.cpu.get_cpu_capability()} {digest}"
+
+
+def other_cpu_moves(row: tuple, now: dict) -> bool:
+    """Whether a differing row is what another kind of CPU moves: an active-stage number within
+    :data:`OTHER_CPU`, or moved by exactly one of the group's online trials."""
+    name, a, b, _ = row
+    group, stage = name.split("/")[:2]
+    if stage != "active" or not (_number(a) and _number(b)) or (isinstance(a, int) and isinstance(b, int)):
+        return False
+    if not (math.isfinite(a) and math.isfinite(b)):
+        return False
+    trials = now.get(f"{group}/active/n_trials")
+    one_trial = isinstance(trials, int) and trials > 0 and math.isclose(abs(b - a) * trials, 1.0, abs_tol=1e-9)
+    return abs(b - a) <= OTHER_CPU or one_trial
 
 
 def flatten(obj, prefix: str = "") -> dict[str, float | int | str | bool | None]:
@@ -138,7 +178,8 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     if a.write:
         a.reference.parent.mkdir(parents=True, exist_ok=True)
-        store.write_json(a.reference, {"preset": "tiny", "groups": groups, "tolerance": TOLERANCE, "figures": now})
+        doc = {"preset": "tiny", "groups": groups, "tolerance": TOLERANCE, "machine": machine(), "figures": now}
+        store.write_json(a.reference, doc)
         print(f"wrote {len(now)} figures of {', '.join(groups)} to {a.reference}")
         return 0
     if not a.reference.is_file():
@@ -147,14 +188,25 @@ def main(argv: list[str] | None = None) -> int:
     ref = json.loads(a.reference.read_text())
     known = {k: v for k, v in ref["figures"].items() if k.split("/", 1)[0] in groups}
     rows = diff(known, now, float(ref.get("tolerance", TOLERANCE)))
+    here, there = machine(), ref.get("machine")
+    other = here != there
+    failed = [r for r in rows if not (other and other_cpu_moves(r, now))]
     if rows:
         print(table(rows))
+    if failed:
         print(
-            f"{len(rows)} of {len(known)} figures of {', '.join(groups)} differ from {a.reference.name} "
-            f"(tolerance {ref.get('tolerance', TOLERANCE):g}); if the change is meant, run `make reference`"
+            f"{len(failed)} of {len(known)} figures of {', '.join(groups)} differ from {a.reference.name} "
+            f"(tolerance {ref.get('tolerance', TOLERANCE):g}"
+            + (f"; active figures {OTHER_CPU:g} or one trial, as this CPU is another kind" if other else "")
+            + "); if the change is meant, run `make reference`"
         )
         return 1
     print(f"{len(now)} figures of {', '.join(groups)} (tiny preset) match {a.reference.name}")
+    if rows:
+        print(
+            f"  {len(rows)} of them, active figures, within {OTHER_CPU:g} or one trial, as another kind of CPU "
+            f"moves them: the reference was written on {there or 'a CPU it does not name'}, this is {here}"
+        )
     return 0
 
 

@@ -50,3 +50,28 @@ def test_a_planted_regression_fails_the_guard_with_a_diff_table(shared, tmp_path
     line = next(x for x in out.splitlines() if x.startswith("foodboxes/validate/accuracy.all "))
     assert f"{before:.6g}" in line and ("-0.25" in line or "+0.25" in line)
     assert "make reference" in out
+
+
+def test_on_another_kind_of_cpu_an_active_figure_may_move_by_one_trial_and_no_other_figure(shared, tmp_path):
+    """A reference written on another kind of CPU: an active figure moved by one of its online
+    trials passes, a validate figure moved as little fails; on the CPU the reference names, the
+    active figure's move fails too."""
+    ref = tmp_path / "reference.json"
+    args = ["--no-build", "--groups", "foodboxes", "--reference", str(ref), "--artifacts", str(shared.artifacts)]
+    assert reference.main([*args, "--write"]) == 0
+    doc = json.loads(ref.read_text())
+    assert doc["machine"] == reference.machine()
+    figures = doc["figures"]
+    trials = figures["foodboxes/active/n_trials"]
+    active = next(k for k, v in figures.items() if k.startswith("foodboxes/active/online_") and isinstance(v, float))
+    validate = next(k for k, v in figures.items() if k.startswith("foodboxes/validate/") and isinstance(v, float))
+
+    def guard(machine: str, moved: str, by: float) -> int:
+        ref.write_text(json.dumps(doc | {"machine": machine, "figures": figures | {moved: figures[moved] + by}}))
+        return reference.main(args)
+
+    assert guard("another CPU", active, 1 / trials) == 0
+    assert guard("another CPU", active, 0.5 * reference.OTHER_CPU) == 0
+    assert guard("another CPU", active, 2 / trials) == 1
+    assert guard("another CPU", validate, 0.5 * reference.OTHER_CPU) == 1
+    assert guard(reference.machine(), active, 1 / trials) == 1
