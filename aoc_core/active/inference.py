@@ -258,6 +258,8 @@ class ActiveClassifier:
             dirs, self_dir = np.unique(np.round(b.R[:, 2, :], 4), axis=0, return_inverse=True)
             self._dir_of.append(self_dir.ravel())
             self._near.append(dirs @ dirs.T >= np.cos(FINE_RADIUS * np.sqrt(4 * np.pi / len(dirs))))
+        # the fine pass walks the entries in their order as written (ties resolve as in the artifact)
+        self._written_dir = None if coarse is None else [d[w] for d, w in zip(self._dir_of, self._written)]
         self._R9 = [
             np.ascontiguousarray(b.R.reshape(len(b.R), 9).T) for b in codebooks
         ]  # (9, N): nearest entry by one product
@@ -396,7 +398,7 @@ class ActiveClassifier:
             best = idx[_top(sims, FINE_SEEDS if fine else self.top_k)]
             if fine:  # the fine pass: every entry whose direction is near one of the coarse pass's best
                 near_dir = self._near[j][self._dir_of[j][best]].any(0)
-                idx = self._written[j][np.flatnonzero(near_dir[self._dir_of[j][self._written[j]]])]
+                idx = self._written[j][np.flatnonzero(near_dir[self._written_dir[j]])]
                 # numpy's gather: the same rows, to the byte, in a tenth of torch.index_select's worst time
                 near = torch.from_numpy(self._rows_np[j][idx])
                 best = idx[_top(self._search(near, None if scale is None else scale[idx], zq, z), self.top_k)]
