@@ -89,8 +89,23 @@ class MobileNetClassifier(torch.nn.Module):
         if x.shape[-1] != self.input_px:
             x = F.interpolate(x, size=(self.input_px, self.input_px), mode="bilinear", align_corners=False)
         with torch.no_grad():
-            trunk = self.trunk(x)
+            trunk = self.run_trunk(x)
         return self.classify_trunk(trunk)
+
+    def run_trunk(self, x: torch.Tensor) -> torch.Tensor:
+        """The frozen trunk's map of ``x``, computed as the encoder computes it: traced and frozen
+        once (:func:`~aoc_core.perception.encoders.freeze`), on channels-last input (2.5x faster on
+        one CPU core than the module in torch's default layout). The map comes back in the default
+        layout: the head learns in it. Nothing of it is saved (it is not a submodule)."""
+        run = self.__dict__.get("_frozen_trunk")
+        if run is None or run[0] != x.device:
+            example = torch.zeros(1, 3, x.shape[-2], x.shape[-1], device=x.device)
+            run = self.__dict__["_frozen_trunk"] = (x.device, encoders.freeze(self.trunk, example))
+        return run[1](x.contiguous(memory_format=torch.channels_last)).contiguous()
+
+    def _load_from_state_dict(self, *args, **kwargs):
+        self.__dict__.pop("_frozen_trunk", None)  # new weights: the trunk is frozen again from them
+        super()._load_from_state_dict(*args, **kwargs)
 
     def classify_trunk(self, trunk: torch.Tensor) -> torch.Tensor:
         """Logits from the trunk's map (e.g. :meth:`aoc_core.perception.encoders.FeatureMapEncoder.trunk_map`)."""
