@@ -97,6 +97,8 @@ class MobileNetClassifier(torch.nn.Module):
         once (:func:`~aoc_core.perception.encoders.freeze`), on channels-last input (2.5x faster on
         one CPU core than the module in torch's default layout). The map comes back in the default
         layout: the head learns in it. Nothing of it is saved (it is not a submodule)."""
+        if encoders.freezing():  # a trace of the whole network takes the trunk into its own graph
+            return self.trunk(x)
         run = self.__dict__.get("_frozen_trunk")
         if run is None or run[0] != x.device:
             example = torch.zeros(1, 3, x.shape[-2], x.shape[-1], device=x.device)

@@ -30,6 +30,12 @@ SPEC = "encoder.json"
 MOBILENET_FILE = "mobilenet_v2_features.pt"
 
 _TRACE = threading.Lock()  # TorchScript's tracer keeps global state: one trace at a time
+_FREEZING = threading.local()  # set while this thread traces in freeze (its checks run the module eagerly)
+
+
+def freezing() -> bool:
+    """Whether this thread is inside :func:`freeze` (tracing a network, or checking the trace)."""
+    return getattr(_FREEZING, "on", False)
 
 
 def freeze(net, example, onednn: bool = False):
@@ -41,7 +47,11 @@ def freeze(net, example, onednn: bool = False):
 
     with _TRACE, torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")  # tracing's and optimize_for_inference's notices: nothing to act on here
-        frozen = torch.jit.freeze(torch.jit.trace(net.eval(), example))
+        _FREEZING.on = True
+        try:
+            frozen = torch.jit.freeze(torch.jit.trace(net.eval(), example))
+        finally:
+            _FREEZING.on = False
         return torch.jit.optimize_for_inference(frozen) if onednn else frozen
 
 
