@@ -63,6 +63,21 @@ def test_the_feature_encoder_runs_its_trunk_frozen_as_the_same_function(views):
     assert np.abs(frozen - eager).max() < 1e-6 and np.abs(one - eager[:1]).max() < 1e-6
 
 
+def test_the_feature_encoder_gives_the_same_bits_for_any_batch_and_pass(views, monkeypatch):
+    """The trunk runs ``encoders.PASS`` crops at a time because small passes are faster; a crop's
+    row must not depend on its neighbours in the batch, or the codebook would depend on it."""
+    enc = encoders.FeatureMapEncoder(encoders.resolve_mobilenet_weights(None))
+    v = views["a"]
+    assert len(v["rgb"]) > 2 * encoders.PASS
+    rows = enc.encode(v["rgb"], v["mask"])
+    trunk = enc.trunk_map(v["rgb"]).numpy()
+    for pass_ in (1, 3, len(v["rgb"])):
+        monkeypatch.setattr(encoders, "PASS", pass_)
+        for batch in (1, 7, 128):
+            assert np.array_equal(enc.encode(v["rgb"], v["mask"], batch=batch), rows), (pass_, batch)
+        assert np.array_equal(enc.trunk_map(v["rgb"]).numpy(), trunk)
+
+
 @pytest.mark.slow
 def test_the_feature_encoder_ignores_background_and_light_but_sees_the_front(views):
     enc = encoders.FeatureMapEncoder(encoders.resolve_mobilenet_weights(None))

@@ -95,15 +95,18 @@ class MobileNetClassifier(torch.nn.Module):
     def run_trunk(self, x: torch.Tensor) -> torch.Tensor:
         """The frozen trunk's map of ``x``, computed as the encoder computes it: traced and frozen
         once (:func:`~aoc_core.perception.encoders.freeze`), on channels-last input (2.5x faster on
-        one CPU core than the module in torch's default layout). The map comes back in the default
-        layout: the head learns in it. Nothing of it is saved (it is not a submodule)."""
+        one CPU core than the module in torch's default layout), :data:`~aoc_core.perception.encoders.PASS`
+        crops at a time (the same map; 59 ms instead of 102 ms for 32 crops on one core). The map
+        comes back in the default layout: the head learns in it. Nothing of it is saved (it is not
+        a submodule)."""
         if encoders.freezing():  # a trace of the whole network takes the trunk into its own graph
             return self.trunk(x)
         run = self.__dict__.get("_frozen_trunk")
         if run is None or run[0] != x.device:
             example = torch.zeros(1, 3, x.shape[-2], x.shape[-1], device=x.device)
             run = self.__dict__["_frozen_trunk"] = (x.device, encoders.freeze(self.trunk, example))
-        return run[1](x.contiguous(memory_format=torch.channels_last)).contiguous()
+        x = x.contiguous(memory_format=torch.channels_last)
+        return torch.cat([run[1](part) for part in x.split(encoders.PASS)]).contiguous()
 
     def _load_from_state_dict(self, *args, **kwargs):
         self.__dict__.pop("_frozen_trunk", None)  # new weights: the trunk is frozen again from them

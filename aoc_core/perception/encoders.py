@@ -119,6 +119,13 @@ def mobilenet_features(weights: Path):
     return net
 
 
+# Crops a trunk pass takes. Each crop's map is the same to the bit in any batch, but a larger pass's
+# activations (13 MB at 26 crops of 128 px) are fresh pages each time, even with glibc told to keep
+# freed memory: 384 page faults a crop at 26 crops, none at 8, and one core encodes a crop in
+# 2.2 ms instead of 3.9 ms (7 ms at 128 crops).
+PASS = 8
+
+
 class FeatureMapEncoder:
     """Masked local cosine on a frozen stride-8 MobileNetV2 feature map (see the module doc)."""
 
@@ -147,8 +154,11 @@ class FeatureMapEncoder:
 
     def trunk_map(self, images: np.ndarray):
         """The frozen trunk's raw map ``(N, C, H, W)`` of ``(N, S, S, 3) uint8`` crops (what a
-        ``mobilenet`` classifier on the same trunk continues from: one pass serves both)."""
+        ``mobilenet`` classifier on the same trunk continues from: one pass serves both), run
+        :data:`PASS` crops at a time."""
         torch = self.torch
+        if len(images) > PASS:
+            return torch.cat([self.trunk_map(images[s : s + PASS]) for s in range(0, len(images), PASS)])
         x = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float() / 255.0
         if x.shape[-1] != self.input_px:
             x = torch.nn.functional.interpolate(
@@ -174,6 +184,7 @@ class FeatureMapEncoder:
     def encode(self, images: np.ndarray, masks: np.ndarray | None = None, batch: int = 128) -> np.ndarray:
         torch = self.torch
         out = []
+        batch = min(batch, PASS)  # the rows are the same for any batch; small passes are faster
         for s in range(0, len(images), batch):
             f = self.feature_map(images[s : s + batch])
             n = f.shape[0]
