@@ -121,8 +121,8 @@ def mobilenet_features(weights: Path):
 
 # Crops a trunk pass takes. Each crop's map is the same to the bit in any batch, but a larger pass's
 # activations (13 MB at 26 crops of 128 px) are fresh pages each time, even with glibc told to keep
-# freed memory: 384 page faults a crop at 26 crops, none at 8, and one core encodes a crop in
-# 2.2 ms instead of 3.9 ms (7 ms at 128 crops).
+# freed memory: 384 page faults a crop at 26 crops, none at 8. One core encodes a crop in 2.2 ms
+# instead of 3.2 ms at 26 crops and 6.2 ms at 128 (docs/benchmarks.md).
 PASS = 8
 
 
