@@ -24,7 +24,7 @@ from aoc_core.perception import compact
 from aoc_core.sim import geometry, render
 from bench.common import ROOT, built, codebook_variant, config, python_loop_s, record, recorded_frames
 
-FULL = (None, "float32")  # the codebooks as the codebook stage wrote them
+FULL = (None, "float32", None)  # the codebooks as the codebook stage wrote them
 STAGES = ("cleanup", "render", "encoder", "codebook", "rank", "classifier")
 
 
@@ -63,9 +63,12 @@ def main():
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--artifacts", default=str(ROOT / "artifacts"))
     ap.add_argument(
-        "--variants", default="none/int8,1024/float16,512,none/float16", help="dims[/dtype], comma-separated"
+        "--variants",
+        default="none/int8,none/int8/0,1024/float16,512,none/float16",
+        help="dims[/dtype[/refine]], comma-separated (refine 0: no shortlist scored again)",
     )
     ap.add_argument("--timed", type=int, default=60, help="frames whose steps are timed")
+    ap.add_argument("--frames", type=int, default=None, help="that many recorded frames, spread evenly (default: all)")
     ap.add_argument("overrides", nargs="*", help="Hydra overrides")
     args = ap.parse_args()
     render.choose_gl_platform("auto")
@@ -77,12 +80,14 @@ def main():
         out = built(cfg, "classifier", "record")
         paths = {k: out[k] for k in STAGES}
         options = inference.options_from_config(cfg.active, cfg.split.threshold)
-        frames = recorded_frames(out["record"])
+        frames = recorded_frames(out["record"], args.frames)
         clfs, fit_s = {}, {}
         for d in [FULL, *variants]:
             t0 = time.perf_counter()
             clfs[d] = inference.ActiveClassifier.from_artifacts(
-                paths, verify=False, **(options | {"codebook_dims": d[0], "codebook_dtype": d[1]})
+                paths,
+                verify=False,
+                **(options | {"codebook_dims": d[0], "codebook_dtype": d[1], "codebook_refine": d[2]}),
             )
             fit_s[d] = time.perf_counter() - t0
             decisions(clfs[d], frames[:3])  # warm-up: TorchScript's optimising runs, the rows paged in
@@ -97,17 +102,18 @@ def main():
         print(
             f"\n{group}: {len(frames)} recorded frames, {len(clfs[FULL].names)} objects, encoder rows of {encoder_dims}"
         )
-        print(f"{'dims':>6}{'type':>8}{'MB/object':>11}{'smaller':>9}{'same decision':>15}{'same best':>11}"
-              f"{'max d conf':>12}{'max d amb':>11}{'step ms':>9}{'load s':>8}")  # fmt: skip
+        print(f"{'dims':>6}{'type':>8}{'refine':>8}{'MB/object':>11}{'smaller':>9}{'same decision':>15}"
+              f"{'same best':>11}{'max d conf':>12}{'max d amb':>11}{'step ms':>9}{'load s':>8}")  # fmt: skip
         for d in [FULL, *variants]:
             r = rows.get(d, {"same_decision": 1.0, "same_best_entry": 1.0, "max_confidence_change": 0.0,
                              "max_ambiguity_change": 0.0})  # fmt: skip
             print(
-                f"{d[0] or encoder_dims:>6}{d[1]:>8}{row_bytes[d] / 1e6:>11.1f}{row_bytes[FULL] / row_bytes[d]:>8.0f}x"
+                f"{d[0] or encoder_dims:>6}{d[1]:>8}{clfs[d].refine:>8}{row_bytes[d] / 1e6:>11.1f}"
+                f"{row_bytes[FULL] / row_bytes[d]:>8.0f}x"
                 f"{r['same_decision']:>15.3f}{r['same_best_entry']:>11.3f}{r['max_confidence_change']:>12.4f}"
                 f"{r['max_ambiguity_change']:>11.4f}{np.median(step_ms[d]):>9.1f}{fit_s[d]:>8.1f}"
             )
-            figures[f"{group}_{d[0] or encoder_dims}_{d[1]}"] = {
+            figures[f"{group}_{d[0] or encoder_dims}_{d[1]}_r{clfs[d].refine}"] = {
                 "row_bytes_per_object": row_bytes[d],
                 "step_ms": round(float(np.median(step_ms[d])), 1),
                 "load_s": round(fit_s[d], 1),

@@ -16,8 +16,10 @@ group; its wall time is read from the artifact's manifest. Printed with the fitt
 plotted (``<artifacts>/_bench/build.png``). The other stages of a build do not change with these
 grids, except by the inputs they read.
 
-Needs each group's artifacts up to ``classifier`` and their recordings (``make classifier record
-GROUP=<g>``); the group classifiers it trains when missing (``make groups``). Asserts nothing.
+Needs each group's artifacts up to ``classifier`` (``make classifier GROUP=<g>``) and, for its
+frames, its recordings (``make record``): a group without them is loaded and searched, and the
+frames are the other groups'. The group classifiers it trains when missing (``make groups``).
+Asserts nothing.
 """
 
 import argparse
@@ -47,7 +49,7 @@ def _rss_mb() -> tuple[float, float]:
     return int(status["VmRSS"].split()[0]) / 1024, int(status["VmHWM"].split()[0]) / 1024
 
 
-def child(groups: list[str], preset: str, artifacts: str, dims: int | None, dtype: str) -> dict:
+def child(groups: list[str], preset: str, artifacts: str, dims: int | None, dtype: str, refine: int | None) -> dict:
     """One point, in this process: load, then step through every group's frames on one core."""
     os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
     from aoc.app import active_classifier, artifact_paths
@@ -56,17 +58,19 @@ def child(groups: list[str], preset: str, artifacts: str, dims: int | None, dtyp
 
     render.choose_gl_platform("auto")
     overrides = (f"artifacts_dir={artifacts}",)
+    books = {"codebook_dims": dims, "codebook_dtype": dtype, "codebook_refine": refine}
     t0 = time.perf_counter()
     if len(groups) > 1:
-        clf = grouped_active_classifier(groups, preset, overrides, codebook_dims=dims, codebook_dtype=dtype)
+        clf = grouped_active_classifier(groups, preset, overrides, **books)
     else:
-        clf = active_classifier(groups[0], preset, overrides, codebook_dims=dims, codebook_dtype=dtype)
+        clf = active_classifier(groups[0], preset, overrides, **books)
     load_s = time.perf_counter() - t0
     rss_loaded = _rss_mb()
     frames = []
     for g in groups:
-        rec = artifact_paths(g, preset, "record", list(overrides))["record"][0]
-        frames.append([(g, f, c) for f, c in recorded_frames(rec, FRAMES_PER_GROUP)])
+        rec, built = artifact_paths(g, preset, "record", list(overrides))["record"]
+        if built:  # a group without recordings is loaded and searched, and lends no frames
+            frames.append([(g, f, c) for f, c in recorded_frames(rec, FRAMES_PER_GROUP)])
     frames = [f for tup in zip(*frames) for f in tup]  # round robin over the groups
     secs, right, taken = [], [], []
     for n, (g, f, cands) in enumerate(frames[:WARM_UP] + frames):
@@ -83,13 +87,16 @@ def child(groups: list[str], preset: str, artifacts: str, dims: int | None, dtyp
         "objects": objects,
         "codebook_dims": dims,
         "codebook_dtype": dtype,
+        "codebook_refine": (next(iter(clf.members.values())) if len(groups) > 1 else clf).refine,
         "step_ms": 1000 * float(np.median(secs)),
         "step_p90_ms": 1000 * float(np.percentile(secs, 90)),
         "rss_mb": rss_loaded[0],
         "peak_rss_mb": _rss_mb()[1],
         "load_s": load_s,
         "group_accuracy": float(np.mean(right)),
-        "group_accuracy_per_group": {g: float(np.mean([t == g for s, t in taken if s == g])) for g in groups},
+        "group_accuracy_per_group": {
+            g: float(np.mean([t == g for s, t in taken if s == g])) for g in groups if any(s == g for s, _ in taken)
+        },
         "taken_for": {g: sorted({t for s, t in taken if s == g and t != g}) for g in groups},
         "frames": len(secs),
     }
@@ -191,8 +198,9 @@ def plot_build(points: list[dict], path: Path) -> None:
 
 
 def _variant(p: dict) -> str:
-    """A point's codebooks: ``dims/dtype``."""
-    return f"{p['codebook_dims'] or 'all'}/{p['codebook_dtype']}"
+    """A point's codebooks: ``dims/dtype``, and ``+refine`` when a shortlist is scored again."""
+    refine = p.get("codebook_refine") or 0
+    return f"{p['codebook_dims'] or 'all'}/{p['codebook_dtype']}" + (f"+{refine}" if refine else "")
 
 
 def step_curves(names: list[str], counts: list[int], variants: list, preset: str, artifacts: str) -> list[dict]:
@@ -201,8 +209,8 @@ def step_curves(names: list[str], counts: list[int], variants: list, preset: str
     for n in counts:
         if n > 1:
             ensure_group_classifier(names[:n], preset, artifacts)
-        for d, dtype in variants:
-            spec = json.dumps({"groups": names[:n], "dims": d, "dtype": dtype})
+        for d, dtype, refine in variants:
+            spec = json.dumps({"groups": names[:n], "dims": d, "dtype": dtype, "refine": refine})
             out = subprocess.run(
                 [sys.executable, "-m", "bench.bench_scale", "--preset", preset, "--artifacts", artifacts,
                  "--child", spec],
@@ -244,7 +252,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--groups", default=",".join(SCALE_GROUPS))
     ap.add_argument("--counts", default="1,2,5,10")
-    ap.add_argument("--codebooks", default="none,512,none/int8", help="dims[/dtype], comma-separated")
+    ap.add_argument("--codebooks", default="none,512,none/int8", help="dims[/dtype[/refine]], comma-separated")
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--artifacts", default=str(ROOT / "artifacts"))
     ap.add_argument(
@@ -258,7 +266,9 @@ def main():
     args = ap.parse_args()
     if args.child:
         spec = json.loads(args.child)
-        print(json.dumps(child(spec["groups"], args.preset, args.artifacts, spec["dims"], spec["dtype"])))
+        print(
+            json.dumps(child(spec["groups"], args.preset, args.artifacts, spec["dims"], spec["dtype"], spec["refine"]))
+        )
         return
     names = args.groups.split(",")
     print(f"machine speed: a pure-Python loop of 10^7 additions took {python_loop_s():.2f} s")

@@ -56,10 +56,11 @@ def train_classifier(cfg, paths: dict, steps: int) -> dict:
 
 
 def codebook_variant(text: str) -> tuple:
-    """Compact codebooks as the benches name them, ``dims[/dtype]``: ``"512"`` -> (512, "float32");
-    ``"none/int8"`` -> (None, "int8")."""
-    dims, _, dtype = text.partition("/")
-    return (None if dims == "none" else int(dims), dtype or "float32")
+    """Compact codebooks as the benches name them, ``dims[/dtype[/refine]]``: ``"512"`` ->
+    (512, "float32", None); ``"none/int8"`` -> (None, "int8", None), its shortlist scored again by
+    default; ``"none/int8/0"`` -> (None, "int8", 0), the rounded rows' own similarities."""
+    dims, dtype, refine = (text.split("/") + ["", ""])[:3]
+    return (None if dims == "none" else int(dims), dtype or "float32", int(refine) if refine else None)
 
 
 def record(figures: dict, path: Path = ROOT / "bench.json") -> None:

@@ -146,6 +146,8 @@ active:                # active classification (inference loop, next best view, 
   top_k: 3             # orientation hypotheses per object's codebook
   codebook_dims: null  # hold the codebooks' rows in this many principal directions of the group's rows (null: all the encoder's)
   codebook_dtype: float32   # the rows' type in memory: float32 | float16 (half the bytes) | int8 (a quarter, one scale a row); similarities in float32
+  codebook_refine: null     # float16/int8 rows shortlist this many entries an object, which the rows as written (in a temporary
+                            #   file, not in memory) score again: null = 16 (0 with codebook_dims: its queries are projected)
   aggregate: mean      # expected ambiguity over hypotheses: mean (paper) | max (reference code)
   motion_cost: 0.0     # added to a candidate's expected ambiguity per metre of camera motion
   memory: false        # online: check the hypotheses against every view of the object so far (false: the paper, the current view alone)

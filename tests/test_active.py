@@ -2,6 +2,11 @@
 
 import csv
 import json
+import os
+import subprocess
+import sys
+import tempfile
+import textwrap
 
 import numpy as np
 import pytest
@@ -923,6 +928,83 @@ def test_a_compact_codebook_keeps_the_similarities_its_basis_spans():
         compact(books, 65)
     with pytest.raises(ValueError, match="compact already"):
         compact(small, 3)
+
+
+def test_file_rows_read_back_the_rows_as_written_and_leave_no_file():
+    """The rows a shortlist is scored with live in a nameless file: any rows, in any order, come back
+    as written; a bad index is refused; the folder holds nothing, during or after."""
+    from aoc_core.perception.compact import FileRows
+
+    rows = np.random.default_rng(0).standard_normal((300, 64)).astype(np.float32)
+    with tempfile.TemporaryDirectory() as folder:
+        held = FileRows(rows, folder)
+        assert not os.listdir(folder)  # unlinked at once: gone however the process ends
+        idx = np.array([299, 0, 7, 7, 150])
+        assert held[idx].dtype == np.float32 and (held[idx] == rows[idx]).all()
+        assert held[np.array([], int)].shape == (0, 64) and len(held) == 300
+        with pytest.raises(IndexError, match="of 300"):
+            held[np.array([300])]
+        del held
+        assert not os.listdir(folder)
+
+
+def test_a_full_disk_while_the_rows_are_written_is_one_clear_error():
+    """A disk that takes no more (a file-size limit, as a full disk answers) while the rows are put
+    in their file: one error that says what and where, what to do, and no file left behind."""
+    code = textwrap.dedent(
+        """
+        import resource, signal, sys
+        import numpy as np
+        from aoc_core.perception.compact import FileRows
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # the write fails with EFBIG instead of killing
+        resource.setrlimit(resource.RLIMIT_FSIZE, (1 << 20, 1 << 20))
+        try:
+            FileRows(np.zeros((1000, 2048), np.float32), sys.argv[1])
+        except OSError as e:
+            print(e)
+            sys.exit(3)
+        """
+    )
+    with tempfile.TemporaryDirectory() as folder:
+        run = subprocess.run([sys.executable, "-c", code, folder], capture_output=True, text=True, timeout=120)
+        assert run.returncode == 3, run.stderr
+        assert "could not keep the codebook's rows (8 MB)" in run.stdout and folder in run.stdout
+        assert "File too large" in run.stdout and "codebook_refine=0" in run.stdout
+        assert not os.listdir(folder)
+
+
+def test_int8_rows_whose_shortlist_the_rows_as_written_score_step_as_the_rows_as_written(tiny_active):
+    """int8 rows (a quarter of the bytes in memory) only shortlist; the rows as written, read from
+    their file, rank the shortlist and score every hypothesis: the same decisions, hypotheses and
+    confidences as the rows as written. Without the shortlist scored again (codebook_refine=0) the
+    similarities are the rounded rows' own."""
+    from aoc_core.data import bop
+
+    _, out = tiny_active
+    paths = {k: out[k].path for k in ("cleanup", "render", "encoder", "codebook", "rank", "classifier")}
+    full = inference.ActiveClassifier.from_artifacts(paths, policy="belief")
+    quarter = inference.ActiveClassifier.from_artifacts(paths, policy="belief", codebook_dtype="int8")
+    rounded = inference.ActiveClassifier.from_artifacts(
+        paths, policy="belief", codebook_dtype="int8", codebook_refine=0
+    )
+    assert (full.refine, quarter.refine, rounded.refine) == (0, inference.REFINE, 0)
+    assert quarter.codebooks[0].embeddings.nbytes * 4 == full.codebooks[0].embeddings.nbytes
+    sc = bop.scenes(out["record"].path / "bop" / "test_active")[0]
+    cands = nbv.Candidates.from_scene(sc)
+    moved = 0
+    for clf in (full, quarter, rounded):
+        clf.reset()
+    for i in sc.im_ids[:6]:
+        f = sc.frame(i)
+        a, b, c = (k.step(f.rgb, f.K, f.R_w2c, f.t_w2c, f.object_position(), cands) for k in (full, quarter, rounded))
+        assert (a.kind, a.label, a.next_index, a.confidence) == (b.kind, b.label, b.next_index, b.confidence)
+        assert a.ambiguity == b.ambiguity and (a.probs == b.probs).all()
+        assert [(h[0], h[2]) for h in a.hypotheses] == [(h[0], h[2]) for h in b.hypotheses]
+        assert all(np.array_equal(g[1], h[1]) for g, h in zip(a.hypotheses, b.hypotheses))
+        moved += sum(abs(g[2] - h[2]) > 0 for g, h in zip(a.hypotheses, c.hypotheses))
+    assert moved > 0  # the rounded rows' own similarities are not the rows' as written
+    with pytest.raises(ValueError, match="codebook_refine"):
+        inference.ActiveClassifier.from_artifacts(paths, codebook_dtype="int8", codebook_refine=-1)
 
 
 def test_a_compact_codebook_that_spans_the_rows_steps_as_the_full_one(tiny_active):

@@ -41,7 +41,7 @@ from aoc_core.active import policy as policy_module
 from aoc_core.data import artifacts, bop, store
 from aoc_core.perception import classifier, encoders, tabletop
 from aoc_core.perception.codebook import Codebook
-from aoc_core.perception.compact import compact, dot, project
+from aoc_core.perception.compact import FileRows, compact, dot, project
 from aoc_core.perception.detection import Detector, NoObjectFound
 from aoc_core.sim import render
 
@@ -91,6 +91,17 @@ DEFAULT_TEMPERATURE = 0.02  # codebook similarity -> log likelihood, when a code
 COARSE_STEP = 4  # the coarse pass matches every 4th direction of the codebooks (every in-plane angle)
 FINE_RADIUS = 2.5  # the fine pass: the directions within this many grid steps of the coarse pass's best
 FINE_SEEDS = 8  # around the coarse pass's best this many entries
+REFINE = 16  # rounded rows (float16, int8) shortlist this many entries an object; the rows as written rank them
+
+
+def refine_count(refine: int | None, dims: int | None, dtype: str) -> int:
+    """How many entries an object's search scores again with the rows as written: ``refine``, or
+    :data:`REFINE` by default; 0 for the rows as written (nothing to refine)."""
+    if refine is not None:
+        checks.number(refine, "codebook_refine", lo=0, integer=True)
+    if dims is None and dtype == "float32":
+        return 0
+    return REFINE if refine is None else int(refine)
 
 
 def _coarse_first(n: int, coarse: np.ndarray) -> np.ndarray:
@@ -184,7 +195,7 @@ def policy_options(active, trusted_below: float) -> dict:
 def options_from_config(active, trusted_below: float) -> dict:
     """The options of :meth:`ActiveClassifier.from_artifacts` that an ``active`` config gives:
     the classifier ``make active`` evaluates and ``make serve`` serves."""
-    keys = ("top_k", "memory", "policy", "codebook_dims", "codebook_dtype")
+    keys = ("top_k", "memory", "policy", "codebook_dims", "codebook_dtype", "codebook_refine")
     return {k: active[k] for k in keys} | policy_options(active, trusted_below)
 
 
@@ -194,7 +205,10 @@ class ActiveClassifier:
     ``motion_cost`` ... are handed to the policy made by name (each takes its own).
     ``codebook_dims``, ``codebook_dtype``: hold the codebooks' rows in that many principal
     directions of the group's rows, as float32, float16 or int8 (:mod:`aoc_core.perception.compact`;
-    None and float32: as the codebook stage wrote them)."""
+    None and float32: as the codebook stage wrote them). ``codebook_refine``: the rounded rows' best
+    entries an object that the rows as written, kept in a temporary file, score again
+    (:func:`refine_count`; None: 16). With it, a view's embedding stays in the encoder's axes and
+    each search projects it on the rows' basis itself."""
 
     def __init__(
         self,
@@ -215,6 +229,7 @@ class ActiveClassifier:
         coarse: list[np.ndarray] | None = None,
         codebook_dims: int | None = None,
         codebook_dtype: str = "float32",
+        codebook_refine: int | None = None,
         net_size: int | None = None,
         **policy_options,
     ):
@@ -226,6 +241,8 @@ class ActiveClassifier:
         checks.number(temperature, "temperature", lo=0, open_lo=True)
         if codebook_dims is not None:
             checks.number(codebook_dims, "codebook_dims", lo=1, integer=True)
+        self.refine = refine_count(codebook_refine, codebook_dims, codebook_dtype)
+        exact = [b.embeddings for b in codebooks] if self.refine else None
         codebooks = compact(codebooks, codebook_dims, codebook_dtype)  # the rows a step multiplies: fewer bytes
         # the coarse entries first: the rough pass multiplies the first rows in place, no copy of a
         # quarter of them; the fine pass looks its entries up in the order as written
@@ -233,6 +250,7 @@ class ActiveClassifier:
         if coarse is not None:
             orders = [_coarse_first(len(b.R), c) for b, c in zip(codebooks, coarse)]
             codebooks = [_reordered(b, o) for b, o in zip(codebooks, orders)]
+            exact = None if exact is None else [e[o] for e, o in zip(exact, orders)]
             self._written = [np.argsort(o) for o in orders]  # an entry as written -> its row here
             coarse = [np.arange(len(c)) for c in coarse]
         self.names, self.encoder, self.codebooks, self.labels, self.net = names, encoder, codebooks, labels, net
@@ -246,6 +264,8 @@ class ActiveClassifier:
         self._rows = [torch.from_numpy(np.ascontiguousarray(b.embeddings)) for b in codebooks]  # float32, 16 or int8
         self._rows_np = [r.numpy() for r in self._rows]
         self._scale = [getattr(b, "scale", None) for b in codebooks]  # int8 rows: each row's scale
+        # the rows as written, in the same order, out of memory: what a shortlist is scored with
+        self._exact = None if exact is None else [FileRows(e) for e in exact]
         self.coarse = coarse
         self._coarse_rows = None if coarse is None else [r[: len(c)] for r, c in zip(self._rows, coarse)]
         self._coarse_scale = (
@@ -364,8 +384,13 @@ class ActiveClassifier:
         feature-map encoder's arithmetic is per crop, so its crops go through in one pass; others
         (the AAE's last linear layer) one at a time, so that each row is what its crop gets alone."""
         if self.step_encoder.kind == "mobilenet":
-            return project(self.codebooks, self.step_encoder.encode(crops))
-        return project(self.codebooks, np.concatenate([self.step_encoder.encode(c[None]) for c in crops]))
+            return self._query(self.step_encoder.encode(crops))
+        return self._query(np.concatenate([self.step_encoder.encode(c[None]) for c in crops]))
+
+    def _query(self, z: np.ndarray) -> np.ndarray:
+        """A view's embedding as the step keeps it: in the rows' basis, or in the encoder's own axes
+        when the rows as written score the hypotheses (each search projects it)."""
+        return np.asarray(z, np.float32) if self._exact is not None else project(self.codebooks, z)
 
     def _hull_crop(self, rgb, K, t_obj_cam, first: np.ndarray, z: np.ndarray) -> np.ndarray:
         """The crop of the hull's box under the best coarse hypothesis of the first crop (embedding ``z (1, D)``)."""
@@ -383,7 +408,8 @@ class ActiveClassifier:
         import torch
 
         z = self._embed(crop[None]) if z is None else z
-        z = torch.from_numpy(np.asarray(z, np.float32)[0])
+        full = np.asarray(z, np.float32)[0]  # in the rows' basis, or in the encoder's axes with the rows as written
+        z = torch.from_numpy(full if self._exact is None else project(self.codebooks, full[None])[0])
         zq = z.to(self._rows[0].dtype)  # the searches in the rows' type; the similarities returned in float32
         fix = axis_correction(t_obj_cam)
         out = []
@@ -394,17 +420,35 @@ class ActiveClassifier:
             else:
                 idx, rows, rows_scale = self.coarse[j], self._coarse_rows[j], self._coarse_scale[j]
             sims = self._search(rows, rows_scale, zq, z)
-            fine = not coarse and self.coarse is not None
-            best = idx[_top(sims, FINE_SEEDS if fine else self.top_k)]
-            if fine:  # the fine pass: every entry whose direction is near one of the coarse pass's best
-                near_dir = self._near[j][self._dir_of[j][best]].any(0)
+            if not coarse and self.coarse is not None:
+                # the fine pass: every entry whose direction is near one of the coarse pass's best
+                if self._exact is None:
+                    seeds = idx[_top(sims, FINE_SEEDS)]
+                else:
+                    seeds = self._rescored(j, idx, sims, FINE_SEEDS, full)[0]
+                near_dir = self._near[j][self._dir_of[j][seeds]].any(0)
                 idx = self._written[j][np.flatnonzero(near_dir[self._written_dir[j]])]
                 # numpy's gather: the same rows, to the byte, in a tenth of torch.index_select's worst time
                 near = torch.from_numpy(self._rows_np[j][idx])
-                best = idx[_top(self._search(near, None if scale is None else scale[idx], zq, z), self.top_k)]
-            sims = dot(self._rows_np[j][best], None if scale is None else scale[best], z.numpy())
+                sims = self._search(near, None if scale is None else scale[idx], zq, z)
+            if self._exact is None:
+                best = idx[_top(sims, self.top_k)]
+                sims = dot(self._rows_np[j][best], None if scale is None else scale[best], z.numpy())
+            else:
+                best, exact = self._rescored(j, idx, sims, self.top_k, full)
+                sims = dot(exact, None, full)
             out += [(n, fix @ book.R[i], float(s)) for i, s in zip(best, sims)]  # best first
         return out
+
+    def _rescored(self, j: int, idx: np.ndarray, sims: np.ndarray, k: int, full: np.ndarray) -> tuple:
+        """The ``k`` best entries ``idx`` of object ``j`` and their rows as written, best first: the
+        compact rows' similarities ``sims`` shortlist ``refine`` of them, the rows as written and the
+        query ``full`` in the encoder's axes rank the shortlist. Both passes are ranked so: the fine
+        pass's neighbourhood is that of the rows as written, not of the rounded ones."""
+        short = idx[_top(sims, max(self.refine, k))]
+        exact = self._exact[j][short]
+        order = _top(exact @ full, k)
+        return short[order], exact[order]
 
     @staticmethod
     def _search(rows, scale, zq, z) -> np.ndarray:
@@ -417,6 +461,8 @@ class ActiveClassifier:
     @property
     def tables(self) -> policy_module.Tables:
         """What the policy is handed besides the views: the group's objects, label views and codebooks."""
+        if self._exact is not None:  # the rows as written score every hypothesis
+            return policy_module.Tables(self.names, self.labels, self._exact, self._R9, self.top_k, self.temperature)
         return policy_module.Tables(
             self.names, self.labels, self._rows_np, self._R9, self.top_k, self.temperature, self._scale
         )
@@ -521,7 +567,7 @@ class ActiveClassifier:
         if self.shared:
             trunk = self.step_encoder.trunk_map(crops)
             z, probs = self.step_encoder.query_rows(trunk), _posteriors_each(self.step_net, trunk)
-            return project(self.codebooks, z), probs
+            return self._query(z), probs
         seen = crops if net_crops is None else net_crops
         probs = np.concatenate([classifier.predict(self.step_net, c[None]) for c in seen])  # one at a time, as _embed
         return self._embed(crops), probs

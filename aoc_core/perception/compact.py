@@ -9,10 +9,17 @@ is trained: the basis is an eigendecomposition of the rows' second moment, fitte
 classifier is loaded (``active.codebook_dims``). The rows may also be held as float16, or as int8
 with one float32 scale a row (``active.codebook_dtype``): a quarter of the bytes, each value off by
 at most half its row's step. ``make bench-codebook`` measures what it costs.
+
+Rounded rows swap near-equal entries: two neighbouring orientations often differ by 1e-4 in
+similarity, int8 rounding moves a similarity by about 2e-5. So the search in rounded rows only
+shortlists; the shortlist is scored again with the rows as written (float32), kept in a file
+rather than in memory (:class:`FileRows`: a few rows read a step, from the page cache).
 """
 
 from __future__ import annotations
 
+import os
+import tempfile
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,6 +48,43 @@ class CompactCodebook(Codebook):
 
 
 DTYPES = ("float32", "float16", "int8")
+
+
+class FileRows:
+    """Float32 rows ``(N, D)`` held in a temporary file instead of memory: ``rows[idx]`` reads
+    those rows alone. The file has no name (it is gone with the process, however it ends); the
+    kernel's page cache keeps what was read, outside the process's resident memory and free to
+    evict."""
+
+    def __init__(self, rows: np.ndarray, folder: str | None = None):
+        rows = np.ascontiguousarray(rows, np.float32)
+        self.shape, self.dtype = rows.shape, rows.dtype
+        self._row_bytes = rows.shape[1] * rows.itemsize
+        try:
+            self._file = tempfile.TemporaryFile(prefix="aoc-rows-", dir=folder)
+            self._file.write(memoryview(rows.reshape(-1)).cast("B"))
+            self._file.flush()
+        except OSError as e:
+            raise OSError(
+                f"could not keep the codebook's rows ({rows.nbytes / 1e6:.0f} MB) in a temporary file in "
+                f"{folder or tempfile.gettempdir()}: {e.strerror or e}. Free space there, set TMPDIR to "
+                "another folder, or give codebook_refine=0 (the rounded rows' similarities)"
+            ) from None
+        self._fd = self._file.fileno()
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, idx) -> np.ndarray:
+        """The rows ``idx`` (indices, in any order, repeats allowed) as a new ``(len(idx), D)`` array."""
+        idx = np.asarray(idx, np.int64).reshape(-1)
+        if len(idx) and (idx.min() < 0 or idx.max() >= self.shape[0]):
+            raise IndexError(f"rows {idx.min()}..{idx.max()} of {self.shape[0]}")
+        out = np.empty((len(idx), self.shape[1]), np.float32)
+        for k, i in enumerate(idx):
+            if os.preadv(self._fd, [out[k]], int(i) * self._row_bytes) != self._row_bytes:
+                raise OSError(f"the codebook rows' temporary file ended before row {i}")
+        return out
 
 
 def quantize(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
