@@ -1007,6 +1007,36 @@ def test_int8_rows_whose_shortlist_the_rows_as_written_score_step_as_the_rows_as
         inference.ActiveClassifier.from_artifacts(paths, codebook_dtype="int8", codebook_refine=-1)
 
 
+def test_hypotheses_spread_apart_keep_the_best_and_lie_that_far_from_each_other(tiny_active):
+    """``spread_deg``: each object's first hypothesis is the best one, as without it; the others are
+    the best entries at least that far (rotation) from those before, from a fine pass that also
+    searched around them."""
+    from aoc_core.data import bop
+
+    _, out = tiny_active
+    paths = {k: out[k].path for k in ("cleanup", "render", "encoder", "codebook", "rank", "classifier")}
+    near = inference.ActiveClassifier.from_artifacts(paths, policy="belief")
+    apart = inference.ActiveClassifier.from_artifacts(paths, policy="belief", spread_deg=60.0)
+    sc = bop.scenes(out["record"].path / "bop" / "test_active")[0]
+    spread_seen = 0
+    for i in sc.im_ids[:4]:
+        f = sc.frame(i)
+        t_obj = f.R_w2c @ f.object_position() + f.t_w2c
+        crop = near.crop(f.rgb, f.K, t_obj)
+        a, b = near.hypotheses(crop, t_obj), apart.hypotheses(crop, t_obj)
+        for n in near.names:
+            ha, hb = [h for h in a if h[0] == n], [h for h in b if h[0] == n]
+            assert hb[0][2] >= ha[0][2] - 1e-6  # the best, or a better one found around the other seeds
+            angles = [geometry.rotation_angle_deg(x[1], y[1]) for k, x in enumerate(hb) for y in hb[k + 1 :]]
+            assert all(d >= 60.0 - 1e-3 for d in angles)
+            spread_seen += max(angles, default=0) > max(
+                (geometry.rotation_angle_deg(x[1], y[1]) for k, x in enumerate(ha) for y in ha[k + 1 :]), default=0
+            )
+    assert spread_seen > 0  # without it, the hypotheses lie closer together
+    with pytest.raises(ValueError, match="spread_deg"):
+        inference.ActiveClassifier.from_artifacts(paths, spread_deg=200.0)
+
+
 def test_a_compact_codebook_that_spans_the_rows_steps_as_the_full_one(tiny_active):
     """With as many dimensions as the group's codebooks have rows, the compact rows hold every
     similarity: the same decisions, hypotheses and ambiguities, in fewer bytes."""

@@ -195,7 +195,7 @@ def policy_options(active, trusted_below: float) -> dict:
 def options_from_config(active, trusted_below: float) -> dict:
     """The options of :meth:`ActiveClassifier.from_artifacts` that an ``active`` config gives:
     the classifier ``make active`` evaluates and ``make serve`` serves."""
-    keys = ("top_k", "memory", "policy", "codebook_dims", "codebook_dtype", "codebook_refine")
+    keys = ("top_k", "spread_deg", "memory", "policy", "codebook_dims", "codebook_dtype", "codebook_refine")
     return {k: active[k] for k in keys} | policy_options(active, trusted_below)
 
 
@@ -221,6 +221,7 @@ class ActiveClassifier:
         size: int,
         crop_scale: float,
         top_k: int = 3,
+        spread_deg: float = 0.0,
         detector: Detector | None = None,
         memory: bool = False,
         policy="paper",
@@ -236,6 +237,7 @@ class ActiveClassifier:
         import torch
 
         checks.number(top_k, "top_k", lo=1, integer=True)
+        self.spread_deg = float(checks.number(spread_deg, "spread_deg", lo=0, hi=180))
         if threads is not None:
             checks.number(threads, "threads", lo=1, integer=True)
         checks.number(temperature, "temperature", lo=0, open_lo=True)
@@ -426,12 +428,18 @@ class ActiveClassifier:
                     seeds = idx[_top(sims, FINE_SEEDS)]
                 else:
                     seeds = self._rescored(j, idx, sims, FINE_SEEDS, full)[0]
+                if self.spread_deg:  # and the best coarse entries apart from the best: other orientations
+                    seeds = np.concatenate([seeds, self._apart(j, idx, sims, self.top_k)[1:]])
                 near_dir = self._near[j][self._dir_of[j][seeds]].any(0)
                 idx = self._written[j][np.flatnonzero(near_dir[self._written_dir[j]])]
                 # numpy's gather: the same rows, to the byte, in a tenth of torch.index_select's worst time
                 near = torch.from_numpy(self._rows_np[j][idx])
                 sims = self._search(near, None if scale is None else scale[idx], zq, z)
-            if self._exact is None:
+            if self.spread_deg:
+                best = self._apart(j, idx, sims, self.top_k)
+                held = self._rows_np if self._exact is None else self._exact
+                sims = dot(held[j][best], None if scale is None or self._exact is not None else scale[best], full)
+            elif self._exact is None:
                 best = idx[_top(sims, self.top_k)]
                 sims = dot(self._rows_np[j][best], None if scale is None else scale[best], z.numpy())
             else:
@@ -439,6 +447,21 @@ class ActiveClassifier:
                 sims = dot(exact, None, full)
             out += [(n, fix @ book.R[i], float(s)) for i, s in zip(best, sims)]  # best first
         return out
+
+    def _apart(self, j: int, idx: np.ndarray, sims: np.ndarray, k: int) -> np.ndarray:
+        """Up to ``k`` of object ``j``'s entries ``idx``: the best by ``sims``, then each next best at
+        least ``spread_deg`` of rotation from those taken. A side two orientations share (a box
+        turned half round) matches both; the best's neighbours would all say one of them."""
+        order = idx[np.lexsort((np.arange(len(sims)), -sims))]  # best first; ties: the lower index first
+        R, picked = self.codebooks[j].R, [order[0]]
+        limit = 1.0 + 2.0 * np.cos(np.radians(self.spread_deg))  # trace of R_a^T R_b at that angle
+        free = np.ones(len(order), bool)
+        while len(picked) < k:
+            free &= np.einsum("nij,ij->n", R[order], R[picked[-1]]) < limit
+            if not free.any():
+                break
+            picked.append(order[np.argmax(free)])
+        return np.array(picked)
 
     def _rescored(self, j: int, idx: np.ndarray, sims: np.ndarray, k: int, full: np.ndarray) -> tuple:
         """The ``k`` best entries ``idx`` of object ``j`` and their rows as written, best first: the

@@ -174,6 +174,7 @@ RULES: dict[str, object] = {
     "active.min_gain": Number(float, 0.0),
     "active.classifier_weight": Number(float, 0.0),
     "active.top_k": POS_INT,
+    "active.spread_deg": Number(float, 0.0, 180.0),
     "active.codebook_refine": Number(int, 0, null=True),
     "active.aggregate": OneOf(("mean", "max")),
     "active.motion_cost": Number(float, 0.0),
