@@ -232,9 +232,8 @@ def _offline_row(rec: Recorded, start, name, path, decisions, names) -> dict:
 @dataclass
 class Trial:
     """One online trial: object ``truth`` placed at ``yaw``, the candidate poses (the first view at
-    ``start``), the true ambiguity of every candidate's view, and ``capture(i, depth)``: the picture
-    (and with ``depth`` the depth image) at candidate ``i``; a pose pictured again is not rendered
-    again."""
+    ``start``), the true ambiguity of every candidate's view, and ``capture(i, masks)``: the picture
+    (and with ``masks`` the depth) at candidate ``i``."""
 
     index: int
     truth: int
@@ -281,10 +280,11 @@ def simulated_trials(
         cands = nbv.Candidates(c.R_w2c, t_w2c, c.elevation_deg, c.azimuth_deg)
         true_amb = nbv.expected_ambiguity(np.array([j]), tab.R_w2o[None], cands.centres, tab.center, labels)
 
-        def capture(i, depth, camera=camera, cands=cands, trial_seed=trial_seed):
+        def capture(i, masks, camera=camera, cands=cands, trial_seed=trial_seed):
             noise = rec["noise_std"], rec["blur_sigma"]
-            rng = np.random.default_rng([trial_seed, i])
-            return camera.capture(cands.R_w2c[i], cands.t_w2c[i], rng, *noise, masks=False, depth=depth)
+            return camera.capture(
+                cands.R_w2c[i], cands.t_w2c[i], np.random.default_rng([trial_seed, i]), *noise, masks=masks
+            )
 
         yield Trial(trial, j, yaw, start, cands, true_amb, tab.center, cam.K, trial_seed, capture, camera.close)
 
