@@ -252,7 +252,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--groups", default=",".join(SCALE_GROUPS))
     ap.add_argument("--counts", default="1,2,5,10")
-    ap.add_argument("--codebooks", default="none,512,none/int8", help="dims[/dtype[/refine]], comma-separated")
+    ap.add_argument("--codebooks", default="none,512/int8", help="dims[/dtype[/refine]], comma-separated")
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--artifacts", default=str(ROOT / "artifacts"))
     ap.add_argument(
