@@ -435,16 +435,12 @@ class ActiveClassifier:
                 # numpy's gather: the same rows, to the byte, in a tenth of torch.index_select's worst time
                 near = torch.from_numpy(self._rows_np[j][idx])
                 sims = self._search(near, None if scale is None else scale[idx], zq, z)
-            if self.spread_deg:
-                best = self._apart(j, idx, sims, self.top_k)
-                held = self._rows_np if self._exact is None else self._exact
-                sims = dot(held[j][best], None if scale is None or self._exact is not None else scale[best], full)
-            elif self._exact is None:
-                best = idx[_top(sims, self.top_k)]
-                sims = dot(self._rows_np[j][best], None if scale is None else scale[best], z.numpy())
-            else:
+            if self._exact is not None and not self.spread_deg:
                 best, exact = self._rescored(j, idx, sims, self.top_k, full)
                 sims = dot(exact, None, full)
+            else:
+                best = self._apart(j, idx, sims, self.top_k) if self.spread_deg else idx[_top(sims, self.top_k)]
+                sims = self._similarities(j, best, full)
             out += [(n, fix @ book.R[i], float(s)) for i, s in zip(best, sims)]  # best first
         return out
 
@@ -462,6 +458,14 @@ class ActiveClassifier:
                 break
             picked.append(order[np.argmax(free)])
         return np.array(picked)
+
+    def _similarities(self, j: int, entries: np.ndarray, full: np.ndarray) -> np.ndarray:
+        """The similarities of object ``j``'s ``entries`` to the query ``full``: by the rows as
+        written when they are kept (``full`` in the encoder's axes), else by the rows held."""
+        if self._exact is not None:
+            return dot(self._exact[j][entries], None, full)
+        scale = self._scale[j]
+        return dot(self._rows_np[j][entries], None if scale is None else scale[entries], full)
 
     def _rescored(self, j: int, idx: np.ndarray, sims: np.ndarray, k: int, full: np.ndarray) -> tuple:
         """The ``k`` best entries ``idx`` of object ``j`` and their rows as written, best first: the
