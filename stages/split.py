@@ -12,7 +12,6 @@ never none, and 1 keeps every view.
 
 import numpy as np
 
-from aoc_core.active import nbv
 from aoc_core.data import artifacts
 from aoc_core.perception import ambiguity
 from aoc_core.sim import geometry
@@ -29,7 +28,7 @@ def view_ambiguity(render_dir, rank_dir, name: str) -> np.ndarray:
     views = artifacts.views(render_dir, name)
     rank = artifacts.rank(rank_dir, name)
     dirs = geometry.fibonacci_directions(n_dir)[views["direction_index"][:]]
-    return nbv.view_ambiguity(rank["direction"][:], rank["ambiguity"][:], dirs)
+    return ambiguity.view_ambiguity(rank["direction"][:], rank["ambiguity"][:], dirs)
 
 
 def run(ctx) -> dict:

@@ -138,3 +138,38 @@ def test_a_view_resampled_into_the_group_crop_is_a_render_of_that_crop(box_rende
     assert np.abs(rgb[both].astype(int) - step.rgb[both].astype(int)).mean() < 12
     shifted = np.roll(step.mask, 3, axis=1)  # a crop 3 px off overlaps much less
     assert (mask & shifted).sum() / (mask | shifted).sum() < iou - 0.1
+
+
+def _table_scene(seed: int = 3):
+    from aoc_core.sim import scene
+
+    box = colour_box()
+    rgba = np.concatenate([box.texture, np.full(box.texture.shape[:2] + (1,), 255, np.uint8)], 2)
+    model = (box.vertices.astype(np.float32), box.faces.astype(np.uint32), None, box.uv.astype(np.float32), rgba)
+    return scene.TableScene(model, scene.CameraModel(160, 120, 150.0, 150.0, 79.5, 59.5), 0.4, (0.01, -0.02), seed)
+
+
+def test_a_table_frame_is_the_same_picture_whatever_is_left_out_and_however_often_its_pose_is_seen():
+    """The online trials picture a pose under several policies, with and without depth; the
+    recordings once, with masks. Without masks or depth the rest of the frame is the same to the
+    bit, and a pose rendered again (its passes kept) is the picture a fresh scene renders."""
+    from aoc_core.sim import scene
+
+    R, t, _, _ = scene.circle_poses(np.array([0.01, -0.02, 0.08]), 0.5, [25, 55], 6)
+    fresh = _table_scene()
+    whole = fresh.capture(R[0], t[0], np.random.default_rng(5))
+    fresh.close()
+    tab = _table_scene()
+    for i in range(1, scene.SHOTS_KEPT + 3):  # other poses first: the first one's passes pushed out and kept again
+        tab.capture(R[i % len(R)], t[i % len(R)], np.random.default_rng(i), masks=False)
+    for kwargs in ({"masks": False}, {"masks": False, "depth": True}, {}, {"masks": False}):
+        shot = tab.capture(R[0], t[0], np.random.default_rng(5), **kwargs)
+        assert set(shot) == {"rgb"} | ({"depth"} if kwargs.get("depth", kwargs.get("masks", True)) else set()) | (
+            {"mask", "mask_visib"} if kwargs.get("masks", True) else set()
+        )
+        for key, value in shot.items():
+            assert np.array_equal(value, whole[key]), key
+    assert whole["mask"].sum() > 200 and (whole["depth"] > 0).mean() > 0.5  # the object, on the table
+    other = tab.capture(R[1], t[1], np.random.default_rng(5))
+    assert not np.array_equal(other["rgb"], whole["rgb"])
+    tab.close()

@@ -124,7 +124,8 @@ def offline_scene(
     under every policy, threshold and random run. It depends on the scene alone, so the scenes
     may be counted in any number of processes."""
     thresholds, budgets = list(thresholds), list(range(max_moves + 1))
-    paper_t = {t: policy.with_limits(pols["paper"], threshold=t) for t in thresholds}
+    memo: dict = {}  # the paper policy's expected ambiguities of this scene's views, for every threshold
+    paper_t = {t: policy.with_limits(pols["paper"], threshold=t, _memo=memo) for t in thresholds}
     wins = {
         "paper": np.zeros((len(thresholds), len(budgets))),
         "paper_random": np.zeros((len(thresholds), len(budgets))),
@@ -232,8 +233,9 @@ def _offline_row(rec: Recorded, start, name, path, decisions, names) -> dict:
 @dataclass
 class Trial:
     """One online trial: object ``truth`` placed at ``yaw``, the candidate poses (the first view at
-    ``start``), the true ambiguity of every candidate's view, and ``capture(i, masks)``: the picture
-    (and with ``masks`` the depth) at candidate ``i``."""
+    ``start``), the true ambiguity of every candidate's view, and ``capture(i, depth)``: the picture
+    (and with ``depth`` the depth image) at candidate ``i``; a pose pictured again is not rendered
+    again."""
 
     index: int
     truth: int
@@ -280,11 +282,10 @@ def simulated_trials(
         cands = nbv.Candidates(c.R_w2c, t_w2c, c.elevation_deg, c.azimuth_deg)
         true_amb = nbv.expected_ambiguity(np.array([j]), tab.R_w2o[None], cands.centres, tab.center, labels)
 
-        def capture(i, masks, camera=camera, cands=cands, trial_seed=trial_seed):
+        def capture(i, depth, camera=camera, cands=cands, trial_seed=trial_seed):
             noise = rec["noise_std"], rec["blur_sigma"]
-            return camera.capture(
-                cands.R_w2c[i], cands.t_w2c[i], np.random.default_rng([trial_seed, i]), *noise, masks=masks
-            )
+            rng = np.random.default_rng([trial_seed, i])
+            return camera.capture(cands.R_w2c[i], cands.t_w2c[i], rng, *noise, masks=False, depth=depth)
 
         yield Trial(trial, j, yaw, start, cands, true_amb, tab.center, cam.K, trial_seed, capture, camera.close)
 

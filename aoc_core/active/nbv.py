@@ -10,10 +10,12 @@ the paper, or ``max`` as in the reference code); the next view is the candidate 
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
 
+from aoc_core.perception.ambiguity import view_ambiguity  # noqa: F401 (a policy's nearest label view)
 from aoc_core.sim import scene
 
 
@@ -26,8 +28,9 @@ class Candidates:
     elevation_deg: np.ndarray
     azimuth_deg: np.ndarray
 
-    @property
+    @functools.cached_property
     def centres(self) -> np.ndarray:
+        """``(N, 3)`` camera centres in the world, computed once (a policy reads them at every decision)."""
         return -np.einsum("nji,nj->ni", self.R_w2c, self.t_w2c)
 
     def subset(self, keep: np.ndarray) -> Candidates:
@@ -67,9 +70,19 @@ def geometric_workspace(c: Candidates, elevation_deg=(0.0, 90.0), azimuth_deg=(0
     return in_az & (c.elevation_deg >= elevation_deg[0]) & (c.elevation_deg <= elevation_deg[1])
 
 
-def view_ambiguity(directions: np.ndarray, ambiguity: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """The ambiguity of the label view nearest to each unit direction ``d (..., 3)`` of one object."""
-    return ambiguity[np.argmax(d @ directions.T, axis=-1)]
+def hypothesis_ambiguity(hyp_objects, hyp_R_wo, v: np.ndarray, labels: list) -> np.ndarray:
+    """``(H, N)``: the ambiguity of the view along each unit world direction ``v (N, 3)`` under each
+    hypothesis (object ``hyp_objects[h]`` turned by ``hyp_R_wo[h]``), the label view nearest to
+    ``R^T v``. One product a object for all its hypotheses: each slice is the product
+    :func:`view_ambiguity` gets for one hypothesis, so the result is the same to the bit."""
+    objs, R = np.asarray(hyp_objects, int), np.asarray(hyp_R_wo, float)
+    out = np.empty((len(objs), len(v)))
+    for j in np.unique(objs):
+        sel = np.flatnonzero(objs == j)
+        directions, ambiguity = labels[j]
+        d = np.matmul(v, R[sel])  # (h, N, 3): R^T v for each row, under each of the object's hypotheses
+        out[sel] = ambiguity[np.argmax(d @ directions.T, axis=-1)]
+    return out
 
 
 def expected_ambiguity(
@@ -86,10 +99,7 @@ def expected_ambiguity(
     ``labels[j] = (directions (L, 3), ambiguity (L,))`` of object j.
     """
     v = centres - target
-    v = v / np.linalg.norm(v, axis=1, keepdims=True)  # (N, 3) world
-    per = np.empty((len(hyp_objects), len(centres)))
-    for h, (j, R) in enumerate(zip(hyp_objects, hyp_R_wo)):
-        per[h] = view_ambiguity(*labels[j], v @ R)  # R^T v for each row
+    per = hypothesis_ambiguity(hyp_objects, hyp_R_wo, v / np.linalg.norm(v, axis=1, keepdims=True), labels)
     if aggregate == "mean":
         return per.mean(0)
     if aggregate == "max":

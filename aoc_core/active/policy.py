@@ -34,7 +34,7 @@ of a set of trials are from their accuracy.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -94,10 +94,9 @@ def _softmax(x: np.ndarray) -> np.ndarray:
 def _unvisited(candidates: nbv.Candidates, visited: list[np.ndarray], tol: float = 1e-3) -> np.ndarray:
     """Candidates whose camera centre is no visited view's (within ``tol`` m)."""
     c = candidates.centres
-    seen = np.zeros(len(c), bool)
-    for v in visited:
-        seen |= np.linalg.norm(c - v, axis=1) < tol
-    return ~seen
+    if not len(visited):
+        return np.ones(len(c), bool)
+    return ~(np.linalg.norm(c[:, None, :] - np.asarray(visited)[None], axis=2) < tol).any(1)
 
 
 @dataclass
@@ -107,6 +106,9 @@ class PaperPolicy:
     fuse: bool = False  # decide from every view's posteriors weighted by 1 - ambiguity, not the last view's
     max_moves: int = 3
     motion_cost: float = 0.0
+    # expected ambiguities already computed, by view and candidates: the offline replays decide
+    # from the same recorded views under every threshold and random run (one dict for all of them)
+    _memo: dict | None = field(default=None, repr=False, compare=False)
     name = "paper"
 
     def reset(self) -> None:
@@ -122,8 +124,16 @@ class PaperPolicy:
         return _softmax(self.evidence) if self.fuse else self.views[-1]["probs"]
 
     def expected(self, tables, view: dict, candidates: nbv.Candidates, target: np.ndarray) -> np.ndarray:
+        key = (id(view), id(candidates), id(tables.labels), self.aggregate, np.asarray(target, float).tobytes())
+        hit = None if self._memo is None else self._memo.get(key)
+        if hit is not None and hit[0] is view and hit[1] is candidates and hit[2] is tables.labels:
+            return hit[3]  # the objects held there keep their ids from being reused
         objs, R_wo = tables.world_hypotheses(view["hypotheses"], view["R_c2w"])
-        return nbv.expected_ambiguity(objs, R_wo, candidates.centres, target, tables.labels, self.aggregate)
+        cost = nbv.expected_ambiguity(objs, R_wo, candidates.centres, target, tables.labels, self.aggregate)
+        if self._memo is not None:
+            cost.setflags(write=False)
+            self._memo[key] = (view, candidates, tables.labels, cost)
+        return cost
 
     def decide(self, tables, candidates: nbv.Candidates | None, target: np.ndarray) -> Choice:
         view, probs = self.views[-1], self.probs()
@@ -201,10 +211,7 @@ class BeliefPolicy:
         """``(H, N)``: the ambiguity of each candidate's view under each pooled hypothesis."""
         v = centres - target
         v = v / np.linalg.norm(v, axis=1, keepdims=True)
-        out = np.empty((len(self.objs), len(centres)))
-        for h, (j, R) in enumerate(zip(self.objs, self.R_wo)):
-            out[h] = nbv.view_ambiguity(*tables.labels[j], v @ R)
-        return out
+        return nbv.hypothesis_ambiguity(self.objs, self.R_wo, v, tables.labels)
 
     def _view_weights(self) -> np.ndarray:
         """``(views,)``: how much each view's evidence about the object counts: 1 - its ambiguity

@@ -23,6 +23,12 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 
+def view_ambiguity(directions: np.ndarray, values: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """The ambiguity of the label view nearest to each unit direction ``d (..., 3)`` of one object:
+    ``values (L,)`` of its label views along ``directions (L, 3)`` (the rank stage's)."""
+    return values[np.argmax(d @ directions.T, axis=-1)]
+
+
 @dataclass(frozen=True)
 class Schedule:
     steps: int = 5

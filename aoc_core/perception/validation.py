@@ -12,9 +12,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from aoc_core.active import nbv
 from aoc_core.data import bop
-from aoc_core.perception import tabletop
+from aoc_core.perception import ambiguity, tabletop
 
 
 @dataclass
@@ -86,7 +85,8 @@ def scene_crops(unit: dict) -> Crops:
             name = obj_ids[ann.obj_id]
             out.crops.append(bop.crop_square(frame.rgb, box, unit["size"]))
             out.truth.append(names.index(name))
-            out.ambiguity.append(float(nbv.view_ambiguity(*labels[name], bop.view_direction(ann.R_m2c, ann.t_m2c))))
+            true_view = bop.view_direction(ann.R_m2c, ann.t_m2c)
+            out.ambiguity.append(float(ambiguity.view_ambiguity(*labels[name], true_view)))
             out.rows.append({"scene": sc.folder.name, "im_id": frame.im_id, "object": name})
     return out
 

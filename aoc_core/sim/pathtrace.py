@@ -248,10 +248,11 @@ class PathTracedScene:
         blur_sigma: float = 0.6,
         depth_noise: float = 0.003,
         masks: bool = True,
+        depth: bool | None = None,
     ) -> dict:
         """One frame as :meth:`TableScene.capture`, its colour path-traced, auto-exposed with a
         random offset, then the same sensor noise; ``rgb_raster``: the rasterised colour."""
-        shot = self.table.capture(R_w2c, t_w2c, rng, noise_std, blur_sigma, depth_noise, masks)
+        shot = self.table.capture(R_w2c, t_w2c, rng, noise_std, blur_sigma, depth_noise, masks, depth)
         shot["rgb_raster"] = shot["rgb"]  # the rasteriser's picture of the same pose, for comparison
         lin = self.radiance(R_w2c, t_w2c, int(rng.integers(1 << 31)))
         lum = lin @ np.array([0.2126, 0.7152, 0.0722], np.float32)

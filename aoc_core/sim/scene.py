@@ -107,6 +107,9 @@ def _box(size) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     return v, np.asarray(box.faces, np.uint32), n, uv
 
 
+SHOTS_KEPT = 8  # poses whose render passes a scene keeps (an online trial visits fewer; a recording, each once)
+
+
 class TableScene:
     """One object on a table, optional distractors, one light; render it from any camera pose."""
 
@@ -168,6 +171,21 @@ class TableScene:
         c = camera
         self.cam = pyrender.IntrinsicsCamera(c.fx, c.fy, c.cx + 0.5, c.cy + 0.5, znear=0.02, zfar=10.0)
         self.cam_node = self.scene.add(self.cam, pose=np.eye(4))
+        self._shots: dict = {}  # the last few poses' colour and depth passes: a pose seen again is not rendered again
+
+    def _render(self, R_w2c: np.ndarray, t_w2c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The colour and depth of one pose, before any noise. The online trials picture a pose under
+        several policies, with and without depth; the rasteriser gives the same pixels each time."""
+        key = (np.asarray(R_w2c, float).tobytes(), np.asarray(t_w2c, float).tobytes())
+        if key not in self._shots:
+            self.scene.set_pose(self.cam_node, render.camera_pose_gl(R_w2c, t_w2c))
+            r = render.offscreen(self.camera_model.width, self.camera_model.height)
+            if len(self._shots) >= SHOTS_KEPT:
+                del self._shots[next(iter(self._shots))]  # the oldest
+            color, depth = r.render(self.scene)
+            color.setflags(write=False), depth.setflags(write=False)  # kept: nothing may change them
+            self._shots[key] = color, depth
+        return self._shots[key]
 
     def object_pose_in_camera(self, R_w2c: np.ndarray, t_w2c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``cam_R_m2c, cam_t_m2c`` (metres) of the object for a world-to-camera pose."""
@@ -182,34 +200,33 @@ class TableScene:
         blur_sigma: float = 0.6,
         depth_noise: float = 0.003,
         masks: bool = True,
+        depth: bool | None = None,
     ) -> dict:
         """One frame: ``rgb (H, W, 3) uint8`` with noise, ``depth (H, W) uint16`` mm (0 = none),
-        ``mask`` and ``mask_visib (H, W) bool`` of the object."""
+        ``mask`` and ``mask_visib (H, W) bool`` of the object. ``masks=False``: no masks (one render
+        pass, not two); ``depth`` (default: as ``masks``): the depth image too. Whatever is left out,
+        the rest is the same picture, to the bit (``rng`` is drawn in the same order)."""
         pyrender = self.pyrender
-        pose = render.camera_pose_gl(R_w2c, t_w2c)
-        self.scene.set_pose(self.cam_node, pose)
-        r = render.offscreen(self.camera_model.width, self.camera_model.height)
-        color, depth = r.render(self.scene)
-        if not masks:  # colour only (the online loop): one render pass
-            return {"rgb": sensor_noise(color, rng, noise_std, blur_sigma)}
-        for node in self.other_nodes:
-            node.mesh.is_visible = False
-        obj_depth = r.render(self.scene, flags=pyrender.RenderFlags.DEPTH_ONLY)
-        for node in self.other_nodes:
-            node.mesh.is_visible = True
-        mask = obj_depth > 0
-        visib = mask & (np.abs(depth - obj_depth) < 1e-3)
-        rgb = sensor_noise(color, rng, noise_std, blur_sigma)
-        d = depth + rng.normal(0.0, 1.0, depth.shape).astype(np.float32) * depth_noise * depth**2
-        d[(depth <= 0) | (rng.random(depth.shape) < 0.01)] = 0.0  # holes
-        return {
-            "rgb": rgb,
-            "depth": np.round(d * 1000.0).clip(0, 65535).astype(np.uint16),
-            "mask": mask,
-            "mask_visib": visib,
-        }
+        color, scene_depth = self._render(R_w2c, t_w2c)
+        out = {"rgb": sensor_noise(color, rng, noise_std, blur_sigma)}
+        if masks if depth is None else depth:
+            d = scene_depth + rng.normal(0.0, 1.0, scene_depth.shape).astype(np.float32) * depth_noise * scene_depth**2
+            d[(scene_depth <= 0) | (rng.random(scene_depth.shape) < 0.01)] = 0.0  # holes
+            out["depth"] = np.round(d * 1000.0).clip(0, 65535).astype(np.uint16)
+        if masks:
+            self.scene.set_pose(self.cam_node, render.camera_pose_gl(R_w2c, t_w2c))
+            for node in self.other_nodes:
+                node.mesh.is_visible = False
+            r = render.offscreen(self.camera_model.width, self.camera_model.height)
+            obj_depth = r.render(self.scene, flags=pyrender.RenderFlags.DEPTH_ONLY)
+            for node in self.other_nodes:
+                node.mesh.is_visible = True
+            out["mask"] = obj_depth > 0
+            out["mask_visib"] = out["mask"] & (np.abs(scene_depth - obj_depth) < 1e-3)
+        return out
 
     def close(self) -> None:
+        self._shots.clear()
         self.scene.clear()
 
 
