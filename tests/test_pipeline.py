@@ -176,3 +176,42 @@ def test_a_stage_that_does_not_write_a_declared_output_publishes_nothing(runner,
     assert (source_revision() is not None) == (ROOT / ".git").exists()
     for name in ("objects.json", "sheet.png"):
         assert (out.path / name).is_file()
+
+
+def _pid_of(_):
+    import os
+
+    return os.getpid()
+
+
+def _fails_at_one(x):
+    if x == 1:
+        raise ValueError("unit 1 is bad")
+    return x
+
+
+def _alive(pid: int) -> bool:
+    import os
+
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def test_a_kept_pool_serves_every_call_and_one_that_failed_is_replaced():
+    """Inside ``kept`` (a run's stages) the calls share worker processes; a call that fails ends
+    them and the next call starts others; none outlives ``kept``. Outside, each call has its own."""
+    from aoc_core.runner import workers
+
+    with workers.kept(2):
+        first = set(workers.imap(_pid_of, range(6), 2))
+        assert set(workers.imap(_pid_of, range(6), 2)) <= first  # the same processes
+        with pytest.raises(ValueError, match="unit 1 is bad"):
+            list(workers.imap(_fails_at_one, range(4), 2))
+        assert not any(_alive(p) for p in first)
+        after = set(workers.imap(_pid_of, range(6), 2))
+        assert after and not after & first
+    assert not any(_alive(p) for p in after)
+    assert not set(workers.imap(_pid_of, range(4), 2)) & set(workers.imap(_pid_of, range(4), 2))

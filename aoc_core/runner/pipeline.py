@@ -28,6 +28,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from aoc_core.data import artifacts, store
 from aoc_core.runner import schema, shards
+from aoc_core.runner import workers as workers_pool
 from aoc_core.runner.cachekey import code_digest, declared_params, why_changed
 
 
@@ -140,44 +141,47 @@ def run_pipeline(
     keys, paths, outcomes = {}, {}, []
     intact: set[Path] = set()  # the artifacts this run wrote or checked: hashed once
     width = max(len(n) for n in order)
-    for name in order:
-        module = importlib.import_module(stages[name].module)
-        params = declared_params(cfg, list(module.PARAMS))
-        material = _material(name, module, params, {d: keys[d] for d in stages[name].deps}, code_digest(module))
-        keys[name] = store.digest(material)[:16]
-        final = paths[name] = root / name / keys[name]
-        inputs = {d: paths[d] for d in stages[name].deps}
-        if shard is not None and not dry_run and not (store.is_complete(final) and force != name):
-            if name != target:
-                raise ValueError(
-                    f"stage {name!r} is not complete; shard jobs need complete upstream artifacts: "
-                    f"run `make {name}` first"
+    with workers_pool.kept(workers):  # one pool of workers for every stage of this run
+        for name in order:
+            module = importlib.import_module(stages[name].module)
+            params = declared_params(cfg, list(module.PARAMS))
+            material = _material(name, module, params, {d: keys[d] for d in stages[name].deps}, code_digest(module))
+            keys[name] = store.digest(material)[:16]
+            final = paths[name] = root / name / keys[name]
+            inputs = {d: paths[d] for d in stages[name].deps}
+            if shard is not None and not dry_run and not (store.is_complete(final) and force != name):
+                if name != target:
+                    raise ValueError(
+                        f"stage {name!r} is not complete; shard jobs need complete upstream artifacts: "
+                        f"run `make {name}` first"
+                    )
+                if not shards.shardable(module):
+                    raise ValueError(f"stage {name!r} cannot be sharded (it has no units/compute/assemble)")
+                ctx = Context(
+                    name, group, OmegaConf.create(params), inputs, final, workers, progress, gl_platform, trainer
                 )
-            if not shards.shardable(module):
-                raise ValueError(f"stage {name!r} cannot be sharded (it has no units/compute/assemble)")
-            ctx = Context(name, group, OmegaConf.create(params), inputs, final, workers, progress, gl_platform, trainer)
-            status, part = shards.run_shard(module, ctx, *shard, workers=workers)
-            outcome = Outcome(name, status, f"shard {shard[0]} of {shard[1]}", keys[name], part)
-        else:
-            outcome = _step(
-                module,
-                params,
-                material,
-                inputs,
-                final,
-                group,
-                force=force == name,
-                dry_run=dry_run,
-                workers=workers,
-                progress=progress,
-                gl_platform=gl_platform,
-                trainer=trainer,
-                intact=intact,
-            )
-        if outcome.status == "ran":
-            intact.add(outcome.path)
-        outcomes.append(outcome)
-        echo(_line(outcome, width))
+                status, part = shards.run_shard(module, ctx, *shard, workers=workers)
+                outcome = Outcome(name, status, f"shard {shard[0]} of {shard[1]}", keys[name], part)
+            else:
+                outcome = _step(
+                    module,
+                    params,
+                    material,
+                    inputs,
+                    final,
+                    group,
+                    force=force == name,
+                    dry_run=dry_run,
+                    workers=workers,
+                    progress=progress,
+                    gl_platform=gl_platform,
+                    trainer=trainer,
+                    intact=intact,
+                )
+            if outcome.status == "ran":
+                intact.add(outcome.path)
+            outcomes.append(outcome)
+            echo(_line(outcome, width))
     return outcomes
 
 

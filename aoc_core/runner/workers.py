@@ -4,6 +4,10 @@ Spawned (not forked): a forked child would inherit this process's GL state if it
 Each worker marks itself (``AOC_POOL_WORKER``) so that :mod:`aoc_core.sim.render` preloads only torch
 and torchvision there, not Lightning: a worker runs one function, which loads its encoder (and
 with it Lightning, for the AAE) before it renders, so the import order that Mesa needs holds.
+
+Inside :func:`kept` (the runner holds it over a run's stages) every ``imap`` of that many workers
+uses one pool, started once: a worker's start (Python, torch) took about 4 s of both cores, once
+per stage and pass. Such a worker serves several functions, so it preloads Lightning too.
 """
 
 from __future__ import annotations
@@ -15,12 +19,38 @@ WORKER_ENV = "AOC_POOL_WORKER"
 
 
 def in_worker() -> bool:
+    return os.environ.get(WORKER_ENV) in ("1", "kept")
+
+
+def runs_one_function() -> bool:
+    """A worker of one ``imap`` call alone (not of a pool :func:`kept` for several)."""
     return os.environ.get(WORKER_ENV) == "1"
 
 
-def _mark_worker() -> None:
-    os.environ[WORKER_ENV] = "1"
+def _mark_worker(kept: bool = False) -> None:
+    os.environ[WORKER_ENV] = "kept" if kept else "1"
     _die_with_parent()
+
+
+_KEPT: list[dict] = []  # the pools held open by kept(): {"workers": n, "pool": executor or None}
+
+
+@contextmanager
+def kept(workers: int):
+    """Within it, every :func:`imap` of ``workers`` processes shares one pool, started at the first
+    and shut down at the end. A pool whose call failed (an error, a dead worker, a caller that
+    stopped early) is ended at once, and the next call starts another."""
+    if workers <= 1:
+        yield
+        return
+    holder = {"workers": workers, "pool": None}
+    _KEPT.append(holder)
+    try:
+        yield
+    finally:
+        _KEPT.remove(holder)
+        if holder["pool"] is not None:
+            holder["pool"].shutdown(wait=True, cancel_futures=True)
 
 
 def _die_with_parent() -> None:
@@ -74,7 +104,14 @@ def imap(fn, items, workers: int = 1):
     from concurrent.futures import ProcessPoolExecutor
     from concurrent.futures.process import BrokenProcessPool
 
-    pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_mark_worker)
+    holder = next((h for h in reversed(_KEPT) if h["workers"] == workers), None)
+    pool = None if holder is None else holder["pool"]
+    if pool is None:
+        pool = ProcessPoolExecutor(
+            workers, mp_context=mp.get_context("spawn"), initializer=_mark_worker, initargs=(holder is not None,)
+        )
+        if holder is not None:
+            holder["pool"] = pool
     done = False
     try:
         with _one_blas_thread():  # the workers start in map(), with this environment
@@ -91,4 +128,7 @@ def imap(fn, items, workers: int = 1):
             for p in list((pool._processes or {}).values()):
                 if p.is_alive():
                     p.terminate()
-        pool.shutdown(wait=True, cancel_futures=True)
+            if holder is not None:
+                holder["pool"] = None
+        if not done or holder is None:
+            pool.shutdown(wait=True, cancel_futures=True)

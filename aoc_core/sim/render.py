@@ -35,14 +35,14 @@ _GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])  # OpenGL camera axes (y up, -z forw
 
 def _import_pyrender():
     """Import pyrender, after torch and Lightning: importing Lightning in a process that already
-    holds a Mesa (llvmpipe) GL context crashes it, the other order is fine. A pool worker
-    (:mod:`aoc_core.runner.workers`) skips Lightning: its function loads its encoder before rendering."""
+    holds a Mesa (llvmpipe) GL context crashes it, the other order is fine. A worker of one pool
+    call (:mod:`aoc_core.runner.workers`) skips Lightning: its function loads its encoder before rendering."""
     import torch  # noqa: F401
     import torchvision  # noqa: F401
 
     from aoc_core.runner import workers
 
-    if not workers.in_worker():
+    if not workers.runs_one_function():
         import pytorch_lightning  # noqa: F401
     import pyrender
 
