@@ -32,13 +32,20 @@ class Found:
 def back_project(depth: np.ndarray, K: np.ndarray, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """Camera-frame points ``(N, 3)`` of the valid pixels (every ``stride``-th), and their pixel
     indices ``(N, 2)`` as (row, col)."""
-    rows, cols = np.mgrid[0 : depth.shape[0] : stride, 0 : depth.shape[1] : stride]
-    z = depth[rows, cols]
+    points, rows, cols, _ = _valid_points(depth, K, stride)
+    return points, np.stack([rows, cols], 1)
+
+
+def _valid_points(depth: np.ndarray, K: np.ndarray, stride: int = 1):
+    """:func:`back_project`'s points, their rows and columns, and the ``(H / stride, W / stride)``
+    mask of the valid pixels (the points are its True pixels in row-major order)."""
+    z = depth[::stride, ::stride]
     ok = np.isfinite(z) & (z > 0)
-    rows, cols, z = rows[ok], cols[ok], z[ok]
+    rows, cols = np.nonzero(ok)
+    rows, cols, z = rows * stride, cols * stride, z[ok].astype(np.float64)
     x = (cols - K[0, 2]) / K[0, 0] * z
     y = (rows - K[1, 2]) / K[1, 1] * z
-    return np.stack([x, y, z], 1), np.stack([rows, cols], 1)
+    return np.stack([x, y, z], 1), rows, cols, ok
 
 
 def fit_plane(
@@ -56,9 +63,10 @@ def fit_plane(
     if len(points) < 3:
         raise ValueError("too few depth measurements to find the table")
     best, best_count = None, -1
-    for _ in range(iterations):
-        p = points[rng.choice(len(points), 3, replace=False)]
-        n = np.cross(p[1] - p[0], p[2] - p[0])
+    drawn = [rng.choice(len(points), 3, replace=False) for _ in range(iterations)]
+    triples = points[np.array(drawn, int).reshape(-1, 3)]  # (iterations, 3, 3)
+    normals = np.cross(triples[:, 1] - triples[:, 0], triples[:, 2] - triples[:, 0])  # each as np.cross of one
+    for p, n in zip(triples, normals):
         norm = np.linalg.norm(n)
         if norm < 1e-9:
             continue
@@ -107,37 +115,42 @@ def detect(
         )
     except ValueError:  # too few measurements, or no level plane among them: no table in view
         return None
-    full, pix = back_project(depth, K)
+    full, _, _, measured = _valid_points(depth, K)
     height = full @ plane[:3] + plane[3]
     above = np.zeros(depth.shape, bool)
-    keep = (height > min_height_m) & (height < max_height_m)
-    above[pix[keep, 0], pix[keep, 1]] = True
-    missing = np.ones(depth.shape, bool)
-    missing[pix[:, 0], pix[:, 1]] = False
-    if (
-        gap_px > 0 and missing.any()
-    ):  # a pixel with no measurement between pixels above the table is part of what stands there
-        above |= missing & ndimage.binary_closing(above, np.ones((3, 3), bool), iterations=gap_px)
+    above[measured] = (height > min_height_m) & (height < max_height_m)
+    missing = ~measured
+    if gap_px > 0 and missing.any() and above.any():
+        # a pixel with no measurement between pixels above the table is part of what stands there;
+        # the closing changes nothing farther than gap_px from them, so it runs on their box alone
+        rows, cols = np.flatnonzero(above.any(1)), np.flatnonzero(above.any(0))
+        m = 2 * gap_px + 2
+        r0, r1 = max(rows[0] - m, 0), min(rows[-1] + m + 1, depth.shape[0])
+        c0, c1 = max(cols[0] - m, 0), min(cols[-1] + m + 1, depth.shape[1])
+        closed = ndimage.binary_closing(above[r0:r1, c0:c1], np.ones((3, 3), bool), iterations=gap_px)
+        above[r0:r1, c0:c1] |= missing[r0:r1, c0:c1] & closed
     above = ndimage.binary_opening(above, np.ones((3, 3), bool))
     labels, n = ndimage.label(above)
     if n == 0:
         return None
-    sizes = ndimage.sum(above, labels, index=np.arange(1, n + 1))
+    sizes = np.bincount(labels.ravel(), minlength=n + 1)[1:]  # pixels of each region
     ids = [i + 1 for i in range(n) if sizes[i] >= min_pixels]
     if not ids:
         return None
     centre = np.array([depth.shape[0] / 2, depth.shape[1] / 2])
-    if choose == "largest":
+    if choose not in ("centre", "largest"):
+        raise ValueError(f"choose must be 'centre' or 'largest', got {choose!r}")
+    if len(ids) == 1:
+        pick = ids[0]
+    elif choose == "largest":
         pick = max(ids, key=lambda i: sizes[i - 1])
     elif choose == "centre":
         com = ndimage.center_of_mass(above, labels, ids)
         pick = ids[int(np.argmin([np.linalg.norm(np.array(c) - centre) for c in com]))]
-    else:
-        raise ValueError(f"choose must be 'centre' or 'largest', got {choose!r}")
     mask = labels == pick
     rows, cols = np.nonzero(mask)
     box = np.array([cols.min(), rows.min(), cols.max() + 1, rows.max() + 1], float)
-    sel = mask[pix[:, 0], pix[:, 1]]
+    sel = mask[measured]
     obj, h = full[sel], height[sel]
     n = plane[:3]
     foot = obj - np.outer(h, n)  # the region's points dropped onto the table
