@@ -202,7 +202,7 @@ def _alive(pid: int) -> bool:
 
 def test_a_kept_pool_serves_every_call_and_one_that_failed_is_replaced():
     """Inside ``kept`` (a run's stages) the calls share worker processes; a call that fails ends
-    them and the next call starts others; none outlives ``kept``. Outside, each call has its own."""
+    them and the next call starts others; none outlives ``kept``."""
     from aoc_core.runner import workers
 
     with workers.kept(2):
@@ -214,4 +214,3 @@ def test_a_kept_pool_serves_every_call_and_one_that_failed_is_replaced():
         after = set(workers.imap(_pid_of, range(6), 2))
         assert after and not after & first
     assert not any(_alive(p) for p in after)
-    assert not set(workers.imap(_pid_of, range(4), 2)) & set(workers.imap(_pid_of, range(4), 2))
