@@ -27,6 +27,11 @@ OUTPUTS = ["objects.json", "classifier.pt", "model.json", "inputs.png"]  # what 
 OPTIONAL = ["classifier.ckpt", "logs"]  # the Lightning checkpoint and CSV log of its training
 
 
+def trains(params: dict) -> bool:
+    """It trains in the runner's process: the runner ends its idle pool of workers first."""
+    return True
+
+
 def run(ctx) -> dict:
     from aoc_core.perception import classifier, classifier_training
 

@@ -28,6 +28,12 @@ OUTPUTS = ["objects.json", encoders.SPEC]  # what the runner checks before it pu
 OPTIONAL = [encoders.MOBILENET_FILE, "aae.pt", "aae.ckpt", "reconstructions.png", artifacts.MODEL, "logs"]  # by encoder
 
 
+def trains(params: dict) -> bool:
+    """Whether this stage trains in the runner's process (the AAE): the runner then ends its idle
+    pool of workers first, whose memory the training wants."""
+    return params["encoder"]["kind"] == "aae"
+
+
 def key_material(params: dict) -> dict:
     """A pretrained encoder is keyed by its weights' content and its settings, never by the AAE's."""
     e = params["encoder"]

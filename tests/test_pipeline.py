@@ -202,7 +202,7 @@ def _alive(pid: int) -> bool:
 
 def test_a_kept_pool_serves_every_call_and_one_that_failed_is_replaced():
     """Inside ``kept`` (a run's stages) the calls share worker processes; a call that fails ends
-    them and the next call starts others; none outlives ``kept``."""
+    them and the next call starts others; ``release`` ends idle ones."""
     from aoc_core.runner import workers
 
     with workers.kept(2):
@@ -213,4 +213,5 @@ def test_a_kept_pool_serves_every_call_and_one_that_failed_is_replaced():
         assert not any(_alive(p) for p in first)
         after = set(workers.imap(_pid_of, range(6), 2))
         assert after and not after & first
-    assert not any(_alive(p) for p in after)
+        workers.release()  # before a stage that trains: the idle workers end now
+        assert not any(_alive(p) for p in after)

@@ -163,6 +163,9 @@ def run_pipeline(
                 status, part = shards.run_shard(module, ctx, *shard, workers=workers)
                 outcome = Outcome(name, status, f"shard {shard[0]} of {shard[1]}", keys[name], part)
             else:
+                trains = getattr(module, "trains", None)
+                if trains and trains(params) and not dry_run and (force == name or not store.is_complete(final)):
+                    workers_pool.release()  # it trains here: the idle workers' memory is its
                 outcome = _step(
                     module,
                     params,

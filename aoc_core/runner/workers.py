@@ -7,7 +7,8 @@ with it Lightning, for the AAE) before it renders, so the import order that Mesa
 
 Inside :func:`kept` (the runner holds it over a run's stages) every ``imap`` of that many workers
 uses one pool, started once: a worker's start (Python, torch) took about 4 s of both cores, once
-per stage and pass. Such a worker serves several functions, so it preloads Lightning too.
+per stage and pass. Such a worker serves several functions, so it preloads Lightning too. The
+runner ends the pool (:func:`release`) before a stage that trains, whose memory it would hold.
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ def kept(workers: int):
         yield
         return
     holder = {"workers": workers, "pool": None}
-    _KEPT.append(holder)
+    _KEPT.append(holder)  # release() ends its pool early
     try:
         yield
     finally:
@@ -91,6 +92,16 @@ def _one_blas_thread():
 
 class WorkerDied(RuntimeError):
     """A worker process ended without a result (killed, out of memory, a crash in native code)."""
+
+
+def release() -> None:
+    """End the pools that :func:`kept` holds, idle, now (the next call starts another): a stage
+    that trains in this process wants the memory its workers hold (about 1.3 GB each at the cpu
+    preset after the record stage)."""
+    for holder in _KEPT:
+        if holder["pool"] is not None:
+            holder["pool"].shutdown(wait=True, cancel_futures=True)
+            holder["pool"] = None
 
 
 def imap(fn, items, workers: int = 1):
