@@ -29,6 +29,8 @@ ActiveClassifier do the rest.
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import hashlib
 import threading
 from dataclasses import dataclass, field, replace
@@ -124,6 +126,23 @@ def _top(x: np.ndarray, k: int) -> np.ndarray:
     k = min(k, len(x))
     part = np.argpartition(-x, k - 1)[:k] if k < len(x) else np.arange(len(x))
     return part[np.lexsort((part, -x[part]))]
+
+
+@functools.cache
+def _blas():
+    """numpy's BLAS libraries, found once (a ``ThreadpoolController`` takes milliseconds to make)."""
+    from threadpoolctl import ThreadpoolController
+
+    return ThreadpoolController()
+
+
+@contextlib.contextmanager
+def _one_thread_each():
+    """torch and numpy's BLAS on one thread inside, as they were after. The policy's products are
+    small; OpenBLAS's threads spin while they wait, so beside a busy process they cost more than
+    they share (a step of foodboxes: 54 ms against 28 ms beside a ``nice -n 19`` loop)."""
+    with encoders.one_thread(), _blas().limit(limits=1, user_api="blas"):
+        yield
 
 
 _TRUNKS: dict = {}  # frozen trunks by their weights: the groups of one process share one
@@ -500,10 +519,9 @@ class ActiveClassifier:
         return self.tables.similarity_at(j, R_m2c, z)
 
     def _threads(self):
-        """torch on ``threads`` threads inside (one by default: one picture is too little work to share)."""
-        import contextlib
-
-        return encoders.one_thread() if self.threads == 1 else contextlib.nullcontext()
+        """torch and numpy's BLAS on ``threads`` threads inside (one by default: one picture is too
+        little work to share; BLAS threads beside a busy neighbour made a step twice as slow)."""
+        return _one_thread_each() if self.threads == 1 else contextlib.nullcontext()
 
     def verified_hypotheses(self, R_w2c: np.ndarray) -> list:
         """The top-k (object, R_m2c in the current view, score) per object among the pooled
@@ -762,7 +780,8 @@ def step_together(steps: list[tuple[ActiveClassifier, tuple]]) -> list:
             out[k] = obs
             continue
         try:
-            clf._last = clf.decide(obs, args[5], obs["target"])
+            with clf._threads():
+                clf._last = clf.decide(obs, args[5], obs["target"])
             clf._seen.append((args[2], -args[2].T @ args[3], digest))
             out[k] = clf._last
         except Exception as e:
