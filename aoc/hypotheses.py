@@ -22,8 +22,9 @@ from omegaconf import DictConfig
 from tqdm import tqdm
 
 from aoc.app import ROOT, cli
-from aoc_core.active import inference, nbv
+from aoc_core.active import inference
 from aoc_core.data import artifacts, bop
+from aoc_core.perception import ambiguity
 from aoc_core.sim import geometry, render
 
 
@@ -61,7 +62,8 @@ def measure(
             d["axis"].append(float(np.degrees(np.arccos(np.clip(by_obj[obj][0][1][:, 2] @ R_true[:, 2], -1.0, 1.0)))))
             for k in ks:
                 d[f"best_of_{k}"].append(float(errors[:k].min()))
-            true = nbv.view_ambiguity(*clf.labels[clf.names.index(obj)], bop.view_direction(R_true, f.gt[0].t_m2c))
+            true_view = bop.view_direction(R_true, f.gt[0].t_m2c)
+            true = ambiguity.view_ambiguity(*clf.labels[clf.names.index(obj)], true_view)
             views.append(
                 {
                     "scene": int(sid),

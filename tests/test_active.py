@@ -14,6 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from aoc import app, groups
 from aoc_core.active import inference, nbv, policy
+from aoc_core.perception import ambiguity
 from aoc_core.sim import geometry, reachability
 from tests.conftest import Runner
 
@@ -755,7 +756,8 @@ def test_hypotheses_command_measures_the_codebooks_on_the_recorded_frames(tiny_a
         )
         assert v["estimated"][k] == pytest.approx(obs["ambiguity"])
     labels = inference.ActiveClassifier.from_artifacts(paths).labels[["strawberry", "blueberry"].index(v["object"])]
-    assert v["true"] == pytest.approx(nbv.view_ambiguity(*labels, bop.view_direction(f.gt[0].R_m2c, f.gt[0].t_m2c)))
+    true_view = bop.view_direction(f.gt[0].R_m2c, f.gt[0].t_m2c)
+    assert v["true"] == pytest.approx(ambiguity.view_ambiguity(*labels, true_view))
     cmd = [
         sys.executable,
         "-m",

@@ -32,6 +32,7 @@ import numpy as np
 
 from aoc_core.active import inference, nbv, policy
 from aoc_core.data import bop
+from aoc_core.perception import ambiguity
 from aoc_core.perception.detection import NoObjectFound
 from aoc_core.sim import recording, scene
 
@@ -102,7 +103,8 @@ def observe_scene(clf, root, split: str, sid: int, obj: str, reachable: set, bar
         f = sc.frame(i)
         clf.reset()
         views.append(clf.observe(f.rgb, f.K, f.R_w2c, f.t_w2c, position))
-        true_amb.append(nbv.view_ambiguity(*clf.labels[truth], bop.view_direction(f.gt[0].R_m2c, f.gt[0].t_m2c)))
+        true_view = bop.view_direction(f.gt[0].R_m2c, f.gt[0].t_m2c)
+        true_amb.append(ambiguity.view_ambiguity(*clf.labels[truth], true_view))
         if bar is not None:
             bar.update(1)
     return Recorded(sid, ids, truth, views, np.array(true_amb), nbv.Candidates.from_scene(sc, ids), position)

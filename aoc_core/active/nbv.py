@@ -15,7 +15,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from aoc_core.perception.ambiguity import view_ambiguity  # noqa: F401 (a policy's nearest label view)
 from aoc_core.sim import scene
 
 
@@ -74,7 +73,8 @@ def hypothesis_ambiguity(hyp_objects, hyp_R_wo, v: np.ndarray, labels: list) -> 
     """``(H, N)``: the ambiguity of the view along each unit world direction ``v (N, 3)`` under each
     hypothesis (object ``hyp_objects[h]`` turned by ``hyp_R_wo[h]``), the label view nearest to
     ``R^T v``. One product a object for all its hypotheses: each slice is the product
-    :func:`view_ambiguity` gets for one hypothesis, so the result is the same to the bit."""
+    :func:`~aoc_core.perception.ambiguity.view_ambiguity` gets for one hypothesis, so the result
+    is the same to the bit."""
     objs, R = np.asarray(hyp_objects, int), np.asarray(hyp_R_wo, float)
     out = np.empty((len(objs), len(v)))
     for j in np.unique(objs):

@@ -50,8 +50,7 @@ def kept(workers: int):
         yield
     finally:
         _KEPT.remove(holder)
-        if holder["pool"] is not None:
-            holder["pool"].shutdown(wait=True, cancel_futures=True)
+        _end(holder)
 
 
 def _die_with_parent() -> None:
@@ -99,9 +98,14 @@ def release() -> None:
     that trains in this process wants the memory its workers hold (about 1.3 GB each at the cpu
     preset after the record stage)."""
     for holder in _KEPT:
-        if holder["pool"] is not None:
-            holder["pool"].shutdown(wait=True, cancel_futures=True)
-            holder["pool"] = None
+        _end(holder)
+
+
+def _end(holder: dict) -> None:
+    """Shut down the pool ``holder`` keeps, if it has one; the next call starts another."""
+    if holder["pool"] is not None:
+        holder["pool"].shutdown(wait=True, cancel_futures=True)
+        holder["pool"] = None
 
 
 def imap(fn, items, workers: int = 1):
