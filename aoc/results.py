@@ -124,6 +124,7 @@ TABLES = {
             ("belief", _policy("belief", "online_accuracy")),
             ("belief moves", _policy("belief", "mean_moves")),
             ("random next view", lambda m: m.online_random_accuracy),
+            ("truly best next view", lambda m: m.online_best_accuracy),
             ("no move", lambda m: m.online_nomove_accuracy),
             ("fused", lambda m: m.online_fused_accuracy),
             ("position from depth", lambda m: m.online_detected_accuracy),
@@ -165,7 +166,17 @@ SHOWN = {
     "active": [
         (
             "online: how often is the answer right, and at what cost?",
-            ["policy", "online", "mean moves", "random next view", "no move", "fused", "position from depth", "trials"],
+            [
+                "policy",
+                "online",
+                "mean moves",
+                "random next view",
+                "truly best next view",
+                "no move",
+                "fused",
+                "position from depth",
+                "trials",
+            ],  # fmt: skip
         ),
         ("online: each policy on the same trials", ["paper", "belief", "belief moves", "ECE paper / belief"]),
         (

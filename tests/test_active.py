@@ -303,7 +303,7 @@ def test_active_stage_writes_the_metrics_and_trial_log(tiny_active):
     )
     assert m["n_trials"] == 4
     rows = list(csv.DictReader(open(out["active"].path / "trials.csv")))
-    assert len(rows) == 16 and {r["policy"] for r in rows} == {"paper", "belief", "random", "detected"}
+    assert len(rows) == 20 and {r["policy"] for r in rows} == {"paper", "belief", "random", "best", "detected"}
     for r in rows:
         path = [int(x) for x in r["path"].split()]
         assert len(path) == int(r["moves"]) + 1 <= 4 and len(set(path)) == len(path)  # no pose visited twice

@@ -89,6 +89,9 @@ def test_online_trials_follow_the_capture_callback(pols):
     assert out["online_mean_moves"] == pytest.approx(3 / 4)
     assert out["online_reachable_unambiguous"] == 1.0
     assert out["policies"]["paper"]["accuracy_vs_moves"] == pytest.approx([0.25, 1, 1])
-    assert {r["policy"] for r in rows} == {"paper", "random"} and len(rows) == 8
+    assert {r["policy"] for r in rows} == {"paper", "random", "best"} and len(rows) == 12
+    # the truly best next view: the pose of least true ambiguity first, with the chosen stop rule
+    assert [r["path"] for r in rows if r["policy"] == "best"] == ["0 1", "1", "2 1", "0 1"]
+    assert out["online_best_accuracy"] == 1.0
     assert len(shown) == 3  # the three trials that moved
     assert set(shots) == {0, 1, 2}  # every picture came from the callback

@@ -17,7 +17,9 @@ the answer after ``b`` moves is the one the loop held there.
 *Online* (:func:`online`): trials of a random object, placement and start pose; every view is
 pictured by the trial's ``capture`` callback (the recording scene, :mod:`aoc_core.sim.recording`),
 the same picture for the same pose under every policy. "no move" is the first view's classifier
-answer, "fused" the paper path's posteriors weighted by (1 - ambiguity). Each trial also logs the
+answer, "fused" the paper path's posteriors weighted by (1 - ambiguity), "best" the chosen policy
+with the truly least ambiguous unvisited candidate next (what its next views reach at most, with
+its evidence and stop rule). Each trial also logs the
 true ambiguity of every view visited and of the best candidate: ``online_reachable_unambiguous``
 is the share of trials where some pose shows a view below the threshold at all, a ceiling on what
 any next-view policy can reach.
@@ -322,9 +324,10 @@ def online(
 
 
 def runs_of(pols, detected: bool) -> list[str]:
-    """What runs on every trial: the policies, a random next view and, with ``detected``, the chosen
-    policy with the object found in depth."""
-    return [*pols, "random", *(["detected"] if detected else [])]
+    """What runs on every trial: the policies, a random and the truly best next view (the chosen
+    policy's evidence and stop rule) and, with ``detected``, the chosen policy with the object
+    found in depth."""
+    return [*pols, "random", "best", *(["detected"] if detected else [])]
 
 
 def online_trial(clf, pols: dict, t: Trial, chosen: str, threshold: float, max_moves: int, detected: bool) -> dict:
@@ -347,7 +350,11 @@ def online_trial(clf, pols: dict, t: Trial, chosen: str, threshold: float, max_m
         return clf.observe(shot["rgb"], t.K, c.R_w2c[i], c.t_w2c[i], None, depth=shot["depth"] / 1000.0)
 
     for name in runs_of(pols, detected):
-        pol = {"random": policy.RandomPolicy(pols[chosen], [t.seed, 1]), "detected": pols[chosen]}.get(name)
+        pol = {
+            "random": policy.RandomPolicy(pols[chosen], [t.seed, 1]),
+            "best": policy.GivenNextView(pols[chosen], np.argsort(true_amb, kind="stable")),
+            "detected": pols[chosen],
+        }.get(name)
         pol = pols[name] if pol is None else pol
         try:
             path, dec = run_loop(
@@ -438,6 +445,7 @@ def _online_summary(stats, fused_ok, reachable_ok, chosen, budgets, n_trials) ->
         "online_mean_path_length_m": top["mean_path_length_m"],
         "online_random_accuracy": per["random"]["online_accuracy"],
         "online_random_mean_moves": per["random"]["mean_moves"],
+        "online_best_accuracy": per["best"]["online_accuracy"],
         "online_nomove_accuracy": per["nomove"]["online_accuracy"],
         "online_fused_accuracy": _mean(fused_ok),
         "online_reachable_unambiguous": _mean(reachable_ok),

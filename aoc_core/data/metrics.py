@@ -141,6 +141,7 @@ class Active:
     online_accuracy_reachable: float | None = None
     online_mean_path_length_m: float | None = None
     online_random_mean_moves: float | None = None
+    online_best_accuracy: float | None = None  # the truly least ambiguous candidate next
     offline_fused_success: float | None = None
 
     @classmethod
