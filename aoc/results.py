@@ -176,7 +176,7 @@ SHOWN = {
                 "fused",
                 "position from depth",
                 "trials",
-            ],  # fmt: skip
+            ],
         ),
         ("online: each policy on the same trials", ["paper", "belief", "belief moves", "ECE paper / belief"]),
         (

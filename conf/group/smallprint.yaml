@@ -16,3 +16,6 @@ group:
 classifier:
   view_px: 128   # the print is a pixel or two of a 64-px view, four of a 128-px one; the codebooks stay at 64 px
   twins: true    # the two boxes at one pose, under one augmentation: the print is all that differs
+  mobilenet:
+    frozen: 4    # the stride-8 blocks learn too: ImageNet's features there do not tell two words of print apart
+  max_steps: 1000   # with them training, 300 steps were not enough (docs/results.md: smallprint rows)
