@@ -32,9 +32,16 @@ ACTIVE_INPUTS = ("objects", "cleanup", "render", "encoder", "codebook", "rank", 
 
 
 def parse(text: str) -> dict:
-    """``"tempered:4"`` -> plan tempered, plan_temperature 4; ``"top_k"`` -> plan top_k."""
+    """``"tempered:4"`` -> plan tempered, plan_temperature 4; ``"top_k"`` -> plan top_k;
+    ``"posterior~0.7"`` -> plan posterior, the classifier trusted up to ambiguity 0.7 (``trusted_below``;
+    by default ``split.threshold``, the ambiguity up to which it was trained)."""
+    text, _, trusted = text.partition("~")
     plan, _, t = text.partition(":")
-    return {"plan": plan} | ({"plan_temperature": float(t)} if t else {})
+    return (
+        {"plan": plan}
+        | ({"plan_temperature": float(t)} if t else {})
+        | ({"trusted_below": float(trusted)} if trusted else {})
+    )
 
 
 def observed(cfg, paths: dict) -> tuple:
@@ -88,7 +95,7 @@ def main():
     ap.add_argument(
         "--plans",
         default="posterior,tempered:2,tempered:4,tempered:8,mixture,top_k",
-        help="plan[:plan_temperature], comma-separated",
+        help="plan[:plan_temperature][~trusted_below], comma-separated",
     )
     ap.add_argument("overrides", nargs="*", help="Hydra overrides")
     args = ap.parse_args()
