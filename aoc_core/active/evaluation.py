@@ -349,13 +349,13 @@ def online_trial(clf, pols: dict, t: Trial, chosen: str, threshold: float, max_m
         c = t.candidates
         return clf.observe(shot["rgb"], t.K, c.R_w2c[i], c.t_w2c[i], None, depth=shot["depth"] / 1000.0)
 
+    runs = pols | {
+        "random": policy.RandomPolicy(pols[chosen], [t.seed, 1]),
+        "best": policy.GivenNextView(pols[chosen], np.argsort(true_amb, kind="stable")),
+        "detected": pols[chosen],
+    }
     for name in runs_of(pols, detected):
-        pol = {
-            "random": policy.RandomPolicy(pols[chosen], [t.seed, 1]),
-            "best": policy.GivenNextView(pols[chosen], np.argsort(true_amb, kind="stable")),
-            "detected": pols[chosen],
-        }.get(name)
-        pol = pols[name] if pol is None else pol
+        pol = runs[name]
         try:
             path, dec = run_loop(
                 clf, pol, t.start, see_depth if name == "detected" else see, cands,
