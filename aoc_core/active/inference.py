@@ -214,7 +214,7 @@ def policy_options(active, trusted_below: float) -> dict:
 def options_from_config(active, trusted_below: float) -> dict:
     """The options of :meth:`ActiveClassifier.from_artifacts` that an ``active`` config gives:
     the classifier ``make active`` evaluates and ``make serve`` serves."""
-    keys = ("top_k", "spread_deg", "memory", "policy", "codebook_dims", "codebook_dtype", "codebook_refine")
+    keys = ("top_k", "spread_deg", "box_pass", "memory", "policy", "codebook_dims", "codebook_dtype", "codebook_refine")
     return {k: active[k] for k in keys} | policy_options(active, trusted_below)
 
 
@@ -241,6 +241,7 @@ class ActiveClassifier:
         crop_scale: float,
         top_k: int = 3,
         spread_deg: float = 0.0,
+        box_pass: str = "fine",
         detector: Detector | None = None,
         memory: bool = False,
         policy="paper",
@@ -257,6 +258,9 @@ class ActiveClassifier:
 
         checks.number(top_k, "top_k", lo=1, integer=True)
         self.spread_deg = float(checks.number(spread_deg, "spread_deg", lo=0, hi=180))
+        if box_pass not in ("fine", "coarse"):
+            raise ValueError(f"box_pass: 'fine' or 'coarse', not {box_pass!r}")
+        self.box_pass = box_pass
         if threads is not None:
             checks.number(threads, "threads", lo=1, integer=True)
         checks.number(temperature, "temperature", lo=0, open_lo=True)
@@ -393,7 +397,7 @@ class ActiveClassifier:
     def crop(self, rgb: np.ndarray, K: np.ndarray, t_obj_cam: np.ndarray, box: np.ndarray | None = None) -> np.ndarray:
         """The crop the AAE and the classifier see: the detector's box, or from the known position
         a first box from the bounding sphere, then the box of the hull under the best orientation
-        hypothesis of that first crop (what the training crops are). ``last_box`` keeps the box, to show."""
+        hypothesis of that first crop (what the training crops are; :meth:`_hull_crop`). ``last_box`` keeps the box, to show."""
         self.last_box = self.first_box(rgb, K, t_obj_cam, box)
         first = bop.crop_square(rgb, self.last_box, self.size)
         if self.detector is not None or box is not None:
@@ -414,8 +418,13 @@ class ActiveClassifier:
         return np.asarray(z, np.float32) if self._exact is not None else project(self.codebooks, z)
 
     def _hull_crop(self, rgb, K, t_obj_cam, first: np.ndarray, z: np.ndarray) -> np.ndarray:
-        """The crop of the hull's box under the best coarse hypothesis of the first crop (embedding ``z (1, D)``)."""
-        j, R, _ = max(self.hypotheses(first, t_obj_cam, z, coarse=True), key=lambda h: h[2])
+        """The crop of the hull's box under the first crop's best hypothesis (embedding ``z (1,
+        D)``), after the fine pass (``box_pass="fine"``) or the coarse pass alone (``"coarse"``).
+        The codebooks' templates are crops of that box under the true pose: a box taken under a
+        rough orientation is off by a grid step or more, and on a view both objects share, the
+        similarities of the shifted crop then tell the objects apart by chance."""
+        hyps = self.hypotheses(first, t_obj_cam, z, coarse=self.box_pass == "coarse")
+        j, R, _ = max(hyps, key=lambda h: h[2])
         self.last_box = bop.box_from_pose(K, R, t_obj_cam, self.hulls[self.names.index(j)], self.crop_scale)
         return bop.crop_square(rgb, self.last_box, self.size)
 

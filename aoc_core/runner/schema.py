@@ -175,6 +175,7 @@ RULES: dict[str, object] = {
     "active.classifier_weight": Number(float, 0.0),
     "active.top_k": POS_INT,
     "active.spread_deg": Number(float, 0.0, 180.0),
+    "active.box_pass": OneOf(("fine", "coarse")),
     "active.codebook_refine": Number(int, 0, null=True),
     "active.aggregate": OneOf(("mean", "max")),
     "active.motion_cost": Number(float, 0.0),
