@@ -145,7 +145,7 @@ active:                # active classification (inference loop, next best view, 
   plan_temperature: 2.0   # belief, plan=tempered: > 1 flattens a sharp orientation posterior before the next view is chosen
   top_k: 3             # orientation hypotheses per object's codebook
   spread_deg: 0.0      # > 0: after the best, each hypothesis at least this far (rotation) from those before (0: the best top_k)
-  box_pass: fine       # the final crop: the hull's box under the first crop's best hypothesis after the fine pass | coarse: the coarse pass alone (faster)
+  box_pass: coarse     # the final crop: the hull's box under the first crop's best hypothesis of the coarse pass | fine: after the fine pass
   codebook_dims: null  # hold the codebooks' rows in this many principal directions of the group's rows (null: all the encoder's)
   codebook_dtype: float32   # the rows' type in memory: float32 | float16 (half the bytes) | int8 (a quarter, one scale a row); similarities in float32
   codebook_refine: null     # float16/int8 rows shortlist this many entries an object, which the rows as written (in a temporary

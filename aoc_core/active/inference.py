@@ -241,7 +241,7 @@ class ActiveClassifier:
         crop_scale: float,
         top_k: int = 3,
         spread_deg: float = 0.0,
-        box_pass: str = "fine",
+        box_pass: str = "coarse",
         detector: Detector | None = None,
         memory: bool = False,
         policy="paper",
@@ -419,10 +419,9 @@ class ActiveClassifier:
 
     def _hull_crop(self, rgb, K, t_obj_cam, first: np.ndarray, z: np.ndarray) -> np.ndarray:
         """The crop of the hull's box under the first crop's best hypothesis (embedding ``z (1,
-        D)``), after the fine pass (``box_pass="fine"``) or the coarse pass alone (``"coarse"``).
-        The codebooks' templates are crops of that box under the true pose: a box taken under a
-        rough orientation is off by a grid step or more, and on a view both objects share, the
-        similarities of the shifted crop then tell the objects apart by chance."""
+        D)``), of the coarse pass alone (``box_pass="coarse"``) or after the fine pass (``"fine"``,
+        a fine search more a view). The codebooks' templates are crops of that box under the true
+        pose; the fine pass's box lies nearer it (docs/active.md has both measured)."""
         hyps = self.hypotheses(first, t_obj_cam, z, coarse=self.box_pass == "coarse")
         j, R, _ = max(hyps, key=lambda h: h[2])
         self.last_box = bop.box_from_pose(K, R, t_obj_cam, self.hulls[self.names.index(j)], self.crop_scale)
