@@ -1039,6 +1039,39 @@ def test_hypotheses_spread_apart_keep_the_best_and_lie_that_far_from_each_other(
         inference.ActiveClassifier.from_artifacts(paths, spread_deg=200.0)
 
 
+def test_the_box_after_the_fine_pass_lies_nearer_the_training_crop(tiny_active):
+    """``box_pass``: the final crop's box is the hull's under the first crop's best hypothesis, of
+    the coarse pass alone or after the fine pass. On the recorded frames the fine pass's box is
+    nearer the training crop's (the hull's box under the true pose), and the crop is that box."""
+    from aoc_core.data import artifacts, bop
+
+    def iou(a, b):
+        w, h = min(a[2], b[2]) - max(a[0], b[0]), min(a[3], b[3]) - max(a[1], b[1])
+        inter = max(w, 0.0) * max(h, 0.0)
+        return inter / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter)
+
+    _, out = tiny_active
+    paths = {k: out[k].path for k in ("cleanup", "render", "encoder", "codebook", "rank", "classifier")}
+    clfs = {m: inference.ActiveClassifier.from_artifacts(paths, box_pass=m) for m in ("coarse", "fine")}
+    assert inference.ActiveClassifier.from_artifacts(paths).box_pass == "coarse"
+    root = artifacts.bop_root(out["record"].path)
+    name = {o["obj_id"]: o["name"] for o in artifacts.objects(root)}
+    near, c = {m: [] for m in clfs}, clfs["fine"]
+    for sc in bop.scenes(root / "test_active"):
+        for i in sc.im_ids:
+            f = sc.frame(i)
+            a = f.gt[0]
+            truth = bop.box_from_pose(f.K, a.R_m2c, a.t_m2c, c.hulls[c.names.index(name[a.obj_id])], c.crop_scale)
+            for m, clf in clfs.items():
+                crop = clf.crop(f.rgb, f.K, a.t_m2c)
+                assert np.array_equal(crop, bop.crop_square(f.rgb, clf.last_box, clf.size))
+                near[m].append(iou(clf.last_box, truth))
+    assert np.mean(near["fine"]) > np.mean(near["coarse"])
+    assert min(near["fine"]) > 0.5
+    with pytest.raises(ValueError, match="box_pass"):
+        inference.ActiveClassifier.from_artifacts(paths, box_pass="exact")
+
+
 def test_a_compact_codebook_that_spans_the_rows_steps_as_the_full_one(tiny_active):
     """With as many dimensions as the group's codebooks have rows, the compact rows hold every
     similarity: the same decisions, hypotheses and ambiguities, in fewer bytes."""
