@@ -397,7 +397,8 @@ class ActiveClassifier:
     def crop(self, rgb: np.ndarray, K: np.ndarray, t_obj_cam: np.ndarray, box: np.ndarray | None = None) -> np.ndarray:
         """The crop the AAE and the classifier see: the detector's box, or from the known position
         a first box from the bounding sphere, then the box of the hull under the best orientation
-        hypothesis of that first crop (what the training crops are; :meth:`_hull_crop`). ``last_box`` keeps the box, to show."""
+        hypothesis of that first crop (what the training crops are; :meth:`_hull_crop`).
+        ``last_box`` keeps the box, to show."""
         self.last_box = self.first_box(rgb, K, t_obj_cam, box)
         first = bop.crop_square(rgb, self.last_box, self.size)
         if self.detector is not None or box is not None:
