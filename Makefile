@@ -45,7 +45,7 @@ help:  ## list the targets
 	@echo "make serve                 the classifier of GROUP over a websocket for a robot (aoc_client), live view at http://127.0.0.1:8765/"
 	@echo "make report                one HTML page of the group's pictures, tables and timings (artifacts/<group>/report/index.html)"
 	@echo "make results               docs/results.md: the measured tables of every group's current config, from its metrics files"
-	@echo "make hypotheses            how good the orientation hypotheses are on the recorded active frames (a table)"
+	@echo "make hypotheses            how good the orientation hypotheses and the crop box are on the recorded active frames (a table)"
 	@echo "make dry-run               for every stage: 'skipped (up to date)' or 'would run (reason)'"
 	@echo "make bench-render          render throughput: the stage with 1 and 2 workers vs the raw pyrender loop"
 	@echo "make bench-neighbour       the classifier's training quiet and beside a CPU-bound nice -n 19 job of another session"

@@ -10,7 +10,9 @@ model's z axis under the best hypothesis (the axis of a revolved object such as 
 small axis error with a large total one is a turn about that axis). Then, for each k, how the
 view's estimated ambiguity (mean over the k best hypotheses of every object, the inference rule)
 follows its true one (the ambiguity of the true view; Spearman) and how often each side of
-``active.threshold`` is estimated right.
+``active.threshold`` is estimated right. And per object the crop's box (``active.box_pass``)
+against the training crop's, the hull's box under the true pose: their mean IoU and the share of
+frames under 0.8.
 """
 
 import json
@@ -45,6 +47,7 @@ def measure(
     clf.top_k, clf.memory = ks[-1], False
     scenes = json.loads((Path(bop_root) / artifacts.SCENES).read_text())["active"]
     per_obj = {n: {"total": [], "axis": [], **{f"best_of_{k}": [] for k in ks}} for n in clf.names}
+    boxes = {n: [] for n in clf.names}
     views = []
     for sid, info in tqdm(list(scenes.items()), desc="hypotheses", unit="scene", disable=not progress):
         sc = bop.BopScene(bop.scene_folder(bop_root, "test_active", sid))
@@ -55,6 +58,9 @@ def measure(
             clf.reset()
             obs = clf.observe(f.rgb, f.K, f.R_w2c, f.t_w2c, position)
             R_true = f.gt[0].R_m2c
+            hull = clf.hulls[clf.names.index(obj)]  # the training crop's box: the hull's under the true pose
+            truth = bop.box_from_pose(f.K, R_true, f.gt[0].t_m2c, hull, clf.crop_scale)
+            boxes[obj].append(box_iou(clf.last_box, truth))
             by_obj = {n: [h for h in obs["hypotheses"] if h[0] == n] for n in clf.names}  # ks[-1] each, best first
             errors = geometry.rotation_angle_deg(np.stack([R for _, R, _ in by_obj[obj]]), R_true)
             d = per_obj[obj]
@@ -87,7 +93,12 @@ def measure(
         "threshold": threshold,
         "per_view": views,
         "objects": {
-            n: {"views": len(d["total"]), **{f"median_{m}_deg": float(np.median(v)) for m, v in d.items()}}
+            n: {
+                "views": len(d["total"]),
+                **{f"median_{m}_deg": float(np.median(v)) for m, v in d.items()},
+                "mean_box_iou": float(np.mean(boxes[n])),
+                "box_iou_below_0.8": float(np.mean(np.array(boxes[n]) < 0.8)),
+            }
             for n, d in per_obj.items()
             if d["total"]
         },
@@ -105,16 +116,24 @@ def measure(
     return out
 
 
+def box_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """Intersection over union of two boxes ``(x0, y0, x1, y1)``."""
+    inter = np.prod(np.clip(np.minimum(a[2:], b[2:]) - np.maximum(a[:2], b[:2]), 0, None))
+    return float(inter / (np.prod(a[2:] - a[:2]) + np.prod(b[2:] - b[:2]) - inter))
+
+
 def table(res: dict, ks) -> str:
     lines = [
         f"{res['views']} recorded views, {res['truly_unambiguous']} truly below {res['threshold']}",
-        "object | views | best hypothesis (deg) | " + " | ".join(f"best of {k}" for k in ks) + " | z axis (deg)",
+        "object | views | best hypothesis (deg) | "
+        + " | ".join(f"best of {k}" for k in ks)
+        + " | z axis (deg) | crop box IoU | IoU < 0.8",
     ]
     for n, d in res["objects"].items():
         lines.append(
             f"{n} | {d['views']} | {d['median_total_deg']:.1f} | "
             + " | ".join(f"{d[f'median_best_of_{k}_deg']:.1f}" for k in ks)
-            + f" | {d['median_axis_deg']:.1f}"
+            + f" | {d['median_axis_deg']:.1f} | {d['mean_box_iou']:.3f} | {d['box_iou_below_0.8']:.3f}"
         )
     lines.append("k | Spearman (estimated vs true ambiguity) | estimated below when truly below | above when above")
     for k, e in res["estimate"].items():
@@ -141,7 +160,7 @@ def main(cfg: DictConfig) -> None:
         )
         sys.exit(1)
     render.choose_gl_platform(cfg.gl_platform)
-    clf = inference.ActiveClassifier.from_artifacts({s: out[s].path for s in need})
+    clf = inference.ActiveClassifier.from_artifacts({s: out[s].path for s in need}, box_pass=cfg.active.box_pass)
     res = measure(clf, out["record"].path / "bop", ks, every, float(cfg.active.threshold), progress=cfg.progress)
     print(table(res, ks))
 

@@ -51,12 +51,13 @@ def main():
     frames = [sc.frame(i) for i in sc.im_ids[: args.frames]]
     a = cfg.active
     runs = {
-        "paper, one thread (the default)": ("paper", 1),
-        "belief, threads=None: torch on every core": ("belief", None),
-        "belief, one thread (the default)": ("belief", 1),
+        "paper, one thread (the default)": ("paper", 1, "coarse"),
+        "belief, threads=None: torch on every core": ("belief", None, "coarse"),
+        "belief, one thread, box_pass=fine": ("belief", 1, "fine"),
+        "belief, one thread (the default)": ("belief", 1, "coarse"),
     }
     clfs, first = {}, {}
-    for name, (pol, threads) in runs.items():
+    for name, (pol, threads, box_pass) in runs.items():
         clf = clfs[name] = inference.ActiveClassifier.from_artifacts(
             paths,
             top_k=a.top_k,
@@ -66,6 +67,7 @@ def main():
             min_gain=a.min_gain,
             max_moves=a.max_moves,
             threads=threads,
+            box_pass=box_pass,
         )
         for i, f in enumerate(frames[:WARM_UP]):  # warm-up, not in the medians: a robot's loop runs for many steps
             t0 = time.perf_counter()

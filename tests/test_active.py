@@ -748,6 +748,7 @@ def test_hypotheses_command_measures_the_codebooks_on_the_recorded_frames(tiny_a
             and d["median_best_of_2_deg"] <= d["median_best_of_1_deg"]
         )
         assert 0.0 <= d["median_axis_deg"] <= d["median_total_deg"] + 1e-6
+        assert 0.5 < d["mean_box_iou"] <= 1.0 and 0.0 <= d["box_iou_below_0.8"] <= 1.0
     v = res["per_view"][-1]
     f = bop.BopScene(bop.scene_folder(root, "test_active", v["scene"])).frame(v["im_id"])
     for k in (1, 2):  # the estimate from k per object is what an ActiveClassifier with top_k=k says of that frame
@@ -772,6 +773,7 @@ def test_hypotheses_command_measures_the_codebooks_on_the_recorded_frames(tiny_a
     res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     assert res.returncode == 0, res.stderr[-2000:]
     assert "recorded views" in res.stdout and "\nstrawberry |" in res.stdout and "\n2 |" in res.stdout
+    assert "crop box IoU" in res.stdout
     res = subprocess.run(cmd + ["classifier.lr=0.5"], cwd=ROOT, capture_output=True, text=True)
     assert res.returncode == 1 and "no complete artifact of ['classifier']" in res.stderr
 
@@ -1043,12 +1045,8 @@ def test_the_box_after_the_fine_pass_lies_nearer_the_training_crop(tiny_active):
     """``box_pass``: the final crop's box is the hull's under the first crop's best hypothesis, of
     the coarse pass alone or after the fine pass. On the recorded frames the fine pass's box is
     nearer the training crop's (the hull's box under the true pose), and the crop is that box."""
+    from aoc.hypotheses import box_iou
     from aoc_core.data import artifacts, bop
-
-    def iou(a, b):
-        w, h = min(a[2], b[2]) - max(a[0], b[0]), min(a[3], b[3]) - max(a[1], b[1])
-        inter = max(w, 0.0) * max(h, 0.0)
-        return inter / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter)
 
     _, out = tiny_active
     paths = {k: out[k].path for k in ("cleanup", "render", "encoder", "codebook", "rank", "classifier")}
@@ -1065,7 +1063,7 @@ def test_the_box_after_the_fine_pass_lies_nearer_the_training_crop(tiny_active):
             for m, clf in clfs.items():
                 crop = clf.crop(f.rgb, f.K, a.t_m2c)
                 assert np.array_equal(crop, bop.crop_square(f.rgb, clf.last_box, clf.size))
-                near[m].append(iou(clf.last_box, truth))
+                near[m].append(box_iou(clf.last_box, truth))
     assert np.mean(near["fine"]) > np.mean(near["coarse"])
     assert min(near["fine"]) > 0.5
     with pytest.raises(ValueError, match="box_pass"):
