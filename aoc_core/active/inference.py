@@ -227,7 +227,9 @@ class ActiveClassifier:
     None and float32: as the codebook stage wrote them). ``codebook_refine``: the rounded rows' best
     entries an object that the rows as written, kept in a temporary file, score again
     (:func:`refine_count`; None: 16). With it, a view's embedding stays in the encoder's axes and
-    each search projects it on the rows' basis itself."""
+    each search projects it on the rows' basis itself. ``box_pass``: the final crop is the hull's
+    box under the first crop's best hypothesis of the codebooks' coarse pass (``"coarse"``) or
+    after the fine pass (``"fine"``: nearer the training crop, one fine search more a view)."""
 
     def __init__(
         self,
