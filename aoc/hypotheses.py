@@ -27,6 +27,7 @@ from aoc.app import ROOT, cli
 from aoc_core.active import inference
 from aoc_core.data import artifacts, bop
 from aoc_core.perception import ambiguity
+from aoc_core.perception.validation import box_iou
 from aoc_core.sim import geometry, render
 
 
@@ -114,12 +115,6 @@ def measure(
             else float("nan"),
         }
     return out
-
-
-def box_iou(a: np.ndarray, b: np.ndarray) -> float:
-    """Intersection over union of two boxes ``(x0, y0, x1, y1)``."""
-    inter = np.prod(np.clip(np.minimum(a[2:], b[2:]) - np.maximum(a[:2], b[:2]), 0, None))
-    return float(inter / (np.prod(a[2:] - a[:2]) + np.prod(b[2:] - b[:2]) - inter))
 
 
 def table(res: dict, ks) -> str:

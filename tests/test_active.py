@@ -1045,8 +1045,8 @@ def test_the_box_after_the_fine_pass_lies_nearer_the_training_crop(tiny_active):
     """``box_pass``: the final crop's box is the hull's under the first crop's best hypothesis, of
     the coarse pass alone or after the fine pass. On the recorded frames the fine pass's box is
     nearer the training crop's (the hull's box under the true pose), and the crop is that box."""
-    from aoc.hypotheses import box_iou
     from aoc_core.data import artifacts, bop
+    from aoc_core.perception.validation import box_iou
 
     _, out = tiny_active
     paths = {k: out[k].path for k in ("cleanup", "render", "encoder", "codebook", "rank", "classifier")}

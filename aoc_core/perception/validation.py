@@ -142,13 +142,13 @@ def detector_check(sc: bop.BopScene, frame) -> tuple[float, float]:
         return 0.0, float("inf")
     rows, cols = np.nonzero(visible)
     truth = np.array([cols.min(), rows.min(), cols.max() + 1, rows.max() + 1], float)
-    lo, hi = np.maximum(f.box[:2], truth[:2]), np.minimum(f.box[2:], truth[2:])
-    inter = np.prod(np.clip(hi - lo, 0, None))
+    return box_iou(f.box, truth), float(np.linalg.norm(f.position_cam - ann.t_m2c))
 
-    def area(b):
-        return np.prod(b[2:] - b[:2])
 
-    return float(inter / (area(f.box) + area(truth) - inter)), float(np.linalg.norm(f.position_cam - ann.t_m2c))
+def box_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """Intersection over union of two boxes ``(x0, y0, x1, y1)``."""
+    inter = np.prod(np.clip(np.minimum(a[2:], b[2:]) - np.maximum(a[:2], b[:2]), 0, None))
+    return float(inter / (np.prod(a[2:] - a[:2]) + np.prod(b[2:] - b[:2]) - inter))
 
 
 def detector_metrics(found: list[tuple[float, float]]) -> dict | None:
