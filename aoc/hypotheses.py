@@ -59,8 +59,7 @@ def measure(
             clf.reset()
             obs = clf.observe(f.rgb, f.K, f.R_w2c, f.t_w2c, position)
             R_true = f.gt[0].R_m2c
-            hull = clf.hulls[clf.names.index(obj)]  # the training crop's box: the hull's under the true pose
-            truth = bop.box_from_pose(f.K, R_true, f.gt[0].t_m2c, hull, clf.crop_scale)
+            truth = clf.hull_box(obj, f.K, R_true, f.gt[0].t_m2c)  # the training crop's box
             boxes[obj].append(box_iou(clf.last_box, truth))
             by_obj = {n: [h for h in obs["hypotheses"] if h[0] == n] for n in clf.names}  # ks[-1] each, best first
             errors = geometry.rotation_angle_deg(np.stack([R for _, R, _ in by_obj[obj]]), R_true)

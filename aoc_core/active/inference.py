@@ -260,9 +260,7 @@ class ActiveClassifier:
 
         checks.number(top_k, "top_k", lo=1, integer=True)
         self.spread_deg = float(checks.number(spread_deg, "spread_deg", lo=0, hi=180))
-        if box_pass not in ("fine", "coarse"):
-            raise ValueError(f"box_pass: 'fine' or 'coarse', not {box_pass!r}")
-        self.box_pass = box_pass
+        self.box_pass = checks.choice(box_pass, "box_pass", ("fine", "coarse"))
         if threads is not None:
             checks.number(threads, "threads", lo=1, integer=True)
         checks.number(temperature, "temperature", lo=0, open_lo=True)
@@ -427,8 +425,13 @@ class ActiveClassifier:
         pose; the fine pass's box lies nearer it (docs/active.md has both measured)."""
         hyps = self.hypotheses(first, t_obj_cam, z, coarse=self.box_pass == "coarse")
         j, R, _ = max(hyps, key=lambda h: h[2])
-        self.last_box = bop.box_from_pose(K, R, t_obj_cam, self.hulls[self.names.index(j)], self.crop_scale)
+        self.last_box = self.hull_box(j, K, R, t_obj_cam)
         return bop.crop_square(rgb, self.last_box, self.size)
+
+    def hull_box(self, name: str, K: np.ndarray, R_m2c: np.ndarray, t_m2c: np.ndarray) -> np.ndarray:
+        """The box of object ``name``'s hull under the pose ``(R_m2c, t_m2c)``, squared and scaled
+        as the training crops are: under the true pose, the box its codebook's templates show."""
+        return bop.box_from_pose(K, R_m2c, t_m2c, self.hulls[self.names.index(name)], self.crop_scale)
 
     def hypotheses(
         self, crop: np.ndarray, t_obj_cam: np.ndarray, z: np.ndarray | None = None, coarse: bool = False
